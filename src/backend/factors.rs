@@ -1,0 +1,339 @@
+//! States, keys and the factors of the least-squares problem.
+//!
+//! Every factor returns a *whitened* residual `r = S (h(x) − z)` and its Jacobians, where
+//! `S` is the square root of the information matrix (`SᵀS = Σ⁻¹`), so the objective is
+//! `χ² = Σ ‖rᵢ‖²` with no further weighting.
+
+use crate::geometry::{observe, observe_jacobians, Pose2};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2, Vector3};
+use std::collections::BTreeMap;
+
+/// A state variable: a pose (by step index) or a landmark (by state id).
+///
+/// Landmark state ids are distinct from landmark IDs: a landmark seen again after it was
+/// marginalised gets a new state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Key {
+    Pose(usize),
+    Landmark(usize),
+}
+
+impl Key {
+    /// Tangent-space dimension.
+    pub fn dim(self) -> usize {
+        match self {
+            Key::Pose(_) => 3,
+            Key::Landmark(_) => 2,
+        }
+    }
+}
+
+/// The values of all states of a problem.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct States {
+    pub poses: BTreeMap<usize, Pose2>,
+    pub landmarks: BTreeMap<usize, Vector2<f64>>,
+}
+
+impl States {
+    pub fn pose(&self, k: usize) -> Pose2 {
+        self.poses[&k]
+    }
+
+    pub fn landmark(&self, k: usize) -> Vector2<f64> {
+        self.landmarks[&k]
+    }
+
+    /// `x ⊞ δ` for one state, `delta` holding `key.dim()` values.
+    pub fn retract(&mut self, key: Key, delta: &[f64]) {
+        match key {
+            Key::Pose(k) => {
+                if let Some(p) = self.poses.get_mut(&k) {
+                    *p = p.boxplus(&Vector3::new(delta[0], delta[1], delta[2]));
+                }
+            }
+            Key::Landmark(k) => {
+                if let Some(l) = self.landmarks.get_mut(&k) {
+                    *l += Vector2::new(delta[0], delta[1]);
+                }
+            }
+        }
+    }
+
+    /// The value of a state as a flat vector (pose: x, y, θ; landmark: x, y).
+    pub fn value(&self, key: Key) -> DVector<f64> {
+        match key {
+            Key::Pose(k) => DVector::from_column_slice(self.pose(k).to_vector().as_slice()),
+            Key::Landmark(k) => DVector::from_column_slice(self.landmark(k).as_slice()),
+        }
+    }
+
+    /// `x ⊟ x0` for one state, `x0` a flat value from [`States::value`].
+    pub fn difference(&self, key: Key, x0: &DVector<f64>) -> DVector<f64> {
+        match key {
+            Key::Pose(k) => {
+                let d = self.pose(k).boxminus(&Pose2::new(x0[0], x0[1], x0[2]));
+                DVector::from_column_slice(d.as_slice())
+            }
+            Key::Landmark(k) => {
+                DVector::from_column_slice((self.landmark(k) - Vector2::new(x0[0], x0[1])).as_slice())
+            }
+        }
+    }
+}
+
+/// Which kind of information a factor carries (for χ² by type).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum FactorKind {
+    Observation,
+    Gauge,
+    Prior,
+}
+
+/// A landmark measured from a pose: `r = S (R(θ)ᵀ(l − t) − z)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObservationFactor {
+    pub pose: usize,
+    pub landmark: usize,
+    pub z: Vector2<f64>,
+    pub sqrt_info: Matrix2<f64>,
+}
+
+/// A prior on one pose: `r = S (x ⊟ mean)`. Anchors the gauge.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PosePriorFactor {
+    pub pose: usize,
+    pub mean: Pose2,
+    pub sqrt_info: Matrix3<f64>,
+}
+
+/// A linear factor left by marginalisation: `r = r₀ + J (x ⊟ x_lin)` over `keys`.
+///
+/// Its Hessian `JᵀJ` and its gradient `Jᵀ r₀` are the Schur complement's `(H_p, −b_p)`.
+/// It keeps `x_lin`, its linearisation point, for the rest of its life (first-estimate
+/// Jacobians), so in later solves its gradient moves to first order:
+/// `b_p(x) = b_p − H_p (x ⊟ x_lin)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LinearPrior {
+    pub keys: Vec<Key>,
+    pub x_lin: Vec<DVector<f64>>,
+    pub jacobian: DMatrix<f64>,
+    pub r0: DVector<f64>,
+}
+
+impl LinearPrior {
+    pub fn dim(&self) -> usize {
+        self.keys.iter().map(|k| k.dim()).sum()
+    }
+
+    /// Stacked `x ⊟ x_lin` over the prior's keys.
+    pub fn delta(&self, states: &States) -> DVector<f64> {
+        let mut d = DVector::zeros(self.dim());
+        let mut off = 0;
+        for (key, x0) in self.keys.iter().zip(&self.x_lin) {
+            d.rows_mut(off, key.dim())
+                .copy_from(&states.difference(*key, x0));
+            off += key.dim();
+        }
+        d
+    }
+}
+
+/// A factor of the window or batch objective.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Factor {
+    Observation(ObservationFactor),
+    PosePrior(PosePriorFactor),
+    Linear(LinearPrior),
+}
+
+/// A factor's whitened residual and its Jacobian block for each of its keys.
+#[derive(Debug, Clone)]
+pub struct Linearized {
+    pub residual: DVector<f64>,
+    pub jacobians: Vec<(Key, DMatrix<f64>)>,
+}
+
+impl Factor {
+    pub fn kind(&self) -> FactorKind {
+        match self {
+            Factor::Observation(_) => FactorKind::Observation,
+            Factor::PosePrior(_) => FactorKind::Gauge,
+            Factor::Linear(_) => FactorKind::Prior,
+        }
+    }
+
+    pub fn keys(&self) -> Vec<Key> {
+        match self {
+            Factor::Observation(f) => vec![Key::Pose(f.pose), Key::Landmark(f.landmark)],
+            Factor::PosePrior(f) => vec![Key::Pose(f.pose)],
+            Factor::Linear(f) => f.keys.clone(),
+        }
+    }
+
+    pub fn touches(&self, key: Key) -> bool {
+        match self {
+            Factor::Observation(f) => key == Key::Pose(f.pose) || key == Key::Landmark(f.landmark),
+            Factor::PosePrior(f) => key == Key::Pose(f.pose),
+            Factor::Linear(f) => f.keys.contains(&key),
+        }
+    }
+
+    /// Whitened residual only.
+    pub fn residual(&self, states: &States) -> DVector<f64> {
+        match self {
+            Factor::Observation(f) => {
+                let r = f.sqrt_info * (observe(&states.pose(f.pose), &states.landmark(f.landmark)) - f.z);
+                DVector::from_column_slice(r.as_slice())
+            }
+            Factor::PosePrior(f) => {
+                let r = f.sqrt_info * states.pose(f.pose).boxminus(&f.mean);
+                DVector::from_column_slice(r.as_slice())
+            }
+            Factor::Linear(f) => &f.r0 + &f.jacobian * f.delta(states),
+        }
+    }
+
+    /// χ² of this factor.
+    pub fn chi2(&self, states: &States) -> f64 {
+        self.residual(states).norm_squared()
+    }
+
+    /// Whitened residual and Jacobians at `states`.
+    pub fn linearize(&self, states: &States) -> Linearized {
+        let residual = self.residual(states);
+        let jacobians = match self {
+            Factor::Observation(f) => {
+                let (jp, jl) = observe_jacobians(&states.pose(f.pose), &states.landmark(f.landmark));
+                let jp = f.sqrt_info * jp;
+                let jl = f.sqrt_info * jl;
+                vec![
+                    (Key::Pose(f.pose), DMatrix::from_column_slice(2, 3, jp.as_slice())),
+                    (Key::Landmark(f.landmark), DMatrix::from_column_slice(2, 2, jl.as_slice())),
+                ]
+            }
+            // The wrap in ⊟ has unit derivative away from ±π.
+            Factor::PosePrior(f) => vec![(
+                Key::Pose(f.pose),
+                DMatrix::from_column_slice(3, 3, f.sqrt_info.as_slice()),
+            )],
+            Factor::Linear(f) => {
+                let mut off = 0;
+                f.keys
+                    .iter()
+                    .map(|&k| {
+                        let block = f.jacobian.columns(off, k.dim()).into_owned();
+                        off += k.dim();
+                        (k, block)
+                    })
+                    .collect()
+            }
+        };
+        Linearized { residual, jacobians }
+    }
+}
+
+/// Square root of the information of an isotropic Gaussian: `S = I/σ`.
+pub fn isotropic_sqrt_info2(sigma: f64) -> Matrix2<f64> {
+    Matrix2::identity() / sigma
+}
+
+/// `S = diag(1/σ)` for a pose prior.
+pub fn diagonal_sqrt_info3(sigma: [f64; 3]) -> Matrix3<f64> {
+    Matrix3::from_diagonal(&Vector3::new(1.0 / sigma[0], 1.0 / sigma[1], 1.0 / sigma[2]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    fn states() -> States {
+        let mut s = States::default();
+        s.poses.insert(0, Pose2::new(0.5, -0.2, 0.7));
+        s.poses.insert(1, Pose2::new(1.5, 0.3, 3.1));
+        s.landmarks.insert(0, Vector2::new(2.0, 1.0));
+        s
+    }
+
+    /// Compares every Jacobian block with central differences of the residual.
+    fn check_jacobians(f: &Factor, s: &States) {
+        let lin = f.linearize(s);
+        let h = 1e-6;
+        for (key, jac) in &lin.jacobians {
+            for c in 0..key.dim() {
+                let mut delta = vec![0.0; key.dim()];
+                delta[c] = h;
+                let mut plus = s.clone();
+                plus.retract(*key, &delta);
+                delta[c] = -h;
+                let mut minus = s.clone();
+                minus.retract(*key, &delta);
+                let num = (f.residual(&plus) - f.residual(&minus)) / (2.0 * h);
+                assert_relative_eq!(jac.column(c).into_owned(), num, epsilon = 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn observation_jacobians_match_central_differences() {
+        let f = Factor::Observation(ObservationFactor {
+            pose: 1,
+            landmark: 0,
+            z: Vector2::new(0.3, -0.4),
+            sqrt_info: Matrix2::new(20.0, 3.0, 0.0, 15.0),
+        });
+        check_jacobians(&f, &states());
+    }
+
+    #[test]
+    fn pose_prior_jacobian_matches_central_differences() {
+        let f = Factor::PosePrior(PosePriorFactor {
+            pose: 1,
+            mean: Pose2::new(1.0, 0.0, -3.0),
+            sqrt_info: diagonal_sqrt_info3([0.1, 0.2, 0.05]),
+        });
+        check_jacobians(&f, &states());
+    }
+
+    #[test]
+    fn linear_prior_jacobian_matches_central_differences() {
+        let s = states();
+        let keys = vec![Key::Pose(1), Key::Landmark(0)];
+        let x_lin = vec![
+            DVector::from_vec(vec![1.4, 0.2, -3.1]),
+            DVector::from_vec(vec![2.1, 0.9]),
+        ];
+        let jacobian = DMatrix::from_fn(5, 5, |i, j| ((i * 5 + j) as f64 * 0.37).sin());
+        let r0 = DVector::from_vec(vec![0.1, -0.2, 0.3, 0.0, 0.5]);
+        let f = Factor::Linear(LinearPrior {
+            keys,
+            x_lin,
+            jacobian,
+            r0,
+        });
+        check_jacobians(&f, &s);
+        // The heading difference wraps: 3.1 − (−3.1) is −0.083, not 6.2.
+        let d = match &f {
+            Factor::Linear(p) => p.delta(&s),
+            _ => unreachable!(),
+        };
+        assert!(d[2].abs() < 0.1, "{d}");
+    }
+
+    #[test]
+    fn whitening_scales_chi2_by_information() {
+        let mut s = states();
+        s.landmarks.insert(0, Vector2::new(1.5, 0.3));
+        let f = |sigma: f64| {
+            Factor::Observation(ObservationFactor {
+                pose: 1,
+                landmark: 0,
+                z: Vector2::new(0.1, 0.0),
+                sqrt_info: isotropic_sqrt_info2(sigma),
+            })
+        };
+        assert_relative_eq!(f(0.05).chi2(&s), f(0.1).chi2(&s) * 4.0, epsilon = 1e-12);
+        assert_relative_eq!(f(0.1).chi2(&s), 1.0, epsilon = 1e-12);
+    }
+}

@@ -1,0 +1,677 @@
+//! The linear algebra of a Gauss–Newton step: the normal equations `H δ = −g`, their damped
+//! solution, and marginal covariances (diagonal blocks of `H⁻¹`).
+//!
+//! States are ordered poses first (`p`), landmarks last (`l`). When no factor couples two
+//! landmarks, `H_ll` is block-diagonal (2×2 per landmark) and the landmarks are eliminated
+//! with the Schur complement, leaving the reduced pose system
+//!
+//! ```text
+//! S = H_pp − H_pl H_ll⁻¹ H_lp,      S δp = −g_p + H_pl H_ll⁻¹ g_l,
+//! δl_j = H_jj⁻¹ (−g_j − H_jp δp)
+//! ```
+//!
+//! so the cost of a step grows with the number of poses, not with the landmarks. `S` is
+//! factorised densely while small and with a sparse Cholesky (`faer`, AMD ordering, the
+//! symbolic analysis reused while the pattern stays the same) when large. Problems where
+//! landmarks are coupled fall back to a sparse Cholesky of the whole `H`.
+
+use faer::linalg::solvers::SolveCore;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::{SparseColMat, Triplet};
+use faer::{Conj, Mat, Side};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix3x2, Vector2};
+use std::collections::HashMap;
+
+/// Reduced systems up to this dimension are factorised densely.
+const DENSE_MAX_DIM: usize = 300;
+
+/// One landmark's blocks: `H_jj`, `g_j`, and `H_pj` for every pose that observes it.
+#[derive(Clone, Default)]
+struct LandmarkBlock {
+    hll: Matrix2<f64>,
+    g: Vector2<f64>,
+    cross: Vec<(usize, Matrix3x2<f64>)>,
+}
+
+/// Symmetric block matrix over poses: dense while small, a map of lower 3×3 blocks when large.
+#[derive(Clone)]
+enum PoseMatrix {
+    Dense(DMatrix<f64>),
+    Blocks(HashMap<(usize, usize), Matrix3<f64>>),
+}
+
+impl PoseMatrix {
+    fn new(poses: usize) -> Self {
+        if 3 * poses <= DENSE_MAX_DIM {
+            PoseMatrix::Dense(DMatrix::zeros(3 * poses, 3 * poses))
+        } else {
+            PoseMatrix::Blocks(HashMap::new())
+        }
+    }
+
+    /// Adds `block` at pose block `(a, b)` and its transpose at `(b, a)`.
+    fn add(&mut self, a: usize, b: usize, block: &Matrix3<f64>) {
+        match self {
+            PoseMatrix::Dense(m) => {
+                let mut v = m.fixed_view_mut::<3, 3>(3 * a, 3 * b);
+                v += block;
+                if a != b {
+                    let mut w = m.fixed_view_mut::<3, 3>(3 * b, 3 * a);
+                    w += block.transpose();
+                }
+            }
+            PoseMatrix::Blocks(map) => {
+                let (key, val) = if a >= b { ((a, b), *block) } else { ((b, a), block.transpose()) };
+                *map.entry(key).or_insert_with(Matrix3::zeros) += if a == b {
+                    0.5 * (val + val.transpose())
+                } else {
+                    val
+                };
+            }
+        }
+    }
+
+    fn diagonal(&self, poses: usize) -> Vec<f64> {
+        match self {
+            PoseMatrix::Dense(m) => m.diagonal().iter().copied().collect(),
+            PoseMatrix::Blocks(map) => {
+                let mut d = vec![0.0; 3 * poses];
+                for (&(a, b), m) in map {
+                    if a == b {
+                        for i in 0..3 {
+                            d[3 * a + i] += m[(i, i)];
+                        }
+                    }
+                }
+                d
+            }
+        }
+    }
+}
+
+/// Lower-triangle triplets of the whole `H`, for problems without landmark structure.
+#[derive(Clone, Default)]
+struct General {
+    triplets: Vec<Triplet<usize, usize, f64>>,
+}
+
+#[derive(Clone)]
+enum Storage {
+    Schur {
+        poses: PoseMatrix,
+        landmarks: Vec<LandmarkBlock>,
+    },
+    General(General),
+}
+
+/// `H = Σ JᵢᵀJᵢ` and `g = Σ Jᵢᵀrᵢ`, accumulated block by block.
+#[derive(Clone)]
+pub struct NormalEquations {
+    dim: usize,
+    /// Dimension of the pose part (3 per pose); landmarks follow.
+    pose_dim: usize,
+    storage: Storage,
+    gradient: DVector<f64>,
+}
+
+/// The symbolic analysis of a sparse pattern, kept across factorisations.
+#[derive(Default)]
+pub struct SymbolicCache {
+    pattern: Option<(Vec<usize>, Vec<usize>, SymbolicLlt<usize>)>,
+}
+
+/// A Cholesky factorisation of a symmetric positive definite matrix.
+enum Cholesky {
+    Dense(nalgebra::Cholesky<f64, nalgebra::Dyn>),
+    Sparse(Llt<usize, f64>),
+}
+
+impl Cholesky {
+    /// Dense factorisation of a full symmetric matrix.
+    fn dense(m: DMatrix<f64>) -> Option<Self> {
+        m.cholesky().map(Cholesky::Dense)
+    }
+
+    /// Sparse factorisation from lower-triangle triplets (duplicates summed).
+    fn sparse(dim: usize, entries: &[Triplet<usize, usize, f64>], cache: &mut SymbolicCache) -> Option<Self> {
+        let m = SparseColMat::<usize, f64>::try_new_from_triplets(dim, dim, entries).ok()?;
+        let same = cache.pattern.as_ref().is_some_and(|(cp, ri, _)| {
+            cp.as_slice() == m.symbolic().col_ptr() && ri.as_slice() == m.symbolic().row_idx()
+        });
+        if !same {
+            let symbolic = SymbolicLlt::try_new(m.symbolic(), Side::Lower).ok()?;
+            cache.pattern = Some((
+                m.symbolic().col_ptr().to_vec(),
+                m.symbolic().row_idx().to_vec(),
+                symbolic,
+            ));
+        }
+        let symbolic = cache.pattern.as_ref()?.2.clone();
+        Llt::try_new_with_symbolic(symbolic, m.as_ref(), Side::Lower)
+            .ok()
+            .map(Cholesky::Sparse)
+    }
+
+    /// Solves for every column of `b`.
+    fn solve(&self, b: &DMatrix<f64>) -> DMatrix<f64> {
+        match self {
+            Cholesky::Dense(c) => c.solve(b),
+            Cholesky::Sparse(llt) => {
+                let mut x = Mat::from_fn(b.nrows(), b.ncols(), |i, j| b[(i, j)]);
+                llt.solve_in_place_with_conj(Conj::No, x.as_mut());
+                DMatrix::from_fn(b.nrows(), b.ncols(), |i, j| x[(i, j)])
+            }
+        }
+    }
+}
+
+/// `(H + μI)` factorised: the reduced pose system and the inverted landmark blocks, or the
+/// whole matrix.
+pub struct Factorization {
+    inner: FactorizationKind,
+}
+
+enum FactorizationKind {
+    Schur {
+        reduced: Option<Cholesky>,
+        /// `(H_jj + μI)⁻¹` per landmark.
+        inv: Vec<Matrix2<f64>>,
+    },
+    General(Cholesky),
+}
+
+impl NormalEquations {
+    /// Normal equations over `pose_dim` pose dimensions followed by `dim − pose_dim`
+    /// landmark dimensions; `structured` is false when some factor couples landmarks.
+    pub fn new(dim: usize, pose_dim: usize, structured: bool) -> Self {
+        debug_assert!(!structured || (pose_dim % 3 == 0 && (dim - pose_dim) % 2 == 0));
+        let storage = if structured {
+            Storage::Schur {
+                poses: PoseMatrix::new(pose_dim / 3),
+                landmarks: vec![LandmarkBlock::default(); (dim - pose_dim) / 2],
+            }
+        } else {
+            Storage::General(General::default())
+        };
+        Self {
+            dim,
+            pose_dim,
+            storage,
+            gradient: DVector::zeros(dim),
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    pub fn gradient(&self) -> &DVector<f64> {
+        &self.gradient
+    }
+
+    pub fn add_gradient(&mut self, offset: usize, g: &[f64]) {
+        for (i, v) in g.iter().enumerate() {
+            self.gradient[offset + i] += v;
+        }
+        if let Storage::Schur { landmarks, .. } = &mut self.storage {
+            if offset >= self.pose_dim {
+                let j = (offset - self.pose_dim) / 2;
+                landmarks[j].g += Vector2::new(g[0], g[1]);
+            }
+        }
+    }
+
+    /// Adds `block` (rows at offset `row`, columns at offset `col`) and its transpose at the
+    /// mirrored place; a diagonal block (`row == col`) is added once.
+    pub fn add_hessian_block(&mut self, row: usize, col: usize, block: &DMatrix<f64>) {
+        let pd = self.pose_dim;
+        match &mut self.storage {
+            Storage::General(g) => {
+                for i in 0..block.nrows() {
+                    for j in 0..block.ncols() {
+                        let (r, c) = (row + i, col + j);
+                        if r >= c {
+                            g.triplets.push(Triplet::new(r, c, block[(i, j)]));
+                        } else if row != col {
+                            g.triplets.push(Triplet::new(c, r, block[(i, j)]));
+                        }
+                    }
+                }
+            }
+            Storage::Schur { poses, landmarks } => match (row < pd, col < pd) {
+                (true, true) => poses.add(row / 3, col / 3, &Matrix3::from_fn(|i, j| block[(i, j)])),
+                (true, false) => add_cross(landmarks, (col - pd) / 2, row / 3, Matrix3x2::from_fn(|i, j| block[(i, j)])),
+                (false, true) => add_cross(landmarks, (row - pd) / 2, col / 3, Matrix3x2::from_fn(|i, j| block[(j, i)])),
+                (false, false) => {
+                    debug_assert_eq!(row, col, "landmarks are coupled: the ordering should have chosen General");
+                    landmarks[(row - pd) / 2].hll += Matrix2::from_fn(|i, j| block[(i, j)]);
+                }
+            },
+        }
+    }
+
+    /// Adds the blocks of one pose–landmark observation with Jacobians `jp`, `jl` and
+    /// whitened residual `r` (the hot path: no allocation).
+    pub fn add_observation(
+        &mut self,
+        pose: Option<usize>,
+        landmark: Option<usize>,
+        jp: &nalgebra::Matrix2x3<f64>,
+        jl: &Matrix2<f64>,
+        r: &Vector2<f64>,
+    ) {
+        let pd = self.pose_dim;
+        if let Storage::Schur { poses, landmarks } = &mut self.storage {
+            if let Some(po) = pose {
+                poses.add(po / 3, po / 3, &(jp.transpose() * jp));
+                let gp = jp.transpose() * r;
+                for i in 0..3 {
+                    self.gradient[po + i] += gp[i];
+                }
+            }
+            if let Some(lo) = landmark {
+                let j = (lo - pd) / 2;
+                let gl = jl.transpose() * r;
+                landmarks[j].hll += jl.transpose() * jl;
+                landmarks[j].g += gl;
+                self.gradient[lo] += gl.x;
+                self.gradient[lo + 1] += gl.y;
+                if let Some(po) = pose {
+                    add_cross(landmarks, j, po / 3, jp.transpose() * jl);
+                }
+            }
+            return;
+        }
+        let blocks: Vec<(usize, DMatrix<f64>)> = pose
+            .map(|o| (o, DMatrix::from_column_slice(2, 3, jp.as_slice())))
+            .into_iter()
+            .chain(landmark.map(|o| (o, DMatrix::from_column_slice(2, 2, jl.as_slice()))))
+            .collect();
+        let rv = DVector::from_column_slice(r.as_slice());
+        for (a, (oa, ja)) in blocks.iter().enumerate() {
+            self.add_gradient(*oa, (ja.transpose() * &rv).as_slice());
+            for (ob, jb) in &blocks[a..] {
+                self.add_hessian_block(*oa, *ob, &(ja.transpose() * jb));
+            }
+        }
+    }
+
+    /// Diagonal of `H`.
+    fn diagonal(&self) -> Vec<f64> {
+        match &self.storage {
+            Storage::Schur { poses, landmarks } => {
+                let mut d = poses.diagonal(self.pose_dim / 3);
+                for l in landmarks {
+                    d.push(l.hll[(0, 0)]);
+                    d.push(l.hll[(1, 1)]);
+                }
+                d
+            }
+            Storage::General(g) => {
+                let mut d = vec![0.0; self.dim];
+                for e in g.triplets.iter().filter(|e| e.row == e.col) {
+                    d[e.row] += e.val;
+                }
+                d
+            }
+        }
+    }
+
+    /// The largest diagonal entry of `H`.
+    pub fn max_diagonal(&self) -> f64 {
+        self.diagonal().into_iter().fold(0.0, f64::max)
+    }
+
+    /// `H` as a dense matrix (for small problems and tests).
+    pub fn to_dense(&self) -> DMatrix<f64> {
+        let mut h = DMatrix::zeros(self.dim, self.dim);
+        let pd = self.pose_dim;
+        match &self.storage {
+            Storage::Schur { poses, landmarks } => {
+                match poses {
+                    PoseMatrix::Dense(m) => h.view_mut((0, 0), (pd, pd)).copy_from(m),
+                    PoseMatrix::Blocks(map) => {
+                        for (&(a, b), m) in map {
+                            h.fixed_view_mut::<3, 3>(3 * a, 3 * b).copy_from(m);
+                            if a != b {
+                                h.fixed_view_mut::<3, 3>(3 * b, 3 * a).copy_from(&m.transpose());
+                            }
+                        }
+                    }
+                }
+                for (j, l) in landmarks.iter().enumerate() {
+                    let o = pd + 2 * j;
+                    h.fixed_view_mut::<2, 2>(o, o).copy_from(&l.hll);
+                    for (a, w) in &l.cross {
+                        h.fixed_view_mut::<3, 2>(3 * a, o).copy_from(w);
+                        h.fixed_view_mut::<2, 3>(o, 3 * a).copy_from(&w.transpose());
+                    }
+                }
+            }
+            Storage::General(g) => {
+                for e in &g.triplets {
+                    h[(e.row, e.col)] += e.val;
+                    if e.row != e.col {
+                        h[(e.col, e.row)] += e.val;
+                    }
+                }
+            }
+        }
+        h
+    }
+
+    /// Cholesky factorisation of `H + μI`; `None` if it is not positive definite.
+    pub fn factorize(&self, mu: f64, cache: &mut SymbolicCache) -> Option<Factorization> {
+        let pd = self.pose_dim;
+        match &self.storage {
+            Storage::General(g) => {
+                let mut entries = Vec::with_capacity(g.triplets.len() + self.dim);
+                entries.extend_from_slice(&g.triplets);
+                entries.extend((0..self.dim).map(|i| Triplet::new(i, i, mu)));
+                let c = Cholesky::sparse(self.dim, &entries, cache)?;
+                Some(Factorization {
+                    inner: FactorizationKind::General(c),
+                })
+            }
+            Storage::Schur { poses, landmarks } => {
+                let mut inv = Vec::with_capacity(landmarks.len());
+                for l in landmarks {
+                    let a = l.hll + Matrix2::identity() * mu;
+                    // Positive definite 2×2: positive determinant and trace.
+                    if !(a.determinant() > 0.0 && a.trace() > 0.0) {
+                        return None;
+                    }
+                    inv.push(a.try_inverse()?);
+                }
+                let mut s = poses.clone();
+                for (l, ai) in landmarks.iter().zip(&inv) {
+                    for (x, (a, wa)) in l.cross.iter().enumerate() {
+                        let wa_ai = wa * ai;
+                        for (b, wb) in &l.cross[x..] {
+                            s.add(*a, *b, &(-(wa_ai * wb.transpose())));
+                        }
+                    }
+                }
+                let reduced = if pd == 0 {
+                    None
+                } else {
+                    Some(match s {
+                        PoseMatrix::Dense(mut m) => {
+                            for i in 0..pd {
+                                m[(i, i)] += mu;
+                            }
+                            Cholesky::dense(m)?
+                        }
+                        PoseMatrix::Blocks(map) => {
+                            let mut t = Vec::with_capacity(map.len() * 9 + pd);
+                            for (&(a, b), m) in &map {
+                                for i in 0..3 {
+                                    for j in 0..3 {
+                                        if a != b || i >= j {
+                                            t.push(Triplet::new(3 * a + i, 3 * b + j, m[(i, j)]));
+                                        }
+                                    }
+                                }
+                            }
+                            t.extend((0..pd).map(|i| Triplet::new(i, i, mu)));
+                            Cholesky::sparse(pd, &t, cache)?
+                        }
+                    })
+                };
+                Some(Factorization {
+                    inner: FactorizationKind::Schur { reduced, inv },
+                })
+            }
+        }
+    }
+
+    /// Solves `(H + μI) δ = −g`; `None` if the system is not positive definite or the
+    /// solution is not finite.
+    pub fn solve_damped(&self, mu: f64, cache: &mut SymbolicCache) -> Option<DVector<f64>> {
+        let f = self.factorize(mu, cache)?;
+        let x = self.solve_with(&f, &(-&self.gradient));
+        x.iter().all(|v| v.is_finite()).then_some(x)
+    }
+
+    /// Solves `(H + μI) x = b` with a factorisation of this system.
+    fn solve_with(&self, f: &Factorization, b: &DVector<f64>) -> DVector<f64> {
+        let pd = self.pose_dim;
+        match (&f.inner, &self.storage) {
+            (FactorizationKind::General(c), _) => {
+                let x = c.solve(&DMatrix::from_column_slice(self.dim, 1, b.as_slice()));
+                DVector::from_column_slice(x.as_slice())
+            }
+            (FactorizationKind::Schur { reduced, inv }, Storage::Schur { landmarks, .. }) => {
+                let mut x = DVector::zeros(self.dim);
+                // rhs_p = b_p − Σ_j H_pj H_jj⁻¹ b_j
+                let mut rhs = b.rows(0, pd).into_owned();
+                for (j, (l, ai)) in landmarks.iter().zip(inv).enumerate() {
+                    let bj = Vector2::new(b[pd + 2 * j], b[pd + 2 * j + 1]);
+                    let t = ai * bj;
+                    for (a, w) in &l.cross {
+                        let v = w * t;
+                        for i in 0..3 {
+                            rhs[3 * a + i] -= v[i];
+                        }
+                    }
+                }
+                if let Some(c) = reduced {
+                    let xp = c.solve(&DMatrix::from_column_slice(pd, 1, rhs.as_slice()));
+                    x.rows_mut(0, pd).copy_from_slice(xp.as_slice());
+                }
+                for (j, (l, ai)) in landmarks.iter().zip(inv).enumerate() {
+                    let mut bj = Vector2::new(b[pd + 2 * j], b[pd + 2 * j + 1]);
+                    for (a, w) in &l.cross {
+                        bj -= w.transpose() * x.fixed_rows::<3>(3 * a);
+                    }
+                    let xj = ai * bj;
+                    x[pd + 2 * j] = xj.x;
+                    x[pd + 2 * j + 1] = xj.y;
+                }
+                x
+            }
+            (FactorizationKind::Schur { .. }, Storage::General(_)) => {
+                unreachable!("a factorisation belongs to the system that made it")
+            }
+        }
+    }
+
+    /// Diagonal blocks of `H⁻¹` for the given `(offset, size)` ranges; `None` if `H` is
+    /// singular.
+    pub fn covariance_blocks(&self, ranges: &[(usize, usize)]) -> Option<Vec<DMatrix<f64>>> {
+        let f = self.factorize(0.0, &mut SymbolicCache::default())?;
+        let pd = self.pose_dim;
+        let out: Vec<DMatrix<f64>> = match (&f.inner, &self.storage) {
+            (FactorizationKind::Schur { reduced, inv }, Storage::Schur { landmarks, .. }) => {
+                // Poses whose rows of S⁻¹ are needed: requested poses and the observers of
+                // requested landmarks.
+                let mut needed: Vec<usize> = Vec::new();
+                for &(o, _) in ranges {
+                    if o < pd {
+                        needed.push(o / 3);
+                    } else {
+                        needed.extend(landmarks[(o - pd) / 2].cross.iter().map(|(a, _)| *a));
+                    }
+                }
+                needed.sort_unstable();
+                needed.dedup();
+                let col: HashMap<usize, usize> = needed.iter().enumerate().map(|(i, &a)| (a, i)).collect();
+                // Columns of S⁻¹ for the needed poses: S X = E.
+                let sinv = match reduced {
+                    Some(c) if !needed.is_empty() => {
+                        let mut e = DMatrix::zeros(pd, 3 * needed.len());
+                        for (i, &a) in needed.iter().enumerate() {
+                            for k in 0..3 {
+                                e[(3 * a + k, 3 * i + k)] = 1.0;
+                            }
+                        }
+                        c.solve(&e)
+                    }
+                    _ => DMatrix::zeros(pd, 0),
+                };
+                ranges
+                    .iter()
+                    .map(|&(o, n)| {
+                        if o < pd {
+                            let i = col[&(o / 3)];
+                            sinv.view((o, 3 * i), (n, n)).into_owned()
+                        } else {
+                            // Σ_jj = A⁻¹ + A⁻¹ H_jp S⁻¹ H_pj A⁻¹
+                            let j = (o - pd) / 2;
+                            let ai = inv[j];
+                            let cross = &landmarks[j].cross;
+                            let mut m = Matrix2::zeros();
+                            for (a, wa) in cross {
+                                for (b, wb) in cross {
+                                    let block: Matrix3<f64> = sinv.fixed_view::<3, 3>(3 * a, 3 * col[b]).into_owned();
+                                    m += wa.transpose() * block * wb;
+                                }
+                            }
+                            let s = ai + ai * m * ai;
+                            DMatrix::from_column_slice(2, 2, s.as_slice())
+                        }
+                    })
+                    .collect()
+            }
+            _ => {
+                let cols: usize = ranges.iter().map(|r| r.1).sum();
+                let mut e = DMatrix::zeros(self.dim, cols);
+                let mut c = 0;
+                for &(o, n) in ranges {
+                    for k in 0..n {
+                        e[(o + k, c + k)] = 1.0;
+                    }
+                    c += n;
+                }
+                let x = match &f.inner {
+                    FactorizationKind::General(ch) => ch.solve(&e),
+                    FactorizationKind::Schur { .. } => unreachable!(),
+                };
+                let mut c = 0;
+                ranges
+                    .iter()
+                    .map(|&(o, n)| {
+                        let b = x.view((o, c), (n, n)).into_owned();
+                        c += n;
+                        b
+                    })
+                    .collect()
+            }
+        };
+        out.into_iter()
+            .map(|b| b.iter().all(|v| v.is_finite()).then(|| 0.5 * (&b + b.transpose())))
+            .collect()
+    }
+}
+
+fn add_cross(landmarks: &mut [LandmarkBlock], j: usize, pose: usize, block: Matrix3x2<f64>) {
+    let cross = &mut landmarks[j].cross;
+    match cross.iter_mut().find(|(a, _)| *a == pose) {
+        Some((_, w)) => *w += block,
+        None => cross.push((pose, block)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    /// A random SPD system of `poses` poses and `landmarks` landmarks, each landmark seen by
+    /// a few poses, plus pose–pose links; returned with its dense matrix.
+    fn system(poses: usize, landmarks: usize, structured: bool) -> (NormalEquations, DMatrix<f64>) {
+        let pd = 3 * poses;
+        let dim = pd + 2 * landmarks;
+        let mut ne = NormalEquations::new(dim, pd, structured);
+        let mut dense = DMatrix::zeros(dim, dim);
+        let mut k = 0usize;
+        let mut v = || {
+            k += 1;
+            ((k as f64) * 0.618).sin()
+        };
+        let mut add = |ne: &mut NormalEquations, blocks: Vec<(usize, DMatrix<f64>)>| {
+            let rows = blocks[0].1.nrows();
+            let mut full = DMatrix::zeros(rows, dim);
+            for (x, (oa, ja)) in blocks.iter().enumerate() {
+                full.view_mut((0, *oa), (rows, ja.ncols())).copy_from(ja);
+                for (ob, jb) in &blocks[x..] {
+                    ne.add_hessian_block(*oa, *ob, &(ja.transpose() * jb));
+                }
+            }
+            dense += full.transpose() * &full;
+        };
+        for a in 0..poses {
+            let j = DMatrix::from_fn(3, 3, |i, c| if i == c { 1.0 } else { 0.0 } + 0.1 * v());
+            add(&mut ne, vec![(3 * a, j)]);
+            if a + 1 < poses {
+                let ja = DMatrix::from_fn(3, 3, |_, _| v());
+                let jb = DMatrix::from_fn(3, 3, |_, _| v());
+                add(&mut ne, vec![(3 * a, ja), (3 * (a + 1), jb)]);
+            }
+        }
+        for l in 0..landmarks {
+            for a in [l % poses, (l * 7 + 3) % poses] {
+                let jp = nalgebra::Matrix2x3::from_fn(|_, _| v());
+                let jl = Matrix2::from_fn(|i, c| if i == c { 2.0 } else { 0.0 } + 0.3 * v());
+                let r = Vector2::new(v(), v());
+                ne.add_observation(Some(3 * a), Some(pd + 2 * l), &jp, &jl, &r);
+                let mut full = DMatrix::zeros(2, dim);
+                full.fixed_view_mut::<2, 3>(0, 3 * a).copy_from(&jp);
+                full.fixed_view_mut::<2, 2>(0, pd + 2 * l).copy_from(&jl);
+                dense += full.transpose() * &full;
+            }
+        }
+        (ne, dense)
+    }
+
+    #[test]
+    fn every_path_solves_the_same_system() {
+        // Dense reduced system, sparse reduced system, and the general sparse path.
+        for (poses, landmarks, structured) in [(5, 7, true), (120, 40, true), (30, 25, false), (0, 3, true)] {
+            let (ne, dense) = system(poses.max(1), landmarks, structured);
+            assert_relative_eq!(ne.to_dense(), dense, epsilon = 1e-12);
+            let dim = dense.nrows();
+            let mut cache = SymbolicCache::default();
+            for mu in [0.0, 1e-3, 10.0] {
+                let x = ne.solve_damped(mu, &mut cache).unwrap();
+                let m = &dense + DMatrix::identity(dim, dim) * mu;
+                assert_relative_eq!(&m * &x, -ne.gradient(), epsilon = 1e-8);
+            }
+            let pd = 3 * poses.max(1);
+            let ranges = [(0, 3), (pd, 2), (dim - 2, 2)];
+            let blocks = ne.covariance_blocks(&ranges).unwrap();
+            let inv = dense.clone().try_inverse().unwrap();
+            for (b, &(o, n)) in blocks.iter().zip(&ranges) {
+                assert_relative_eq!(*b, inv.view((o, o), (n, n)).into_owned(), epsilon = 1e-8);
+            }
+            assert_relative_eq!(ne.max_diagonal(), dense.diagonal().max(), epsilon = 1e-12);
+        }
+    }
+
+    #[test]
+    fn indefinite_system_is_reported_not_solved() {
+        // A negative pivot in the pose part, in a landmark block, and in the general path.
+        for (poses, landmarks, structured, bad) in [(2, 2, true, 4), (2, 2, true, 7), (25, 20, false, 5)] {
+            let pd = 3 * poses;
+            let dim = pd + 2 * landmarks;
+            let mut ne = NormalEquations::new(dim, pd, structured);
+            for a in 0..poses {
+                let mut m = DMatrix::identity(3, 3);
+                if (3 * a..3 * a + 3).contains(&bad) {
+                    m[(bad - 3 * a, bad - 3 * a)] = -1.0;
+                }
+                ne.add_hessian_block(3 * a, 3 * a, &m);
+            }
+            for l in 0..landmarks {
+                let o = pd + 2 * l;
+                let mut m = DMatrix::identity(2, 2);
+                if (o..o + 2).contains(&bad) {
+                    m[(bad - o, bad - o)] = -1.0;
+                }
+                ne.add_hessian_block(o, o, &m);
+            }
+            assert!(ne.solve_damped(0.0, &mut SymbolicCache::default()).is_none(), "{bad}");
+            assert!(ne.covariance_blocks(&[(0, 3)]).is_none());
+        }
+    }
+}

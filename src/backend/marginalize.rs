@@ -1,0 +1,232 @@
+//! Marginalisation by the Schur complement.
+//!
+//! The factors touching the states to remove (`m`) are linearised at the current estimate
+//! and stacked into normal equations over `m` and the states they connect to (`r`):
+//!
+//! ```text
+//! [ H_mm  H_mr ] [δm]   [b_m]
+//! [ H_rm  H_rr ] [δr] = [b_r],    b = −g = −Σ Jᵢᵀ rᵢ
+//!
+//! H_p = H_rr − H_rm H_mm⁻¹ H_mr,   b_p = b_r − H_rm H_mm⁻¹ b_m
+//! ```
+//!
+//! `(H_p, b_p)` is the information the removed factors carry about `r`. It is stored as a
+//! [`LinearPrior`] in square-root form: with `H_p = V Λ Vᵀ` (eigenvalues below a relative
+//! threshold dropped), `J = Λ^½ Vᵀ` and `r₀ = −Λ^−½ Vᵀ b_p`, so that `JᵀJ = H_p` and
+//! `Jᵀr₀ = −b_p`.
+
+use super::factors::{Factor, Key, LinearPrior, States};
+use super::solver::{normal_equations, Ordering};
+use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use std::collections::BTreeSet;
+
+/// Eigenvalues below this fraction of the largest are treated as zero.
+const RELATIVE_EIGEN_THRESHOLD: f64 = 1e-12;
+
+/// Pseudo-inverse of a symmetric positive semi-definite matrix.
+fn pseudo_inverse(h: &DMatrix<f64>) -> DMatrix<f64> {
+    let eig = SymmetricEigen::new(h.clone());
+    let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
+    let inv = eig.eigenvalues.map(|l| {
+        if l > RELATIVE_EIGEN_THRESHOLD * max && l > 0.0 {
+            1.0 / l
+        } else {
+            0.0
+        }
+    });
+    &eig.eigenvectors * DMatrix::from_diagonal(&inv) * eig.eigenvectors.transpose()
+}
+
+/// Marginalises `remove` out of `factors` (which must include every factor touching
+/// `remove`), at `states`. Returns the prior on the states the factors connect to, or
+/// `None` when they connect to nothing else.
+pub fn marginalize(states: &States, factors: &[&Factor], remove: &BTreeSet<Key>) -> Option<LinearPrior> {
+    let keep: BTreeSet<Key> = factors
+        .iter()
+        .flat_map(|f| f.keys())
+        .filter(|k| !remove.contains(k))
+        .collect();
+    if keep.is_empty() {
+        return None;
+    }
+    let ordering = Ordering::from_keys(remove.iter().chain(keep.iter()).copied(), factors);
+    let ne = normal_equations(states, factors, &ordering);
+    let h = ne.to_dense();
+    let g = ne.gradient().clone();
+    let nm: usize = remove.iter().map(|k| k.dim()).sum();
+    let nr = ordering.dim - nm;
+
+    let hmm = h.view((0, 0), (nm, nm)).into_owned();
+    let hrm = h.view((nm, 0), (nr, nm)).into_owned();
+    let hrr = h.view((nm, nm), (nr, nr)).into_owned();
+    let hmm_inv = pseudo_inverse(&hmm);
+    let hp = &hrr - &hrm * &hmm_inv * hrm.transpose();
+    let hp = 0.5 * (&hp + hp.transpose());
+    // g_p = g_r − H_rm H_mm⁻¹ g_m  (= −b_p)
+    let gp = g.rows(nm, nr) - &hrm * &hmm_inv * g.rows(0, nm);
+
+    let eig = SymmetricEigen::new(hp);
+    let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
+    let kept: Vec<usize> = (0..nr)
+        .filter(|&i| eig.eigenvalues[i] > RELATIVE_EIGEN_THRESHOLD * max && eig.eigenvalues[i] > 0.0)
+        .collect();
+    if kept.is_empty() {
+        return None;
+    }
+    let mut jacobian = DMatrix::zeros(kept.len(), nr);
+    let mut r0 = DVector::zeros(kept.len());
+    for (row, &i) in kept.iter().enumerate() {
+        let l = eig.eigenvalues[i];
+        let v = eig.eigenvectors.column(i);
+        jacobian.row_mut(row).copy_from(&(l.sqrt() * v.transpose()));
+        r0[row] = v.dot(&gp) / l.sqrt();
+    }
+    let keys: Vec<Key> = keep.into_iter().collect();
+    let x_lin = keys.iter().map(|&k| states.value(k)).collect();
+    Some(LinearPrior {
+        keys,
+        x_lin,
+        jacobian,
+        r0,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::solver::Ordering;
+    use approx::assert_relative_eq;
+    use nalgebra::Vector2;
+
+    /// A linear-Gaussian chain over 2-D states: random linear factors between neighbours
+    /// and an anchor on the first.
+    fn linear_problem() -> (States, Vec<Factor>) {
+        let n = 6;
+        let mut states = States::default();
+        for i in 0..n {
+            states.landmarks.insert(i, Vector2::new(0.1 * i as f64, -0.2 * i as f64));
+        }
+        let value = |seed: usize| ((seed as f64) * 12.9898).sin() * 43.758 % 1.0;
+        let mut factors = Vec::new();
+        let mut seed = 1;
+        let mut linear = |keys: Vec<Key>, factors: &mut Vec<Factor>| {
+            let cols = 2 * keys.len();
+            let rows = cols + 1;
+            let jacobian = DMatrix::from_fn(rows, cols, |_, _| {
+                seed += 1;
+                value(seed) * 3.0
+            }) + DMatrix::from_fn(rows, cols, |i, j| if i == j { 2.0 } else { 0.0 });
+            let r0 = DVector::from_fn(rows, |_, _| {
+                seed += 1;
+                value(seed)
+            });
+            let x_lin = keys.iter().map(|&k| DVector::from_element(k.dim(), 0.3)).collect();
+            factors.push(Factor::Linear(LinearPrior {
+                keys,
+                x_lin,
+                jacobian,
+                r0,
+            }));
+        };
+        linear(vec![Key::Landmark(0)], &mut factors);
+        for i in 0..n - 1 {
+            linear(vec![Key::Landmark(i), Key::Landmark(i + 1)], &mut factors);
+        }
+        // A loop closure so that the marginal is dense over several states.
+        linear(vec![Key::Landmark(0), Key::Landmark(4)], &mut factors);
+        linear(vec![Key::Landmark(1), Key::Landmark(3)], &mut factors);
+        (states, factors)
+    }
+
+    /// Solves a linear problem exactly: one Gauss–Newton step.
+    fn solve(states: &mut States, factors: &[&Factor]) -> (Ordering, DMatrix<f64>) {
+        let ordering = Ordering::new(factors, &BTreeSet::new());
+        let ne = normal_equations(states, factors, &ordering);
+        let h = ne.to_dense();
+        let delta = h.clone().cholesky().unwrap().solve(&(-ne.gradient()));
+        for (&k, &o) in &ordering.offsets {
+            states.retract(k, &delta.as_slice()[o..o + k.dim()]);
+        }
+        (ordering, h.try_inverse().unwrap())
+    }
+
+    #[test]
+    fn marginalising_gives_the_full_solution_on_a_linear_problem() {
+        let (states, factors) = linear_problem();
+        let all: Vec<&Factor> = factors.iter().collect();
+        let mut full = states.clone();
+        let (full_order, full_cov) = solve(&mut full, &all);
+
+        // Marginalise states 0 and 1 at the initial (arbitrary) point, then solve the rest.
+        let remove: BTreeSet<Key> = [Key::Landmark(0), Key::Landmark(1)].into_iter().collect();
+        let touching: Vec<&Factor> = all
+            .iter()
+            .copied()
+            .filter(|f| remove.iter().any(|&k| f.touches(k)))
+            .collect();
+        let prior = Factor::Linear(marginalize(&states, &touching, &remove).unwrap());
+        let mut rest: Vec<&Factor> = all
+            .iter()
+            .copied()
+            .filter(|f| !remove.iter().any(|&k| f.touches(k)))
+            .collect();
+        rest.push(&prior);
+        let mut reduced = states.clone();
+        let (red_order, red_cov) = solve(&mut reduced, &rest);
+
+        for i in 2..6 {
+            assert_relative_eq!(reduced.landmark(i), full.landmark(i), epsilon = 1e-9);
+            let (a, b) = (full_order.offsets[&Key::Landmark(i)], red_order.offsets[&Key::Landmark(i)]);
+            for j in 2..6 {
+                let (c, d) = (full_order.offsets[&Key::Landmark(j)], red_order.offsets[&Key::Landmark(j)]);
+                assert_relative_eq!(
+                    full_cov.view((a, c), (2, 2)).into_owned(),
+                    red_cov.view((b, d), (2, 2)).into_owned(),
+                    epsilon = 1e-9
+                );
+            }
+        }
+        // Objective values agree up to the constant of the removed states' optimum.
+        assert!(prior.chi2(&reduced).is_finite());
+    }
+
+    #[test]
+    fn marginalising_twice_matches_marginalising_once() {
+        let (states, factors) = linear_problem();
+        let all: Vec<&Factor> = factors.iter().collect();
+        let touching = |fs: &[&'_ Factor], k: &BTreeSet<Key>| -> Vec<usize> {
+            fs.iter()
+                .enumerate()
+                .filter(|(_, f)| k.iter().any(|&key| f.touches(key)))
+                .map(|(i, _)| i)
+                .collect()
+        };
+        let both: BTreeSet<Key> = [Key::Landmark(0), Key::Landmark(1)].into_iter().collect();
+        let idx = touching(&all, &both);
+        let sel: Vec<&Factor> = idx.iter().map(|&i| all[i]).collect();
+        let once = marginalize(&states, &sel, &both).unwrap();
+
+        let first: BTreeSet<Key> = [Key::Landmark(0)].into_iter().collect();
+        let idx = touching(&all, &first);
+        let sel: Vec<&Factor> = idx.iter().map(|&i| all[i]).collect();
+        let p1 = Factor::Linear(marginalize(&states, &sel, &first).unwrap());
+        let second: BTreeSet<Key> = [Key::Landmark(1)].into_iter().collect();
+        let mut sel: Vec<&Factor> = all
+            .iter()
+            .copied()
+            .filter(|f| !f.touches(Key::Landmark(0)) && f.touches(Key::Landmark(1)))
+            .collect();
+        sel.push(&p1);
+        let twice = marginalize(&states, &sel, &second).unwrap();
+
+        let h = |p: &LinearPrior| {
+            let keys: Vec<Key> = p.keys.clone();
+            (keys, p.jacobian.transpose() * &p.jacobian, p.jacobian.transpose() * &p.r0)
+        };
+        let (k1, h1, g1) = h(&once);
+        let (k2, h2, g2) = h(&twice);
+        assert_eq!(k1, k2);
+        assert_relative_eq!(h1, h2, epsilon = 1e-9);
+        assert_relative_eq!(g1, g2, epsilon = 1e-9);
+    }
+}

@@ -1,0 +1,297 @@
+//! Levenberg–Marquardt over a set of factors.
+//!
+//! The normal equations `H δ = −g` with `H = Σ JᵢᵀJᵢ`, `g = Σ Jᵢᵀrᵢ` are accumulated from
+//! per-factor blocks (no Jacobian of the whole problem is ever formed) and solved with
+//! damping `(H + μI) δ = −g`. The damping follows Nielsen's gain-ratio rule:
+//!
+//! ```text
+//! ρ = (F(x) − F(x ⊞ δ)) / (L(0) − L(δ)),   L(0) − L(δ) = ½ δᵀ(μδ − g),   F = ½χ²
+//! ρ > 0: accept, μ ← μ · max(1/3, 1 − (2ρ − 1)³), ν ← 2
+//! else:  reject, μ ← μ · ν, ν ← 2ν
+//! ```
+//!
+//! It stops when an accepted step lowers the cost by less than a relative tolerance, when
+//! the step is small against the state, or after a maximum number of iterations.
+
+use super::factors::{Factor, FactorKind, Key, States};
+use super::linear::{NormalEquations, SymbolicCache};
+use crate::config::LmConfig;
+use crate::geometry::{observe, observe_jacobians};
+use std::collections::{BTreeMap, BTreeSet};
+
+/// Why a solve ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Stop {
+    /// Relative cost decrease below tolerance.
+    CostConverged,
+    /// Step norm below tolerance.
+    StepConverged,
+    /// Iteration limit reached.
+    MaxIterations,
+    /// Nothing to optimise.
+    NoVariables,
+    /// The damped system could not be solved even with large damping.
+    Failed(String),
+}
+
+impl Stop {
+    pub fn is_failure(&self) -> bool {
+        matches!(self, Stop::Failed(_))
+    }
+}
+
+/// Outcome of one solve.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SolveReport {
+    /// χ² at the start.
+    pub chi2_before: f64,
+    /// χ² at the end.
+    pub chi2_after: f64,
+    /// χ² at the end, by factor kind.
+    pub chi2_by_kind: BTreeMap<FactorKind, f64>,
+    /// Linear solves performed.
+    pub iterations: usize,
+    pub stop: Stop,
+}
+
+/// Position of every free state in the stacked tangent vector.
+///
+/// Keys are ordered poses first, landmarks last; `structured` records whether the landmarks
+/// can be eliminated by the Schur complement (no factor couples two of them).
+#[derive(Debug, Clone, Default)]
+pub struct Ordering {
+    pub offsets: BTreeMap<Key, usize>,
+    pub dim: usize,
+    /// Dimension of the leading run of poses.
+    pub pose_dim: usize,
+    pub structured: bool,
+}
+
+impl Ordering {
+    /// Free keys touched by `factors`, in key order (poses, then landmarks).
+    pub fn new<'a>(factors: &[&'a Factor], fixed: &BTreeSet<Key>) -> Self {
+        let keys: BTreeSet<Key> = factors
+            .iter()
+            .flat_map(|f| f.keys())
+            .filter(|k| !fixed.contains(k))
+            .collect();
+        Self::from_keys(keys, factors)
+    }
+
+    /// The given keys in the given order.
+    pub fn from_keys(keys: impl IntoIterator<Item = Key>, factors: &[&Factor]) -> Self {
+        let mut offsets = BTreeMap::new();
+        let mut dim = 0;
+        let mut pose_dim = 0;
+        let mut in_prefix = true;
+        let mut structured = true;
+        for k in keys {
+            match k {
+                Key::Pose(_) if in_prefix => pose_dim += 3,
+                Key::Pose(_) => structured = false,
+                Key::Landmark(_) => in_prefix = false,
+            }
+            offsets.insert(k, dim);
+            dim += k.dim();
+        }
+        structured &= factors.iter().all(|f| {
+            f.keys()
+                .iter()
+                .filter(|k| matches!(k, Key::Landmark(_)) && offsets.contains_key(k))
+                .count()
+                <= 1
+        });
+        Self {
+            offsets,
+            dim,
+            pose_dim,
+            structured,
+        }
+    }
+}
+
+/// χ² of all factors.
+pub fn chi2(states: &States, factors: &[&Factor]) -> f64 {
+    factors.iter().map(|f| f.chi2(states)).sum()
+}
+
+/// χ² by factor kind.
+pub fn chi2_by_kind(states: &States, factors: &[&Factor]) -> BTreeMap<FactorKind, f64> {
+    let mut out = BTreeMap::new();
+    for f in factors {
+        *out.entry(f.kind()).or_insert(0.0) += f.chi2(states);
+    }
+    out
+}
+
+/// Accumulates `H` and `g` of `factors` at `states` over the free keys of `ordering`.
+pub fn normal_equations(states: &States, factors: &[&Factor], ordering: &Ordering) -> NormalEquations {
+    let mut ne = NormalEquations::new(ordering.dim, ordering.pose_dim, ordering.structured);
+    for f in factors {
+        if let Factor::Observation(o) = f {
+            let po = ordering.offsets.get(&Key::Pose(o.pose)).copied();
+            let lo = ordering.offsets.get(&Key::Landmark(o.landmark)).copied();
+            if po.is_none() && lo.is_none() {
+                continue;
+            }
+            let pose = states.pose(o.pose);
+            let l = states.landmark(o.landmark);
+            let (jp, jl) = observe_jacobians(&pose, &l);
+            let r = o.sqrt_info * (observe(&pose, &l) - o.z);
+            ne.add_observation(po, lo, &(o.sqrt_info * jp), &(o.sqrt_info * jl), &r);
+            continue;
+        }
+        let lin = f.linearize(states);
+        let free: Vec<_> = lin
+            .jacobians
+            .iter()
+            .filter_map(|(k, j)| ordering.offsets.get(k).map(|&o| (o, j)))
+            .collect();
+        for (a, &(oa, ja)) in free.iter().enumerate() {
+            ne.add_gradient(oa, (ja.transpose() * &lin.residual).as_slice());
+            for &(ob, jb) in &free[a..] {
+                ne.add_hessian_block(oa, ob, &(ja.transpose() * jb));
+            }
+        }
+    }
+    ne
+}
+
+fn apply_step(states: &mut States, ordering: &Ordering, delta: &[f64]) {
+    for (&k, &o) in &ordering.offsets {
+        states.retract(k, &delta[o..o + k.dim()]);
+    }
+}
+
+fn state_norm(states: &States, ordering: &Ordering) -> f64 {
+    ordering
+        .offsets
+        .keys()
+        .map(|&k| states.value(k).norm_squared())
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Minimises `Σ ‖rᵢ‖²` over the states that are not `fixed`, in place.
+pub fn levenberg_marquardt(
+    states: &mut States,
+    factors: &[&Factor],
+    fixed: &BTreeSet<Key>,
+    cfg: &LmConfig,
+) -> SolveReport {
+    let ordering = Ordering::new(factors, fixed);
+    let chi2_before = chi2(states, factors);
+    let finish = |states: &States, iterations: usize, stop: Stop| SolveReport {
+        chi2_before,
+        chi2_after: chi2(states, factors),
+        chi2_by_kind: chi2_by_kind(states, factors),
+        iterations,
+        stop,
+    };
+    if ordering.dim == 0 {
+        return finish(states, 0, Stop::NoVariables);
+    }
+    if !chi2_before.is_finite() {
+        return finish(states, 0, Stop::Failed("the initial cost is not finite".into()));
+    }
+
+    let mut ne = normal_equations(states, factors, &ordering);
+    let mut cache = SymbolicCache::default();
+    let mut cost = 0.5 * chi2_before;
+    let mut mu = cfg.initial_damping * ne.max_diagonal().max(1e-12);
+    let mut nu = 2.0;
+    let mut iterations = 0;
+    while iterations < cfg.max_iterations {
+        iterations += 1;
+        let Some(delta) = ne.solve_damped(mu, &mut cache) else {
+            mu *= nu;
+            nu *= 2.0;
+            if !mu.is_finite() || mu > 1e30 {
+                return finish(states, iterations, Stop::Failed("the damped system is singular".into()));
+            }
+            continue;
+        };
+        let step_norm = delta.norm();
+        let x_norm = state_norm(states, &ordering);
+        if step_norm <= cfg.step_tolerance * (x_norm + cfg.step_tolerance) {
+            return finish(states, iterations, Stop::StepConverged);
+        }
+        let mut candidate = states.clone();
+        apply_step(&mut candidate, &ordering, delta.as_slice());
+        let new_cost = 0.5 * chi2(&candidate, factors);
+        let predicted = 0.5 * delta.dot(&(mu * &delta - ne.gradient()));
+        let rho = if predicted > 0.0 {
+            (cost - new_cost) / predicted
+        } else {
+            -1.0
+        };
+        if new_cost.is_finite() && rho > 0.0 {
+            let decrease = cost - new_cost;
+            *states = candidate;
+            cost = new_cost;
+            mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
+            nu = 2.0;
+            if decrease <= cfg.relative_cost_tolerance * (cost + decrease) {
+                return finish(states, iterations, Stop::CostConverged);
+            }
+            ne = normal_equations(states, factors, &ordering);
+        } else {
+            mu *= nu;
+            nu *= 2.0;
+            if !mu.is_finite() || mu > 1e30 {
+                return finish(states, iterations, Stop::Failed("no step lowers the cost".into()));
+            }
+        }
+    }
+    finish(states, iterations, Stop::MaxIterations)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::factors::{isotropic_sqrt_info2, ObservationFactor, PosePriorFactor};
+    use crate::geometry::{observe, Pose2};
+    use approx::assert_relative_eq;
+    use nalgebra::{Matrix3, Vector2};
+
+    #[test]
+    fn recovers_a_pose_from_exact_observations() {
+        let truth = Pose2::new(1.0, 2.0, 0.8);
+        let lms = [Vector2::new(3.0, 2.0), Vector2::new(1.0, 5.0), Vector2::new(-1.0, 0.0)];
+        let mut states = States::default();
+        states.poses.insert(0, Pose2::new(0.6, 2.4, 0.4));
+        let mut factors = Vec::new();
+        for (i, l) in lms.iter().enumerate() {
+            states.landmarks.insert(i, *l);
+            factors.push(Factor::Observation(ObservationFactor {
+                pose: 0,
+                landmark: i,
+                z: observe(&truth, l),
+                sqrt_info: isotropic_sqrt_info2(0.05),
+            }));
+        }
+        let fixed = (0..lms.len()).map(Key::Landmark).collect();
+        let refs: Vec<&Factor> = factors.iter().collect();
+        let report = levenberg_marquardt(&mut states, &refs, &fixed, &LmConfig::default());
+        assert!(!report.stop.is_failure(), "{report:?}");
+        assert!(report.chi2_after < 1e-16, "{report:?}");
+        assert!(report.chi2_after < report.chi2_before);
+        let p = states.pose(0);
+        assert_relative_eq!(p.to_vector(), truth.to_vector(), epsilon = 1e-9);
+    }
+
+    #[test]
+    fn reports_no_variables_when_all_are_fixed() {
+        let mut states = States::default();
+        states.poses.insert(0, Pose2::new(0.0, 0.0, 0.0));
+        let f = Factor::PosePrior(PosePriorFactor {
+            pose: 0,
+            mean: Pose2::new(1.0, 0.0, 0.0),
+            sqrt_info: Matrix3::identity(),
+        });
+        let fixed = [Key::Pose(0)].into_iter().collect();
+        let report = levenberg_marquardt(&mut states, &[&f], &fixed, &LmConfig::default());
+        assert_eq!(report.stop, Stop::NoVariables);
+        assert_relative_eq!(report.chi2_after, 1.0);
+    }
+}

@@ -1,0 +1,355 @@
+//! The back-end: the states and factors of a sliding window (or of the whole run), one LM
+//! solve per step, and what happens to the oldest pose when the window overflows.
+//!
+//! Every landmark state is *anchored* by the pose that first observed it. When the window
+//! holds more than `W` poses, the oldest pose and the landmarks it anchors leave:
+//! - with a prior, every factor touching them (their observations, the gauge, the previous
+//!   prior) is marginalised into one new prior ([`super::marginalize`]);
+//! - without, those factors are dropped and the oldest remaining pose is held fixed to
+//!   keep the gauge.
+//!
+//! A landmark ID observed again after its state left gets a new state.
+
+use super::factors::{
+    diagonal_sqrt_info3, isotropic_sqrt_info2, Factor, Key, ObservationFactor, PosePriorFactor,
+    States,
+};
+use super::marginalize::marginalize;
+use super::solver::{levenberg_marquardt, normal_equations, Ordering, SolveReport};
+use crate::config::LmConfig;
+use crate::geometry::Pose2;
+use crate::sim::Observation;
+use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2};
+use std::collections::{BTreeMap, BTreeSet};
+
+/// How the back-end bounds its problem.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Horizon {
+    /// Keep every state; every step re-optimises the whole run.
+    Full,
+    /// Keep the latest `size` poses; `prior` chooses marginalisation over dropping.
+    Window {
+        size: usize,
+        prior: bool,
+        retire: Retire,
+    },
+}
+
+/// Which landmarks leave the window with the oldest pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Retire {
+    /// Every landmark the pose anchors (first observed), even if later poses observe it.
+    Anchored,
+    /// Only anchored landmarks that no remaining pose observes; the others are re-anchored
+    /// to their oldest remaining observer. Without a prior this keeps the remaining poses'
+    /// observations instead of discarding them with the landmark.
+    Unobserved,
+}
+
+/// Back-end settings.
+#[derive(Debug, Clone)]
+pub struct BackendSettings {
+    pub horizon: Horizon,
+    pub gauge_sigma: [f64; 3],
+    pub observation_sigma: f64,
+    pub lm: LmConfig,
+}
+
+/// A landmark state and where it came from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LandmarkInfo {
+    pub id: u32,
+    /// Pose (step) that first observed it.
+    pub anchor: usize,
+}
+
+/// What left the window at one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Removal {
+    pub pose: usize,
+    pub landmarks: Vec<u32>,
+    /// Dimension of the new prior (0 when the information was dropped).
+    pub prior_dim: usize,
+}
+
+/// Marginal covariances at the last solution. `None` marks a fixed state.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Covariances {
+    pub poses: BTreeMap<usize, Option<Matrix3<f64>>>,
+    pub landmarks: BTreeMap<usize, Option<Matrix2<f64>>>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Backend {
+    settings: BackendSettings,
+    states: States,
+    info: BTreeMap<usize, LandmarkInfo>,
+    active: BTreeMap<u32, usize>,
+    next_landmark: usize,
+    observations: Vec<Factor>,
+    gauge: Option<Factor>,
+    prior: Option<Factor>,
+    fixed: BTreeSet<Key>,
+    retired: Vec<(usize, Pose2)>,
+}
+
+impl Backend {
+    pub fn new(settings: BackendSettings) -> Self {
+        Self {
+            settings,
+            states: States::default(),
+            info: BTreeMap::new(),
+            active: BTreeMap::new(),
+            next_landmark: 0,
+            observations: Vec::new(),
+            gauge: None,
+            prior: None,
+            fixed: BTreeSet::new(),
+            retired: Vec::new(),
+        }
+    }
+
+    pub fn states(&self) -> &States {
+        &self.states
+    }
+
+    /// The latest pose estimate.
+    pub fn latest(&self) -> Option<(usize, Pose2)> {
+        self.states.poses.iter().next_back().map(|(&k, &p)| (k, p))
+    }
+
+    /// Landmark ID to state position, for the landmarks in the window.
+    pub fn landmark_map(&self) -> BTreeMap<u32, Vector2<f64>> {
+        self.active
+            .iter()
+            .map(|(&id, s)| (id, self.states.landmark(*s)))
+            .collect()
+    }
+
+    pub fn landmark_info(&self, state: usize) -> Option<LandmarkInfo> {
+        self.info.get(&state).copied()
+    }
+
+    /// Landmark states observed by any of `poses`.
+    pub fn landmarks_observed_by(&self, poses: &BTreeSet<usize>) -> BTreeSet<usize> {
+        self.observations
+            .iter()
+            .filter_map(|f| match f {
+                Factor::Observation(o) if poses.contains(&o.pose) => Some(o.landmark),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// The dimension of the current prior (0 without one).
+    pub fn prior_dim(&self) -> usize {
+        match &self.prior {
+            Some(Factor::Linear(p)) => p.dim(),
+            _ => 0,
+        }
+    }
+
+    pub fn prior(&self) -> Option<&Factor> {
+        self.prior.as_ref()
+    }
+
+    /// Every pose's last estimate: those that left the window, then the window.
+    pub fn trajectory(&self) -> Vec<(usize, Pose2)> {
+        let mut out = self.retired.clone();
+        out.extend(self.states.poses.iter().map(|(&k, &p)| (k, p)));
+        out
+    }
+
+    fn factors(&self) -> Vec<&Factor> {
+        self.observations
+            .iter()
+            .chain(self.gauge.iter())
+            .chain(self.prior.iter())
+            .collect()
+    }
+
+    /// Adds pose `step` with its initial estimate and all its observations. Landmark IDs
+    /// without a state get one, initialised from `new_landmarks` (the front-end's map).
+    /// The first pose is anchored by the gauge prior at `pose`.
+    pub fn add_pose(
+        &mut self,
+        step: usize,
+        pose: Pose2,
+        observations: &[Observation],
+        new_landmarks: &BTreeMap<u32, Vector2<f64>>,
+    ) {
+        if self.states.poses.is_empty() && self.retired.is_empty() {
+            self.gauge = Some(Factor::PosePrior(PosePriorFactor {
+                pose: step,
+                mean: pose,
+                sqrt_info: diagonal_sqrt_info3(self.settings.gauge_sigma),
+            }));
+        }
+        self.states.poses.insert(step, pose);
+        let sqrt_info = isotropic_sqrt_info2(self.settings.observation_sigma);
+        for o in observations {
+            let state = match self.active.get(&o.id) {
+                Some(&s) => s,
+                None => {
+                    let init = new_landmarks
+                        .get(&o.id)
+                        .copied()
+                        .unwrap_or_else(|| pose.transform_point(&o.z));
+                    let s = self.next_landmark;
+                    self.next_landmark += 1;
+                    self.states.landmarks.insert(s, init);
+                    self.info.insert(s, LandmarkInfo { id: o.id, anchor: step });
+                    self.active.insert(o.id, s);
+                    s
+                }
+            };
+            self.observations.push(Factor::Observation(ObservationFactor {
+                pose: step,
+                landmark: state,
+                z: o.z,
+                sqrt_info,
+            }));
+        }
+    }
+
+    /// One LM solve of the current problem.
+    pub fn solve(&mut self) -> SolveReport {
+        let factors: Vec<Factor> = self.factors().into_iter().cloned().collect();
+        let refs: Vec<&Factor> = factors.iter().collect();
+        levenberg_marquardt(&mut self.states, &refs, &self.fixed, &self.settings.lm)
+    }
+
+    /// χ² of the current problem at the current estimate.
+    pub fn chi2(&self) -> f64 {
+        self.factors().iter().map(|f| f.chi2(&self.states)).sum()
+    }
+
+    /// If the window holds more than `W` poses, removes the oldest with the landmarks it
+    /// anchors (marginalised or dropped, as configured).
+    pub fn shrink(&mut self) -> Option<Removal> {
+        let Horizon::Window { size, prior, retire } = self.settings.horizon else {
+            return None;
+        };
+        if self.states.poses.len() <= size {
+            return None;
+        }
+        let (&oldest, &oldest_pose) = self.states.poses.iter().next()?;
+        let mut anchored: Vec<usize> = self
+            .info
+            .iter()
+            .filter(|(s, i)| i.anchor == oldest && self.states.landmarks.contains_key(s))
+            .map(|(&s, _)| s)
+            .collect();
+        if retire == Retire::Unobserved {
+            // Oldest remaining observer of each anchored landmark.
+            let mut observer: BTreeMap<usize, usize> = BTreeMap::new();
+            for f in &self.observations {
+                if let Factor::Observation(o) = f {
+                    if o.pose != oldest {
+                        let e = observer.entry(o.landmark).or_insert(o.pose);
+                        *e = (*e).min(o.pose);
+                    }
+                }
+            }
+            anchored.retain(|s| match observer.get(s) {
+                Some(&pose) => {
+                    if let Some(i) = self.info.get_mut(s) {
+                        i.anchor = pose;
+                    }
+                    false
+                }
+                None => true,
+            });
+        }
+        let mut remove: BTreeSet<Key> = anchored.iter().map(|&s| Key::Landmark(s)).collect();
+        remove.insert(Key::Pose(oldest));
+        let touches = |f: &Factor| remove.iter().any(|&k| f.touches(k));
+
+        let mut prior_dim = 0;
+        if prior {
+            let mut touching: Vec<&Factor> = self.observations.iter().filter(|f| touches(f)).collect();
+            touching.extend(self.gauge.iter().filter(|f| touches(f)));
+            touching.extend(self.prior.iter());
+            let new_prior = marginalize(&self.states, &touching, &remove);
+            prior_dim = new_prior.as_ref().map_or(0, |p| p.dim());
+            self.prior = new_prior.map(Factor::Linear);
+        }
+        self.observations.retain(|f| !touches(f));
+        if self.gauge.as_ref().is_some_and(touches) {
+            self.gauge = None;
+        }
+        self.states.poses.remove(&oldest);
+        self.retired.push((oldest, oldest_pose));
+        let mut ids = Vec::with_capacity(anchored.len());
+        for s in anchored {
+            self.states.landmarks.remove(&s);
+            if let Some(info) = self.info.remove(&s) {
+                self.active.remove(&info.id);
+                ids.push(info.id);
+            }
+        }
+        if !prior {
+            self.fixed.clear();
+            if let Some(&first) = self.states.poses.keys().next() {
+                self.fixed.insert(Key::Pose(first));
+            }
+        }
+        Some(Removal {
+            pose: oldest,
+            landmarks: ids,
+            prior_dim,
+        })
+    }
+
+    /// Marginal covariances from the information matrix of the current problem (prior
+    /// included) at the current estimate: of every state (`all`), or of the latest pose and
+    /// the landmarks it observes.
+    pub fn covariances(&self, all: bool) -> Covariances {
+        let factors = self.factors();
+        let ordering = Ordering::new(&factors, &self.fixed);
+        let mut wanted: Vec<Key> = Vec::new();
+        if all {
+            wanted.extend(self.states.poses.keys().map(|&k| Key::Pose(k)));
+            wanted.extend(self.states.landmarks.keys().map(|&k| Key::Landmark(k)));
+        } else if let Some((latest, _)) = self.latest() {
+            wanted.push(Key::Pose(latest));
+            let seen: BTreeSet<usize> = self
+                .observations
+                .iter()
+                .filter_map(|f| match f {
+                    Factor::Observation(o) if o.pose == latest => Some(o.landmark),
+                    _ => None,
+                })
+                .collect();
+            wanted.extend(seen.into_iter().map(Key::Landmark));
+        }
+        let free: Vec<Key> = wanted
+            .iter()
+            .copied()
+            .filter(|k| ordering.offsets.contains_key(k))
+            .collect();
+        let ranges: Vec<(usize, usize)> = free.iter().map(|k| (ordering.offsets[k], k.dim())).collect();
+        let blocks = if ranges.is_empty() {
+            Some(Vec::new())
+        } else {
+            normal_equations(&self.states, &factors, &ordering).covariance_blocks(&ranges)
+        };
+        let mut by_key: BTreeMap<Key, DMatrix<f64>> = BTreeMap::new();
+        if let Some(blocks) = blocks {
+            by_key.extend(free.into_iter().zip(blocks));
+        }
+        let mut out = Covariances::default();
+        for k in wanted {
+            let block = by_key.get(&k);
+            match k {
+                Key::Pose(p) => {
+                    out.poses.insert(p, block.map(|b| Matrix3::from_fn(|i, j| b[(i, j)])));
+                }
+                Key::Landmark(l) => {
+                    out.landmarks.insert(l, block.map(|b| Matrix2::from_fn(|i, j| b[(i, j)])));
+                }
+            }
+        }
+        out
+    }
+}

@@ -1,0 +1,294 @@
+//! One estimator, configured by a [`Variant`]: the front-end alone, or the front-end feeding
+//! a back-end with a full or sliding horizon, with or without a prior.
+//!
+//! [`Estimator::step`] consumes a [`Step`] and returns a [`Snapshot`]: a plain description of
+//! the estimate that the recorder and the metrics read.
+
+use crate::backend::solver::SolveReport;
+use crate::backend::{Backend, BackendSettings, Horizon, Removal, Retire};
+use crate::config::{self, Config, Mode, Variant};
+use crate::frontend::{Frontend, FrontendSettings};
+use crate::geometry::Pose2;
+use crate::sim::{Observation, Step};
+use nalgebra::{Matrix2, Matrix3, Vector2};
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+/// A pose in the window with its marginal covariance (when it is not fixed).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseEstimate {
+    pub step: usize,
+    pub pose: Pose2,
+    pub covariance: Option<Matrix3<f64>>,
+}
+
+/// A landmark in the window with its marginal covariance (when computed).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LandmarkEstimate {
+    pub id: u32,
+    pub position: Vector2<f64>,
+    pub covariance: Option<Matrix2<f64>>,
+}
+
+/// Something worth a line in the log.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    TrackingLost { tracked: usize },
+    Marginalized(Removal),
+    Dropped(Removal),
+    SolveFailed { stage: &'static str, reason: String },
+}
+
+/// Wall time of the parts of a step, milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Timing {
+    pub frontend_ms: f64,
+    pub backend_ms: f64,
+    pub covariance_ms: f64,
+}
+
+impl Timing {
+    /// Front-end plus back-end: the estimator's own work.
+    pub fn step_ms(&self) -> f64 {
+        self.frontend_ms + self.backend_ms
+    }
+}
+
+/// What the estimator knows after one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Snapshot {
+    pub step: usize,
+    pub time: f64,
+    pub truth: Option<Pose2>,
+    /// The latest pose estimate (online).
+    pub estimate: Pose2,
+    /// Its marginal covariance.
+    pub covariance: Option<Matrix3<f64>>,
+    /// Poses of the window (the latest `W` for the full batch), oldest first.
+    pub window_poses: Vec<PoseEstimate>,
+    /// Landmarks of the window, by ID.
+    pub window_landmarks: Vec<LandmarkEstimate>,
+    /// Landmarks the front-end tracked with, at their map positions.
+    pub tracked: Vec<(u32, Vector2<f64>)>,
+    pub observations: Vec<Observation>,
+    pub tracking_lost: bool,
+    pub frontend: Option<SolveReport>,
+    pub backend: Option<SolveReport>,
+    pub events: Vec<Event>,
+    pub timing: Timing,
+}
+
+fn to_retire(r: config::Retire) -> Retire {
+    match r {
+        config::Retire::Anchored => Retire::Anchored,
+        config::Retire::Unobserved => Retire::Unobserved,
+    }
+}
+
+fn ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3
+}
+
+pub struct Estimator {
+    variant: Variant,
+    frontend: Frontend,
+    backend: Option<Backend>,
+    /// Front-end estimates, for the front-end-only trajectory.
+    trajectory: Vec<(usize, Pose2)>,
+    initial: Pose2,
+    last: Option<Pose2>,
+    /// Poses shown as the window of the full batch.
+    display_window: usize,
+}
+
+impl Estimator {
+    pub fn new(config: &Config, variant: &Variant) -> Self {
+        let sigma = config.sensor.noise_sigma;
+        let frontend = Frontend::new(FrontendSettings {
+            tracked: config.frontend.tracked,
+            min_tracked: config.frontend.min_tracked,
+            observation_sigma: sigma,
+            lm: config.frontend.lm.clone(),
+        });
+        let horizon = match variant.mode {
+            Mode::FrontendOnly => None,
+            Mode::FullBatch => Some(Horizon::Full),
+            Mode::WindowNoPrior => Some(Horizon::Window {
+                size: variant.window,
+                prior: false,
+                retire: to_retire(variant.retire),
+            }),
+            Mode::WindowPrior => Some(Horizon::Window {
+                size: variant.window,
+                prior: true,
+                retire: to_retire(variant.retire),
+            }),
+        };
+        let backend = horizon.map(|horizon| {
+            Backend::new(BackendSettings {
+                horizon,
+                gauge_sigma: config.backend.gauge_sigma,
+                observation_sigma: sigma,
+                lm: config.backend.lm.clone(),
+            })
+        });
+        let m = &config.motion;
+        Self {
+            variant: variant.clone(),
+            frontend,
+            backend,
+            trajectory: Vec::new(),
+            initial: Pose2::new(m.initial_pose[0], m.initial_pose[1], m.initial_pose[2]),
+            last: None,
+            display_window: variant.window,
+        }
+    }
+
+    pub fn variant(&self) -> &Variant {
+        &self.variant
+    }
+
+    /// Every pose's last estimate so far.
+    pub fn trajectory(&self) -> Vec<(usize, Pose2)> {
+        match &self.backend {
+            Some(b) => b.trajectory(),
+            None => self.trajectory.clone(),
+        }
+    }
+
+    pub fn backend(&self) -> Option<&Backend> {
+        self.backend.as_ref()
+    }
+
+    pub fn step(&mut self, step: &Step) -> Snapshot {
+        let mut events = Vec::new();
+        let mut timing = Timing::default();
+
+        let t = Instant::now();
+        let track = match self.last {
+            None => self.frontend.start(self.initial, &step.observations),
+            Some(previous) => self.frontend.track(previous, &step.observations),
+        };
+        timing.frontend_ms = ms(t);
+        if track.lost {
+            events.push(Event::TrackingLost {
+                tracked: track.tracked.len(),
+            });
+        }
+        if let Some(r) = track.report.as_ref().filter(|r| r.stop.is_failure()) {
+            events.push(Event::SolveFailed {
+                stage: "frontend",
+                reason: format!("{:?}", r.stop),
+            });
+        }
+
+        let mut snapshot = Snapshot {
+            step: step.index,
+            time: step.time,
+            truth: step.truth,
+            estimate: track.pose,
+            covariance: track.covariance,
+            window_poses: Vec::new(),
+            window_landmarks: Vec::new(),
+            tracked: track.tracked.clone(),
+            observations: step.observations.clone(),
+            tracking_lost: track.lost,
+            frontend: track.report.clone(),
+            backend: None,
+            events,
+            timing,
+        };
+
+        let Some(backend) = self.backend.as_mut() else {
+            self.trajectory.push((step.index, track.pose));
+            self.last = Some(track.pose);
+            snapshot.window_poses.push(PoseEstimate {
+                step: step.index,
+                pose: track.pose,
+                covariance: track.covariance,
+            });
+            let map = self.frontend.map();
+            snapshot.window_landmarks = step
+                .observations
+                .iter()
+                .filter_map(|o| {
+                    map.get(&o.id).map(|&position| LandmarkEstimate {
+                        id: o.id,
+                        position,
+                        covariance: None,
+                    })
+                })
+                .collect();
+            return snapshot;
+        };
+
+        let t = Instant::now();
+        backend.add_pose(step.index, track.pose, &step.observations, &track.initialised);
+        let report = backend.solve();
+        if report.stop.is_failure() {
+            snapshot.events.push(Event::SolveFailed {
+                stage: "backend",
+                reason: format!("{:?}", report.stop),
+            });
+        }
+        let (latest_step, latest) = backend.latest().expect("a pose was just added");
+        let removal = backend.shrink();
+        self.frontend.set_map(backend.landmark_map());
+        snapshot.timing.backend_ms = ms(t);
+        if let Some(r) = removal {
+            let prior = r.prior_dim > 0;
+            snapshot.events.push(if prior {
+                Event::Marginalized(r)
+            } else {
+                Event::Dropped(r)
+            });
+        }
+
+        let t = Instant::now();
+        let full = matches!(self.variant.mode, Mode::FullBatch);
+        let cov = backend.covariances(!full);
+        snapshot.timing.covariance_ms = ms(t);
+
+        let states = backend.states();
+        let first_shown = if full {
+            latest_step.saturating_sub(self.display_window.saturating_sub(1))
+        } else {
+            0
+        };
+        snapshot.window_poses = states
+            .poses
+            .range(first_shown..)
+            .map(|(&k, &pose)| PoseEstimate {
+                step: k,
+                pose,
+                covariance: cov.poses.get(&k).copied().flatten(),
+            })
+            .collect();
+        let shown: std::collections::BTreeSet<usize> = if full {
+            let poses: std::collections::BTreeSet<usize> =
+                snapshot.window_poses.iter().map(|p| p.step).collect();
+            backend.landmarks_observed_by(&poses)
+        } else {
+            states.landmarks.keys().copied().collect()
+        };
+        let mut landmarks: BTreeMap<u32, LandmarkEstimate> = BTreeMap::new();
+        for s in shown {
+            if let Some(info) = backend.landmark_info(s) {
+                landmarks.insert(
+                    info.id,
+                    LandmarkEstimate {
+                        id: info.id,
+                        position: states.landmark(s),
+                        covariance: cov.landmarks.get(&s).copied().flatten(),
+                    },
+                );
+            }
+        }
+        snapshot.window_landmarks = landmarks.into_values().collect();
+        snapshot.estimate = latest;
+        snapshot.covariance = cov.poses.get(&latest_step).copied().flatten();
+        snapshot.backend = Some(report);
+        self.last = Some(latest);
+        snapshot
+    }
+}

@@ -1,0 +1,168 @@
+//! Planar geometry: poses in SE(2), the landmark observation model and its Jacobians.
+//!
+//! A pose is `(x, y, θ)`. States are updated with the "box-plus" `x ⊞ δ = (x + δx, y + δy,
+//! wrap(θ + δθ))` and compared with the "box-minus" `a ⊟ b = (a.x − b.x, a.y − b.y,
+//! wrap(a.θ − b.θ))`, which keeps heading differences in (−π, π].
+//!
+//! The sensor measures a landmark `l` from pose `p = (t, θ)` in the sensor frame:
+//!
+//! ```text
+//! h(p, l) = R(θ)ᵀ (l − t)
+//! ∂h/∂t = −R(θ)ᵀ,   ∂h/∂θ = (∂R(θ)ᵀ/∂θ)(l − t),   ∂h/∂l = R(θ)ᵀ
+//! ```
+
+use nalgebra::{Matrix2, Matrix2x3, Vector2, Vector3};
+use std::f64::consts::PI;
+
+/// Wraps an angle into (−π, π].
+pub fn wrap_angle(a: f64) -> f64 {
+    let mut w = a % (2.0 * PI);
+    if w > PI {
+        w -= 2.0 * PI;
+    } else if w <= -PI {
+        w += 2.0 * PI;
+    }
+    w
+}
+
+/// Rotation matrix `R(θ)` mapping sensor-frame vectors to the world frame.
+pub fn rotation(theta: f64) -> Matrix2<f64> {
+    let (s, c) = theta.sin_cos();
+    Matrix2::new(c, -s, s, c)
+}
+
+/// A robot pose in the plane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pose2 {
+    pub x: f64,
+    pub y: f64,
+    pub theta: f64,
+}
+
+impl Pose2 {
+    pub fn new(x: f64, y: f64, theta: f64) -> Self {
+        Self { x, y, theta }
+    }
+
+    pub fn from_vector(v: &Vector3<f64>) -> Self {
+        Self::new(v.x, v.y, v.z)
+    }
+
+    pub fn to_vector(self) -> Vector3<f64> {
+        Vector3::new(self.x, self.y, self.theta)
+    }
+
+    pub fn translation(&self) -> Vector2<f64> {
+        Vector2::new(self.x, self.y)
+    }
+
+    /// `self ⊞ δ`.
+    pub fn boxplus(&self, d: &Vector3<f64>) -> Self {
+        Self::new(self.x + d.x, self.y + d.y, wrap_angle(self.theta + d.z))
+    }
+
+    /// `self ⊟ other`.
+    pub fn boxminus(&self, other: &Pose2) -> Vector3<f64> {
+        Vector3::new(
+            self.x - other.x,
+            self.y - other.y,
+            wrap_angle(self.theta - other.theta),
+        )
+    }
+
+    /// Composes a motion `u = (u1, u2, u3)` given in this pose's frame:
+    /// `t' = t + R(θ)(u1, u2)`, `θ' = θ + u3`.
+    pub fn compose(&self, u: &Vector3<f64>) -> Self {
+        let t = self.translation() + rotation(self.theta) * Vector2::new(u.x, u.y);
+        Self::new(t.x, t.y, wrap_angle(self.theta + u.z))
+    }
+
+    /// The motion `u` with `self.compose(u) == other`.
+    pub fn between(&self, other: &Pose2) -> Vector3<f64> {
+        let d = rotation(self.theta).transpose() * (other.translation() - self.translation());
+        Vector3::new(d.x, d.y, wrap_angle(other.theta - self.theta))
+    }
+
+    /// Maps a sensor-frame point to the world: `t + R(θ) z`.
+    pub fn transform_point(&self, z: &Vector2<f64>) -> Vector2<f64> {
+        self.translation() + rotation(self.theta) * z
+    }
+
+    pub fn is_finite(&self) -> bool {
+        self.x.is_finite() && self.y.is_finite() && self.theta.is_finite()
+    }
+}
+
+/// `h(p, l) = R(θ)ᵀ (l − t)`, the landmark in the sensor frame.
+pub fn observe(pose: &Pose2, landmark: &Vector2<f64>) -> Vector2<f64> {
+    rotation(pose.theta).transpose() * (landmark - pose.translation())
+}
+
+/// Jacobians of [`observe`] with respect to the pose `(x, y, θ)` and the landmark.
+pub fn observe_jacobians(pose: &Pose2, landmark: &Vector2<f64>) -> (Matrix2x3<f64>, Matrix2<f64>) {
+    let (s, c) = pose.theta.sin_cos();
+    let rt = Matrix2::new(c, s, -s, c);
+    let d = landmark - pose.translation();
+    // d/dθ of Rᵀ = [[-s, c], [-c, -s]].
+    let dtheta = Vector2::new(-s * d.x + c * d.y, -c * d.x - s * d.y);
+    let mut jp = Matrix2x3::zeros();
+    jp.fixed_view_mut::<2, 2>(0, 0).copy_from(&(-rt));
+    jp.set_column(2, &dtheta);
+    (jp, rt)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    #[test]
+    fn wrap_angle_stays_in_half_open_interval() {
+        for k in -20..=20 {
+            let a = k as f64 * 0.7;
+            let w = wrap_angle(a);
+            assert!(w > -PI && w <= PI, "{a} -> {w}");
+            assert_relative_eq!(w.sin(), a.sin(), epsilon = 1e-12);
+            assert_relative_eq!(w.cos(), a.cos(), epsilon = 1e-12);
+        }
+        assert_relative_eq!(wrap_angle(PI), PI);
+        assert_relative_eq!(wrap_angle(-PI), PI);
+    }
+
+    #[test]
+    fn compose_and_between_are_inverse() {
+        let a = Pose2::new(1.0, -2.0, 2.9);
+        let u = Vector3::new(0.6, 0.1, 0.4);
+        let b = a.compose(&u);
+        assert_relative_eq!(a.between(&b), u, epsilon = 1e-12);
+        assert!(b.theta <= PI);
+    }
+
+    #[test]
+    fn observation_inverts_transform_point() {
+        let p = Pose2::new(3.0, 1.0, -1.2);
+        let l = Vector2::new(5.0, 4.0);
+        let z = observe(&p, &l);
+        assert_relative_eq!(p.transform_point(&z), l, epsilon = 1e-12);
+    }
+
+    #[test]
+    fn observation_jacobians_match_central_differences() {
+        let p = Pose2::new(0.3, -1.7, 2.6);
+        let l = Vector2::new(2.1, 0.4);
+        let (jp, jl) = observe_jacobians(&p, &l);
+        let h = 1e-6;
+        for k in 0..3 {
+            let mut d = Vector3::zeros();
+            d[k] = h;
+            let num = (observe(&p.boxplus(&d), &l) - observe(&p.boxplus(&(-d)), &l)) / (2.0 * h);
+            assert_relative_eq!(jp.column(k).into_owned(), num, epsilon = 1e-8);
+        }
+        for k in 0..2 {
+            let mut d = Vector2::zeros();
+            d[k] = h;
+            let num = (observe(&p, &(l + d)) - observe(&p, &(l - d))) / (2.0 * h);
+            assert_relative_eq!(jl.column(k).into_owned(), num, epsilon = 1e-8);
+        }
+    }
+}

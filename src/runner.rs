@@ -1,0 +1,40 @@
+//! Wires a source, an estimator variant, the metrics and any number of snapshot consumers.
+
+use crate::config::{Experiment, Variant};
+use crate::estimator::{Estimator, Snapshot};
+use crate::metrics::{Accumulator, RunSummary, StepMetrics};
+use crate::sim::Simulation;
+
+/// Receives every snapshot of a run (the recorder, a progress bar, a test).
+pub trait Observer {
+    fn on_step(&mut self, snapshot: &Snapshot, metrics: &StepMetrics);
+    /// Called once after the last step with the estimator in its final state.
+    fn on_finish(&mut self, _estimator: &Estimator, _summary: &RunSummary) {}
+}
+
+impl<F: FnMut(&Snapshot, &StepMetrics)> Observer for F {
+    fn on_step(&mut self, snapshot: &Snapshot, metrics: &StepMetrics) {
+        self(snapshot, metrics)
+    }
+}
+
+/// Runs one variant over a simulation.
+pub fn run_variant(
+    experiment: &Experiment,
+    variant: &Variant,
+    sim: &Simulation,
+    observer: &mut dyn Observer,
+) -> RunSummary {
+    let mut estimator = Estimator::new(&experiment.config, variant);
+    let mut acc = Accumulator::default();
+    for step in &sim.steps {
+        let snapshot = estimator.step(step);
+        let m = StepMetrics::of(&snapshot);
+        acc.push(&snapshot, &m);
+        observer.on_step(&snapshot, &m);
+    }
+    let truth: Vec<_> = sim.steps.iter().filter_map(|s| s.truth).collect();
+    let summary = acc.finish(&variant.name, &estimator.trajectory(), &truth);
+    observer.on_finish(&estimator, &summary);
+    summary
+}

@@ -1,0 +1,74 @@
+//! Whole runs of the estimator variants on the reference experiment.
+
+use std::path::Path;
+use swslam::config::{Experiment, Mode, Variant};
+use swslam::estimator::Snapshot;
+use swslam::geometry::Pose2;
+use swslam::metrics::{RunSummary, StepMetrics};
+use swslam::runner::run_variant;
+use swslam::sim::Simulation;
+
+fn experiment(steps: usize) -> Experiment {
+    let mut e = Experiment::load(Path::new("experiments/seed.toml")).unwrap();
+    e.config.motion.steps = steps;
+    e
+}
+
+fn variant(mode: Mode, window: usize) -> Variant {
+    Variant::builtin(mode, window)
+}
+
+/// Runs a variant, returning its summary and the online estimates.
+fn run(e: &Experiment, v: &Variant) -> (RunSummary, Vec<Pose2>) {
+    let sim = Simulation::new(&e.config);
+    let mut estimates = Vec::new();
+    let summary = run_variant(e, v, &sim, &mut |s: &Snapshot, _: &StepMetrics| {
+        assert!(s.estimate.is_finite());
+        estimates.push(s.estimate)
+    });
+    (summary, estimates)
+}
+
+fn max_difference(a: &[Pose2], b: &[Pose2]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| p.boxminus(q).amax())
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn a_window_as_long_as_the_run_is_the_full_batch() {
+    let e = experiment(24);
+    let (batch, b) = run(&e, &variant(Mode::FullBatch, 20));
+    for mode in [Mode::WindowPrior, Mode::WindowNoPrior] {
+        let (window, w) = run(&e, &variant(mode, 24));
+        assert!(max_difference(&b, &w) < 1e-9, "{mode:?}: {}", max_difference(&b, &w));
+        assert!((batch.final_position_rmse - window.final_position_rmse).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn same_seed_same_estimates_other_seed_other_estimates() {
+    let mut e = experiment(30);
+    let v = variant(Mode::WindowPrior, 10);
+    let (_, a) = run(&e, &v);
+    let (_, b) = run(&e, &v);
+    assert_eq!(a, b);
+    e.config.seed += 1;
+    let (_, c) = run(&e, &v);
+    assert!(max_difference(&a, &c) > 1e-6);
+}
+
+#[test]
+fn marginalisation_keeps_the_window_close_to_the_batch() {
+    // With W = 8 on 40 steps, the prior carries the dropped information: the window with a
+    // prior tracks the batch far better than the one that drops it.
+    let e = experiment(40);
+    let (_, b) = run(&e, &variant(Mode::FullBatch, 8));
+    let (p, wp) = run(&e, &variant(Mode::WindowPrior, 8));
+    let (n, wn) = run(&e, &variant(Mode::WindowNoPrior, 8));
+    let dp = max_difference(&b, &wp);
+    let dn = max_difference(&b, &wn);
+    assert!(dp < dn, "prior {dp} vs no prior {dn}");
+    assert!(p.mean_pose_nees.is_finite() && n.mean_pose_nees.is_finite());
+}
