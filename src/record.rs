@@ -184,14 +184,19 @@ pub fn log_properties(rec: &RecordingStream, experiment: &str, config_toml: &str
 pub fn variant_blueprint() -> Blueprint {
     let map = Spatial2DView::new("map").with_origin("/").with_contents(["+ /world/**"]);
     let errors = TimeSeriesView::new("error").with_origin("/metrics/error");
-    let residual = TimeSeriesView::new("residual").with_contents([
-        "+ /metrics/residual/**",
+    let residual = TimeSeriesView::new("whitened residual norm").with_contents([
+        "+ /metrics/residual/before",
+        "+ /metrics/residual/after",
+    ]);
+    let chi2 = TimeSeriesView::new("χ² by factor").with_contents([
+        "+ /metrics/residual/observation",
+        "+ /metrics/residual/prior",
         "+ /metrics/cost",
     ]);
     let time = TimeSeriesView::new("time [ms]").with_origin("/metrics/time");
     let log = TextLogView::new("log").with_origin("/log");
     let side: ContainerLike =
-        Vertical::new([errors.into(), residual.into(), time.into(), log.into()]).into();
+        Vertical::new([errors.into(), residual.into(), chi2.into(), time.into(), log.into()]).into();
     Blueprint::new(Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]))
         .with_auto_views(false)
         .with_auto_layout(false)
@@ -513,7 +518,7 @@ fn log_world(
                 .with_colors([WINDOW])
                 .with_radii([0.08f32])
                 .with_labels(wl.iter().map(|l| l.id.to_string()))
-                .with_show_labels(true) as &dyn AsComponents,
+                .with_show_labels(false) as &dyn AsComponents,
             &AnyValues::default()
                 .with_component_from_data("ids", u32_array(wl.iter().map(|l| l.id).collect()))
                 .with_component_from_data(
@@ -544,7 +549,10 @@ fn log_world(
         &[
             &Points2D::new(s.tracked.iter().map(|(_, l)| xy(l)))
                 .with_colors([TRACKED])
-                .with_radii([0.16f32]) as &dyn AsComponents,
+                .with_radii([0.14f32])
+                .with_labels(s.tracked.iter().map(|(id, _)| id.to_string()))
+                .with_show_labels(true)
+                .with_draw_order(25.0f32) as &dyn AsComponents,
             &AnyValues::default().with_component_from_data(
                 "ids",
                 u32_array(s.tracked.iter().map(|(id, _)| *id).collect()),
