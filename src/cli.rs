@@ -12,7 +12,11 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, Parser)]
-#[command(name = "swslam", version, about = "Sliding-window 2D landmark SLAM experiments, recorded for Rerun")]
+#[command(
+    name = "swslam",
+    version,
+    about = "Sliding-window 2D landmark SLAM experiments, recorded for Rerun"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -36,6 +40,47 @@ pub enum Command {
         #[command(flatten)]
         common: Common,
     },
+    /// Write a run's trajectories (TUM) or its whole measurement graph (g2o).
+    Export {
+        #[command(flatten)]
+        common: Common,
+        /// Variant whose estimates to write (TUM).
+        #[arg(long)]
+        variant: Option<String>,
+        #[arg(long, value_enum)]
+        format: ExportFormat,
+    },
+    /// Solve a g2o file (VERTEX_SE2, VERTEX_XY, EDGE_SE2, EDGE_SE2_XY, FIX) with the batch solver.
+    Solve {
+        /// The g2o file.
+        file: PathBuf,
+        /// LM iteration limit.
+        #[arg(long, default_value_t = 100)]
+        max_iterations: usize,
+        /// Write the solution as g2o here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Run every variant over many seeds in parallel; write `montecarlo.csv`,
+    /// `montecarlo_summary.csv` and `montecarlo.rrd`.
+    Montecarlo {
+        #[command(flatten)]
+        common: Common,
+        /// Number of runs (seeds `seed .. seed + runs`).
+        #[arg(long, default_value_t = 50)]
+        runs: usize,
+        /// Parallel jobs (default: the number of cores).
+        #[arg(long)]
+        jobs: Option<usize>,
+    },
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// `t x y z qx qy qz qw` per pose, for evo (`evo_ape tum truth.tum v.final.tum`).
+    Tum,
+    /// The full measurement graph with front-end initial values.
+    G2o,
 }
 
 #[derive(Debug, Args)]
@@ -111,7 +156,332 @@ pub fn main_with(cli: Cli) -> Result<()> {
             print_summary(&summaries);
             Ok(())
         }
+        Command::Export {
+            common,
+            variant,
+            format,
+        } => export(&common, variant.as_deref(), format),
+        Command::Solve {
+            file,
+            max_iterations,
+            out,
+        } => solve(&file, max_iterations, out.as_deref()),
+        Command::Montecarlo { common, runs, jobs } => {
+            let e = common.load()?;
+            if runs == 0 {
+                return Err(Error::Usage("--runs must be at least 1".into()));
+            }
+            if jobs == Some(0) {
+                return Err(Error::Usage("--jobs must be at least 1".into()));
+            }
+            let jobs =
+                jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            montecarlo(&e, &common, runs, jobs)
+        }
     }
+}
+
+fn export(common: &Common, variant: Option<&str>, format: ExportFormat) -> Result<()> {
+    use crate::export::write_tum;
+    let e = common.load()?;
+    let dir = common.out_dir(&e);
+    let sim = Simulation::new(&e.config);
+    let mut written = Vec::new();
+    match format {
+        ExportFormat::G2o => {
+            let path = dir.join(format!("{}.g2o", e.name));
+            check_free(std::slice::from_ref(&path), common.force)?;
+            create_dir(&dir)?;
+            let graph = crate::backend::batch::graph_of_run(&e, &sim);
+            let mut bytes = Vec::new();
+            graph.write_g2o(&mut bytes).map_err(|source| Error::Write {
+                path: path.clone(),
+                source,
+            })?;
+            write_atomic(&path, &bytes)?;
+            written.push(path);
+        }
+        ExportFormat::Tum => {
+            let name =
+                variant.ok_or_else(|| Error::Usage("--format tum needs --variant NAME".into()))?;
+            let v = e.variant(name)?;
+            let paths = [
+                dir.join(format!("{name}.online.tum")),
+                dir.join(format!("{name}.final.tum")),
+                dir.join("truth.tum"),
+            ];
+            check_free(&paths, common.force)?;
+            create_dir(&dir)?;
+            let mut online = Vec::new();
+            let mut final_traj = Vec::new();
+            let observer = &mut |s: &crate::estimator::Snapshot,
+                                 _: &crate::metrics::StepMetrics| {
+                online.push((s.time, s.estimate))
+            };
+            struct Collect<'a, F> {
+                f: F,
+                final_traj: &'a mut Vec<(usize, crate::geometry::Pose2)>,
+            }
+            impl<F: FnMut(&crate::estimator::Snapshot, &crate::metrics::StepMetrics)> Observer
+                for Collect<'_, F>
+            {
+                fn on_step(
+                    &mut self,
+                    s: &crate::estimator::Snapshot,
+                    m: &crate::metrics::StepMetrics,
+                ) {
+                    (self.f)(s, m)
+                }
+                fn on_finish(&mut self, estimator: &crate::estimator::Estimator, _: &RunSummary) {
+                    *self.final_traj = estimator.trajectory();
+                }
+            }
+            run_variant(
+                &e,
+                &v,
+                &sim,
+                &mut Collect {
+                    f: observer,
+                    final_traj: &mut final_traj,
+                },
+            );
+            let time_of = |k: usize| sim.steps.get(k).map_or(0.0, |s| s.time);
+            let final_traj: Vec<_> = final_traj
+                .into_iter()
+                .map(|(k, p)| (time_of(k), p))
+                .collect();
+            let truth: Vec<_> = sim
+                .steps
+                .iter()
+                .filter_map(|s| s.truth.map(|t| (s.time, t)))
+                .collect();
+            for (path, poses) in paths.iter().zip([&online, &final_traj, &truth]) {
+                let mut bytes = Vec::new();
+                write_tum(&mut bytes, poses).map_err(|source| Error::Write {
+                    path: path.clone(),
+                    source,
+                })?;
+                write_atomic(path, &bytes)?;
+                written.push(path.clone());
+            }
+        }
+    }
+    for p in written {
+        eprintln!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+fn create_dir(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|source| Error::Write {
+        path: dir.to_path_buf(),
+        source,
+    })
+}
+
+fn solve(file: &Path, max_iterations: usize, out: Option<&Path>) -> Result<()> {
+    use crate::export::{FormatError, Graph};
+    let graph = Graph::load_g2o(file).map_err(|e| match e {
+        FormatError::Malformed {
+            path,
+            line,
+            message,
+        } => Error::Parse {
+            path,
+            line,
+            column: 1,
+            message,
+        },
+        FormatError::Io { path, source } => Error::Read { path, source },
+    })?;
+    if max_iterations == 0 {
+        return Err(Error::Usage("--max-iterations must be at least 1".into()));
+    }
+    let lm = crate::config::LmConfig {
+        max_iterations,
+        ..crate::config::LmConfig::default()
+    };
+    let sol = crate::backend::batch::solve_graph(&graph, &lm)
+        .map_err(|reason| Error::Usage(format!("{}: {reason}", file.display())))?;
+    let r = &sol.report;
+    println!(
+        "{}: {} poses, {} landmarks, {} odometry and {} observation edges",
+        file.display(),
+        graph.poses.len(),
+        graph.landmarks.len(),
+        graph.odometry.len(),
+        graph.observations.len()
+    );
+    println!(
+        "initial chi2 {:.6}  final chi2 {:.6}  iterations {}  time {:.3} s  ({:?})",
+        r.chi2_before, r.chi2_after, r.iterations, sol.seconds, r.stop
+    );
+    if let Some(path) = out {
+        let mut solved = graph.clone();
+        for (id, p) in solved.poses.iter_mut() {
+            *p = sol.states.pose(*id);
+        }
+        for (id, l) in solved.landmarks.iter_mut() {
+            *l = sol.states.landmark(*id);
+        }
+        let mut bytes = Vec::new();
+        solved
+            .write_g2o(&mut bytes)
+            .map_err(|source| Error::Write {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        write_atomic(path, &bytes)?;
+        eprintln!("wrote {}", path.display());
+    }
+    if r.stop.is_failure() {
+        return Err(Error::Record {
+            path: file.to_path_buf(),
+            message: format!("the solve failed: {:?}", r.stop),
+        });
+    }
+    Ok(())
+}
+
+fn montecarlo(e: &Experiment, common: &Common, runs: usize, jobs: usize) -> Result<()> {
+    use crate::montecarlo as mc;
+    let variants = e.variants()?;
+    let dir = common.out_dir(e);
+    let csv = dir.join("montecarlo.csv");
+    let summary_csv = dir.join("montecarlo_summary.csv");
+    let rrd = dir.join("montecarlo.rrd");
+    check_free(
+        &[csv.clone(), summary_csv.clone(), rrd.clone()],
+        common.force,
+    )?;
+    std::fs::create_dir_all(&dir).map_err(|source| Error::Write {
+        path: dir.clone(),
+        source,
+    })?;
+    let bar = if common.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(runs as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("montecarlo [{bar:30}] {pos}/{len} runs {elapsed}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    let all =
+        mc::run(e, &variants, e.config.seed, runs, jobs, &|| bar.inc(1)).map_err(Error::Usage)?;
+    bar.finish_and_clear();
+
+    write_atomic(&csv, mc::runs_csv(&all).as_bytes())?;
+    let summaries: Vec<mc::VariantSummary> = all.iter().map(|r| mc::summarize(r)).collect();
+    let pm = |s: &mc::Spread, digits: usize| format!("{:.digits$} ± {:.digits$}", s.mean, s.std);
+    let consistency = |c: &mc::Consistency| {
+        format!(
+            "{:.2} [{:.2}, {:.2}] {} ({:.0} % of steps)",
+            c.anees,
+            c.lower,
+            c.upper,
+            if c.inside { "inside" } else { "outside" },
+            100.0 * c.steps_inside
+        )
+    };
+    let headers = [
+        "variant",
+        "online pos RMSE [m]",
+        "online hdg RMSE [rad]",
+        "final traj RMSE [m]",
+        "RPE pos [m]",
+        "pose ANEES [95 % bounds]",
+        "landmark ANEES [95 % bounds]",
+        "mean step [ms]",
+    ]
+    .map(String::from);
+    let rows: Vec<[String; 8]> = summaries
+        .iter()
+        .map(|s| {
+            [
+                s.variant.clone(),
+                pm(&s.online_position_rmse, 4),
+                pm(&s.online_heading_rmse, 4),
+                pm(&s.final_position_rmse, 4),
+                pm(&s.rpe_position_rmse, 4),
+                consistency(&s.pose),
+                consistency(&s.landmarks),
+                pm(&s.mean_step_ms, 3),
+            ]
+        })
+        .collect();
+    let mut text = String::from("variant,runs,online_position_rmse_mean,online_position_rmse_std,online_heading_rmse_mean,online_heading_rmse_std,final_trajectory_rmse_mean,final_trajectory_rmse_std,rpe_position_rmse_mean,rpe_position_rmse_std,pose_anees,pose_anees_lower,pose_anees_upper,pose_anees_inside,landmark_anees,landmark_anees_lower,landmark_anees_upper,landmark_anees_inside\n");
+    for s in &summaries {
+        text += &format!(
+            "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{},{:.4},{:.4},{:.4},{}\n",
+            s.variant,
+            s.runs,
+            s.online_position_rmse.mean,
+            s.online_position_rmse.std,
+            s.online_heading_rmse.mean,
+            s.online_heading_rmse.std,
+            s.final_position_rmse.mean,
+            s.final_position_rmse.std,
+            s.rpe_position_rmse.mean,
+            s.rpe_position_rmse.std,
+            s.pose.anees,
+            s.pose.lower,
+            s.pose.upper,
+            s.pose.inside,
+            s.landmarks.anees,
+            s.landmarks.lower,
+            s.landmarks.upper,
+            s.landmarks.inside
+        );
+    }
+    write_atomic(&summary_csv, text.as_bytes())?;
+
+    let names: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
+    let rec = Recording::create(
+        &rrd,
+        OpenOptions {
+            recording_id: format!(
+                "swslam-{}-montecarlo-seed{}-runs{runs}",
+                e.name, e.config.seed
+            ),
+            connect: None,
+            blueprint: record::montecarlo_blueprint(&names),
+        },
+    )?;
+    let err = |m: rerun::RecordingStreamError| Error::Record {
+        path: rrd.clone(),
+        message: m.to_string(),
+    };
+    record::log_properties(
+        &rec.stream,
+        &e.name,
+        &e.resolved_toml(),
+        &names,
+        e.config.seed,
+    )
+    .map_err(err)?;
+    for (i, records) in all.iter().enumerate() {
+        record::log_montecarlo(
+            &rec.stream,
+            &names[i],
+            record::variant_color(i),
+            &mc::step_stats(records),
+            runs,
+        )
+        .map_err(err)?;
+    }
+    rec.finish()?;
+    for p in [&csv, &summary_csv, &rrd] {
+        eprintln!("wrote {}", p.display());
+    }
+    println!(
+        "{runs} runs, {jobs} jobs, seeds {}..{}",
+        e.config.seed,
+        e.config.seed + runs as u64 - 1
+    );
+    print_table(&headers, &rows);
+    Ok(())
 }
 
 fn check_free(paths: &[PathBuf], force: bool) -> Result<()> {
@@ -175,8 +545,12 @@ fn execute(
                 blueprint: record::comparison_blueprint(&names),
             },
         )?;
-        record::log_properties(&r.stream, &e.name, &config_toml, &names, seed)
-            .map_err(|err| Error::Record { path: compare_path.clone(), message: err.to_string() })?;
+        record::log_properties(&r.stream, &e.name, &config_toml, &names, seed).map_err(|err| {
+            Error::Record {
+                path: compare_path.clone(),
+                message: err.to_string(),
+            }
+        })?;
         Some(r)
     } else {
         None
@@ -194,8 +568,17 @@ fn execute(
                 blueprint: record::variant_blueprint(),
             },
         )?;
-        record::log_properties(&rec.stream, &e.name, &config_toml, std::slice::from_ref(&v.name), seed)
-            .map_err(|err| Error::Record { path: path.clone(), message: err.to_string() })?;
+        record::log_properties(
+            &rec.stream,
+            &e.name,
+            &config_toml,
+            std::slice::from_ref(&v.name),
+            seed,
+        )
+        .map_err(|err| Error::Record {
+            path: path.clone(),
+            message: err.to_string(),
+        })?;
         let mut targets = vec![Target {
             stream: rec.stream.clone(),
             prefix: String::new(),
@@ -244,7 +627,11 @@ struct Progress<'a> {
 }
 
 impl Observer for Progress<'_> {
-    fn on_step(&mut self, snapshot: &crate::estimator::Snapshot, metrics: &crate::metrics::StepMetrics) {
+    fn on_step(
+        &mut self,
+        snapshot: &crate::estimator::Snapshot,
+        metrics: &crate::metrics::StepMetrics,
+    ) {
         self.recorder.on_step(snapshot, metrics);
         self.bar.inc(1);
     }
@@ -254,38 +641,55 @@ impl Observer for Progress<'_> {
     }
 }
 
-/// Header of the summary table and CSV.
-pub const SUMMARY_COLUMNS: [&str; 9] = [
-    "variant",
-    "online_position_rmse_m",
-    "online_heading_rmse_rad",
-    "final_trajectory_rmse_m",
-    "mean_pose_nees",
-    "mean_step_ms",
-    "max_step_ms",
-    "final_cost",
-    "tracking_losses",
-];
+/// A column of the summary: table header, CSV name, formatter.
+type Column = (&'static str, &'static str, fn(&RunSummary) -> String);
 
-fn row(s: &RunSummary) -> [String; 9] {
-    [
-        s.variant.clone(),
-        format!("{:.4}", s.online_position_rmse),
-        format!("{:.4}", s.online_heading_rmse),
-        format!("{:.4}", s.final_position_rmse),
-        format!("{:.2}", s.mean_pose_nees),
-        format!("{:.3}", s.mean_step_ms),
-        format!("{:.3}", s.max_step_ms),
-        format!("{:.2}", s.final_cost),
-        s.tracking_losses.to_string(),
-    ]
-}
+/// The summary's columns, shared by the printed table and `summary.csv`.
+pub const SUMMARY_COLUMNS: [Column; 13] = [
+    ("variant", "variant", |s| s.variant.clone()),
+    ("online pos RMSE [m]", "online_position_rmse_m", |s| {
+        format!("{:.4}", s.online_position_rmse)
+    }),
+    ("online hdg RMSE [rad]", "online_heading_rmse_rad", |s| {
+        format!("{:.4}", s.online_heading_rmse)
+    }),
+    ("final traj RMSE [m]", "final_trajectory_rmse_m", |s| {
+        format!("{:.4}", s.final_position_rmse)
+    }),
+    ("RPE pos [m]", "rpe_position_rmse_m", |s| {
+        format!("{:.4}", s.rpe_position_rmse)
+    }),
+    ("RPE hdg [rad]", "rpe_heading_rmse_rad", |s| {
+        format!("{:.4}", s.rpe_heading_rmse)
+    }),
+    ("pose NEES", "mean_pose_nees", |s| {
+        format!("{:.2}", s.mean_pose_nees)
+    }),
+    ("landmark NEES", "mean_landmark_nees", |s| {
+        format!("{:.2}", s.mean_landmark_nees)
+    }),
+    ("mean step [ms]", "mean_step_ms", |s| {
+        format!("{:.3}", s.mean_step_ms)
+    }),
+    ("max step [ms]", "max_step_ms", |s| {
+        format!("{:.3}", s.max_step_ms)
+    }),
+    ("LM iters", "mean_iterations", |s| {
+        format!("{:.2}", s.mean_iterations)
+    }),
+    ("final cost", "final_cost", |s| {
+        format!("{:.2}", s.final_cost)
+    }),
+    ("losses", "tracking_losses", |s| {
+        s.tracking_losses.to_string()
+    }),
+];
 
 /// Writes the summary as CSV.
 pub fn write_csv(path: &Path, summaries: &[RunSummary]) -> Result<()> {
-    let mut text = SUMMARY_COLUMNS.join(",") + "\n";
+    let mut text = SUMMARY_COLUMNS.map(|c| c.1).join(",") + "\n";
     for s in summaries {
-        text += &(row(s).join(",") + "\n");
+        text += &(SUMMARY_COLUMNS.map(|c| (c.2)(s)).join(",") + "\n");
     }
     write_atomic(path, text.as_bytes())
 }
@@ -305,32 +709,42 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 /// Prints the summary as an aligned table on stdout.
 pub fn print_summary(summaries: &[RunSummary]) {
-    let rows: Vec<[String; 9]> = summaries.iter().map(row).collect();
-    let headers = [
-        "variant",
-        "online pos RMSE [m]",
-        "online hdg RMSE [rad]",
-        "final traj RMSE [m]",
-        "mean NEES",
-        "mean step [ms]",
-        "max step [ms]",
-        "final cost",
-        "losses",
-    ];
-    let widths: Vec<usize> = (0..headers.len())
-        .map(|c| rows.iter().map(|r| r[c].len()).chain([headers[c].len()]).max().unwrap_or(0))
+    let headers = SUMMARY_COLUMNS.map(|c| c.0.to_string());
+    let rows: Vec<[String; 13]> = summaries
+        .iter()
+        .map(|s| SUMMARY_COLUMNS.map(|c| (c.2)(s)))
         .collect();
-    let line = |cells: &[String]| {
+    print_table(&headers, &rows);
+}
+
+/// Prints rows under headers, the first column left-aligned and the others right-aligned.
+pub fn print_table<const N: usize>(headers: &[String; N], rows: &[[String; N]]) {
+    let widths: Vec<usize> = (0..N)
+        .map(|c| {
+            rows.iter()
+                .map(|r| r[c].chars().count())
+                .chain([headers[c].chars().count()])
+                .max()
+                .unwrap_or(0)
+        })
+        .collect();
+    let line = |cells: &[String; N]| {
         cells
             .iter()
             .zip(&widths)
             .enumerate()
-            .map(|(i, (c, w))| if i == 0 { format!("{c:<w$}") } else { format!("{c:>w$}") })
+            .map(|(i, (c, w))| {
+                if i == 0 {
+                    format!("{c:<w$}")
+                } else {
+                    format!("{c:>w$}")
+                }
+            })
             .collect::<Vec<_>>()
             .join("  ")
     };
-    println!("{}", line(&headers.map(String::from)));
-    for r in &rows {
+    println!("{}", line(headers));
+    for r in rows {
         println!("{}", line(r));
     }
 }

@@ -21,7 +21,36 @@ pub struct Config {
     pub backend: BackendConfig,
     pub variants: VariantsConfig,
     #[serde(default)]
+    pub odometry: OdometryConfig,
+    #[serde(default)]
+    pub metrics: MetricsConfig,
+    #[serde(default)]
     pub output: OutputConfig,
+}
+
+/// Odometry between consecutive poses: measured motion `u + w + v`, `v ~ N(0, diag(σ²))`,
+/// used to predict the front-end's initial pose and as factors in the back-end.
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct OdometryConfig {
+    pub enabled: bool,
+    /// Standard deviations `[x, y, θ]` of the odometry measurement (and its factor).
+    #[serde(default)]
+    pub sigma: [f64; 3],
+}
+
+/// Evaluation settings.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MetricsConfig {
+    /// Step delta of the relative pose error.
+    pub rpe_delta: usize,
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        Self { rpe_delta: 10 }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -29,18 +58,45 @@ pub struct Config {
 pub enum WorldKind {
     /// Landmarks on a regular grid; the landmark at grid index (i, j) has ID `i * ny + j`.
     Grid,
+    /// Uniformly random landmarks over the area with a given density.
+    Random,
+    /// Landmarks from a CSV file of `id,x,y` lines.
+    Csv,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WorldConfig {
     pub kind: WorldKind,
-    /// `[min, max]` of the grid along x, metres.
-    pub x_range: [f64; 2],
-    /// `[min, max]` of the grid along y, metres.
-    pub y_range: [f64; 2],
+    /// `[min, max]` along x, metres (grid and random).
+    pub x_range: Option<[f64; 2]>,
+    /// `[min, max]` along y, metres (grid and random).
+    pub y_range: Option<[f64; 2]>,
     /// Grid spacing, metres.
-    pub spacing: f64,
+    pub spacing: Option<f64>,
+    /// Random world: landmarks per square metre.
+    pub density: Option<f64>,
+    /// Random world: its own seed (default: the run's seed, so Monte Carlo varies worlds).
+    pub seed: Option<u64>,
+    /// CSV world: the file, relative to the experiment file.
+    pub file: Option<PathBuf>,
+    /// CSV world: the landmarks read from `file` at load time.
+    #[serde(skip)]
+    pub loaded: Vec<(u32, [f64; 2])>,
+}
+
+/// The shape of the commanded trajectory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum TrajectoryKind {
+    /// The constant control every step.
+    #[default]
+    Circle,
+    /// The constant control, turning the other way after every full turn.
+    FigureEight,
+    /// Drive at `control[0]` per step towards each waypoint in turn, turning at most
+    /// `|control[2]|` per step; the list repeats.
+    Waypoints,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -55,6 +111,14 @@ pub struct MotionConfig {
     /// Simulated seconds between steps (the `time` timeline).
     #[serde(default = "default_dt")]
     pub dt: f64,
+    #[serde(default)]
+    pub trajectory: TrajectoryKind,
+    /// Waypoints `[x, y]` for `trajectory = "waypoints"`.
+    #[serde(default)]
+    pub waypoints: Vec<[f64; 2]>,
+    /// Standard deviations `[u1, u2, u3]` of the noise on the executed control (process noise).
+    #[serde(default)]
+    pub noise_sigma: [f64; 3],
 }
 
 fn default_dt() -> f64 {
@@ -70,6 +134,16 @@ pub struct SensorConfig {
     pub min_range: f64,
     /// Standard deviation of each measured coordinate, metres.
     pub noise_sigma: f64,
+    /// Full field of view centred on the heading, radians (default: all around).
+    #[serde(default = "default_fov")]
+    pub fov: f64,
+    /// Probability that a visible landmark is not detected.
+    #[serde(default)]
+    pub p_miss: f64,
+}
+
+fn default_fov() -> f64 {
+    2.0 * std::f64::consts::PI
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -108,7 +182,7 @@ pub struct LmConfig {
     pub relative_cost_tolerance: f64,
     /// Stop when the step norm is below this fraction of the state norm.
     pub step_tolerance: f64,
-    /// Initial damping, as a fraction of the largest diagonal entry of the Hessian.
+    /// Initial damping μ of `(H + μ diag(H)) δ = −g`.
     pub initial_damping: f64,
 }
 
@@ -145,14 +219,18 @@ pub enum Mode {
     WindowNoPrior,
     /// Sliding window; dropped states are marginalised into a prior.
     WindowPrior,
+    /// As `window_prior`, but the prior is re-linearised at the current estimate before
+    /// every solve (no first-estimate Jacobians): the classic inconsistent scheme.
+    WindowPriorNofej,
 }
 
 impl Mode {
-    pub const ALL: [Mode; 4] = [
+    pub const ALL: [Mode; 5] = [
         Mode::FrontendOnly,
         Mode::FullBatch,
         Mode::WindowNoPrior,
         Mode::WindowPrior,
+        Mode::WindowPriorNofej,
     ];
 
     pub fn name(self) -> &'static str {
@@ -161,6 +239,7 @@ impl Mode {
             Mode::FullBatch => "full_batch",
             Mode::WindowNoPrior => "window_no_prior",
             Mode::WindowPrior => "window_prior",
+            Mode::WindowPriorNofej => "window_prior_nofej",
         }
     }
 }
@@ -260,13 +339,80 @@ impl Experiment {
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_else(|| "experiment".into());
-        let experiment = Self {
+        let mut experiment = Self {
             name,
             path: path.to_path_buf(),
             config,
         };
+        experiment.load_world_file()?;
         experiment.validate()?;
         Ok(experiment)
+    }
+
+    /// Reads the landmarks of a CSV world (`id,x,y` per line; `#` comments and a header line
+    /// starting with a letter are skipped), resolving the file against the experiment's
+    /// directory.
+    fn load_world_file(&mut self) -> Result<()> {
+        let w = &mut self.config.world;
+        let (WorldKind::Csv, Some(file)) = (w.kind, w.file.as_ref()) else {
+            return Ok(());
+        };
+        let full = if file.is_absolute() {
+            file.clone()
+        } else {
+            self.path.parent().unwrap_or(Path::new("")).join(file)
+        };
+        let text = std::fs::read_to_string(&full).map_err(|source| Error::Read {
+            path: full.clone(),
+            source,
+        })?;
+        let mut loaded = Vec::new();
+        let mut ids = std::collections::BTreeSet::new();
+        for (n, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty()
+                || line.starts_with('#')
+                || (n == 0 && line.starts_with(|c: char| c.is_ascii_alphabetic()))
+            {
+                continue;
+            }
+            let bad = |message: String| Error::Parse {
+                path: full.clone(),
+                line: n + 1,
+                column: 1,
+                message,
+            };
+            let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+            let [id, x, y] = cells[..] else {
+                return Err(bad(format!(
+                    "expected `id,x,y`, found {} fields",
+                    cells.len()
+                )));
+            };
+            let id: u32 = id
+                .parse()
+                .map_err(|_| bad(format!("landmark id `{id}` is not a non-negative integer")))?;
+            let num = |v: &str| -> Result<f64> {
+                v.parse::<f64>()
+                    .ok()
+                    .filter(|x| x.is_finite())
+                    .ok_or_else(|| bad(format!("`{v}` is not a finite number")))
+            };
+            let (x, y) = (num(x)?, num(y)?);
+            if !ids.insert(id) {
+                return Err(bad(format!("landmark id {id} appears twice")));
+            }
+            loaded.push((id, [x, y]));
+        }
+        if loaded.is_empty() {
+            return Err(Error::Invalid {
+                path: self.path.clone(),
+                key: "world.file".into(),
+                reason: format!("{} holds no landmarks", full.display()),
+            });
+        }
+        w.loaded = loaded;
+        Ok(())
     }
 
     /// Default output directory: `output.dir` or `runs/<name>`.
@@ -345,23 +491,55 @@ impl Experiment {
         };
 
         let w = &c.world;
-        finite("world.x_range", &w.x_range)?;
-        finite("world.y_range", &w.y_range)?;
-        for (key, r) in [("world.x_range", w.x_range), ("world.y_range", w.y_range)] {
-            if r[0] > r[1] {
-                return Err(self.invalid(key, format!("min {} is greater than max {}", r[0], r[1])));
+        let need = |key: &str, v: Option<()>| -> Result<()> {
+            v.ok_or_else(|| {
+                self.invalid(
+                    key,
+                    format!("is required for world.kind = \"{:?}\"", w.kind).to_lowercase(),
+                )
+            })
+        };
+        if matches!(w.kind, WorldKind::Grid | WorldKind::Random) {
+            need("world.x_range", w.x_range.map(|_| ()))?;
+            need("world.y_range", w.y_range.map(|_| ()))?;
+            for (key, r) in [("world.x_range", w.x_range), ("world.y_range", w.y_range)] {
+                let r = r.unwrap_or_default();
+                finite(key, &r)?;
+                if r[0] > r[1] {
+                    return Err(
+                        self.invalid(key, format!("min {} is greater than max {}", r[0], r[1]))
+                    );
+                }
             }
         }
-        positive("world.spacing", w.spacing)?;
-        let cells = ((w.x_range[1] - w.x_range[0]) / w.spacing + 1.0)
-            * ((w.y_range[1] - w.y_range[0]) / w.spacing + 1.0);
-        if cells > 1e7 {
+        let area = match (w.x_range, w.y_range) {
+            (Some(x), Some(y)) => (x[1] - x[0]) * (y[1] - y[0]),
+            _ => 0.0,
+        };
+        let count = match w.kind {
+            WorldKind::Grid => {
+                need("world.spacing", w.spacing.map(|_| ()))?;
+                let spacing = w.spacing.unwrap_or_default();
+                positive("world.spacing", spacing)?;
+                let (x, y) = (w.x_range.unwrap_or_default(), w.y_range.unwrap_or_default());
+                ((x[1] - x[0]) / spacing + 1.0) * ((y[1] - y[0]) / spacing + 1.0)
+            }
+            WorldKind::Random => {
+                need("world.density", w.density.map(|_| ()))?;
+                positive("world.density", w.density.unwrap_or_default())?;
+                area * w.density.unwrap_or_default()
+            }
+            WorldKind::Csv => {
+                need("world.file", w.file.as_ref().map(|_| ()))?;
+                w.loaded.len() as f64
+            }
+        };
+        if count > 1e7 {
             return Err(self.invalid(
-                "world.spacing",
-                format!("the grid would hold {cells:.0} landmarks (limit 10 000 000)"),
+                "world",
+                format!("the world would hold {count:.0} landmarks (limit 10 000 000)"),
             ));
         }
-
         let m = &c.motion;
         finite("motion.initial_pose", &m.initial_pose)?;
         finite("motion.control", &m.control)?;
@@ -369,6 +547,33 @@ impl Experiment {
             return Err(self.invalid("motion.steps", "must be at least 1"));
         }
         positive("motion.dt", m.dt)?;
+        for (k, v) in m.noise_sigma.iter().enumerate() {
+            non_negative(&format!("motion.noise_sigma[{k}]"), *v)?;
+        }
+        if m.trajectory == TrajectoryKind::Waypoints {
+            if m.waypoints.is_empty() {
+                return Err(self.invalid(
+                    "motion.waypoints",
+                    "trajectory = \"waypoints\" needs at least one waypoint",
+                ));
+            }
+            positive("motion.control[0]", m.control[0])?;
+            positive("motion.control[2]", m.control[2].abs())?;
+        }
+        for (i, wp) in m.waypoints.iter().enumerate() {
+            finite(&format!("motion.waypoints[{i}]"), wp)?;
+        }
+        if m.trajectory == TrajectoryKind::FigureEight && m.control[2] == 0.0 {
+            return Err(self.invalid("motion.control[2]", "a figure eight needs a non-zero turn"));
+        }
+        if c.odometry.enabled {
+            for (k, v) in c.odometry.sigma.iter().enumerate() {
+                positive(&format!("odometry.sigma[{k}]"), *v)?;
+            }
+        }
+        if c.metrics.rpe_delta == 0 {
+            return Err(self.invalid("metrics.rpe_delta", "must be at least 1"));
+        }
 
         let s = &c.sensor;
         positive("sensor.range", s.range)?;
@@ -376,10 +581,17 @@ impl Experiment {
         if s.min_range >= s.range {
             return Err(self.invalid(
                 "sensor.min_range",
-                format!("{} must be smaller than sensor.range = {}", s.min_range, s.range),
+                format!(
+                    "{} must be smaller than sensor.range = {}",
+                    s.min_range, s.range
+                ),
             ));
         }
         positive("sensor.noise_sigma", s.noise_sigma)?;
+        positive("sensor.fov", s.fov)?;
+        if !(0.0..1.0).contains(&s.p_miss) {
+            return Err(self.invalid("sensor.p_miss", format!("{} must be in [0, 1)", s.p_miss)));
+        }
 
         let f = &c.frontend;
         if f.tracked == 0 {
@@ -485,7 +697,9 @@ pub(crate) mod tests {
     }
 
     fn err(text: &str) -> String {
-        parse(text).expect_err("config should be rejected").to_string()
+        parse(text)
+            .expect_err("config should be rejected")
+            .to_string()
     }
 
     #[test]
@@ -504,7 +718,12 @@ pub(crate) mod tests {
         let names: Vec<_> = e.variants().unwrap().into_iter().map(|v| v.name).collect();
         assert_eq!(
             names,
-            ["frontend_only", "full_batch", "window_no_prior", "window_prior"]
+            [
+                "frontend_only",
+                "full_batch",
+                "window_no_prior",
+                "window_prior"
+            ]
         );
         assert_eq!(e.output_dir(), PathBuf::from("runs/test"));
     }
@@ -523,17 +742,20 @@ pub(crate) mod tests {
 
     #[test]
     fn unknown_key_names_file_line_column_and_key() {
-        let text = SEED.replacen("[sensor]\n", "[sensor]\nfov = 1.0\n", 1);
-        let line = text.lines().position(|l| l == "fov = 1.0").unwrap() + 1;
+        let text = SEED.replacen("[sensor]\n", "[sensor]\nfoV = 1.0\n", 1);
+        let line = text.lines().position(|l| l == "foV = 1.0").unwrap() + 1;
         let msg = err(&text);
-        assert!(msg.starts_with(&format!("exp/test.toml:{line}:1:")), "{msg}");
-        assert!(msg.contains("unknown field `fov`"), "{msg}");
+        assert!(
+            msg.starts_with(&format!("exp/test.toml:{line}:1:")),
+            "{msg}"
+        );
+        assert!(msg.contains("unknown field `foV`"), "{msg}");
     }
 
     #[test]
     fn unknown_section_is_rejected() {
-        let msg = err(&format!("{SEED}\n[odometry]\nsigma = 1.0\n"));
-        assert!(msg.contains("unknown field `odometry`"), "{msg}");
+        let msg = err(&format!("{SEED}\n[lidar]\nsigma = 1.0\n"));
+        assert!(msg.contains("unknown field `lidar`"), "{msg}");
     }
 
     #[test]

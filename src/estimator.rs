@@ -113,22 +113,21 @@ impl Estimator {
         let horizon = match variant.mode {
             Mode::FrontendOnly => None,
             Mode::FullBatch => Some(Horizon::Full),
-            Mode::WindowNoPrior => Some(Horizon::Window {
-                size: variant.window,
-                prior: false,
-                retire: to_retire(variant.retire),
-            }),
-            Mode::WindowPrior => Some(Horizon::Window {
-                size: variant.window,
-                prior: true,
-                retire: to_retire(variant.retire),
-            }),
+            Mode::WindowNoPrior | Mode::WindowPrior | Mode::WindowPriorNofej => {
+                Some(Horizon::Window {
+                    size: variant.window,
+                    prior: variant.mode != Mode::WindowNoPrior,
+                    retire: to_retire(variant.retire),
+                    fej: variant.mode != Mode::WindowPriorNofej,
+                })
+            }
         };
         let backend = horizon.map(|horizon| {
             Backend::new(BackendSettings {
                 horizon,
                 gauge_sigma: config.backend.gauge_sigma,
                 observation_sigma: sigma,
+                odometry_sigma: config.odometry.enabled.then_some(config.odometry.sigma),
                 lm: config.backend.lm.clone(),
             })
         });
@@ -167,7 +166,10 @@ impl Estimator {
         let t = Instant::now();
         let track = match self.last {
             None => self.frontend.start(self.initial, &step.observations),
-            Some(previous) => self.frontend.track(previous, &step.observations),
+            Some(previous) => {
+                let predicted = step.odometry.map_or(previous, |u| previous.compose(&u));
+                self.frontend.track(predicted, &step.observations)
+            }
         };
         timing.frontend_ms = ms(t);
         if track.lost {
@@ -223,7 +225,13 @@ impl Estimator {
         };
 
         let t = Instant::now();
-        backend.add_pose(step.index, track.pose, &step.observations, &track.initialised);
+        backend.add_pose(
+            step.index,
+            track.pose,
+            &step.observations,
+            step.odometry,
+            &track.initialised,
+        );
         let report = backend.solve();
         if report.stop.is_failure() {
             snapshot.events.push(Event::SolveFailed {

@@ -83,9 +83,15 @@ impl Frontend {
             .iter()
             .filter(|o| self.previous.contains(&o.id) && self.map.contains_key(&o.id))
             .collect();
-        candidates.sort_by_key(|o| (std::cmp::Reverse(self.seen.get(&o.id).copied().unwrap_or(0)), o.id));
+        candidates.sort_by_key(|o| {
+            (
+                std::cmp::Reverse(self.seen.get(&o.id).copied().unwrap_or(0)),
+                o.id,
+            )
+        });
         let candidates = spread(&candidates, self.settings.tracked);
-        let tracked: Vec<(u32, Vector2<f64>)> = candidates.iter().map(|o| (o.id, self.map[&o.id])).collect();
+        let tracked: Vec<(u32, Vector2<f64>)> =
+            candidates.iter().map(|o| (o.id, self.map[&o.id])).collect();
         if candidates.len() < self.settings.min_tracked {
             return self.finish(predicted, None, tracked, true, None, observations);
         }
@@ -130,9 +136,9 @@ impl Frontend {
         let mut initialised = BTreeMap::new();
         for o in observations {
             *self.seen.entry(o.id).or_insert(0) += 1;
-            if !self.map.contains_key(&o.id) {
+            if let std::collections::btree_map::Entry::Vacant(slot) = self.map.entry(o.id) {
                 let l = pose.transform_point(&o.z);
-                self.map.insert(o.id, l);
+                slot.insert(l);
                 initialised.insert(o.id, l);
             }
         }
@@ -205,7 +211,10 @@ mod tests {
 
     fn observe_all(pose: &Pose2, lms: &[(u32, Vector2<f64>)]) -> Vec<Observation> {
         lms.iter()
-            .map(|(id, l)| Observation { id: *id, z: observe(pose, l) })
+            .map(|(id, l)| Observation {
+                id: *id,
+                z: observe(pose, l),
+            })
             .collect()
     }
 
@@ -218,7 +227,11 @@ mod tests {
         let t = f.track(start, &observe_all(&truth, &grid()));
         assert!(!t.lost);
         assert_eq!(t.tracked.len(), 5);
-        assert!((t.pose.to_vector() - truth.to_vector()).norm() < 1e-9, "{:?}", t.pose);
+        assert!(
+            (t.pose.to_vector() - truth.to_vector()).norm() < 1e-9,
+            "{:?}",
+            t.pose
+        );
         let cov = t.covariance.unwrap();
         assert!(cov.iter().all(|v| v.is_finite()) && cov[(0, 0)] > 0.0);
     }
@@ -252,7 +265,10 @@ mod tests {
     fn new_landmarks_are_initialised_from_the_pose_and_observation() {
         let mut f = frontend();
         let pose = Pose2::new(2.0, -1.0, 0.5);
-        let obs = [Observation { id: 7, z: Vector2::new(1.0, 0.5) }];
+        let obs = [Observation {
+            id: 7,
+            z: Vector2::new(1.0, 0.5),
+        }];
         let t = f.start(pose, &obs);
         let l = t.initialised[&7];
         assert!((l - pose.transform_point(&obs[0].z)).norm() < 1e-12);

@@ -17,13 +17,17 @@
 pub mod backend;
 pub mod cli;
 pub mod config;
+pub mod dataset;
 pub mod error;
 pub mod estimator;
+pub mod export;
 pub mod frontend;
 pub mod geometry;
 pub mod metrics;
+pub mod montecarlo;
 pub mod record;
 pub mod runner;
 pub mod sim;
+pub mod stats;
 
 pub use error::{Error, Result};

@@ -2,11 +2,15 @@
 //!
 //! - Online error: the latest estimate at each step against the truth at that step.
 //! - Final trajectory error: after the run, every pose's last estimate against the truth.
-//! - NEES of the latest pose, `eᵀ Σ⁻¹ e` with `e = p̂ ⊟ p` (heading wrapped), 3 dof.
+//! - Relative pose error over `Δ` steps: `(x̂ₖ⁻¹ x̂ₖ₊Δ) ⊟ (xₖ⁻¹ xₖ₊Δ)` on the final trajectory.
+//! - NEES of the latest pose, `eᵀ Σ⁻¹ e` with `e = p̂ ⊟ p` (heading wrapped), 3 dof, and of
+//!   each window landmark, 2 dof (averaged over the window's landmarks at each step).
 
 use crate::estimator::Snapshot;
 use crate::geometry::Pose2;
+use nalgebra::Vector2;
 use serde::Serialize;
+use std::collections::HashMap;
 
 /// Errors of one step.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -14,12 +18,36 @@ pub struct StepMetrics {
     pub position_error: Option<f64>,
     pub heading_error: Option<f64>,
     pub pose_nees: Option<f64>,
+    /// Mean NEES of the window landmarks that have a covariance and a known truth.
+    pub landmark_nees: Option<f64>,
 }
 
+/// True landmark positions by ID, when known.
+pub type LandmarkTruth = HashMap<u32, Vector2<f64>>;
+
 impl StepMetrics {
-    pub fn of(snapshot: &Snapshot) -> Self {
+    pub fn of(snapshot: &Snapshot, landmarks: &LandmarkTruth) -> Self {
+        let mut sum = 0.0;
+        let mut n = 0usize;
+        for l in &snapshot.window_landmarks {
+            let (Some(c), Some(t)) = (l.covariance, landmarks.get(&l.id)) else {
+                continue;
+            };
+            if let Some(info) = c.try_inverse() {
+                let e = l.position - t;
+                let v = (e.transpose() * info * e)[0];
+                if v.is_finite() {
+                    sum += v;
+                    n += 1;
+                }
+            }
+        }
+        let landmark_nees = (n > 0).then(|| sum / n as f64);
         let Some(truth) = snapshot.truth else {
-            return Self::default();
+            return Self {
+                landmark_nees,
+                ..Self::default()
+            };
         };
         let e = snapshot.estimate.boxminus(&truth);
         let pose_nees = snapshot
@@ -31,6 +59,7 @@ impl StepMetrics {
             position_error: Some(e.xy().norm()),
             heading_error: Some(e.z.abs()),
             pose_nees,
+            landmark_nees,
         }
     }
 }
@@ -46,8 +75,14 @@ pub struct RunSummary {
     pub online_heading_rmse: f64,
     /// RMSE of every pose's final estimate, metres.
     pub final_position_rmse: f64,
-    /// Mean NEES of the latest pose over the steps where it has a covariance.
+    /// RMSE of the relative pose error over `rpe_delta` steps: translation (m), heading (rad).
+    pub rpe_position_rmse: f64,
+    pub rpe_heading_rmse: f64,
+    /// Mean NEES of the latest pose over the steps where it has a covariance (3 dof).
     pub mean_pose_nees: f64,
+    /// Mean landmark NEES over the steps where it is defined (2 dof).
+    pub mean_landmark_nees: f64,
+    pub mean_iterations: f64,
     pub mean_step_ms: f64,
     pub max_step_ms: f64,
     /// χ² of the back-end objective after the last solve (front-end's for `frontend_only`).
@@ -64,6 +99,10 @@ pub struct Accumulator {
     with_truth: usize,
     nees_sum: f64,
     nees_count: usize,
+    lm_nees_sum: f64,
+    lm_nees_count: usize,
+    iterations: usize,
+    solves: usize,
     step_ms: Vec<f64>,
     final_cost: f64,
     tracking_losses: usize,
@@ -89,26 +128,41 @@ impl Accumulator {
             self.nees_sum += n;
             self.nees_count += 1;
         }
+        if let Some(n) = m.landmark_nees {
+            self.lm_nees_sum += n;
+            self.lm_nees_count += 1;
+        }
         self.step_ms.push(snapshot.timing.step_ms());
         if let Some(r) = snapshot.backend.as_ref().or(snapshot.frontend.as_ref()) {
             self.final_cost = r.chi2_after;
+            self.iterations += r.iterations;
+            self.solves += 1;
         }
         self.tracking_losses += usize::from(snapshot.tracking_lost);
     }
 
     /// Closes the run with every pose's final estimate and the true trajectory.
-    pub fn finish(&self, variant: &str, trajectory: &[(usize, Pose2)], truth: &[Pose2]) -> RunSummary {
+    pub fn finish(
+        &self,
+        variant: &str,
+        trajectory: &[(usize, Pose2)],
+        truth: &[Pose2],
+        rpe_delta: usize,
+    ) -> RunSummary {
+        let mean = |sum: f64, n: usize| if n == 0 { f64::NAN } else { sum / n as f64 };
+        let (rpe_position_rmse, rpe_heading_rmse) =
+            relative_pose_rmse(trajectory, truth, rpe_delta);
         RunSummary {
             variant: variant.to_string(),
             steps: self.steps,
             online_position_rmse: rms(self.position_sq, self.with_truth),
             online_heading_rmse: rms(self.heading_sq, self.with_truth),
             final_position_rmse: final_position_rmse(trajectory, truth),
-            mean_pose_nees: if self.nees_count == 0 {
-                f64::NAN
-            } else {
-                self.nees_sum / self.nees_count as f64
-            },
+            rpe_position_rmse,
+            rpe_heading_rmse,
+            mean_pose_nees: mean(self.nees_sum, self.nees_count),
+            mean_landmark_nees: mean(self.lm_nees_sum, self.lm_nees_count),
+            mean_iterations: mean(self.iterations as f64, self.solves),
             mean_step_ms: self.step_ms.iter().sum::<f64>() / self.step_ms.len().max(1) as f64,
             max_step_ms: self.step_ms.iter().cloned().fold(0.0, f64::max),
             final_cost: self.final_cost,
@@ -121,9 +175,39 @@ impl Accumulator {
 pub fn final_position_rmse(trajectory: &[(usize, Pose2)], truth: &[Pose2]) -> f64 {
     let errs: Vec<f64> = trajectory
         .iter()
-        .filter_map(|(k, p)| truth.get(*k).map(|t| (p.translation() - t.translation()).norm_squared()))
+        .filter_map(|(k, p)| {
+            truth
+                .get(*k)
+                .map(|t| (p.translation() - t.translation()).norm_squared())
+        })
         .collect();
     rms(errs.iter().sum(), errs.len())
+}
+
+/// RMSE of the relative pose error over `delta` steps, (translation, heading).
+pub fn relative_pose_rmse(
+    trajectory: &[(usize, Pose2)],
+    truth: &[Pose2],
+    delta: usize,
+) -> (f64, f64) {
+    let by_step: HashMap<usize, Pose2> = trajectory.iter().copied().collect();
+    let (mut t2, mut h2, mut n) = (0.0, 0.0, 0usize);
+    for (&k, a) in &by_step {
+        let (Some(b), Some(ta), Some(tb)) = (
+            by_step.get(&(k + delta)),
+            truth.get(k),
+            truth.get(k + delta),
+        ) else {
+            continue;
+        };
+        let est = a.between(b);
+        let tru = ta.between(tb);
+        let e = Pose2::from_vector(&est).boxminus(&Pose2::from_vector(&tru));
+        t2 += e.xy().norm_squared();
+        h2 += e.z * e.z;
+        n += 1;
+    }
+    (rms(t2, n), rms(h2, n))
 }
 
 #[cfg(test)]
@@ -132,9 +216,36 @@ mod tests {
     use approx::assert_relative_eq;
 
     #[test]
+    fn relative_pose_error_ignores_a_rigid_offset() {
+        let truth: Vec<Pose2> = (0..20)
+            .map(|k| Pose2::new(k as f64, (k as f64 * 0.3).sin(), 0.1 * k as f64))
+            .collect();
+        // The same trajectory moved and rotated as a whole: zero relative error.
+        let moved = Pose2::new(3.0, -1.0, 0.7);
+        let traj: Vec<(usize, Pose2)> = truth
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                let t = moved.transform_point(&p.translation());
+                (k, Pose2::new(t.x, t.y, p.theta + moved.theta))
+            })
+            .collect();
+        let (t, h) = relative_pose_rmse(&traj, &truth, 5);
+        assert!(t < 1e-12 && h < 1e-12, "{t} {h}");
+        // A heading error on one pose shows up in the pairs that use it.
+        let mut bent = traj.clone();
+        bent[10].1.theta += 0.1;
+        let (_, h) = relative_pose_rmse(&bent, &truth, 5);
+        assert!(h > 0.01);
+    }
+
+    #[test]
     fn final_rmse_pairs_poses_by_step() {
         let truth = vec![Pose2::new(0.0, 0.0, 0.0), Pose2::new(1.0, 0.0, 0.0)];
-        let traj = vec![(1, Pose2::new(1.0, 3.0, 0.0)), (0, Pose2::new(4.0, 0.0, 0.0))];
+        let traj = vec![
+            (1, Pose2::new(1.0, 3.0, 0.0)),
+            (0, Pose2::new(4.0, 0.0, 0.0)),
+        ];
         assert_relative_eq!(final_position_rmse(&traj, &truth), (12.5f64).sqrt());
         assert!(final_position_rmse(&[], &truth).is_nan());
     }

@@ -80,7 +80,9 @@ fn viewer_reachable(uri: &ProxyUri) -> bool {
         .to_socket_addrs()
         .into_iter()
         .flatten()
-        .any(|a| std::net::TcpStream::connect_timeout(&a, std::time::Duration::from_millis(300)).is_ok())
+        .any(|a| {
+            std::net::TcpStream::connect_timeout(&a, std::time::Duration::from_millis(300)).is_ok()
+        })
 }
 
 /// A recording being written to a temporary file, renamed into place by [`Recording::finish`].
@@ -108,9 +110,9 @@ impl Recording {
         let mut sinks: Vec<Box<dyn LogSink>> =
             vec![Box::new(FileSink::new(&tmp).map_err(|e| rec_err(path, e))?)];
         if let Some(url) = opts.connect {
-            let uri: ProxyUri = url
-                .parse()
-                .map_err(|e| Error::Usage(format!("--connect {url}: not a Rerun proxy URL ({e})")))?;
+            let uri: ProxyUri = url.parse().map_err(|e| {
+                Error::Usage(format!("--connect {url}: not a Rerun proxy URL ({e})"))
+            })?;
             if viewer_reachable(&uri) {
                 sinks.push(Box::new(GrpcSink::new(uri)));
             } else {
@@ -143,7 +145,9 @@ impl Recording {
     /// been dropped before.
     pub fn finish(mut self) -> Result<PathBuf> {
         let stream = std::mem::replace(&mut self.stream, RecordingStream::disabled());
-        stream.flush_blocking().map_err(|e| rec_err(&self.path, e))?;
+        stream
+            .flush_blocking()
+            .map_err(|e| rec_err(&self.path, e))?;
         drop(stream);
         std::fs::rename(&self.tmp, &self.path).map_err(|source| Error::Write {
             path: self.path.clone(),
@@ -165,13 +169,22 @@ impl Drop for Recording {
 }
 
 /// Stores the experiment's resolved configuration, variant and seed as properties.
-pub fn log_properties(rec: &RecordingStream, experiment: &str, config_toml: &str, variants: &[String], seed: u64) -> rerun::RecordingStreamResult<()> {
+pub fn log_properties(
+    rec: &RecordingStream,
+    experiment: &str,
+    config_toml: &str,
+    variants: &[String],
+    seed: u64,
+) -> rerun::RecordingStreamResult<()> {
     rec.send_recording_name(format!("swslam {experiment}: {}", variants.join(", ")))?;
     rec.send_property(
         "swslam",
         &AnyValues::default()
             .with_component::<rerun::components::Text>("experiment", [experiment])
-            .with_component::<rerun::components::Text>("variants", variants.iter().map(String::as_str))
+            .with_component::<rerun::components::Text>(
+                "variants",
+                variants.iter().map(String::as_str),
+            )
             .with_component::<rerun::components::Text>("config", [config_toml])
             .with_component_from_data(
                 "seed",
@@ -182,12 +195,12 @@ pub fn log_properties(rec: &RecordingStream, experiment: &str, config_toml: &str
 
 /// Blueprint of a single-variant recording: the map, the curves and the log.
 pub fn variant_blueprint() -> Blueprint {
-    let map = Spatial2DView::new("map").with_origin("/").with_contents(["+ /world/**"]);
+    let map = Spatial2DView::new("map")
+        .with_origin("/")
+        .with_contents(["+ /world/**"]);
     let errors = TimeSeriesView::new("error").with_origin("/metrics/error");
-    let residual = TimeSeriesView::new("whitened residual norm").with_contents([
-        "+ /metrics/residual/before",
-        "+ /metrics/residual/after",
-    ]);
+    let residual = TimeSeriesView::new("whitened residual norm")
+        .with_contents(["+ /metrics/residual/before", "+ /metrics/residual/after"]);
     let chi2 = TimeSeriesView::new("χ² by factor").with_contents([
         "+ /metrics/residual/observation",
         "+ /metrics/residual/prior",
@@ -195,8 +208,14 @@ pub fn variant_blueprint() -> Blueprint {
     ]);
     let time = TimeSeriesView::new("time [ms]").with_origin("/metrics/time");
     let log = TextLogView::new("log").with_origin("/log");
-    let side: ContainerLike =
-        Vertical::new([errors.into(), residual.into(), chi2.into(), time.into(), log.into()]).into();
+    let side: ContainerLike = Vertical::new([
+        errors.into(),
+        residual.into(),
+        chi2.into(),
+        time.into(),
+        log.into(),
+    ])
+    .into();
     Blueprint::new(Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]))
         .with_auto_views(false)
         .with_auto_layout(false)
@@ -219,8 +238,14 @@ pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
             .with_contents(variants.iter().map(|v| format!("+ /{v}/{path}")))
             .into()
     };
-    let columns = if variants.len() <= 4 { variants.len() } else { variants.len().div_ceil(2) };
-    let maps: ContainerLike = Grid::new(maps).with_grid_columns(columns.max(1) as u32).into();
+    let columns = if variants.len() <= 4 {
+        variants.len()
+    } else {
+        variants.len().div_ceil(2)
+    };
+    let maps: ContainerLike = Grid::new(maps)
+        .with_grid_columns(columns.max(1) as u32)
+        .into();
     let curves: ContainerLike = Horizontal::new([
         overlay("position error [m]", "metrics/error/position"),
         overlay("heading error [rad]", "metrics/error/heading"),
@@ -244,7 +269,10 @@ fn xy(p: &nalgebra::Vector2<f64>) -> [f32; 2] {
 }
 
 fn heading(p: &Pose2, length: f64) -> [f32; 2] {
-    [(length * p.theta.cos()) as f32, (length * p.theta.sin()) as f32]
+    [
+        (length * p.theta.cos()) as f32,
+        (length * p.theta.sin()) as f32,
+    ]
 }
 
 /// The 95 % confidence ellipse of a 2-D Gaussian as a closed polyline.
@@ -341,16 +369,25 @@ impl Recorder {
             .with_colors([TRUTH])
             .with_labels(landmarks.iter().map(|l| l.id.to_string()))
             .with_show_labels(false);
-        let series: Vec<(usize, Option<(String, Color)>)> =
-            self.targets.iter().map(|t| t.series.clone()).enumerate().collect();
+        let series: Vec<(usize, Option<(String, Color)>)> = self
+            .targets
+            .iter()
+            .map(|t| t.series.clone())
+            .enumerate()
+            .collect();
         self.each(|rec, p| {
-            rec.log_static(format!("{p}world"), &Transform3D::from_scale([1.0f32, -1.0, 1.0]))?;
+            rec.log_static(
+                format!("{p}world"),
+                &Transform3D::from_scale([1.0f32, -1.0, 1.0]),
+            )?;
             rec.log_static(format!("{p}world/truth/landmarks"), &pts)
         });
         for (i, s) in series {
             let t = &self.targets[i];
             let styled = |name: &str| match &s {
-                Some((variant, color)) => SeriesLines::new().with_names([variant.as_str()]).with_colors([*color]),
+                Some((variant, color)) => SeriesLines::new()
+                    .with_names([variant.as_str()])
+                    .with_colors([*color]),
                 None => SeriesLines::new().with_names([name]),
             };
             let mut result = Ok(());
@@ -364,6 +401,7 @@ impl Recorder {
                 ("metrics/cost", "χ²"),
                 ("metrics/iterations", "LM iterations"),
                 ("metrics/nees/pose", "pose NEES"),
+                ("metrics/nees/landmarks", "landmark NEES"),
                 ("metrics/window/poses", "window poses"),
                 ("metrics/window/landmarks", "window landmarks"),
                 ("metrics/time/step_ms", "step"),
@@ -371,7 +409,10 @@ impl Recorder {
                 ("metrics/time/backend_ms", "back-end"),
                 ("metrics/time/covariance_ms", "covariances"),
             ] {
-                result = result.and(t.stream.log_static(format!("{}{path}", t.prefix), &styled(name)));
+                result = result.and(
+                    t.stream
+                        .log_static(format!("{}{path}", t.prefix), &styled(name)),
+                );
             }
             if let Err(e) = result {
                 self.errors.push(e.to_string());
@@ -402,7 +443,10 @@ impl Recorder {
 
     /// Logs the final trajectory of every pose's last estimate, at the last step.
     pub fn log_final(&mut self, trajectory: &[(usize, Pose2)]) {
-        let pts: Vec<[f32; 2]> = trajectory.iter().map(|(_, p)| xy(&p.translation())).collect();
+        let pts: Vec<[f32; 2]> = trajectory
+            .iter()
+            .map(|(_, p)| xy(&p.translation()))
+            .collect();
         let steps: Vec<u32> = trajectory.iter().map(|(k, _)| *k as u32).collect();
         let strip = LineStrips2D::new([pts])
             .with_colors([Color::from_rgb(0, 190, 190)])
@@ -446,7 +490,9 @@ fn log_world(
     if let Some((chunk, pts)) = truth_path {
         rec.log(
             format!("{p}world/truth/trajectory/{chunk:05}"),
-            &LineStrips2D::new([pts.clone()]).with_colors([TRUTH]).with_radii([0.02f32]),
+            &LineStrips2D::new([pts.clone()])
+                .with_colors([TRUTH])
+                .with_radii([0.02f32]),
         )?;
     }
     let est = &s.estimate;
@@ -483,7 +529,10 @@ fn log_world(
                 .with_colors([WINDOW])
                 .with_radii([0.025f32]) as &dyn AsComponents,
             &AnyValues::default()
-                .with_component_from_data("steps", u32_array(wp.iter().map(|e| e.step as u32).collect()))
+                .with_component_from_data(
+                    "steps",
+                    u32_array(wp.iter().map(|e| e.step as u32).collect()),
+                )
                 .with_component_from_data(
                     "covariance",
                     f64_array(
@@ -502,12 +551,17 @@ fn log_world(
         .iter()
         .filter_map(|e| {
             let c = e.covariance?;
-            ellipse(&e.pose.translation(), &c.fixed_view::<2, 2>(0, 0).into_owned())
+            ellipse(
+                &e.pose.translation(),
+                &c.fixed_view::<2, 2>(0, 0).into_owned(),
+            )
         })
         .collect();
     rec.log(
         format!("{p}world/window/pose_covariance"),
-        &LineStrips2D::new(pose_ellipses).with_colors([COVARIANCE]).with_radii([0.012f32]),
+        &LineStrips2D::new(pose_ellipses)
+            .with_colors([COVARIANCE])
+            .with_radii([0.012f32]),
     )?;
 
     let wl = &s.window_landmarks;
@@ -541,7 +595,9 @@ fn log_world(
         .collect();
     rec.log(
         format!("{p}world/window/landmark_covariance"),
-        &LineStrips2D::new(lm_ellipses).with_colors([COVARIANCE]).with_radii([0.01f32]),
+        &LineStrips2D::new(lm_ellipses)
+            .with_colors([COVARIANCE])
+            .with_radii([0.01f32]),
     )?;
 
     rec.log(
@@ -597,12 +653,18 @@ fn log_metrics(
     if let Some(n) = m.pose_nees {
         scalar("nees/pose", n)?;
     }
+    if let Some(n) = m.landmark_nees {
+        scalar("nees/landmarks", n)?;
+    }
     if let Some(r) = s.backend.as_ref().or(s.frontend.as_ref()) {
         scalar("residual/before", r.chi2_before.sqrt())?;
         scalar("residual/after", r.chi2_after.sqrt())?;
         let kind = |k| r.chi2_by_kind.get(&k).copied().unwrap_or(0.0);
         scalar("residual/observation", kind(FactorKind::Observation))?;
-        scalar("residual/prior", kind(FactorKind::Prior) + kind(FactorKind::Gauge))?;
+        scalar(
+            "residual/prior",
+            kind(FactorKind::Prior) + kind(FactorKind::Gauge),
+        )?;
         scalar("cost", r.chi2_after)?;
         scalar("iterations", r.iterations as f64)?;
     }
@@ -621,7 +683,10 @@ fn log_events(rec: &RecordingStream, p: &str, s: &Snapshot) -> rerun::RecordingS
     for e in &s.events {
         let (text, level) = match e {
             Event::TrackingLost { tracked } => (
-                format!("step {}: tracking lost ({tracked} usable landmarks); kept the prediction", s.step),
+                format!(
+                    "step {}: tracking lost ({tracked} usable landmarks); kept the prediction",
+                    s.step
+                ),
                 TextLogLevel::WARN,
             ),
             Event::Marginalized(r) => (
@@ -651,6 +716,106 @@ fn log_events(rec: &RecordingStream, p: &str, s: &Snapshot) -> rerun::RecordingS
             ),
         };
         rec.log(format!("{p}log"), &TextLog::new(text).with_level(level))?;
+    }
+    Ok(())
+}
+
+/// Blueprint of `montecarlo.rrd`: per variant, side by side, the mean ± std position error
+/// and the pose and landmark ANEES against their 95 % bounds.
+pub fn montecarlo_blueprint(variants: &[String]) -> Blueprint {
+    let columns: Vec<ContainerLike> = variants
+        .iter()
+        .map(|v| {
+            let err = TimeSeriesView::new(format!("{v}: position error [m]"))
+                .with_origin(format!("/{v}/position_error"));
+            let pose = TimeSeriesView::new(format!("{v}: pose ANEES"))
+                .with_origin(format!("/{v}/anees/pose"));
+            let lms = TimeSeriesView::new(format!("{v}: landmark ANEES"))
+                .with_origin(format!("/{v}/anees/landmarks"));
+            Vertical::new([err.into(), pose.into(), lms.into()]).into()
+        })
+        .collect();
+    Blueprint::new(Horizontal::new(columns))
+        .with_auto_views(false)
+        .with_auto_layout(false)
+        .with_time_panel(TimePanel::new().with_timeline("step"))
+}
+
+/// Logs one variant's Monte Carlo curves under `/<variant>/`.
+pub fn log_montecarlo(
+    rec: &RecordingStream,
+    variant: &str,
+    color: Color,
+    stats: &crate::montecarlo::StepStats,
+    runs: usize,
+) -> rerun::RecordingStreamResult<()> {
+    let faded = {
+        let [r, g, b, _] = color.to_array();
+        Color::from_unmultiplied_rgba(r, g, b, 110)
+    };
+    let bound = Color::from_rgb(120, 120, 120);
+    let style = |path: String, name: &str, c: Color, width: f32| {
+        rec.log_static(
+            path,
+            &SeriesLines::new()
+                .with_names([name])
+                .with_colors([c])
+                .with_widths([width]),
+        )
+    };
+    let p = |s: &str| format!("{variant}/{s}");
+    style(p("position_error/mean"), "mean", color, 2.0)?;
+    style(p("position_error/mean_plus_std"), "mean + std", faded, 1.0)?;
+    style(p("position_error/mean_minus_std"), "mean − std", faded, 1.0)?;
+    for kind in ["pose", "landmarks"] {
+        style(p(&format!("anees/{kind}/anees")), "ANEES", color, 2.0)?;
+        style(
+            p(&format!("anees/{kind}/upper_bound")),
+            "95 % upper bound",
+            bound,
+            1.0,
+        )?;
+        style(
+            p(&format!("anees/{kind}/lower_bound")),
+            "95 % lower bound",
+            bound,
+            1.0,
+        )?;
+    }
+    let (pl, pu) = crate::stats::anees_bounds(3, runs, crate::montecarlo::CONFIDENCE);
+    let (ll, lu) = crate::stats::anees_bounds(2, runs, crate::montecarlo::CONFIDENCE);
+    for (k, e) in stats.position_error.iter().enumerate() {
+        rec.set_time_sequence("step", k as i64);
+        if e.count() > 0 {
+            rec.log(p("position_error/mean"), &Scalars::single(e.mean()))?;
+            rec.log(
+                p("position_error/mean_plus_std"),
+                &Scalars::single(e.mean() + e.std()),
+            )?;
+            rec.log(
+                p("position_error/mean_minus_std"),
+                &Scalars::single(e.mean() - e.std()),
+            )?;
+        }
+        for (kind, m, lo, hi) in [
+            ("pose", &stats.pose_nees[k], pl, pu),
+            ("landmarks", &stats.landmark_nees[k], ll, lu),
+        ] {
+            if m.count() == runs && runs > 0 {
+                rec.log(
+                    p(&format!("anees/{kind}/anees")),
+                    &Scalars::single(m.mean()),
+                )?;
+                rec.log(
+                    p(&format!("anees/{kind}/upper_bound")),
+                    &Scalars::single(hi),
+                )?;
+                rec.log(
+                    p(&format!("anees/{kind}/lower_bound")),
+                    &Scalars::single(lo),
+                )?;
+            }
+        }
     }
     Ok(())
 }

@@ -2,7 +2,7 @@
 
 use crate::config::{Experiment, Variant};
 use crate::estimator::{Estimator, Snapshot};
-use crate::metrics::{Accumulator, RunSummary, StepMetrics};
+use crate::metrics::{Accumulator, LandmarkTruth, RunSummary, StepMetrics};
 use crate::sim::Simulation;
 
 /// Receives every snapshot of a run (the recorder, a progress bar, a test).
@@ -27,14 +27,20 @@ pub fn run_variant(
 ) -> RunSummary {
     let mut estimator = Estimator::new(&experiment.config, variant);
     let mut acc = Accumulator::default();
+    let truth_map: LandmarkTruth = sim.landmarks.iter().map(|l| (l.id, l.position)).collect();
     for step in &sim.steps {
         let snapshot = estimator.step(step);
-        let m = StepMetrics::of(&snapshot);
+        let m = StepMetrics::of(&snapshot, &truth_map);
         acc.push(&snapshot, &m);
         observer.on_step(&snapshot, &m);
     }
     let truth: Vec<_> = sim.steps.iter().filter_map(|s| s.truth).collect();
-    let summary = acc.finish(&variant.name, &estimator.trajectory(), &truth);
+    let summary = acc.finish(
+        &variant.name,
+        &estimator.trajectory(),
+        &truth,
+        experiment.config.metrics.rpe_delta,
+    );
     observer.on_finish(&estimator, &summary);
     summary
 }

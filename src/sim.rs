@@ -2,11 +2,11 @@
 //! measures landmarks in its frame with Gaussian noise. It produces the same [`Step`]s that a
 //! dataset would, with ground truth attached.
 
-use crate::config::{Config, WorldKind};
-use crate::geometry::{observe, Pose2};
+use crate::config::{Config, TrajectoryKind, WorldKind};
+use crate::geometry::{observe, wrap_angle, Pose2};
 use nalgebra::{Vector2, Vector3};
 use rand::rngs::StdRng;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 
 /// A landmark with its ID.
@@ -29,45 +29,128 @@ pub struct Step {
     pub index: usize,
     /// Seconds of simulated (or dataset) time.
     pub time: f64,
+    /// Measured motion from the previous pose, in its frame (absent at step 0 and when
+    /// odometry is off).
+    pub odometry: Option<Vector3<f64>>,
     pub observations: Vec<Observation>,
     pub truth: Option<Pose2>,
 }
 
+/// Independent random streams, so that enabling one source of noise leaves the draws of the
+/// others unchanged. Measurement noise uses the seed itself.
+fn stream(seed: u64, k: u64) -> StdRng {
+    StdRng::seed_from_u64(seed.wrapping_add(k.wrapping_mul(0x9E37_79B9_7F4A_7C15)))
+}
+
+const WORLD_STREAM: u64 = 1;
+const PROCESS_STREAM: u64 = 2;
+const ODOMETRY_STREAM: u64 = 3;
+const MISS_STREAM: u64 = 4;
+
 /// The landmarks of the configured world.
 pub fn landmarks(config: &Config) -> Vec<Landmark> {
     let w = &config.world;
+    let (x, y) = (w.x_range.unwrap_or_default(), w.y_range.unwrap_or_default());
     match w.kind {
         WorldKind::Grid => {
-            let count = |r: [f64; 2]| ((r[1] - r[0]) / w.spacing + 1e-9).floor() as u32 + 1;
-            let (nx, ny) = (count(w.x_range), count(w.y_range));
+            let spacing = w.spacing.unwrap_or(1.0);
+            let count = |r: [f64; 2]| ((r[1] - r[0]) / spacing + 1e-9).floor() as u32 + 1;
+            let (nx, ny) = (count(x), count(y));
             let mut out = Vec::with_capacity((nx * ny) as usize);
             for i in 0..nx {
                 for j in 0..ny {
                     out.push(Landmark {
                         id: i * ny + j,
                         position: Vector2::new(
-                            w.x_range[0] + f64::from(i) * w.spacing,
-                            w.y_range[0] + f64::from(j) * w.spacing,
+                            x[0] + f64::from(i) * spacing,
+                            y[0] + f64::from(j) * spacing,
                         ),
                     });
                 }
             }
             out
         }
+        WorldKind::Random => {
+            let area = (x[1] - x[0]) * (y[1] - y[0]);
+            let n = (area * w.density.unwrap_or(0.0)).round() as u32;
+            let mut rng = stream(w.seed.unwrap_or(config.seed), WORLD_STREAM);
+            (0..n)
+                .map(|id| Landmark {
+                    id,
+                    position: Vector2::new(
+                        x[0] + (x[1] - x[0]) * rng.random::<f64>(),
+                        y[0] + (y[1] - y[0]) * rng.random::<f64>(),
+                    ),
+                })
+                .collect()
+        }
+        WorldKind::Csv => w
+            .loaded
+            .iter()
+            .map(|&(id, p)| Landmark {
+                id,
+                position: Vector2::new(p[0], p[1]),
+            })
+            .collect(),
     }
 }
 
-/// The true poses of the run, step 0 being the initial pose.
-pub fn trajectory(config: &Config) -> Vec<Pose2> {
+/// The commanded control at a step, given the true pose (waypoints steer towards the next
+/// waypoint; `next` is the index of the waypoint being driven to).
+fn command(config: &Config, step: usize, pose: &Pose2, next: &mut usize) -> Vector3<f64> {
     let m = &config.motion;
     let u = Vector3::from(m.control);
+    match m.trajectory {
+        TrajectoryKind::Circle => u,
+        TrajectoryKind::FigureEight => {
+            let per_turn = (2.0 * std::f64::consts::PI / u.z.abs()).round().max(1.0) as usize;
+            let sign = if (step / per_turn).is_multiple_of(2) {
+                1.0
+            } else {
+                -1.0
+            };
+            Vector3::new(u.x, u.y, sign * u.z)
+        }
+        TrajectoryKind::Waypoints => {
+            let n = m.waypoints.len();
+            for _ in 0..n {
+                let w = m.waypoints[*next % n];
+                if (Vector2::new(w[0], w[1]) - pose.translation()).norm() > u.x {
+                    break;
+                }
+                *next += 1;
+            }
+            let w = m.waypoints[*next % n];
+            let bearing = (w[1] - pose.y).atan2(w[0] - pose.x);
+            let turn = wrap_angle(bearing - pose.theta).clamp(-u.z.abs(), u.z.abs());
+            Vector3::new(u.x, 0.0, turn)
+        }
+    }
+}
+
+/// The true poses of the run (step 0 is the initial pose) and the true motion of each step.
+pub fn trajectory(config: &Config) -> (Vec<Pose2>, Vec<Vector3<f64>>) {
+    let m = &config.motion;
+    let mut rng = stream(config.seed, PROCESS_STREAM);
+    let noise = m
+        .noise_sigma
+        .map(|s| Normal::new(0.0, s).expect("validated: sigma >= 0"));
     let mut pose = Pose2::new(m.initial_pose[0], m.initial_pose[1], m.initial_pose[2]);
-    let mut out = Vec::with_capacity(m.steps);
-    for _ in 0..m.steps {
-        out.push(pose);
+    let mut poses = Vec::with_capacity(m.steps);
+    let mut motions = Vec::with_capacity(m.steps);
+    let mut next = 0;
+    for k in 0..m.steps {
+        poses.push(pose);
+        let mut u = command(config, k, &pose, &mut next);
+        for (i, n) in noise.iter().enumerate() {
+            if m.noise_sigma[i] > 0.0 {
+                u[i] += n.sample(&mut rng);
+            }
+        }
+        motions.push(u);
         pose = pose.compose(&u);
     }
-    out
+    (poses, motions)
 }
 
 /// A simulated run: the world, the true trajectory and the measurements, drawn once from the
@@ -83,9 +166,17 @@ impl Simulation {
         let landmarks = landmarks(config);
         let s = &config.sensor;
         let mut rng = StdRng::seed_from_u64(config.seed);
+        let mut miss_rng = stream(config.seed, MISS_STREAM);
+        let mut odo_rng = stream(config.seed, ODOMETRY_STREAM);
         let noise = Normal::new(0.0, s.noise_sigma).expect("validated: sigma > 0");
-        let steps = trajectory(config)
-            .into_iter()
+        let odo = &config.odometry;
+        let odo_noise = odo
+            .sigma
+            .map(|s| Normal::new(0.0, s.max(0.0)).expect("validated: sigma >= 0"));
+        let (poses, motions) = trajectory(config);
+        let half_fov = 0.5 * s.fov;
+        let steps = poses
+            .iter()
             .enumerate()
             .map(|(index, pose)| {
                 let observations = landmarks
@@ -94,19 +185,35 @@ impl Simulation {
                         let d = (l.position - pose.translation()).norm();
                         d <= s.range && d >= s.min_range
                     })
+                    .filter(|l| {
+                        half_fov >= std::f64::consts::PI || {
+                            let z = observe(pose, &l.position);
+                            z.y.atan2(z.x).abs() <= half_fov
+                        }
+                    })
+                    .filter(|_| s.p_miss == 0.0 || miss_rng.random::<f64>() >= s.p_miss)
                     .map(|l| {
                         let v = Vector2::new(noise.sample(&mut rng), noise.sample(&mut rng));
                         Observation {
                             id: l.id,
-                            z: observe(&pose, &l.position) + v,
+                            z: observe(pose, &l.position) + v,
                         }
                     })
                     .collect();
+                let odometry = (odo.enabled && index > 0).then(|| {
+                    let u = motions[index - 1];
+                    Vector3::new(
+                        u.x + odo_noise[0].sample(&mut odo_rng),
+                        u.y + odo_noise[1].sample(&mut odo_rng),
+                        wrap_angle(u.z + odo_noise[2].sample(&mut odo_rng)),
+                    )
+                });
                 Step {
                     index,
                     time: index as f64 * config.motion.dt,
+                    odometry,
                     observations,
-                    truth: Some(pose),
+                    truth: Some(*pose),
                 }
             })
             .collect();
@@ -139,7 +246,7 @@ mod tests {
 
     #[test]
     fn trajectory_applies_the_control_in_the_robot_frame() {
-        let t = trajectory(&seed());
+        let (t, _) = trajectory(&seed());
         assert_eq!(t.len(), 100);
         assert_eq!(t[0], Pose2::new(12.0, 3.0, 0.0));
         assert_relative_eq!(t[1].x, 12.6);

@@ -6,7 +6,10 @@ use std::process::{Command, Output};
 const SEED: &str = include_str!("../experiments/seed.toml");
 
 fn swslam(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_swslam")).args(args).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_swslam"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 /// Writes `text` as an experiment, runs `ablate` on it, returns (stderr, exit code) and
@@ -16,15 +19,28 @@ fn ablate_rejects(text: &str) -> (String, i32) {
     let exp = dir.path().join("bad.toml");
     std::fs::write(&exp, text).unwrap();
     let out = dir.path().join("out");
-    let o = swslam(&["ablate", exp.to_str().unwrap(), "--quiet", "--out", out.to_str().unwrap()]);
+    let o = swslam(&[
+        "ablate",
+        exp.to_str().unwrap(),
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(!out.exists(), "bad input left {} behind", out.display());
-    (String::from_utf8_lossy(&o.stderr).into_owned(), o.status.code().unwrap_or(-1))
+    (
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+        o.status.code().unwrap_or(-1),
+    )
 }
 
 #[test]
 fn syntax_error_names_file_line_and_column() {
     let (err, code) = ablate_rejects(&SEED.replacen("window = 20", "window = = 20", 1));
-    let line = SEED.lines().position(|l| l.starts_with("window = 20")).unwrap() + 1;
+    let line = SEED
+        .lines()
+        .position(|l| l.starts_with("window = 20"))
+        .unwrap()
+        + 1;
     assert_eq!(code, 2);
     assert!(err.contains(&format!("bad.toml:{line}:")), "{err}");
 }
@@ -39,7 +55,11 @@ fn unknown_key_names_the_key_and_line() {
 #[test]
 fn invalid_values_name_the_key() {
     for (from, to, key) in [
-        ("noise_sigma = 0.05", "noise_sigma = -0.05", "sensor.noise_sigma"),
+        (
+            "noise_sigma = 0.05",
+            "noise_sigma = -0.05",
+            "sensor.noise_sigma",
+        ),
         ("window = 20", "window = 1", "backend.window"),
         ("steps = 100", "steps = 0", "motion.steps"),
         ("range = 3.0", "range = nan", "sensor.range"),
@@ -108,7 +128,10 @@ fn existing_output_needs_force() {
     let o = run(false);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--force"));
-    assert_eq!(std::fs::metadata(&file).unwrap().modified().unwrap(), before);
+    assert_eq!(
+        std::fs::metadata(&file).unwrap().modified().unwrap(),
+        before
+    );
     assert!(run(true).status.success());
     // No temporary files are left beside the outputs.
     let names: Vec<_> = std::fs::read_dir(&out)
@@ -144,7 +167,10 @@ fn ablate_writes_every_variant_compare_and_summary() {
     }
     let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
     let mut lines = csv.lines();
-    assert!(lines.next().unwrap().starts_with("variant,online_position_rmse_m,"));
+    assert!(lines
+        .next()
+        .unwrap()
+        .starts_with("variant,online_position_rmse_m,"));
     let rows: Vec<&str> = lines.collect();
     assert_eq!(rows.len(), 4);
     for r in rows {

@@ -42,7 +42,11 @@ fn a_window_as_long_as_the_run_is_the_full_batch() {
     let (batch, b) = run(&e, &variant(Mode::FullBatch, 20));
     for mode in [Mode::WindowPrior, Mode::WindowNoPrior] {
         let (window, w) = run(&e, &variant(mode, 24));
-        assert!(max_difference(&b, &w) < 1e-9, "{mode:?}: {}", max_difference(&b, &w));
+        assert!(
+            max_difference(&b, &w) < 1e-9,
+            "{mode:?}: {}",
+            max_difference(&b, &w)
+        );
         assert!((batch.final_position_rmse - window.final_position_rmse).abs() < 1e-9);
     }
 }

@@ -57,7 +57,14 @@ fn decode(path: &Path) -> Decoded {
 
 fn run(out: &Path, variant: &str) -> std::path::PathBuf {
     let status = Command::new(env!("CARGO_BIN_EXE_swslam"))
-        .args(["run", "experiments/seed.toml", "--variant", variant, "--quiet", "--steps"])
+        .args([
+            "run",
+            "experiments/seed.toml",
+            "--variant",
+            variant,
+            "--quiet",
+            "--steps",
+        ])
         .arg(STEPS.to_string())
         .arg("--out")
         .arg(out)
@@ -124,8 +131,15 @@ fn recording_holds_every_entity_of_the_contract() {
     use rerun::external::arrow::array::{Array as _, AsArray as _};
     use rerun::external::arrow::datatypes::Float64Type;
     let mut covs = 0;
-    for c in d.chunks.iter().filter(|c| c.entity_path().to_string() == "/world/estimate/pose") {
-        let list = c.components().get_array("covariance".into()).expect("covariance component");
+    for c in d
+        .chunks
+        .iter()
+        .filter(|c| c.entity_path().to_string() == "/world/estimate/pose")
+    {
+        let list = c
+            .components()
+            .get_array("covariance".into())
+            .expect("covariance component");
         for row in 0..list.len() {
             let v = list.value(row);
             let v = v.as_primitive::<Float64Type>().values();
@@ -137,7 +151,11 @@ fn recording_holds_every_entity_of_the_contract() {
     }
     assert_eq!(covs, STEPS);
     // Window landmarks carry their IDs and 2×2 covariances.
-    for c in d.chunks.iter().filter(|c| c.entity_path().to_string() == "/world/window/landmarks") {
+    for c in d
+        .chunks
+        .iter()
+        .filter(|c| c.entity_path().to_string() == "/world/window/landmarks")
+    {
         let ids = c.components().get_array("ids".into()).unwrap();
         let cov = c.components().get_array("covariance".into()).unwrap();
         for row in 0..ids.len() {

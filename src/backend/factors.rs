@@ -35,7 +35,30 @@ pub struct States {
     pub landmarks: BTreeMap<usize, Vector2<f64>>,
 }
 
+/// Linearisation points that Jacobians must use instead of the current values.
+pub type LinearizationPoints = BTreeMap<Key, DVector<f64>>;
+
 impl States {
+    /// These states with the given keys set to their linearisation points.
+    pub fn with_points(&self, points: &LinearizationPoints) -> States {
+        let mut s = self.clone();
+        for (&k, v) in points {
+            match k {
+                Key::Pose(p) => {
+                    if let Some(x) = s.poses.get_mut(&p) {
+                        *x = Pose2::new(v[0], v[1], v[2]);
+                    }
+                }
+                Key::Landmark(l) => {
+                    if let Some(x) = s.landmarks.get_mut(&l) {
+                        *x = Vector2::new(v[0], v[1]);
+                    }
+                }
+            }
+        }
+        s
+    }
+
     pub fn pose(&self, k: usize) -> Pose2 {
         self.poses[&k]
     }
@@ -75,9 +98,9 @@ impl States {
                 let d = self.pose(k).boxminus(&Pose2::new(x0[0], x0[1], x0[2]));
                 DVector::from_column_slice(d.as_slice())
             }
-            Key::Landmark(k) => {
-                DVector::from_column_slice((self.landmark(k) - Vector2::new(x0[0], x0[1])).as_slice())
-            }
+            Key::Landmark(k) => DVector::from_column_slice(
+                (self.landmark(k) - Vector2::new(x0[0], x0[1])).as_slice(),
+            ),
         }
     }
 }
@@ -86,6 +109,7 @@ impl States {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum FactorKind {
     Observation,
+    Odometry,
     Gauge,
     Prior,
 }
@@ -97,6 +121,41 @@ pub struct ObservationFactor {
     pub landmark: usize,
     pub z: Vector2<f64>,
     pub sqrt_info: Matrix2<f64>,
+}
+
+/// Odometry between consecutive poses: `r = S (between(xᵢ, xⱼ) ⊟ z)` with
+/// `between(a, b) = (R(θₐ)ᵀ(t_b − tₐ), θ_b − θₐ)`, the motion of `b` seen from `a`.
+///
+/// ```text
+/// ∂/∂tₐ = [−Rₐᵀ; 0],  ∂/∂θₐ = [(∂Rₐᵀ/∂θ)(t_b − tₐ); −1],  ∂/∂t_b = [Rₐᵀ; 0],  ∂/∂θ_b = [0; 1]
+/// ```
+#[derive(Debug, Clone, PartialEq)]
+pub struct OdometryFactor {
+    pub from: usize,
+    pub to: usize,
+    pub z: Vector3<f64>,
+    pub sqrt_info: Matrix3<f64>,
+}
+
+impl OdometryFactor {
+    /// Jacobians of `between(a, b)` with respect to `a` and `b`.
+    pub fn jacobians(a: &Pose2, b: &Pose2) -> (Matrix3<f64>, Matrix3<f64>) {
+        let (s, c) = a.theta.sin_cos();
+        let d = b.translation() - a.translation();
+        let ja = Matrix3::new(
+            -c,
+            -s,
+            -s * d.x + c * d.y,
+            s,
+            -c,
+            -c * d.x - s * d.y,
+            0.0,
+            0.0,
+            -1.0,
+        );
+        let jb = Matrix3::new(c, s, 0.0, -s, c, 0.0, 0.0, 0.0, 1.0);
+        (ja, jb)
+    }
 }
 
 /// A prior on one pose: `r = S (x ⊟ mean)`. Anchors the gauge.
@@ -143,6 +202,7 @@ impl LinearPrior {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Factor {
     Observation(ObservationFactor),
+    Odometry(OdometryFactor),
     PosePrior(PosePriorFactor),
     Linear(LinearPrior),
 }
@@ -158,6 +218,7 @@ impl Factor {
     pub fn kind(&self) -> FactorKind {
         match self {
             Factor::Observation(_) => FactorKind::Observation,
+            Factor::Odometry(_) => FactorKind::Odometry,
             Factor::PosePrior(_) => FactorKind::Gauge,
             Factor::Linear(_) => FactorKind::Prior,
         }
@@ -166,6 +227,7 @@ impl Factor {
     pub fn keys(&self) -> Vec<Key> {
         match self {
             Factor::Observation(f) => vec![Key::Pose(f.pose), Key::Landmark(f.landmark)],
+            Factor::Odometry(f) => vec![Key::Pose(f.from), Key::Pose(f.to)],
             Factor::PosePrior(f) => vec![Key::Pose(f.pose)],
             Factor::Linear(f) => f.keys.clone(),
         }
@@ -174,6 +236,7 @@ impl Factor {
     pub fn touches(&self, key: Key) -> bool {
         match self {
             Factor::Observation(f) => key == Key::Pose(f.pose) || key == Key::Landmark(f.landmark),
+            Factor::Odometry(f) => key == Key::Pose(f.from) || key == Key::Pose(f.to),
             Factor::PosePrior(f) => key == Key::Pose(f.pose),
             Factor::Linear(f) => f.keys.contains(&key),
         }
@@ -183,8 +246,18 @@ impl Factor {
     pub fn residual(&self, states: &States) -> DVector<f64> {
         match self {
             Factor::Observation(f) => {
-                let r = f.sqrt_info * (observe(&states.pose(f.pose), &states.landmark(f.landmark)) - f.z);
+                let r = f.sqrt_info
+                    * (observe(&states.pose(f.pose), &states.landmark(f.landmark)) - f.z);
                 DVector::from_column_slice(r.as_slice())
+            }
+            Factor::Odometry(f) => {
+                let d = states.pose(f.from).between(&states.pose(f.to));
+                let e = Vector3::new(
+                    d.x - f.z.x,
+                    d.y - f.z.y,
+                    crate::geometry::wrap_angle(d.z - f.z.z),
+                );
+                DVector::from_column_slice((f.sqrt_info * e).as_slice())
             }
             Factor::PosePrior(f) => {
                 let r = f.sqrt_info * states.pose(f.pose).boxminus(&f.mean);
@@ -201,15 +274,42 @@ impl Factor {
 
     /// Whitened residual and Jacobians at `states`.
     pub fn linearize(&self, states: &States) -> Linearized {
+        self.linearize_at(states, states)
+    }
+
+    /// Residual at `states`, Jacobians at `jacobian_states` (first-estimate Jacobians: the
+    /// states that a prior depends on keep the prior's linearisation point).
+    pub fn linearize_at(&self, states: &States, jacobian_states: &States) -> Linearized {
         let residual = self.residual(states);
+        let states = jacobian_states;
         let jacobians = match self {
             Factor::Observation(f) => {
-                let (jp, jl) = observe_jacobians(&states.pose(f.pose), &states.landmark(f.landmark));
+                let (jp, jl) =
+                    observe_jacobians(&states.pose(f.pose), &states.landmark(f.landmark));
                 let jp = f.sqrt_info * jp;
                 let jl = f.sqrt_info * jl;
                 vec![
-                    (Key::Pose(f.pose), DMatrix::from_column_slice(2, 3, jp.as_slice())),
-                    (Key::Landmark(f.landmark), DMatrix::from_column_slice(2, 2, jl.as_slice())),
+                    (
+                        Key::Pose(f.pose),
+                        DMatrix::from_column_slice(2, 3, jp.as_slice()),
+                    ),
+                    (
+                        Key::Landmark(f.landmark),
+                        DMatrix::from_column_slice(2, 2, jl.as_slice()),
+                    ),
+                ]
+            }
+            Factor::Odometry(f) => {
+                let (ja, jb) = OdometryFactor::jacobians(&states.pose(f.from), &states.pose(f.to));
+                vec![
+                    (
+                        Key::Pose(f.from),
+                        DMatrix::from_column_slice(3, 3, (f.sqrt_info * ja).as_slice()),
+                    ),
+                    (
+                        Key::Pose(f.to),
+                        DMatrix::from_column_slice(3, 3, (f.sqrt_info * jb).as_slice()),
+                    ),
                 ]
             }
             // The wrap in ⊟ has unit derivative away from ±π.
@@ -229,7 +329,10 @@ impl Factor {
                     .collect()
             }
         };
-        Linearized { residual, jacobians }
+        Linearized {
+            residual,
+            jacobians,
+        }
     }
 }
 
@@ -240,7 +343,11 @@ pub fn isotropic_sqrt_info2(sigma: f64) -> Matrix2<f64> {
 
 /// `S = diag(1/σ)` for a pose prior.
 pub fn diagonal_sqrt_info3(sigma: [f64; 3]) -> Matrix3<f64> {
-    Matrix3::from_diagonal(&Vector3::new(1.0 / sigma[0], 1.0 / sigma[1], 1.0 / sigma[2]))
+    Matrix3::from_diagonal(&Vector3::new(
+        1.0 / sigma[0],
+        1.0 / sigma[1],
+        1.0 / sigma[2],
+    ))
 }
 
 #[cfg(test)]
@@ -282,6 +389,17 @@ mod tests {
             landmark: 0,
             z: Vector2::new(0.3, -0.4),
             sqrt_info: Matrix2::new(20.0, 3.0, 0.0, 15.0),
+        });
+        check_jacobians(&f, &states());
+    }
+
+    #[test]
+    fn odometry_jacobians_match_central_differences() {
+        let f = Factor::Odometry(OdometryFactor {
+            from: 0,
+            to: 1,
+            z: Vector3::new(0.9, 0.4, 2.3),
+            sqrt_info: Matrix3::new(10.0, 1.0, 0.0, 0.0, 8.0, 2.0, 0.0, 0.0, 30.0),
         });
         check_jacobians(&f, &states());
     }

@@ -25,6 +25,9 @@ use std::collections::HashMap;
 /// Reduced systems up to this dimension are factorised densely.
 const DENSE_MAX_DIM: usize = 300;
 
+/// Smallest damping scale of a state.
+const DAMPING_FLOOR: f64 = 1e-9;
+
 /// One landmark's blocks: `H_jj`, `g_j`, and `H_pj` for every pose that observes it.
 #[derive(Clone, Default)]
 struct LandmarkBlock {
@@ -61,7 +64,11 @@ impl PoseMatrix {
                 }
             }
             PoseMatrix::Blocks(map) => {
-                let (key, val) = if a >= b { ((a, b), *block) } else { ((b, a), block.transpose()) };
+                let (key, val) = if a >= b {
+                    ((a, b), *block)
+                } else {
+                    ((b, a), block.transpose())
+                };
                 *map.entry(key).or_insert_with(Matrix3::zeros) += if a == b {
                     0.5 * (val + val.transpose())
                 } else {
@@ -133,7 +140,11 @@ impl Cholesky {
     }
 
     /// Sparse factorisation from lower-triangle triplets (duplicates summed).
-    fn sparse(dim: usize, entries: &[Triplet<usize, usize, f64>], cache: &mut SymbolicCache) -> Option<Self> {
+    fn sparse(
+        dim: usize,
+        entries: &[Triplet<usize, usize, f64>],
+        cache: &mut SymbolicCache,
+    ) -> Option<Self> {
         let m = SparseColMat::<usize, f64>::try_new_from_triplets(dim, dim, entries).ok()?;
         let same = cache.pattern.as_ref().is_some_and(|(cp, ri, _)| {
             cp.as_slice() == m.symbolic().col_ptr() && ri.as_slice() == m.symbolic().row_idx()
@@ -184,7 +195,7 @@ impl NormalEquations {
     /// Normal equations over `pose_dim` pose dimensions followed by `dim − pose_dim`
     /// landmark dimensions; `structured` is false when some factor couples landmarks.
     pub fn new(dim: usize, pose_dim: usize, structured: bool) -> Self {
-        debug_assert!(!structured || (pose_dim % 3 == 0 && (dim - pose_dim) % 2 == 0));
+        debug_assert!(!structured || (pose_dim.is_multiple_of(3) && (dim - pose_dim).is_multiple_of(2)));
         let storage = if structured {
             Storage::Schur {
                 poses: PoseMatrix::new(pose_dim / 3),
@@ -239,11 +250,26 @@ impl NormalEquations {
                 }
             }
             Storage::Schur { poses, landmarks } => match (row < pd, col < pd) {
-                (true, true) => poses.add(row / 3, col / 3, &Matrix3::from_fn(|i, j| block[(i, j)])),
-                (true, false) => add_cross(landmarks, (col - pd) / 2, row / 3, Matrix3x2::from_fn(|i, j| block[(i, j)])),
-                (false, true) => add_cross(landmarks, (row - pd) / 2, col / 3, Matrix3x2::from_fn(|i, j| block[(j, i)])),
+                (true, true) => {
+                    poses.add(row / 3, col / 3, &Matrix3::from_fn(|i, j| block[(i, j)]))
+                }
+                (true, false) => add_cross(
+                    landmarks,
+                    (col - pd) / 2,
+                    row / 3,
+                    Matrix3x2::from_fn(|i, j| block[(i, j)]),
+                ),
+                (false, true) => add_cross(
+                    landmarks,
+                    (row - pd) / 2,
+                    col / 3,
+                    Matrix3x2::from_fn(|i, j| block[(j, i)]),
+                ),
                 (false, false) => {
-                    debug_assert_eq!(row, col, "landmarks are coupled: the ordering should have chosen General");
+                    debug_assert_eq!(
+                        row, col,
+                        "landmarks are coupled: the ordering should have chosen General"
+                    );
                     landmarks[(row - pd) / 2].hll += Matrix2::from_fn(|i, j| block[(i, j)]);
                 }
             },
@@ -334,7 +360,8 @@ impl NormalEquations {
                         for (&(a, b), m) in map {
                             h.fixed_view_mut::<3, 3>(3 * a, 3 * b).copy_from(m);
                             if a != b {
-                                h.fixed_view_mut::<3, 3>(3 * b, 3 * a).copy_from(&m.transpose());
+                                h.fixed_view_mut::<3, 3>(3 * b, 3 * a)
+                                    .copy_from(&m.transpose());
                             }
                         }
                     }
@@ -360,14 +387,25 @@ impl NormalEquations {
         h
     }
 
-    /// Cholesky factorisation of `H + μI`; `None` if it is not positive definite.
+    /// The damping scale `D`: the diagonal of `H`, floored so that a state without
+    /// information still gets damped.
+    pub fn damping_diagonal(&self) -> Vec<f64> {
+        self.diagonal()
+            .into_iter()
+            .map(|d| d.max(DAMPING_FLOOR))
+            .collect()
+    }
+
+    /// Cholesky factorisation of `H + μD` (Marquardt's scaled damping, `D` from
+    /// [`Self::damping_diagonal`]); `None` if it is not positive definite.
     pub fn factorize(&self, mu: f64, cache: &mut SymbolicCache) -> Option<Factorization> {
         let pd = self.pose_dim;
+        let damp = self.damping_diagonal();
         match &self.storage {
             Storage::General(g) => {
                 let mut entries = Vec::with_capacity(g.triplets.len() + self.dim);
                 entries.extend_from_slice(&g.triplets);
-                entries.extend((0..self.dim).map(|i| Triplet::new(i, i, mu)));
+                entries.extend((0..self.dim).map(|i| Triplet::new(i, i, mu * damp[i])));
                 let c = Cholesky::sparse(self.dim, &entries, cache)?;
                 Some(Factorization {
                     inner: FactorizationKind::General(c),
@@ -375,8 +413,9 @@ impl NormalEquations {
             }
             Storage::Schur { poses, landmarks } => {
                 let mut inv = Vec::with_capacity(landmarks.len());
-                for l in landmarks {
-                    let a = l.hll + Matrix2::identity() * mu;
+                for (j, l) in landmarks.iter().enumerate() {
+                    let o = pd + 2 * j;
+                    let a = l.hll + Matrix2::new(mu * damp[o], 0.0, 0.0, mu * damp[o + 1]);
                     // Positive definite 2×2: positive determinant and trace.
                     if !(a.determinant() > 0.0 && a.trace() > 0.0) {
                         return None;
@@ -398,7 +437,7 @@ impl NormalEquations {
                     Some(match s {
                         PoseMatrix::Dense(mut m) => {
                             for i in 0..pd {
-                                m[(i, i)] += mu;
+                                m[(i, i)] += mu * damp[i];
                             }
                             Cholesky::dense(m)?
                         }
@@ -413,7 +452,7 @@ impl NormalEquations {
                                     }
                                 }
                             }
-                            t.extend((0..pd).map(|i| Triplet::new(i, i, mu)));
+                            t.extend((0..pd).map(|i| Triplet::new(i, i, mu * damp[i])));
                             Cholesky::sparse(pd, &t, cache)?
                         }
                     })
@@ -425,7 +464,7 @@ impl NormalEquations {
         }
     }
 
-    /// Solves `(H + μI) δ = −g`; `None` if the system is not positive definite or the
+    /// Solves `(H + μD) δ = −g`; `None` if the system is not positive definite or the
     /// solution is not finite.
     pub fn solve_damped(&self, mu: f64, cache: &mut SymbolicCache) -> Option<DVector<f64>> {
         let f = self.factorize(mu, cache)?;
@@ -495,7 +534,8 @@ impl NormalEquations {
                 }
                 needed.sort_unstable();
                 needed.dedup();
-                let col: HashMap<usize, usize> = needed.iter().enumerate().map(|(i, &a)| (a, i)).collect();
+                let col: HashMap<usize, usize> =
+                    needed.iter().enumerate().map(|(i, &a)| (a, i)).collect();
                 // Columns of S⁻¹ for the needed poses: S X = E.
                 let sinv = match reduced {
                     Some(c) if !needed.is_empty() => {
@@ -523,7 +563,8 @@ impl NormalEquations {
                             let mut m = Matrix2::zeros();
                             for (a, wa) in cross {
                                 for (b, wb) in cross {
-                                    let block: Matrix3<f64> = sinv.fixed_view::<3, 3>(3 * a, 3 * col[b]).into_owned();
+                                    let block: Matrix3<f64> =
+                                        sinv.fixed_view::<3, 3>(3 * a, 3 * col[b]).into_owned();
                                     m += wa.transpose() * block * wb;
                                 }
                             }
@@ -559,7 +600,11 @@ impl NormalEquations {
             }
         };
         out.into_iter()
-            .map(|b| b.iter().all(|v| v.is_finite()).then(|| 0.5 * (&b + b.transpose())))
+            .map(|b| {
+                b.iter()
+                    .all(|v| v.is_finite())
+                    .then(|| 0.5 * (&b + b.transpose()))
+            })
             .collect()
     }
 }
@@ -627,14 +672,22 @@ mod tests {
     #[test]
     fn every_path_solves_the_same_system() {
         // Dense reduced system, sparse reduced system, and the general sparse path.
-        for (poses, landmarks, structured) in [(5, 7, true), (120, 40, true), (30, 25, false), (0, 3, true)] {
+        for (poses, landmarks, structured) in
+            [(5, 7, true), (120, 40, true), (30, 25, false), (0, 3, true)]
+        {
             let (ne, dense) = system(poses.max(1), landmarks, structured);
             assert_relative_eq!(ne.to_dense(), dense, epsilon = 1e-12);
             let dim = dense.nrows();
             let mut cache = SymbolicCache::default();
             for mu in [0.0, 1e-3, 10.0] {
                 let x = ne.solve_damped(mu, &mut cache).unwrap();
-                let m = &dense + DMatrix::identity(dim, dim) * mu;
+                let d = DVector::from_vec(ne.damping_diagonal());
+                assert_relative_eq!(
+                    d,
+                    dense.diagonal().map(|v| v.max(DAMPING_FLOOR)),
+                    epsilon = 1e-12
+                );
+                let m = &dense + DMatrix::from_diagonal(&d) * mu;
                 assert_relative_eq!(&m * &x, -ne.gradient(), epsilon = 1e-8);
             }
             let pd = 3 * poses.max(1);
@@ -651,7 +704,9 @@ mod tests {
     #[test]
     fn indefinite_system_is_reported_not_solved() {
         // A negative pivot in the pose part, in a landmark block, and in the general path.
-        for (poses, landmarks, structured, bad) in [(2, 2, true, 4), (2, 2, true, 7), (25, 20, false, 5)] {
+        for (poses, landmarks, structured, bad) in
+            [(2, 2, true, 4), (2, 2, true, 7), (25, 20, false, 5)]
+        {
             let pd = 3 * poses;
             let dim = pd + 2 * landmarks;
             let mut ne = NormalEquations::new(dim, pd, structured);
@@ -670,7 +725,11 @@ mod tests {
                 }
                 ne.add_hessian_block(o, o, &m);
             }
-            assert!(ne.solve_damped(0.0, &mut SymbolicCache::default()).is_none(), "{bad}");
+            assert!(
+                ne.solve_damped(0.0, &mut SymbolicCache::default())
+                    .is_none(),
+                "{bad}"
+            );
             assert!(ne.covariance_blocks(&[(0, 3)]).is_none());
         }
     }

@@ -15,8 +15,8 @@
 //! threshold dropped), `J = Λ^½ Vᵀ` and `r₀ = −Λ^−½ Vᵀ b_p`, so that `JᵀJ = H_p` and
 //! `Jᵀr₀ = −b_p`.
 
-use super::factors::{Factor, Key, LinearPrior, States};
-use super::solver::{normal_equations, Ordering};
+use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
+use super::solver::{normal_equations_fej, Ordering};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use std::collections::BTreeSet;
 
@@ -40,7 +40,25 @@ fn pseudo_inverse(h: &DMatrix<f64>) -> DMatrix<f64> {
 /// Marginalises `remove` out of `factors` (which must include every factor touching
 /// `remove`), at `states`. Returns the prior on the states the factors connect to, or
 /// `None` when they connect to nothing else.
-pub fn marginalize(states: &States, factors: &[&Factor], remove: &BTreeSet<Key>) -> Option<LinearPrior> {
+pub fn marginalize(
+    states: &States,
+    factors: &[&Factor],
+    remove: &BTreeSet<Key>,
+) -> Option<LinearPrior> {
+    marginalize_fej(states, factors, remove, &LinearizationPoints::new())
+}
+
+/// As [`marginalize`], with first-estimate Jacobians: the keys in `points` are linearised
+/// there, and the new prior keeps those points as its own linearisation point (the other
+/// kept keys get their current value). The Schur complement gives the gradient at the
+/// current values; the prior is re-expressed around its linearisation point to first order,
+/// `r₀ = r₀' − J (x ⊟ x_lin)`.
+pub fn marginalize_fej(
+    states: &States,
+    factors: &[&Factor],
+    remove: &BTreeSet<Key>,
+    points: &LinearizationPoints,
+) -> Option<LinearPrior> {
     let keep: BTreeSet<Key> = factors
         .iter()
         .flat_map(|f| f.keys())
@@ -50,7 +68,7 @@ pub fn marginalize(states: &States, factors: &[&Factor], remove: &BTreeSet<Key>)
         return None;
     }
     let ordering = Ordering::from_keys(remove.iter().chain(keep.iter()).copied(), factors);
-    let ne = normal_equations(states, factors, &ordering);
+    let ne = normal_equations_fej(states, factors, &ordering, points);
     let h = ne.to_dense();
     let g = ne.gradient().clone();
     let nm: usize = remove.iter().map(|k| k.dim()).sum();
@@ -68,7 +86,9 @@ pub fn marginalize(states: &States, factors: &[&Factor], remove: &BTreeSet<Key>)
     let eig = SymmetricEigen::new(hp);
     let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
     let kept: Vec<usize> = (0..nr)
-        .filter(|&i| eig.eigenvalues[i] > RELATIVE_EIGEN_THRESHOLD * max && eig.eigenvalues[i] > 0.0)
+        .filter(|&i| {
+            eig.eigenvalues[i] > RELATIVE_EIGEN_THRESHOLD * max && eig.eigenvalues[i] > 0.0
+        })
         .collect();
     if kept.is_empty() {
         return None;
@@ -82,19 +102,25 @@ pub fn marginalize(states: &States, factors: &[&Factor], remove: &BTreeSet<Key>)
         r0[row] = v.dot(&gp) / l.sqrt();
     }
     let keys: Vec<Key> = keep.into_iter().collect();
-    let x_lin = keys.iter().map(|&k| states.value(k)).collect();
-    Some(LinearPrior {
+    let x_lin = keys
+        .iter()
+        .map(|&k| points.get(&k).cloned().unwrap_or_else(|| states.value(k)))
+        .collect();
+    let mut prior = LinearPrior {
         keys,
         x_lin,
         jacobian,
         r0,
-    })
+    };
+    let shift = &prior.jacobian * prior.delta(states);
+    prior.r0 -= shift;
+    Some(prior)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backend::solver::Ordering;
+    use crate::backend::solver::{normal_equations, Ordering};
     use approx::assert_relative_eq;
     use nalgebra::Vector2;
 
@@ -104,7 +130,9 @@ mod tests {
         let n = 6;
         let mut states = States::default();
         for i in 0..n {
-            states.landmarks.insert(i, Vector2::new(0.1 * i as f64, -0.2 * i as f64));
+            states
+                .landmarks
+                .insert(i, Vector2::new(0.1 * i as f64, -0.2 * i as f64));
         }
         let value = |seed: usize| ((seed as f64) * 12.9898).sin() * 43.758 % 1.0;
         let mut factors = Vec::new();
@@ -120,7 +148,10 @@ mod tests {
                 seed += 1;
                 value(seed)
             });
-            let x_lin = keys.iter().map(|&k| DVector::from_element(k.dim(), 0.3)).collect();
+            let x_lin = keys
+                .iter()
+                .map(|&k| DVector::from_element(k.dim(), 0.3))
+                .collect();
             factors.push(Factor::Linear(LinearPrior {
                 keys,
                 x_lin,
@@ -176,9 +207,15 @@ mod tests {
 
         for i in 2..6 {
             assert_relative_eq!(reduced.landmark(i), full.landmark(i), epsilon = 1e-9);
-            let (a, b) = (full_order.offsets[&Key::Landmark(i)], red_order.offsets[&Key::Landmark(i)]);
+            let (a, b) = (
+                full_order.offsets[&Key::Landmark(i)],
+                red_order.offsets[&Key::Landmark(i)],
+            );
             for j in 2..6 {
-                let (c, d) = (full_order.offsets[&Key::Landmark(j)], red_order.offsets[&Key::Landmark(j)]);
+                let (c, d) = (
+                    full_order.offsets[&Key::Landmark(j)],
+                    red_order.offsets[&Key::Landmark(j)],
+                );
                 assert_relative_eq!(
                     full_cov.view((a, c), (2, 2)).into_owned(),
                     red_cov.view((b, d), (2, 2)).into_owned(),
@@ -221,7 +258,11 @@ mod tests {
 
         let h = |p: &LinearPrior| {
             let keys: Vec<Key> = p.keys.clone();
-            (keys, p.jacobian.transpose() * &p.jacobian, p.jacobian.transpose() * &p.r0)
+            (
+                keys,
+                p.jacobian.transpose() * &p.jacobian,
+                p.jacobian.transpose() * &p.r0,
+            )
         };
         let (k1, h1, g1) = h(&once);
         let (k2, h2, g2) = h(&twice);

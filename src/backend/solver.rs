@@ -2,10 +2,12 @@
 //!
 //! The normal equations `H δ = −g` with `H = Σ JᵢᵀJᵢ`, `g = Σ Jᵢᵀrᵢ` are accumulated from
 //! per-factor blocks (no Jacobian of the whole problem is ever formed) and solved with
-//! damping `(H + μI) δ = −g`. The damping follows Nielsen's gain-ratio rule:
+//! Marquardt's scaled damping `(H + μD) δ = −g`, `D = diag(H)`, which does not depend on the
+//! units of the states (a stiff gauge prior does not slow the landmarks down). The damping
+//! follows Nielsen's gain-ratio rule:
 //!
 //! ```text
-//! ρ = (F(x) − F(x ⊞ δ)) / (L(0) − L(δ)),   L(0) − L(δ) = ½ δᵀ(μδ − g),   F = ½χ²
+//! ρ = (F(x) − F(x ⊞ δ)) / (L(0) − L(δ)),   L(0) − L(δ) = ½ δᵀ(μDδ − g),   F = ½χ²
 //! ρ > 0: accept, μ ← μ · max(1/3, 1 − (2ρ − 1)³), ν ← 2
 //! else:  reject, μ ← μ · ν, ν ← 2ν
 //! ```
@@ -13,7 +15,7 @@
 //! It stops when an accepted step lowers the cost by less than a relative tolerance, when
 //! the step is small against the state, or after a maximum number of iterations.
 
-use super::factors::{Factor, FactorKind, Key, States};
+use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
 use super::linear::{NormalEquations, SymbolicCache};
 use crate::config::LmConfig;
 use crate::geometry::{observe, observe_jacobians};
@@ -69,7 +71,7 @@ pub struct Ordering {
 
 impl Ordering {
     /// Free keys touched by `factors`, in key order (poses, then landmarks).
-    pub fn new<'a>(factors: &[&'a Factor], fixed: &BTreeSet<Key>) -> Self {
+    pub fn new(factors: &[&Factor], fixed: &BTreeSet<Key>) -> Self {
         let keys: BTreeSet<Key> = factors
             .iter()
             .flat_map(|f| f.keys())
@@ -125,7 +127,29 @@ pub fn chi2_by_kind(states: &States, factors: &[&Factor]) -> BTreeMap<FactorKind
 }
 
 /// Accumulates `H` and `g` of `factors` at `states` over the free keys of `ordering`.
-pub fn normal_equations(states: &States, factors: &[&Factor], ordering: &Ordering) -> NormalEquations {
+pub fn normal_equations(
+    states: &States,
+    factors: &[&Factor],
+    ordering: &Ordering,
+) -> NormalEquations {
+    normal_equations_fej(states, factors, ordering, &LinearizationPoints::new())
+}
+
+/// As [`normal_equations`], with the Jacobians of the keys in `points` evaluated there
+/// (first-estimate Jacobians) while residuals use the current values.
+pub fn normal_equations_fej(
+    states: &States,
+    factors: &[&Factor],
+    ordering: &Ordering,
+    points: &LinearizationPoints,
+) -> NormalEquations {
+    let jac_states;
+    let js = if points.is_empty() {
+        states
+    } else {
+        jac_states = states.with_points(points);
+        &jac_states
+    };
     let mut ne = NormalEquations::new(ordering.dim, ordering.pose_dim, ordering.structured);
     for f in factors {
         if let Factor::Observation(o) = f {
@@ -136,12 +160,12 @@ pub fn normal_equations(states: &States, factors: &[&Factor], ordering: &Orderin
             }
             let pose = states.pose(o.pose);
             let l = states.landmark(o.landmark);
-            let (jp, jl) = observe_jacobians(&pose, &l);
+            let (jp, jl) = observe_jacobians(&js.pose(o.pose), &js.landmark(o.landmark));
             let r = o.sqrt_info * (observe(&pose, &l) - o.z);
             ne.add_observation(po, lo, &(o.sqrt_info * jp), &(o.sqrt_info * jl), &r);
             continue;
         }
-        let lin = f.linearize(states);
+        let lin = f.linearize_at(states, js);
         let free: Vec<_> = lin
             .jacobians
             .iter()
@@ -179,6 +203,17 @@ pub fn levenberg_marquardt(
     fixed: &BTreeSet<Key>,
     cfg: &LmConfig,
 ) -> SolveReport {
+    levenberg_marquardt_fej(states, factors, fixed, cfg, &LinearizationPoints::new())
+}
+
+/// As [`levenberg_marquardt`], with first-estimate Jacobians for the keys in `points`.
+pub fn levenberg_marquardt_fej(
+    states: &mut States,
+    factors: &[&Factor],
+    fixed: &BTreeSet<Key>,
+    cfg: &LmConfig,
+    points: &LinearizationPoints,
+) -> SolveReport {
     let ordering = Ordering::new(factors, fixed);
     let chi2_before = chi2(states, factors);
     let finish = |states: &States, iterations: usize, stop: Stop| SolveReport {
@@ -192,13 +227,17 @@ pub fn levenberg_marquardt(
         return finish(states, 0, Stop::NoVariables);
     }
     if !chi2_before.is_finite() {
-        return finish(states, 0, Stop::Failed("the initial cost is not finite".into()));
+        return finish(
+            states,
+            0,
+            Stop::Failed("the initial cost is not finite".into()),
+        );
     }
 
-    let mut ne = normal_equations(states, factors, &ordering);
+    let mut ne = normal_equations_fej(states, factors, &ordering, points);
     let mut cache = SymbolicCache::default();
     let mut cost = 0.5 * chi2_before;
-    let mut mu = cfg.initial_damping * ne.max_diagonal().max(1e-12);
+    let mut mu = cfg.initial_damping;
     let mut nu = 2.0;
     let mut iterations = 0;
     while iterations < cfg.max_iterations {
@@ -207,7 +246,11 @@ pub fn levenberg_marquardt(
             mu *= nu;
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
-                return finish(states, iterations, Stop::Failed("the damped system is singular".into()));
+                return finish(
+                    states,
+                    iterations,
+                    Stop::Failed("the damped system is singular".into()),
+                );
             }
             continue;
         };
@@ -219,7 +262,8 @@ pub fn levenberg_marquardt(
         let mut candidate = states.clone();
         apply_step(&mut candidate, &ordering, delta.as_slice());
         let new_cost = 0.5 * chi2(&candidate, factors);
-        let predicted = 0.5 * delta.dot(&(mu * &delta - ne.gradient()));
+        let d = nalgebra::DVector::from_vec(ne.damping_diagonal());
+        let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - ne.gradient()));
         let rho = if predicted > 0.0 {
             (cost - new_cost) / predicted
         } else {
@@ -234,12 +278,16 @@ pub fn levenberg_marquardt(
             if decrease <= cfg.relative_cost_tolerance * (cost + decrease) {
                 return finish(states, iterations, Stop::CostConverged);
             }
-            ne = normal_equations(states, factors, &ordering);
+            ne = normal_equations_fej(states, factors, &ordering, points);
         } else {
             mu *= nu;
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
-                return finish(states, iterations, Stop::Failed("no step lowers the cost".into()));
+                return finish(
+                    states,
+                    iterations,
+                    Stop::Failed("no step lowers the cost".into()),
+                );
             }
         }
     }
@@ -257,7 +305,11 @@ mod tests {
     #[test]
     fn recovers_a_pose_from_exact_observations() {
         let truth = Pose2::new(1.0, 2.0, 0.8);
-        let lms = [Vector2::new(3.0, 2.0), Vector2::new(1.0, 5.0), Vector2::new(-1.0, 0.0)];
+        let lms = [
+            Vector2::new(3.0, 2.0),
+            Vector2::new(1.0, 5.0),
+            Vector2::new(-1.0, 0.0),
+        ];
         let mut states = States::default();
         states.poses.insert(0, Pose2::new(0.6, 2.4, 0.4));
         let mut factors = Vec::new();

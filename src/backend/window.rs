@@ -11,15 +11,15 @@
 //! A landmark ID observed again after its state left gets a new state.
 
 use super::factors::{
-    diagonal_sqrt_info3, isotropic_sqrt_info2, Factor, Key, ObservationFactor, PosePriorFactor,
-    States,
+    diagonal_sqrt_info3, isotropic_sqrt_info2, Factor, Key, LinearizationPoints, ObservationFactor,
+    OdometryFactor, PosePriorFactor, States,
 };
-use super::marginalize::marginalize;
-use super::solver::{levenberg_marquardt, normal_equations, Ordering, SolveReport};
+use super::marginalize::marginalize_fej;
+use super::solver::{levenberg_marquardt_fej, normal_equations_fej, Ordering, SolveReport};
 use crate::config::LmConfig;
 use crate::geometry::Pose2;
 use crate::sim::Observation;
-use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2};
+use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
 use std::collections::{BTreeMap, BTreeSet};
 
 /// How the back-end bounds its problem.
@@ -32,6 +32,12 @@ pub enum Horizon {
         size: usize,
         prior: bool,
         retire: Retire,
+        /// First-estimate Jacobians: the states a prior depends on keep the prior's
+        /// linearisation point in every Jacobian (of the prior, of the factors that touch
+        /// them, and in later marginalisations). When false, every Jacobian is taken at the
+        /// current estimate and each new prior is linearised there: the classic inconsistent
+        /// scheme, which gains spurious information.
+        fej: bool,
     },
 }
 
@@ -52,6 +58,8 @@ pub struct BackendSettings {
     pub horizon: Horizon,
     pub gauge_sigma: [f64; 3],
     pub observation_sigma: f64,
+    /// Standard deviations of odometry factors (`None`: no odometry factors).
+    pub odometry_sigma: Option<[f64; 3]>,
     pub lm: LmConfig,
 }
 
@@ -176,8 +184,19 @@ impl Backend {
         step: usize,
         pose: Pose2,
         observations: &[Observation],
+        odometry: Option<Vector3<f64>>,
         new_landmarks: &BTreeMap<u32, Vector2<f64>>,
     ) {
+        if let (Some(z), Some(sigma), Some((prev, _))) =
+            (odometry, self.settings.odometry_sigma, self.latest())
+        {
+            self.observations.push(Factor::Odometry(OdometryFactor {
+                from: prev,
+                to: step,
+                z,
+                sqrt_info: diagonal_sqrt_info3(sigma),
+            }));
+        }
         if self.states.poses.is_empty() && self.retired.is_empty() {
             self.gauge = Some(Factor::PosePrior(PosePriorFactor {
                 pose: step,
@@ -198,25 +217,52 @@ impl Backend {
                     let s = self.next_landmark;
                     self.next_landmark += 1;
                     self.states.landmarks.insert(s, init);
-                    self.info.insert(s, LandmarkInfo { id: o.id, anchor: step });
+                    self.info.insert(
+                        s,
+                        LandmarkInfo {
+                            id: o.id,
+                            anchor: step,
+                        },
+                    );
                     self.active.insert(o.id, s);
                     s
                 }
             };
-            self.observations.push(Factor::Observation(ObservationFactor {
-                pose: step,
-                landmark: state,
-                z: o.z,
-                sqrt_info,
-            }));
+            self.observations
+                .push(Factor::Observation(ObservationFactor {
+                    pose: step,
+                    landmark: state,
+                    z: o.z,
+                    sqrt_info,
+                }));
+        }
+    }
+
+    /// The linearisation points that Jacobians must use (with FEJ: the prior's).
+    fn fej_points(&self) -> LinearizationPoints {
+        match (self.settings.horizon, &self.prior) {
+            (Horizon::Window { fej: true, .. }, Some(Factor::Linear(p))) => p
+                .keys
+                .iter()
+                .copied()
+                .zip(p.x_lin.iter().cloned())
+                .collect(),
+            _ => LinearizationPoints::new(),
         }
     }
 
     /// One LM solve of the current problem.
     pub fn solve(&mut self) -> SolveReport {
+        let points = self.fej_points();
         let factors: Vec<Factor> = self.factors().into_iter().cloned().collect();
         let refs: Vec<&Factor> = factors.iter().collect();
-        levenberg_marquardt(&mut self.states, &refs, &self.fixed, &self.settings.lm)
+        levenberg_marquardt_fej(
+            &mut self.states,
+            &refs,
+            &self.fixed,
+            &self.settings.lm,
+            &points,
+        )
     }
 
     /// χ² of the current problem at the current estimate.
@@ -227,7 +273,13 @@ impl Backend {
     /// If the window holds more than `W` poses, removes the oldest with the landmarks it
     /// anchors (marginalised or dropped, as configured).
     pub fn shrink(&mut self) -> Option<Removal> {
-        let Horizon::Window { size, prior, retire } = self.settings.horizon else {
+        let Horizon::Window {
+            size,
+            prior,
+            retire,
+            ..
+        } = self.settings.horizon
+        else {
             return None;
         };
         if self.states.poses.len() <= size {
@@ -267,10 +319,11 @@ impl Backend {
 
         let mut prior_dim = 0;
         if prior {
-            let mut touching: Vec<&Factor> = self.observations.iter().filter(|f| touches(f)).collect();
+            let mut touching: Vec<&Factor> =
+                self.observations.iter().filter(|f| touches(f)).collect();
             touching.extend(self.gauge.iter().filter(|f| touches(f)));
             touching.extend(self.prior.iter());
-            let new_prior = marginalize(&self.states, &touching, &remove);
+            let new_prior = marginalize_fej(&self.states, &touching, &remove, &self.fej_points());
             prior_dim = new_prior.as_ref().map_or(0, |p| p.dim());
             self.prior = new_prior.map(Factor::Linear);
         }
@@ -328,11 +381,15 @@ impl Backend {
             .copied()
             .filter(|k| ordering.offsets.contains_key(k))
             .collect();
-        let ranges: Vec<(usize, usize)> = free.iter().map(|k| (ordering.offsets[k], k.dim())).collect();
+        let ranges: Vec<(usize, usize)> = free
+            .iter()
+            .map(|k| (ordering.offsets[k], k.dim()))
+            .collect();
         let blocks = if ranges.is_empty() {
             Some(Vec::new())
         } else {
-            normal_equations(&self.states, &factors, &ordering).covariance_blocks(&ranges)
+            normal_equations_fej(&self.states, &factors, &ordering, &self.fej_points())
+                .covariance_blocks(&ranges)
         };
         let mut by_key: BTreeMap<Key, DMatrix<f64>> = BTreeMap::new();
         if let Some(blocks) = blocks {
@@ -343,10 +400,12 @@ impl Backend {
             let block = by_key.get(&k);
             match k {
                 Key::Pose(p) => {
-                    out.poses.insert(p, block.map(|b| Matrix3::from_fn(|i, j| b[(i, j)])));
+                    out.poses
+                        .insert(p, block.map(|b| Matrix3::from_fn(|i, j| b[(i, j)])));
                 }
                 Key::Landmark(l) => {
-                    out.landmarks.insert(l, block.map(|b| Matrix2::from_fn(|i, j| b[(i, j)])));
+                    out.landmarks
+                        .insert(l, block.map(|b| Matrix2::from_fn(|i, j| b[(i, j)])));
                 }
             }
         }

@@ -1,0 +1,273 @@
+//! Monte Carlo evaluation: every variant over many seeds (noise draws, and worlds where the
+//! world is random), run in parallel and aggregated per step and per variant.
+//!
+//! Consistency is judged by the average NEES over runs at each step,
+//! `ANEESₖ = (1/N) Σᵢ eᵢₖᵀ Σᵢₖ⁻¹ eᵢₖ`, which for a consistent estimator of a `d`-dimensional
+//! state is `χ²_{N d} / N` distributed; its two-sided 95 % bounds come from [`anees_bounds`].
+//! Results are identical for any number of jobs: each run depends only on its seed, and
+//! runs are collected in seed order.
+
+use crate::config::{Experiment, Variant};
+use crate::metrics::{RunSummary, StepMetrics};
+use crate::runner::run_variant;
+use crate::sim::Simulation;
+use crate::stats::{anees_bounds, MeanStd};
+use rayon::prelude::*;
+
+/// Confidence of the ANEES bounds.
+pub const CONFIDENCE: f64 = 0.95;
+
+/// One run of one variant.
+#[derive(Debug, Clone)]
+pub struct RunRecord {
+    pub seed: u64,
+    pub summary: RunSummary,
+    pub position_error: Vec<f64>,
+    pub pose_nees: Vec<Option<f64>>,
+    pub landmark_nees: Vec<Option<f64>>,
+}
+
+/// Per-step statistics of one variant over the runs.
+#[derive(Debug, Clone, Default)]
+pub struct StepStats {
+    pub position_error: Vec<MeanStd>,
+    pub pose_nees: Vec<MeanStd>,
+    pub landmark_nees: Vec<MeanStd>,
+}
+
+/// A statistic over runs.
+#[derive(Debug, Clone, Copy)]
+pub struct Spread {
+    pub mean: f64,
+    pub std: f64,
+}
+
+/// Consistency over the run: the mean of the per-step ANEES, the per-step bounds and the
+/// share of steps whose ANEES lies inside them.
+#[derive(Debug, Clone, Copy)]
+pub struct Consistency {
+    pub anees: f64,
+    pub lower: f64,
+    pub upper: f64,
+    pub inside: bool,
+    pub steps_inside: f64,
+}
+
+/// The aggregate of one variant.
+#[derive(Debug, Clone)]
+pub struct VariantSummary {
+    pub variant: String,
+    pub runs: usize,
+    pub online_position_rmse: Spread,
+    pub online_heading_rmse: Spread,
+    pub final_position_rmse: Spread,
+    pub rpe_position_rmse: Spread,
+    pub mean_step_ms: Spread,
+    pub pose: Consistency,
+    pub landmarks: Consistency,
+}
+
+/// Runs `variants` over seeds `base_seed + 0 .. base_seed + runs` on `jobs` threads.
+/// `on_done` is called once per finished seed (for progress). Records come back grouped by
+/// variant, each in seed order.
+pub fn run(
+    experiment: &Experiment,
+    variants: &[Variant],
+    base_seed: u64,
+    runs: usize,
+    jobs: usize,
+    on_done: &(dyn Fn() + Sync),
+) -> Result<Vec<Vec<RunRecord>>, String> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(jobs.max(1))
+        .build()
+        .map_err(|e| e.to_string())?;
+    let per_seed: Vec<Vec<RunRecord>> = pool.install(|| {
+        (0..runs as u64)
+            .into_par_iter()
+            .map(|i| {
+                let seed = base_seed.wrapping_add(i);
+                let mut e = experiment.clone();
+                e.config.seed = seed;
+                let sim = Simulation::new(&e.config);
+                let records = variants
+                    .iter()
+                    .map(|v| {
+                        let mut position_error = Vec::new();
+                        let mut pose_nees = Vec::new();
+                        let mut landmark_nees = Vec::new();
+                        let summary = run_variant(
+                            &e,
+                            v,
+                            &sim,
+                            &mut |_: &crate::estimator::Snapshot, m: &StepMetrics| {
+                                position_error.push(m.position_error.unwrap_or(f64::NAN));
+                                pose_nees.push(m.pose_nees);
+                                landmark_nees.push(m.landmark_nees);
+                            },
+                        );
+                        RunRecord {
+                            seed,
+                            summary,
+                            position_error,
+                            pose_nees,
+                            landmark_nees,
+                        }
+                    })
+                    .collect();
+                on_done();
+                records
+            })
+            .collect()
+    });
+    Ok((0..variants.len())
+        .map(|v| per_seed.iter().map(|r| r[v].clone()).collect())
+        .collect())
+}
+
+fn spread(values: impl Iterator<Item = f64>) -> Spread {
+    let mut m = MeanStd::default();
+    values.filter(|v| v.is_finite()).for_each(|v| m.push(v));
+    Spread {
+        mean: m.mean(),
+        std: m.std(),
+    }
+}
+
+/// Per-step statistics over the runs of one variant.
+pub fn step_stats(records: &[RunRecord]) -> StepStats {
+    let steps = records
+        .iter()
+        .map(|r| r.position_error.len())
+        .max()
+        .unwrap_or(0);
+    let mut s = StepStats {
+        position_error: vec![MeanStd::default(); steps],
+        pose_nees: vec![MeanStd::default(); steps],
+        landmark_nees: vec![MeanStd::default(); steps],
+    };
+    for r in records {
+        for (k, v) in r.position_error.iter().enumerate() {
+            if v.is_finite() {
+                s.position_error[k].push(*v);
+            }
+        }
+        for (k, v) in r.pose_nees.iter().enumerate() {
+            if let Some(v) = v {
+                s.pose_nees[k].push(*v);
+            }
+        }
+        for (k, v) in r.landmark_nees.iter().enumerate() {
+            if let Some(v) = v {
+                s.landmark_nees[k].push(*v);
+            }
+        }
+    }
+    s
+}
+
+fn consistency(per_step: &[MeanStd], dof: usize, runs: usize) -> Consistency {
+    let (lower, upper) = anees_bounds(dof, runs, CONFIDENCE);
+    let defined: Vec<f64> = per_step
+        .iter()
+        .filter(|m| m.count() == runs && runs > 0)
+        .map(|m| m.mean())
+        .collect();
+    let anees = if defined.is_empty() {
+        f64::NAN
+    } else {
+        defined.iter().sum::<f64>() / defined.len() as f64
+    };
+    let inside_steps = defined
+        .iter()
+        .filter(|&&a| a >= lower && a <= upper)
+        .count();
+    Consistency {
+        anees,
+        lower,
+        upper,
+        inside: anees >= lower && anees <= upper,
+        steps_inside: if defined.is_empty() {
+            f64::NAN
+        } else {
+            inside_steps as f64 / defined.len() as f64
+        },
+    }
+}
+
+/// Aggregates one variant's runs.
+pub fn summarize(records: &[RunRecord]) -> VariantSummary {
+    let stats = step_stats(records);
+    let runs = records.len();
+    let by = |f: fn(&RunSummary) -> f64| spread(records.iter().map(|r| f(&r.summary)));
+    VariantSummary {
+        variant: records
+            .first()
+            .map(|r| r.summary.variant.clone())
+            .unwrap_or_default(),
+        runs,
+        online_position_rmse: by(|s| s.online_position_rmse),
+        online_heading_rmse: by(|s| s.online_heading_rmse),
+        final_position_rmse: by(|s| s.final_position_rmse),
+        rpe_position_rmse: by(|s| s.rpe_position_rmse),
+        mean_step_ms: by(|s| s.mean_step_ms),
+        pose: consistency(&stats.pose_nees, 3, runs),
+        // Landmark NEES is already a mean over the window's landmarks; its bounds are those
+        // of one 2-dof error per run (conservative: wider than for many landmarks).
+        landmarks: consistency(&stats.landmark_nees, 2, runs),
+    }
+}
+
+/// `montecarlo.csv`: one row per run and variant (no timings, so that the file does not
+/// depend on the machine or the number of jobs).
+pub fn runs_csv(all: &[Vec<RunRecord>]) -> String {
+    let mut out = String::from(
+        "variant,seed,online_position_rmse_m,online_heading_rmse_rad,final_trajectory_rmse_m,rpe_position_rmse_m,rpe_heading_rmse_rad,mean_pose_nees,mean_landmark_nees,mean_iterations,final_cost,tracking_losses\n",
+    );
+    for records in all {
+        for r in records {
+            let s = &r.summary;
+            out += &format!(
+                "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.3},{:.4},{}\n",
+                s.variant,
+                r.seed,
+                s.online_position_rmse,
+                s.online_heading_rmse,
+                s.final_position_rmse,
+                s.rpe_position_rmse,
+                s.rpe_heading_rmse,
+                s.mean_pose_nees,
+                s.mean_landmark_nees,
+                s.mean_iterations,
+                s.final_cost,
+                s.tracking_losses
+            );
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    #[test]
+    fn results_do_not_depend_on_the_number_of_jobs() {
+        let mut e =
+            Experiment::from_str(Path::new("seed.toml"), crate::config::tests::SEED).unwrap();
+        e.config.motion.steps = 25;
+        let variants = e.variants().unwrap();
+        let one = run(&e, &variants, 3, 4, 1, &|| {}).unwrap();
+        let two = run(&e, &variants, 3, 4, 2, &|| {}).unwrap();
+        assert_eq!(runs_csv(&one), runs_csv(&two));
+        assert_eq!(
+            one[0].iter().map(|r| r.seed).collect::<Vec<_>>(),
+            [3, 4, 5, 6]
+        );
+        let s = summarize(&one[3]);
+        assert_eq!(s.runs, 4);
+        assert!(s.pose.lower < 3.0 && s.pose.upper > 3.0);
+        assert!(s.online_position_rmse.mean > 0.0 && s.online_position_rmse.std > 0.0);
+    }
+}

@@ -1,0 +1,143 @@
+//! The dataset parsers on the real files (never copied into the repository; they are read
+//! from `SWSLAM_DATA_DIR`, by default `../shared/datasets`).
+//!
+//! Without the data these tests cannot check anything. They must not pass silently in CI:
+//! when `CI` is set they fail with the "directory not found" message; elsewhere they print
+//! how to get the data and return.
+
+use std::collections::HashSet;
+use std::path::PathBuf;
+
+use swslam::dataset::mrclam::{integrate_odometry, Mrclam, ROBOTS};
+use swslam::dataset::victoria::VictoriaPark;
+use swslam::dataset::{require_data_dir, DatasetError};
+
+/// The data directory, or `None` (after telling why) when it is missing outside CI.
+fn data_dir(test: &str) -> Option<PathBuf> {
+    match require_data_dir() {
+        Ok(dir) => Some(dir),
+        Err(err) => {
+            let in_ci = std::env::var_os("CI").is_some_and(|v| !v.is_empty() && v != "false");
+            if in_ci {
+                panic!("{err}");
+            }
+            eprintln!(
+                "skipping {test}: {err}. The data are in the project's shared/datasets folder \
+                 (Victoria Park from GTSAM's examples/Data, UTIAS MRCLAM dataset 6); \
+                 point SWSLAM_DATA_DIR at it."
+            );
+            None
+        }
+    }
+}
+
+fn mrclam_dir(dir: PathBuf) -> PathBuf {
+    dir.join("mrclam6")
+}
+
+#[test]
+fn victoria_park_has_the_documented_structure() {
+    let Some(dir) = data_dir("victoria_park_has_the_documented_structure") else {
+        return;
+    };
+    let data = VictoriaPark::load(&dir.join("victoria_park/victoria_park.txt")).unwrap();
+    assert_eq!(data.odometry.len(), 6968);
+    assert_eq!(data.observations.len(), 3640);
+    let chain = data.pose_chain().unwrap();
+    assert_eq!(chain.len(), 6969);
+    assert_eq!(chain.first(), Some(&0));
+    let landmarks: HashSet<_> = data.observations.iter().map(|o| o.landmark).collect();
+    assert_eq!(landmarks.len(), 151);
+    // Shared id space: the chain skips exactly one id per landmark, so together they cover
+    // 0..=last without holes.
+    assert_eq!(chain.len() + landmarks.len(), chain[chain.len() - 1] + 1);
+    // The noise is the same on every line.
+    assert!(data
+        .odometry
+        .iter()
+        .all(|o| o.covariance == [[1e-4, 0.0, 0.0], [0.0, 4e-6, 0.0], [0.0, 0.0, 4e-6]]));
+    assert!(data
+        .observations
+        .iter()
+        .all(|o| o.covariance == [[0.4, 0.0], [0.0, 0.4]]));
+}
+
+#[test]
+fn mrclam_shared_tables() {
+    let Some(dir) = data_dir("mrclam_shared_tables") else {
+        return;
+    };
+    let m = Mrclam::load(&mrclam_dir(dir)).unwrap();
+    assert_eq!(m.barcodes.len(), 20);
+    assert_eq!(m.landmarks.len(), 15);
+    let subjects: Vec<u32> = m.landmarks.iter().map(|l| l.subject).collect();
+    assert_eq!(subjects, (6..=20).collect::<Vec<_>>());
+    let robot_barcodes: Vec<u32> = m
+        .barcodes
+        .iter()
+        .filter(|b| ROBOTS.contains(&b.subject))
+        .map(|b| b.barcode)
+        .collect();
+    assert_eq!(robot_barcodes, vec![5, 14, 41, 32, 23]);
+}
+
+#[test]
+fn mrclam_robot_1() {
+    let Some(dir) = data_dir("mrclam_robot_1") else {
+        return;
+    };
+    let dir = mrclam_dir(dir);
+    let m = Mrclam::load(&dir).unwrap();
+    let r = m.load_robot(&dir, 1).unwrap();
+    assert_eq!(r.robot, 1);
+    assert_eq!(r.groundtruth.len(), 49241);
+    assert_eq!(r.odometry.len(), 61785);
+    let total = r.measurements.len() + r.dropped.other_robots + r.dropped.unknown_barcodes;
+    assert_eq!(total, 1942);
+    eprintln!(
+        "robot 1: {} landmark measurements, dropped {:?}",
+        r.measurements.len(),
+        r.dropped
+    );
+    assert!(r.dropped.other_robots > 0);
+    assert_eq!(r.dropped.unknown_barcodes, 1, "barcode 43");
+    assert!(r.measurements.iter().all(|z| (6..=20).contains(&z.subject)));
+    // The documented trap: ground truth stops about 128 s before the odometry.
+    let gt_end = r.groundtruth.last().unwrap().t;
+    let odo_end = r.odometry.last().unwrap().t;
+    assert!(
+        (odo_end - gt_end - 128.0).abs() < 1.0,
+        "{}",
+        odo_end - gt_end
+    );
+    // Dead reckoning over the first 10 s moves the robot a plausible distance.
+    let t0 = r.odometry[0].t;
+    let (d, cov) = integrate_odometry(&r.odometry, t0, t0 + 10.0, 0.01, 0.01);
+    let dist = d[0].hypot(d[1]);
+    assert!(dist > 0.1 && dist < 3.0, "{d:?}");
+    assert!(cov[0][0] > 0.0 && cov[2][2] > 0.0);
+}
+
+#[test]
+fn mrclam_all_robots_load() {
+    let Some(dir) = data_dir("mrclam_all_robots_load") else {
+        return;
+    };
+    let dir = mrclam_dir(dir);
+    let m = Mrclam::load(&dir).unwrap();
+    for robot in ROBOTS {
+        let r = m.load_robot(&dir, robot).unwrap();
+        assert!(!r.groundtruth.is_empty() && !r.odometry.is_empty() && !r.measurements.is_empty());
+        eprintln!(
+            "robot {robot}: {} ground-truth poses, {} commands, {} landmark measurements, dropped {:?}",
+            r.groundtruth.len(),
+            r.odometry.len(),
+            r.measurements.len(),
+            r.dropped
+        );
+    }
+    assert!(matches!(
+        m.load_robot(&dir, 6),
+        Err(DatasetError::Io { .. })
+    ));
+}
