@@ -192,7 +192,7 @@ fn export(common: &Common, variant: Option<&str>, format: ExportFormat) -> Resul
             let path = dir.join(format!("{}.g2o", e.name));
             check_free(std::slice::from_ref(&path), common.force)?;
             create_dir(&dir)?;
-            let graph = crate::backend::batch::graph_of_run(&e, &sim);
+            let graph = crate::backend::batch::graph_of_run(&e, &sim).map_err(Error::Usage)?;
             let mut bytes = Vec::new();
             graph.write_g2o(&mut bytes).map_err(|source| Error::Write {
                 path: path.clone(),

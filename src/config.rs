@@ -5,6 +5,7 @@
 //! each error names the key and the reason.
 
 use crate::error::{Error, Result};
+pub use crate::geometry::SensorModel;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -132,14 +133,43 @@ pub struct SensorConfig {
     pub range: f64,
     /// Landmarks closer than this are not observed, metres.
     pub min_range: f64,
-    /// Standard deviation of each measured coordinate, metres.
+    /// What is measured: `xy` (the landmark in the sensor frame) or `range_bearing`.
+    #[serde(default)]
+    pub model: SensorModel,
+    /// `xy`: standard deviation of each measured coordinate, metres.
+    #[serde(default)]
     pub noise_sigma: f64,
+    /// `range_bearing`: standard deviations of range (m) and bearing (rad).
+    #[serde(default)]
+    pub range_sigma: f64,
+    #[serde(default)]
+    pub bearing_sigma: f64,
     /// Full field of view centred on the heading, radians (default: all around).
     #[serde(default = "default_fov")]
     pub fov: f64,
     /// Probability that a visible landmark is not detected.
     #[serde(default)]
     pub p_miss: f64,
+}
+
+impl SensorConfig {
+    /// Square root of the measurement information.
+    pub fn sqrt_info(&self) -> nalgebra::Matrix2<f64> {
+        match self.model {
+            SensorModel::Xy => nalgebra::Matrix2::identity() / self.noise_sigma,
+            SensorModel::RangeBearing => {
+                nalgebra::Matrix2::new(1.0 / self.range_sigma, 0.0, 0.0, 1.0 / self.bearing_sigma)
+            }
+        }
+    }
+
+    /// Standard deviations of the two measured components.
+    pub fn sigmas(&self) -> [f64; 2] {
+        match self.model {
+            SensorModel::Xy => [self.noise_sigma; 2],
+            SensorModel::RangeBearing => [self.range_sigma, self.bearing_sigma],
+        }
+    }
 }
 
 fn default_fov() -> f64 {
@@ -587,7 +617,13 @@ impl Experiment {
                 ),
             ));
         }
-        positive("sensor.noise_sigma", s.noise_sigma)?;
+        match s.model {
+            SensorModel::Xy => positive("sensor.noise_sigma", s.noise_sigma)?,
+            SensorModel::RangeBearing => {
+                positive("sensor.range_sigma", s.range_sigma)?;
+                positive("sensor.bearing_sigma", s.bearing_sigma)?;
+            }
+        }
         positive("sensor.fov", s.fov)?;
         if !(0.0..1.0).contains(&s.p_miss) {
             return Err(self.invalid("sensor.p_miss", format!("{} must be in [0, 1)", s.p_miss)));

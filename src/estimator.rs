@@ -71,6 +71,8 @@ pub struct Snapshot {
     /// Landmarks the front-end tracked with, at their map positions.
     pub tracked: Vec<(u32, Vector2<f64>)>,
     pub observations: Vec<Observation>,
+    /// The sensor model the observations are in.
+    pub sensor: crate::geometry::SensorModel,
     pub tracking_lost: bool,
     pub frontend: Option<SolveReport>,
     pub backend: Option<SolveReport>,
@@ -99,15 +101,18 @@ pub struct Estimator {
     last: Option<Pose2>,
     /// Poses shown as the window of the full batch.
     display_window: usize,
+    sensor: crate::geometry::SensorModel,
 }
 
 impl Estimator {
     pub fn new(config: &Config, variant: &Variant) -> Self {
-        let sigma = config.sensor.noise_sigma;
+        let sensor = config.sensor.model;
+        let sqrt_info = config.sensor.sqrt_info();
         let frontend = Frontend::new(FrontendSettings {
             tracked: config.frontend.tracked,
             min_tracked: config.frontend.min_tracked,
-            observation_sigma: sigma,
+            sensor,
+            observation_sqrt_info: sqrt_info,
             lm: config.frontend.lm.clone(),
         });
         let horizon = match variant.mode {
@@ -126,7 +131,8 @@ impl Estimator {
             Backend::new(BackendSettings {
                 horizon,
                 gauge_sigma: config.backend.gauge_sigma,
-                observation_sigma: sigma,
+                sensor,
+                observation_sqrt_info: sqrt_info,
                 odometry_sigma: config.odometry.enabled.then_some(config.odometry.sigma),
                 lm: config.backend.lm.clone(),
             })
@@ -140,6 +146,7 @@ impl Estimator {
             initial: Pose2::new(m.initial_pose[0], m.initial_pose[1], m.initial_pose[2]),
             last: None,
             display_window: variant.window,
+            sensor,
         }
     }
 
@@ -194,6 +201,7 @@ impl Estimator {
             window_landmarks: Vec::new(),
             tracked: track.tracked.clone(),
             observations: step.observations.clone(),
+            sensor: self.sensor,
             tracking_lost: track.lost,
             frontend: track.report.clone(),
             backend: None,

@@ -12,20 +12,21 @@
 //! tracking loss. Landmarks not yet in the map are then initialised from the pose and their
 //! observation: `l = t + R(θ) z`.
 
-use crate::backend::factors::{isotropic_sqrt_info2, Factor, Key, ObservationFactor, States};
+use crate::backend::factors::{Factor, Key, ObservationFactor, States};
 use crate::backend::linear::NormalEquations;
 use crate::backend::solver::{levenberg_marquardt, normal_equations, Ordering, SolveReport};
 use crate::config::LmConfig;
-use crate::geometry::Pose2;
+use crate::geometry::{Pose2, SensorModel};
 use crate::sim::Observation;
-use nalgebra::{Matrix3, Vector2};
+use nalgebra::{Matrix2, Matrix3, Vector2};
 use std::collections::{BTreeMap, BTreeSet};
 
 #[derive(Debug, Clone)]
 pub struct FrontendSettings {
     pub tracked: usize,
     pub min_tracked: usize,
-    pub observation_sigma: f64,
+    pub sensor: SensorModel,
+    pub observation_sqrt_info: Matrix2<f64>,
     pub lm: LmConfig,
 }
 
@@ -89,7 +90,7 @@ impl Frontend {
                 o.id,
             )
         });
-        let candidates = spread(&candidates, self.settings.tracked);
+        let candidates = spread(&candidates, &self.map, self.settings.tracked);
         let tracked: Vec<(u32, Vector2<f64>)> =
             candidates.iter().map(|o| (o.id, self.map[&o.id])).collect();
         if candidates.len() < self.settings.min_tracked {
@@ -98,7 +99,8 @@ impl Frontend {
 
         let mut states = States::default();
         states.poses.insert(0, predicted);
-        let sqrt_info = isotropic_sqrt_info2(self.settings.observation_sigma);
+        let sqrt_info = self.settings.observation_sqrt_info;
+        let model = self.settings.sensor;
         let factors: Vec<Factor> = candidates
             .iter()
             .enumerate()
@@ -109,6 +111,7 @@ impl Frontend {
                     landmark: i,
                     z: o.z,
                     sqrt_info,
+                    model,
                 })
             })
             .collect();
@@ -137,7 +140,7 @@ impl Frontend {
         for o in observations {
             *self.seen.entry(o.id).or_insert(0) += 1;
             if let std::collections::btree_map::Entry::Vacant(slot) = self.map.entry(o.id) {
-                let l = pose.transform_point(&o.z);
+                let l = self.settings.sensor.landmark(&pose, &o.z);
                 slot.insert(l);
                 initialised.insert(o.id, l);
             }
@@ -157,7 +160,7 @@ impl Frontend {
 /// Picks `n` of `candidates` (ordered by preference) that are spread out: the first, then
 /// repeatedly the one farthest from those already picked (ties to the earlier). Clustered
 /// landmarks constrain the heading poorly; spread ones constrain it well.
-fn spread<'a>(candidates: &[&'a Observation], n: usize) -> Vec<&'a Observation> {
+fn spread<'a>(candidates: &[&'a Observation], map: &BTreeMap<u32, Vector2<f64>>, n: usize) -> Vec<&'a Observation> {
     let mut picked: Vec<&Observation> = Vec::with_capacity(n.min(candidates.len()));
     let mut rest: Vec<&Observation> = candidates.to_vec();
     while picked.len() < n && !rest.is_empty() {
@@ -167,7 +170,7 @@ fn spread<'a>(candidates: &[&'a Observation], n: usize) -> Vec<&'a Observation> 
             let gap = |o: &Observation| {
                 picked
                     .iter()
-                    .map(|p| (p.z - o.z).norm_squared())
+                    .map(|p| (map[&p.id] - map[&o.id]).norm_squared())
                     .fold(f64::INFINITY, f64::min)
             };
             let mut best = 0;
@@ -198,7 +201,8 @@ mod tests {
         Frontend::new(FrontendSettings {
             tracked: 5,
             min_tracked: 2,
-            observation_sigma: 0.05,
+            sensor: SensorModel::Xy,
+            observation_sqrt_info: Matrix2::identity() / 0.05,
             lm: LmConfig::default(),
         })
     }

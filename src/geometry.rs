@@ -111,6 +111,62 @@ pub fn observe_jacobians(pose: &Pose2, landmark: &Vector2<f64>) -> (Matrix2x3<f6
     (jp, rt)
 }
 
+/// How a landmark is measured from a pose.
+///
+/// - `xy`: `z = h = R(θ)ᵀ(l − t)`, the landmark in the sensor frame.
+/// - `range_bearing`: `z = (‖h‖, atan2(h_y, h_x))`, with
+///   `∂(r, b)/∂h = [h_x/r, h_y/r; −h_y/r², h_x/r²]` chained with `∂h/∂(pose, l)`; bearing
+///   errors are wrapped into (−π, π].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SensorModel {
+    #[default]
+    Xy,
+    RangeBearing,
+}
+
+impl SensorModel {
+    /// The predicted measurement.
+    pub fn measure(self, pose: &Pose2, landmark: &Vector2<f64>) -> Vector2<f64> {
+        let h = observe(pose, landmark);
+        match self {
+            SensorModel::Xy => h,
+            SensorModel::RangeBearing => Vector2::new(h.norm(), h.y.atan2(h.x)),
+        }
+    }
+
+    /// Jacobians of [`Self::measure`] with respect to the pose and the landmark.
+    pub fn jacobians(self, pose: &Pose2, landmark: &Vector2<f64>) -> (Matrix2x3<f64>, Matrix2<f64>) {
+        let (jp, jl) = observe_jacobians(pose, landmark);
+        match self {
+            SensorModel::Xy => (jp, jl),
+            SensorModel::RangeBearing => {
+                let h = observe(pose, landmark);
+                let r2 = h.norm_squared().max(1e-18);
+                let r = r2.sqrt();
+                let d = Matrix2::new(h.x / r, h.y / r, -h.y / r2, h.x / r2);
+                (d * jp, d * jl)
+            }
+        }
+    }
+
+    /// `predicted − z`, with the bearing difference wrapped.
+    pub fn error(self, predicted: &Vector2<f64>, z: &Vector2<f64>) -> Vector2<f64> {
+        match self {
+            SensorModel::Xy => predicted - z,
+            SensorModel::RangeBearing => Vector2::new(predicted.x - z.x, wrap_angle(predicted.y - z.y)),
+        }
+    }
+
+    /// The landmark position that `z` measures from `pose` (landmark initialisation).
+    pub fn landmark(self, pose: &Pose2, z: &Vector2<f64>) -> Vector2<f64> {
+        match self {
+            SensorModel::Xy => pose.transform_point(z),
+            SensorModel::RangeBearing => pose.transform_point(&Vector2::new(z.x * z.y.cos(), z.x * z.y.sin())),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -144,6 +200,35 @@ mod tests {
         let l = Vector2::new(5.0, 4.0);
         let z = observe(&p, &l);
         assert_relative_eq!(p.transform_point(&z), l, epsilon = 1e-12);
+    }
+
+    #[test]
+    fn range_bearing_jacobians_match_central_differences_and_wrap() {
+        let m = SensorModel::RangeBearing;
+        // A landmark behind the robot: bearing near ±π, where wrapping matters.
+        let p = Pose2::new(1.0, 2.0, 0.3);
+        let l = p.transform_point(&Vector2::new(-2.0, 0.01));
+        let (jp, jl) = m.jacobians(&p, &l);
+        let z = m.measure(&p, &l);
+        let h = 1e-6;
+        for k in 0..3 {
+            let mut d = Vector3::zeros();
+            d[k] = h;
+            let num = m.error(&m.measure(&p.boxplus(&d), &l), &z) - m.error(&m.measure(&p.boxplus(&(-d)), &l), &z);
+            assert_relative_eq!(jp.column(k).into_owned(), num / (2.0 * h), epsilon = 1e-7);
+        }
+        for k in 0..2 {
+            let mut d = Vector2::zeros();
+            d[k] = h;
+            let num = m.error(&m.measure(&p, &(l + d)), &z) - m.error(&m.measure(&p, &(l - d)), &z);
+            assert_relative_eq!(jl.column(k).into_owned(), num / (2.0 * h), epsilon = 1e-7);
+        }
+        // Bearings just either side of π differ by a small wrapped error.
+        let e = m.error(&Vector2::new(1.0, PI - 0.01), &Vector2::new(1.0, -PI + 0.01));
+        assert_relative_eq!(e.y, -0.02, epsilon = 1e-12);
+        // The inverse model gives the landmark back.
+        assert_relative_eq!(m.landmark(&p, &z), l, epsilon = 1e-12);
+        assert_relative_eq!(SensorModel::Xy.landmark(&p, &SensorModel::Xy.measure(&p, &l)), l, epsilon = 1e-12);
     }
 
     #[test]

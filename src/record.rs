@@ -623,7 +623,7 @@ fn log_world(
             &LineStrips2D::new(
                 s.observations
                     .iter()
-                    .map(|o| vec![origin, xy(&est.transform_point(&o.z))]),
+                    .map(|o| vec![origin, xy(&s.sensor.landmark(est, &o.z))]),
             )
             .with_colors([OBSERVATION])
             .with_radii([0.008f32]) as &dyn AsComponents,

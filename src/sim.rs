@@ -3,7 +3,7 @@
 //! dataset would, with ground truth attached.
 
 use crate::config::{Config, TrajectoryKind, WorldKind};
-use crate::geometry::{observe, wrap_angle, Pose2};
+use crate::geometry::{observe, wrap_angle, Pose2, SensorModel};
 use nalgebra::{Vector2, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -168,7 +168,11 @@ impl Simulation {
         let mut rng = StdRng::seed_from_u64(config.seed);
         let mut miss_rng = stream(config.seed, MISS_STREAM);
         let mut odo_rng = stream(config.seed, ODOMETRY_STREAM);
-        let noise = Normal::new(0.0, s.noise_sigma).expect("validated: sigma > 0");
+        let [s0, s1] = s.sigmas();
+        let noise = [
+            Normal::new(0.0, s0).expect("validated: sigma > 0"),
+            Normal::new(0.0, s1).expect("validated: sigma > 0"),
+        ];
         let odo = &config.odometry;
         let odo_noise = odo
             .sigma
@@ -193,11 +197,13 @@ impl Simulation {
                     })
                     .filter(|_| s.p_miss == 0.0 || miss_rng.random::<f64>() >= s.p_miss)
                     .map(|l| {
-                        let v = Vector2::new(noise.sample(&mut rng), noise.sample(&mut rng));
-                        Observation {
-                            id: l.id,
-                            z: observe(pose, &l.position) + v,
-                        }
+                        let v = Vector2::new(noise[0].sample(&mut rng), noise[1].sample(&mut rng));
+                        let z = s.model.measure(pose, &l.position) + v;
+                        let z = match s.model {
+                            SensorModel::Xy => z,
+                            SensorModel::RangeBearing => Vector2::new(z.x, wrap_angle(z.y)),
+                        };
+                        Observation { id: l.id, z }
                     })
                     .collect();
                 let odometry = (odo.enabled && index > 0).then(|| {

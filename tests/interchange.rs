@@ -36,7 +36,7 @@ fn g2o_export_then_solve_gives_the_full_batch_optimum() {
         let mut batch = Final(Vec::new());
         run_variant(&e, &Variant::builtin(Mode::FullBatch, 20), &sim, &mut batch);
 
-        let graph = graph_of_run(&e, &sim);
+        let graph = graph_of_run(&e, &sim).unwrap();
         let mut text = Vec::new();
         graph.write_g2o(&mut text).unwrap();
         let parsed =

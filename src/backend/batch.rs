@@ -16,9 +16,13 @@ use nalgebra::{Cholesky, Matrix2, Matrix3, Vector2};
 use std::collections::{BTreeMap, BTreeSet};
 
 /// The graph of a run: pose `k` is vertex `k`; landmark ID `i` is vertex `poses + i`. The
-/// first pose is fixed (the known initial pose).
-pub fn graph_of_run(experiment: &Experiment, sim: &Simulation) -> Graph {
+/// first pose is fixed (the known initial pose). g2o's `EDGE_SE2_XY` holds x/y measurements,
+/// so only the x/y sensor model can be exported.
+pub fn graph_of_run(experiment: &Experiment, sim: &Simulation) -> Result<Graph, String> {
     let config = &experiment.config;
+    if config.sensor.model != crate::geometry::SensorModel::Xy {
+        return Err("g2o export needs sensor.model = \"xy\" (EDGE_SE2_XY holds x/y measurements)".into());
+    }
     let frontend = Variant::builtin(Mode::FrontendOnly, config.backend.window);
     let mut estimator = Estimator::new(config, &frontend);
     let mut poses = Vec::with_capacity(sim.steps.len());
@@ -61,7 +65,7 @@ pub fn graph_of_run(experiment: &Experiment, sim: &Simulation) -> Graph {
         .into_iter()
         .map(|(id, l)| (offset + id as usize, l))
         .collect();
-    graph
+    Ok(graph)
 }
 
 /// Outcome of a batch solve.
@@ -95,6 +99,7 @@ pub fn solve_graph(graph: &Graph, lm: &crate::config::LmConfig) -> Result<BatchS
             pose: e.pose,
             landmark: e.landmark,
             z: e.xy,
+            model: crate::geometry::SensorModel::Xy,
             sqrt_info: sqrt_info(&e.information)
                 .ok_or("observation information is not positive definite")?,
         }));

@@ -4,7 +4,7 @@
 //! `S` is the square root of the information matrix (`SᵀS = Σ⁻¹`), so the objective is
 //! `χ² = Σ ‖rᵢ‖²` with no further weighting.
 
-use crate::geometry::{observe, observe_jacobians, Pose2};
+use crate::geometry::{Pose2, SensorModel};
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2, Vector3};
 use std::collections::BTreeMap;
 
@@ -114,13 +114,28 @@ pub enum FactorKind {
     Prior,
 }
 
-/// A landmark measured from a pose: `r = S (R(θ)ᵀ(l − t) − z)`.
+/// A landmark measured from a pose: `r = S (h(p, l) ⊟ z)` with the sensor model's `h`
+/// (x/y in the sensor frame, or range and bearing).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ObservationFactor {
     pub pose: usize,
     pub landmark: usize,
     pub z: Vector2<f64>,
     pub sqrt_info: Matrix2<f64>,
+    pub model: SensorModel,
+}
+
+impl ObservationFactor {
+    /// Whitened residual at `(pose, l)`.
+    pub fn residual_at(&self, pose: &Pose2, l: &Vector2<f64>) -> Vector2<f64> {
+        self.sqrt_info * self.model.error(&self.model.measure(pose, l), &self.z)
+    }
+
+    /// Whitened Jacobians at `(pose, l)`.
+    pub fn jacobians_at(&self, pose: &Pose2, l: &Vector2<f64>) -> (nalgebra::Matrix2x3<f64>, Matrix2<f64>) {
+        let (jp, jl) = self.model.jacobians(pose, l);
+        (self.sqrt_info * jp, self.sqrt_info * jl)
+    }
 }
 
 /// Odometry between consecutive poses: `r = S (between(xᵢ, xⱼ) ⊟ z)` with
@@ -246,8 +261,7 @@ impl Factor {
     pub fn residual(&self, states: &States) -> DVector<f64> {
         match self {
             Factor::Observation(f) => {
-                let r = f.sqrt_info
-                    * (observe(&states.pose(f.pose), &states.landmark(f.landmark)) - f.z);
+                let r = f.residual_at(&states.pose(f.pose), &states.landmark(f.landmark));
                 DVector::from_column_slice(r.as_slice())
             }
             Factor::Odometry(f) => {
@@ -284,10 +298,7 @@ impl Factor {
         let states = jacobian_states;
         let jacobians = match self {
             Factor::Observation(f) => {
-                let (jp, jl) =
-                    observe_jacobians(&states.pose(f.pose), &states.landmark(f.landmark));
-                let jp = f.sqrt_info * jp;
-                let jl = f.sqrt_info * jl;
+                let (jp, jl) = f.jacobians_at(&states.pose(f.pose), &states.landmark(f.landmark));
                 vec![
                     (
                         Key::Pose(f.pose),
@@ -389,6 +400,7 @@ mod tests {
             landmark: 0,
             z: Vector2::new(0.3, -0.4),
             sqrt_info: Matrix2::new(20.0, 3.0, 0.0, 15.0),
+            model: SensorModel::Xy,
         });
         check_jacobians(&f, &states());
     }
@@ -400,6 +412,18 @@ mod tests {
             to: 1,
             z: Vector3::new(0.9, 0.4, 2.3),
             sqrt_info: Matrix3::new(10.0, 1.0, 0.0, 0.0, 8.0, 2.0, 0.0, 0.0, 30.0),
+        });
+        check_jacobians(&f, &states());
+    }
+
+    #[test]
+    fn range_bearing_observation_jacobians_match_central_differences() {
+        let f = Factor::Observation(ObservationFactor {
+            pose: 0,
+            landmark: 0,
+            z: Vector2::new(1.5, 3.1),
+            sqrt_info: Matrix2::new(10.0, 0.0, 0.0, 50.0),
+            model: SensorModel::RangeBearing,
         });
         check_jacobians(&f, &states());
     }
@@ -449,6 +473,7 @@ mod tests {
                 landmark: 0,
                 z: Vector2::new(0.1, 0.0),
                 sqrt_info: isotropic_sqrt_info2(sigma),
+                model: SensorModel::Xy,
             })
         };
         assert_relative_eq!(f(0.05).chi2(&s), f(0.1).chi2(&s) * 4.0, epsilon = 1e-12);

@@ -18,7 +18,6 @@
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
 use super::linear::{NormalEquations, SymbolicCache};
 use crate::config::LmConfig;
-use crate::geometry::{observe, observe_jacobians};
 use std::collections::{BTreeMap, BTreeSet};
 
 /// Why a solve ended.
@@ -158,11 +157,9 @@ pub fn normal_equations_fej(
             if po.is_none() && lo.is_none() {
                 continue;
             }
-            let pose = states.pose(o.pose);
-            let l = states.landmark(o.landmark);
-            let (jp, jl) = observe_jacobians(&js.pose(o.pose), &js.landmark(o.landmark));
-            let r = o.sqrt_info * (observe(&pose, &l) - o.z);
-            ne.add_observation(po, lo, &(o.sqrt_info * jp), &(o.sqrt_info * jl), &r);
+            let (jp, jl) = o.jacobians_at(&js.pose(o.pose), &js.landmark(o.landmark));
+            let r = o.residual_at(&states.pose(o.pose), &states.landmark(o.landmark));
+            ne.add_observation(po, lo, &jp, &jl, &r);
             continue;
         }
         let lin = f.linearize_at(states, js);
@@ -320,6 +317,7 @@ mod tests {
                 landmark: i,
                 z: observe(&truth, l),
                 sqrt_info: isotropic_sqrt_info2(0.05),
+                model: crate::geometry::SensorModel::Xy,
             }));
         }
         let fixed = (0..lms.len()).map(Key::Landmark).collect();

@@ -11,13 +11,13 @@
 //! A landmark ID observed again after its state left gets a new state.
 
 use super::factors::{
-    diagonal_sqrt_info3, isotropic_sqrt_info2, Factor, Key, LinearizationPoints, ObservationFactor,
+    diagonal_sqrt_info3, Factor, Key, LinearizationPoints, ObservationFactor,
     OdometryFactor, PosePriorFactor, States,
 };
 use super::marginalize::marginalize_fej;
 use super::solver::{levenberg_marquardt_fej, normal_equations_fej, Ordering, SolveReport};
 use crate::config::LmConfig;
-use crate::geometry::Pose2;
+use crate::geometry::{Pose2, SensorModel};
 use crate::sim::Observation;
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
 use std::collections::{BTreeMap, BTreeSet};
@@ -57,7 +57,9 @@ pub enum Retire {
 pub struct BackendSettings {
     pub horizon: Horizon,
     pub gauge_sigma: [f64; 3],
-    pub observation_sigma: f64,
+    /// The sensor model and the square root of its information.
+    pub sensor: SensorModel,
+    pub observation_sqrt_info: Matrix2<f64>,
     /// Standard deviations of odometry factors (`None`: no odometry factors).
     pub odometry_sigma: Option<[f64; 3]>,
     pub lm: LmConfig,
@@ -205,7 +207,8 @@ impl Backend {
             }));
         }
         self.states.poses.insert(step, pose);
-        let sqrt_info = isotropic_sqrt_info2(self.settings.observation_sigma);
+        let sqrt_info = self.settings.observation_sqrt_info;
+        let model = self.settings.sensor;
         for o in observations {
             let state = match self.active.get(&o.id) {
                 Some(&s) => s,
@@ -213,7 +216,7 @@ impl Backend {
                     let init = new_landmarks
                         .get(&o.id)
                         .copied()
-                        .unwrap_or_else(|| pose.transform_point(&o.z));
+                        .unwrap_or_else(|| model.landmark(&pose, &o.z));
                     let s = self.next_landmark;
                     self.next_landmark += 1;
                     self.states.landmarks.insert(s, init);
@@ -234,6 +237,7 @@ impl Backend {
                     landmark: state,
                     z: o.z,
                     sqrt_info,
+                    model,
                 }));
         }
     }
