@@ -5,7 +5,6 @@ use crate::error::{Error, Result};
 use crate::metrics::RunSummary;
 use crate::record::{self, OpenOptions, Recorder, Recording, Target};
 use crate::runner::{run_variant, Observer};
-use crate::sim::Simulation;
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write as _;
@@ -50,9 +49,10 @@ pub enum Command {
         #[arg(long, value_enum)]
         format: ExportFormat,
     },
-    /// Solve a g2o file (VERTEX_SE2, VERTEX_XY, EDGE_SE2, EDGE_SE2_XY, FIX) with the batch solver.
+    /// Solve a g2o file (VERTEX_SE2, VERTEX_XY, EDGE_SE2, EDGE_SE2_XY, FIX), or the whole
+    /// source of an experiment from the odometry initial guess, with the batch solver.
     Solve {
-        /// The g2o file.
+        /// A g2o file, or an experiment (.toml).
         file: PathBuf,
         /// LM iteration limit.
         #[arg(long, default_value_t = 100)]
@@ -168,6 +168,11 @@ pub fn main_with(cli: Cli) -> Result<()> {
         } => solve(&file, max_iterations, out.as_deref()),
         Command::Montecarlo { common, runs, jobs } => {
             let e = common.load()?;
+            if e.config.dataset.is_some() {
+                return Err(Error::Usage(
+                    "montecarlo draws new noise per seed; a dataset experiment has one draw (use run or ablate)".into(),
+                ));
+            }
             if runs == 0 {
                 return Err(Error::Usage("--runs must be at least 1".into()));
             }
@@ -183,9 +188,9 @@ pub fn main_with(cli: Cli) -> Result<()> {
 
 fn export(common: &Common, variant: Option<&str>, format: ExportFormat) -> Result<()> {
     use crate::export::write_tum;
-    let e = common.load()?;
+    let mut e = common.load()?;
     let dir = common.out_dir(&e);
-    let sim = Simulation::new(&e.config);
+    let (sim, _) = crate::runner::load_source(&mut e)?;
     let mut written = Vec::new();
     match format {
         ExportFormat::G2o => {
@@ -281,19 +286,31 @@ fn create_dir(dir: &Path) -> Result<()> {
 
 fn solve(file: &Path, max_iterations: usize, out: Option<&Path>) -> Result<()> {
     use crate::export::{FormatError, Graph};
-    let graph = Graph::load_g2o(file).map_err(|e| match e {
-        FormatError::Malformed {
-            path,
-            line,
-            message,
-        } => Error::Parse {
-            path,
-            line,
-            column: 1,
-            message,
-        },
-        FormatError::Io { path, source } => Error::Read { path, source },
-    })?;
+    let graph = if file.extension().is_some_and(|x| x == "toml") {
+        // An experiment: the graph of its source with the odometry initial guess.
+        let mut e = Experiment::load(file)?;
+        let (source, _) = crate::runner::load_source(&mut e)?;
+        let p = e.config.motion.initial_pose;
+        crate::dataset::source::odometry_graph(
+            &e.config,
+            &source,
+            crate::geometry::Pose2::new(p[0], p[1], p[2]),
+        )
+    } else {
+        Graph::load_g2o(file).map_err(|e| match e {
+            FormatError::Malformed {
+                path,
+                line,
+                message,
+            } => Error::Parse {
+                path,
+                line,
+                column: 1,
+                message,
+            },
+            FormatError::Io { path, source } => Error::Read { path, source },
+        })?
+    };
     if max_iterations == 0 {
         return Err(Error::Usage("--max-iterations must be at least 1".into()));
     }
@@ -518,7 +535,9 @@ fn execute(
         source,
     })?;
 
-    let sim = Simulation::new(&e.config);
+    let mut e = e.clone();
+    let (sim, notes) = crate::runner::load_source(&mut e)?;
+    let e = &e;
     let config_toml = e.resolved_toml();
     let names: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
     let seed = e.config.seed;
@@ -593,6 +612,7 @@ fn execute(
         }
         let mut recorder = Recorder::new(targets, !common.no_timing);
         recorder.log_static(&sim.landmarks);
+        recorder.log_notes(&notes);
         bar.set_prefix(v.name.clone());
         let mut observer = Progress {
             recorder: &mut recorder,

@@ -15,7 +15,9 @@ use std::path::{Path, PathBuf};
 pub struct Config {
     /// Seed of the measurement noise; every variant of a run sees the same draws.
     pub seed: u64,
+    #[serde(default)]
     pub world: WorldConfig,
+    #[serde(default)]
     pub motion: MotionConfig,
     pub sensor: SensorConfig,
     pub frontend: FrontendConfig,
@@ -23,6 +25,9 @@ pub struct Config {
     pub variants: VariantsConfig,
     #[serde(default)]
     pub odometry: OdometryConfig,
+    /// A real dataset as the source of steps, instead of the simulator (`[world]` and the
+    /// motion model are then unused).
+    pub dataset: Option<DatasetConfig>,
     #[serde(default)]
     pub metrics: MetricsConfig,
     #[serde(default)]
@@ -40,6 +45,44 @@ pub struct OdometryConfig {
     pub sigma: [f64; 3],
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DatasetKind {
+    /// Victoria Park in iSAM's text format (x/y observations, odometry, no ground truth).
+    VictoriaPark,
+    /// UTIAS MRCLAM dataset 6 (range-bearing, velocity commands, Vicon ground truth).
+    Mrclam,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetConfig {
+    pub kind: DatasetKind,
+    /// Folder holding `victoria_park/` and `mrclam6/` (default: `SWSLAM_DATA_DIR`, else
+    /// `../shared/datasets`).
+    pub dir: Option<PathBuf>,
+    /// MRCLAM robot, 1 to 5.
+    #[serde(default = "default_robot")]
+    pub robot: u32,
+    /// Use only the first steps.
+    pub max_steps: Option<usize>,
+    /// MRCLAM: standard deviations of the commanded speed (m/s) and turn rate (rad/s).
+    #[serde(default = "default_sigma_v")]
+    pub sigma_v: f64,
+    #[serde(default = "default_sigma_omega")]
+    pub sigma_omega: f64,
+}
+
+fn default_robot() -> u32 {
+    1
+}
+fn default_sigma_v() -> f64 {
+    0.05
+}
+fn default_sigma_omega() -> f64 {
+    0.1
+}
+
 /// Evaluation settings.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -54,9 +97,10 @@ impl Default for MetricsConfig {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum WorldKind {
+    #[default]
     /// Landmarks on a regular grid; the landmark at grid index (i, j) has ID `i * ny + j`.
     Grid,
     /// Uniformly random landmarks over the area with a given density.
@@ -65,7 +109,7 @@ pub enum WorldKind {
     Csv,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct WorldConfig {
     pub kind: WorldKind,
@@ -124,6 +168,21 @@ pub struct MotionConfig {
 
 fn default_dt() -> f64 {
     1.0
+}
+
+impl Default for MotionConfig {
+    /// Used by dataset experiments, whose motion comes from the data.
+    fn default() -> Self {
+        Self {
+            initial_pose: [0.0; 3],
+            control: [0.0; 3],
+            steps: 1,
+            dt: default_dt(),
+            trajectory: TrajectoryKind::Circle,
+            waypoints: Vec::new(),
+            noise_sigma: [0.0; 3],
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -520,6 +579,20 @@ impl Experiment {
             }
         };
 
+        if let Some(d) = &c.dataset {
+            if !(1..=5).contains(&d.robot) {
+                return Err(self.invalid(
+                    "dataset.robot",
+                    format!("{} is not a robot of MRCLAM (1 to 5)", d.robot),
+                ));
+            }
+            positive("dataset.sigma_v", d.sigma_v)?;
+            positive("dataset.sigma_omega", d.sigma_omega)?;
+            if d.max_steps == Some(0) {
+                return Err(self.invalid("dataset.max_steps", "must be at least 1"));
+            }
+        }
+        let simulated = c.dataset.is_none();
         let w = &c.world;
         let need = |key: &str, v: Option<()>| -> Result<()> {
             v.ok_or_else(|| {
@@ -529,7 +602,7 @@ impl Experiment {
                 )
             })
         };
-        if matches!(w.kind, WorldKind::Grid | WorldKind::Random) {
+        if simulated && matches!(w.kind, WorldKind::Grid | WorldKind::Random) {
             need("world.x_range", w.x_range.map(|_| ()))?;
             need("world.y_range", w.y_range.map(|_| ()))?;
             for (key, r) in [("world.x_range", w.x_range), ("world.y_range", w.y_range)] {
@@ -547,6 +620,7 @@ impl Experiment {
             _ => 0.0,
         };
         let count = match w.kind {
+            _ if !simulated => 0.0,
             WorldKind::Grid => {
                 need("world.spacing", w.spacing.map(|_| ()))?;
                 let spacing = w.spacing.unwrap_or_default();

@@ -237,7 +237,7 @@ impl Estimator {
             step.index,
             track.pose,
             &step.observations,
-            step.odometry,
+            step.odometry.map(|u| (u, step.odometry_sqrt_info)),
             &track.initialised,
         );
         let report = backend.solve();

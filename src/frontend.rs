@@ -160,7 +160,11 @@ impl Frontend {
 /// Picks `n` of `candidates` (ordered by preference) that are spread out: the first, then
 /// repeatedly the one farthest from those already picked (ties to the earlier). Clustered
 /// landmarks constrain the heading poorly; spread ones constrain it well.
-fn spread<'a>(candidates: &[&'a Observation], map: &BTreeMap<u32, Vector2<f64>>, n: usize) -> Vec<&'a Observation> {
+fn spread<'a>(
+    candidates: &[&'a Observation],
+    map: &BTreeMap<u32, Vector2<f64>>,
+    n: usize,
+) -> Vec<&'a Observation> {
     let mut picked: Vec<&Observation> = Vec::with_capacity(n.min(candidates.len()));
     let mut rest: Vec<&Observation> = candidates.to_vec();
     while picked.len() < n && !rest.is_empty() {

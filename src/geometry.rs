@@ -136,7 +136,11 @@ impl SensorModel {
     }
 
     /// Jacobians of [`Self::measure`] with respect to the pose and the landmark.
-    pub fn jacobians(self, pose: &Pose2, landmark: &Vector2<f64>) -> (Matrix2x3<f64>, Matrix2<f64>) {
+    pub fn jacobians(
+        self,
+        pose: &Pose2,
+        landmark: &Vector2<f64>,
+    ) -> (Matrix2x3<f64>, Matrix2<f64>) {
         let (jp, jl) = observe_jacobians(pose, landmark);
         match self {
             SensorModel::Xy => (jp, jl),
@@ -154,7 +158,9 @@ impl SensorModel {
     pub fn error(self, predicted: &Vector2<f64>, z: &Vector2<f64>) -> Vector2<f64> {
         match self {
             SensorModel::Xy => predicted - z,
-            SensorModel::RangeBearing => Vector2::new(predicted.x - z.x, wrap_angle(predicted.y - z.y)),
+            SensorModel::RangeBearing => {
+                Vector2::new(predicted.x - z.x, wrap_angle(predicted.y - z.y))
+            }
         }
     }
 
@@ -162,7 +168,9 @@ impl SensorModel {
     pub fn landmark(self, pose: &Pose2, z: &Vector2<f64>) -> Vector2<f64> {
         match self {
             SensorModel::Xy => pose.transform_point(z),
-            SensorModel::RangeBearing => pose.transform_point(&Vector2::new(z.x * z.y.cos(), z.x * z.y.sin())),
+            SensorModel::RangeBearing => {
+                pose.transform_point(&Vector2::new(z.x * z.y.cos(), z.x * z.y.sin()))
+            }
         }
     }
 }
@@ -214,7 +222,8 @@ mod tests {
         for k in 0..3 {
             let mut d = Vector3::zeros();
             d[k] = h;
-            let num = m.error(&m.measure(&p.boxplus(&d), &l), &z) - m.error(&m.measure(&p.boxplus(&(-d)), &l), &z);
+            let num = m.error(&m.measure(&p.boxplus(&d), &l), &z)
+                - m.error(&m.measure(&p.boxplus(&(-d)), &l), &z);
             assert_relative_eq!(jp.column(k).into_owned(), num / (2.0 * h), epsilon = 1e-7);
         }
         for k in 0..2 {
@@ -224,11 +233,18 @@ mod tests {
             assert_relative_eq!(jl.column(k).into_owned(), num / (2.0 * h), epsilon = 1e-7);
         }
         // Bearings just either side of π differ by a small wrapped error.
-        let e = m.error(&Vector2::new(1.0, PI - 0.01), &Vector2::new(1.0, -PI + 0.01));
+        let e = m.error(
+            &Vector2::new(1.0, PI - 0.01),
+            &Vector2::new(1.0, -PI + 0.01),
+        );
         assert_relative_eq!(e.y, -0.02, epsilon = 1e-12);
         // The inverse model gives the landmark back.
         assert_relative_eq!(m.landmark(&p, &z), l, epsilon = 1e-12);
-        assert_relative_eq!(SensorModel::Xy.landmark(&p, &SensorModel::Xy.measure(&p, &l)), l, epsilon = 1e-12);
+        assert_relative_eq!(
+            SensorModel::Xy.landmark(&p, &SensorModel::Xy.measure(&p, &l)),
+            l,
+            epsilon = 1e-12
+        );
     }
 
     #[test]

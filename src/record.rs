@@ -420,6 +420,21 @@ impl Recorder {
         }
     }
 
+    /// Logs notes about the source at step 0.
+    pub fn log_notes(&mut self, notes: &[String]) {
+        self.each(|rec, p| {
+            rec.set_time_sequence("step", 0);
+            rec.set_duration_secs("time", 0.0);
+            for n in notes {
+                rec.log(
+                    format!("{p}log"),
+                    &TextLog::new(n.as_str()).with_level(TextLogLevel::INFO),
+                )?;
+            }
+            Ok(())
+        });
+    }
+
     /// Logs one step.
     pub fn log_step(&mut self, s: &Snapshot, m: &StepMetrics) {
         let step = s.step;

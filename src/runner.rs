@@ -18,6 +18,33 @@ impl<F: FnMut(&Snapshot, &StepMetrics)> Observer for F {
     }
 }
 
+/// The steps of an experiment: simulated, or read from its dataset (which also sets the
+/// known initial pose). Returns notes worth logging.
+pub fn load_source(experiment: &mut Experiment) -> crate::Result<(Simulation, Vec<String>)> {
+    if experiment.config.dataset.is_none() {
+        return Ok((Simulation::new(&experiment.config), Vec::new()));
+    }
+    use crate::dataset::DatasetError;
+    let loaded = crate::dataset::source::load(&experiment.config).map_err(|e| match e {
+        DatasetError::Malformed {
+            path,
+            line,
+            message,
+        } => crate::Error::Parse {
+            path,
+            line,
+            column: 1,
+            message,
+        },
+        DatasetError::Io { path, source } => crate::Error::Read { path, source },
+        e @ DatasetError::MissingDir { .. } => crate::Error::Usage(e.to_string()),
+    })?;
+    let p = loaded.initial;
+    experiment.config.motion.initial_pose = [p.x, p.y, p.theta];
+    experiment.config.motion.steps = loaded.source.steps.len();
+    Ok((loaded.source, loaded.notes))
+}
+
 /// Runs one variant over a simulation.
 pub fn run_variant(
     experiment: &Experiment,

@@ -32,6 +32,9 @@ pub struct Step {
     /// Measured motion from the previous pose, in its frame (absent at step 0 and when
     /// odometry is off).
     pub odometry: Option<Vector3<f64>>,
+    /// Square root of the odometry information, when the source knows it (otherwise the
+    /// experiment's `odometry.sigma` applies).
+    pub odometry_sqrt_info: Option<nalgebra::Matrix3<f64>>,
     pub observations: Vec<Observation>,
     pub truth: Option<Pose2>,
 }
@@ -218,6 +221,7 @@ impl Simulation {
                     index,
                     time: index as f64 * config.motion.dt,
                     odometry,
+                    odometry_sqrt_info: None,
                     observations,
                     truth: Some(*pose),
                 }

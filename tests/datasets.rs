@@ -141,3 +141,62 @@ fn mrclam_all_robots_load() {
         Err(DatasetError::Io { .. })
     ));
 }
+
+/// Runs a dataset experiment with `max_steps` through the estimator.
+fn run_dataset(
+    file: &str,
+    max_steps: usize,
+    mode: swslam::config::Mode,
+) -> swslam::metrics::RunSummary {
+    let mut e = swslam::config::Experiment::load(std::path::Path::new(file)).unwrap();
+    if let Some(d) = e.config.dataset.as_mut() {
+        d.max_steps = Some(max_steps);
+    }
+    let (source, notes) = swslam::runner::load_source(&mut e).unwrap();
+    assert!(!notes.is_empty());
+    assert_eq!(source.steps.len(), max_steps);
+    let v = swslam::config::Variant::builtin(mode, e.config.backend.window);
+    swslam::runner::run_variant(
+        &e,
+        &v,
+        &source,
+        &mut |s: &swslam::estimator::Snapshot, _: &swslam::metrics::StepMetrics| {
+            assert!(s.estimate.is_finite());
+        },
+    )
+}
+
+#[test]
+fn victoria_park_runs_as_a_step_source_against_the_batch_reference() {
+    if data_dir("victoria_park_runs_as_a_step_source_against_the_batch_reference").is_none() {
+        return;
+    }
+    // The reference is the batch solution of these steps; the full batch run ends on it.
+    let batch = run_dataset(
+        "experiments/victoria_park.toml",
+        300,
+        swslam::config::Mode::FullBatch,
+    );
+    assert!(batch.final_position_rmse < 0.05, "{batch:?}");
+    let window = run_dataset(
+        "experiments/victoria_park.toml",
+        300,
+        swslam::config::Mode::WindowPrior,
+    );
+    assert!(window.online_position_rmse.is_finite());
+}
+
+#[test]
+fn mrclam_runs_as_a_step_source_against_vicon() {
+    if data_dir("mrclam_runs_as_a_step_source_against_vicon").is_none() {
+        return;
+    }
+    let batch = run_dataset(
+        "experiments/mrclam.toml",
+        300,
+        swslam::config::Mode::FullBatch,
+    );
+    // Range-bearing SLAM on the real data stays within a metre of Vicon.
+    assert!(batch.final_position_rmse < 1.0, "{batch:?}");
+    assert!(batch.mean_pose_nees.is_finite());
+}

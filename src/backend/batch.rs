@@ -21,7 +21,9 @@ use std::collections::{BTreeMap, BTreeSet};
 pub fn graph_of_run(experiment: &Experiment, sim: &Simulation) -> Result<Graph, String> {
     let config = &experiment.config;
     if config.sensor.model != crate::geometry::SensorModel::Xy {
-        return Err("g2o export needs sensor.model = \"xy\" (EDGE_SE2_XY holds x/y measurements)".into());
+        return Err(
+            "g2o export needs sensor.model = \"xy\" (EDGE_SE2_XY holds x/y measurements)".into(),
+        );
     }
     let frontend = Variant::builtin(Mode::FrontendOnly, config.backend.window);
     let mut estimator = Estimator::new(config, &frontend);

@@ -132,7 +132,11 @@ impl ObservationFactor {
     }
 
     /// Whitened Jacobians at `(pose, l)`.
-    pub fn jacobians_at(&self, pose: &Pose2, l: &Vector2<f64>) -> (nalgebra::Matrix2x3<f64>, Matrix2<f64>) {
+    pub fn jacobians_at(
+        &self,
+        pose: &Pose2,
+        l: &Vector2<f64>,
+    ) -> (nalgebra::Matrix2x3<f64>, Matrix2<f64>) {
         let (jp, jl) = self.model.jacobians(pose, l);
         (self.sqrt_info * jp, self.sqrt_info * jl)
     }

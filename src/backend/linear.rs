@@ -195,7 +195,9 @@ impl NormalEquations {
     /// Normal equations over `pose_dim` pose dimensions followed by `dim − pose_dim`
     /// landmark dimensions; `structured` is false when some factor couples landmarks.
     pub fn new(dim: usize, pose_dim: usize, structured: bool) -> Self {
-        debug_assert!(!structured || (pose_dim.is_multiple_of(3) && (dim - pose_dim).is_multiple_of(2)));
+        debug_assert!(
+            !structured || (pose_dim.is_multiple_of(3) && (dim - pose_dim).is_multiple_of(2))
+        );
         let storage = if structured {
             Storage::Schur {
                 poses: PoseMatrix::new(pose_dim / 3),

@@ -11,8 +11,8 @@
 //! A landmark ID observed again after its state left gets a new state.
 
 use super::factors::{
-    diagonal_sqrt_info3, Factor, Key, LinearizationPoints, ObservationFactor,
-    OdometryFactor, PosePriorFactor, States,
+    diagonal_sqrt_info3, Factor, Key, LinearizationPoints, ObservationFactor, OdometryFactor,
+    PosePriorFactor, States,
 };
 use super::marginalize::marginalize_fej;
 use super::solver::{levenberg_marquardt_fej, normal_equations_fej, Ordering, SolveReport};
@@ -186,17 +186,17 @@ impl Backend {
         step: usize,
         pose: Pose2,
         observations: &[Observation],
-        odometry: Option<Vector3<f64>>,
+        odometry: Option<(Vector3<f64>, Option<Matrix3<f64>>)>,
         new_landmarks: &BTreeMap<u32, Vector2<f64>>,
     ) {
-        if let (Some(z), Some(sigma), Some((prev, _))) =
+        if let (Some((z, sqrt)), Some(sigma), Some((prev, _))) =
             (odometry, self.settings.odometry_sigma, self.latest())
         {
             self.observations.push(Factor::Odometry(OdometryFactor {
                 from: prev,
                 to: step,
                 z,
-                sqrt_info: diagonal_sqrt_info3(sigma),
+                sqrt_info: sqrt.unwrap_or_else(|| diagonal_sqrt_info3(sigma)),
             }));
         }
         if self.states.poses.is_empty() && self.retired.is_empty() {

@@ -12,6 +12,7 @@
 use std::path::{Path, PathBuf};
 
 pub mod mrclam;
+pub mod source;
 pub mod victoria;
 
 /// Environment variable naming the folder that holds `victoria_park/` and `mrclam6/`.

@@ -1,0 +1,375 @@
+//! Datasets as step sources: the same [`Step`]s the simulator produces, so every variant,
+//! the metrics and the recordings work on real data unchanged.
+//!
+//! - Victoria Park: each pose of the odometry chain is a step; `ODOMETRY` lines are its
+//!   odometry (front-end prediction and back-end factors), `LANDMARK` lines its x/y
+//!   observations. There is no ground truth: the reference is the batch solution of the
+//!   whole dataset from the odometry initial guess, and it stands in for the truth.
+//! - UTIAS MRCLAM: each measurement time of the chosen robot is a step; its range-bearing
+//!   measurements are the observations, and the velocity commands since the previous step,
+//!   integrated, are the odometry with their propagated covariance. Vicon ground truth,
+//!   interpolated at the step time, is the truth; the surveyed landmarks are the true map.
+
+use super::mrclam::{integrate_odometry, Mrclam, TimedPose};
+use super::victoria::VictoriaPark;
+use super::DatasetError;
+use crate::backend::batch::solve_graph;
+use crate::config::{Config, DatasetKind, LmConfig};
+use crate::export::{Graph, ObservationEdge, OdometryEdge};
+use crate::geometry::{wrap_angle, Pose2};
+use crate::sim::{Landmark, Observation, Simulation, Step};
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+use std::collections::BTreeMap;
+
+/// What a dataset source adds to the steps.
+#[derive(Debug, Clone)]
+pub struct Loaded {
+    pub source: Simulation,
+    /// The known initial pose.
+    pub initial: Pose2,
+    /// Notes for the log (what was dropped, where the reference comes from).
+    pub notes: Vec<String>,
+}
+
+/// Loads the configured dataset into steps.
+pub fn load(config: &Config) -> Result<Loaded, DatasetError> {
+    let d = config
+        .dataset
+        .as_ref()
+        .expect("load is only called for dataset experiments");
+    let dir = match &d.dir {
+        Some(dir) => dir.clone(),
+        None => super::require_data_dir()?,
+    };
+    if !dir.is_dir() {
+        return Err(DatasetError::MissingDir { dir });
+    }
+    let mut loaded = match d.kind {
+        DatasetKind::VictoriaPark => victoria(
+            config,
+            &VictoriaPark::load(&dir.join("victoria_park/victoria_park.txt"))?,
+        )?,
+        DatasetKind::Mrclam => {
+            let m = dir.join("mrclam6");
+            mrclam(config, &Mrclam::load(&m)?, &m, d.robot)?
+        }
+    };
+    if let Some(n) = d.max_steps {
+        loaded.source.steps.truncate(n);
+    }
+    Ok(loaded)
+}
+
+fn odometry_sqrt_info(sigma: [f64; 3]) -> Matrix3<f64> {
+    crate::backend::factors::diagonal_sqrt_info3(sigma)
+}
+
+/// Victoria Park: steps along the odometry chain, with the batch solution as the reference.
+pub fn victoria(config: &Config, vp: &VictoriaPark) -> Result<Loaded, DatasetError> {
+    let chain = vp.pose_chain().map_err(|message| DatasetError::Malformed {
+        path: "victoria_park.txt".into(),
+        line: 0,
+        message,
+    })?;
+    let index: BTreeMap<usize, usize> = chain.iter().enumerate().map(|(k, &p)| (p, k)).collect();
+    let mut steps: Vec<Step> = chain
+        .iter()
+        .enumerate()
+        .map(|(k, _)| Step {
+            index: k,
+            time: k as f64 * config.motion.dt,
+            odometry: None,
+            odometry_sqrt_info: None,
+            observations: Vec::new(),
+            truth: None,
+        })
+        .collect();
+    for o in &vp.odometry {
+        if let Some(&k) = index.get(&o.to) {
+            steps[k].odometry = Some(Vector3::from(o.delta));
+        }
+    }
+    for o in &vp.observations {
+        if let (Some(&k), Ok(id)) = (index.get(&o.pose), u32::try_from(o.landmark)) {
+            steps[k].observations.push(Observation {
+                id,
+                z: Vector2::from(o.xy),
+            });
+        }
+    }
+    if let Some(n) = config.dataset.as_ref().and_then(|d| d.max_steps) {
+        steps.truncate(n);
+    }
+    let mut source = Simulation {
+        landmarks: Vec::new(),
+        steps,
+    };
+    let reference = reference_solution(config, &source)?;
+    for (step, pose) in source.steps.iter_mut().zip(&reference.0) {
+        step.truth = Some(*pose);
+    }
+    source.landmarks = reference.1;
+    Ok(Loaded {
+        source,
+        initial: Pose2::new(0.0, 0.0, 0.0),
+        notes: vec![format!(
+            "Victoria Park has no ground truth: errors are against the full batch solution (χ² {:.1} after {} LM iterations)",
+            reference.2, reference.3
+        )],
+    })
+}
+
+/// The graph of a step source with the odometry initial guess (poses composed from the
+/// odometry, landmarks from their first observation), pose 0 fixed.
+pub fn odometry_graph(config: &Config, source: &Simulation, initial: Pose2) -> Graph {
+    let offset = source.steps.len();
+    let obs_info = {
+        let s = config.sensor.sqrt_info();
+        s.transpose() * s
+    };
+    let mut graph = Graph {
+        fixed: vec![0],
+        ..Graph::default()
+    };
+    let mut pose = initial;
+    let mut landmarks: BTreeMap<u32, Vector2<f64>> = BTreeMap::new();
+    for s in &source.steps {
+        if let Some(u) = s.odometry.filter(|_| s.index > 0) {
+            pose = pose.compose(&u);
+            let sqrt = s
+                .odometry_sqrt_info
+                .unwrap_or_else(|| odometry_sqrt_info(config.odometry.sigma));
+            graph.odometry.push(OdometryEdge {
+                from: s.index - 1,
+                to: s.index,
+                delta: u,
+                information: sqrt.transpose() * sqrt,
+            });
+        }
+        graph.poses.push((s.index, pose));
+        for o in &s.observations {
+            landmarks
+                .entry(o.id)
+                .or_insert_with(|| config.sensor.model.landmark(&pose, &o.z));
+            graph.observations.push(ObservationEdge {
+                pose: s.index,
+                landmark: offset + o.id as usize,
+                xy: o.z,
+                information: obs_info,
+            });
+        }
+    }
+    graph.landmarks = landmarks
+        .into_iter()
+        .map(|(id, l)| (offset + id as usize, l))
+        .collect();
+    graph
+}
+
+/// Batch solution of the whole source: poses by step, landmarks, final χ², iterations.
+fn reference_solution(
+    config: &Config,
+    source: &Simulation,
+) -> Result<(Vec<Pose2>, Vec<Landmark>, f64, usize), DatasetError> {
+    let graph = odometry_graph(config, source, Pose2::new(0.0, 0.0, 0.0));
+    let lm = LmConfig {
+        max_iterations: 100,
+        ..config.backend.lm.clone()
+    };
+    let sol = solve_graph(&graph, &lm).map_err(|message| DatasetError::Malformed {
+        path: "victoria_park.txt".into(),
+        line: 0,
+        message,
+    })?;
+    let offset = source.steps.len();
+    let poses = source
+        .steps
+        .iter()
+        .map(|s| sol.states.pose(s.index))
+        .collect();
+    let landmarks = graph
+        .landmarks
+        .iter()
+        .map(|(id, _)| Landmark {
+            id: (id - offset) as u32,
+            position: sol.states.landmark(*id),
+        })
+        .collect();
+    Ok((
+        poses,
+        landmarks,
+        sol.report.chi2_after,
+        sol.report.iterations,
+    ))
+}
+
+/// Ground truth at time `t` by linear interpolation (heading along the shorter arc), or
+/// `None` outside the recorded interval.
+pub fn interpolate(truth: &[TimedPose], t: f64) -> Option<Pose2> {
+    let i = truth.partition_point(|p| p.t < t);
+    let b = truth.get(i)?;
+    if b.t == t || i == 0 {
+        return (b.t == t).then(|| Pose2::new(b.x, b.y, b.theta));
+    }
+    let a = &truth[i - 1];
+    let s = (t - a.t) / (b.t - a.t);
+    Some(Pose2::new(
+        a.x + s * (b.x - a.x),
+        a.y + s * (b.y - a.y),
+        wrap_angle(a.theta + s * wrap_angle(b.theta - a.theta)),
+    ))
+}
+
+/// UTIAS MRCLAM: one step per measurement time of `robot`.
+pub fn mrclam(
+    config: &Config,
+    m: &Mrclam,
+    dir: &std::path::Path,
+    robot: u32,
+) -> Result<Loaded, DatasetError> {
+    let data = m.load_robot(dir, robot)?;
+    let d = config.dataset.as_ref().expect("dataset experiment");
+    // Measurement times, grouped; the first step is the first time with ground truth.
+    let mut groups: Vec<(f64, Vec<Observation>)> = Vec::new();
+    for meas in &data.measurements {
+        let o = Observation {
+            id: meas.subject,
+            z: Vector2::new(meas.range, wrap_angle(meas.bearing)),
+        };
+        match groups.last_mut() {
+            Some((t, obs)) if *t == meas.t => obs.push(o),
+            _ => groups.push((meas.t, vec![o])),
+        }
+    }
+    let start = groups
+        .iter()
+        .position(|(t, _)| interpolate(&data.groundtruth, *t).is_some())
+        .unwrap_or(0);
+    let groups = &groups[start..];
+    let t0 = groups.first().map_or(0.0, |g| g.0);
+    let floor = config.odometry.sigma.map(|s| s * s);
+    let mut steps = Vec::with_capacity(groups.len());
+    for (k, (t, obs)) in groups.iter().enumerate() {
+        let (odometry, odometry_sqrt_info) = if k == 0 {
+            (None, None)
+        } else {
+            let (delta, cov) = integrate_odometry(
+                &data.odometry,
+                groups[k - 1].0,
+                *t,
+                d.sigma_v,
+                d.sigma_omega,
+            );
+            let cov =
+                Matrix3::from_fn(|i, j| cov[i][j]) + Matrix3::from_diagonal(&Vector3::from(floor));
+            let sqrt = cov
+                .try_inverse()
+                .and_then(nalgebra::Cholesky::new)
+                .map(|c| c.l().transpose());
+            (
+                Some(Vector3::new(delta[0], delta[1], wrap_angle(delta[2]))),
+                sqrt,
+            )
+        };
+        steps.push(Step {
+            index: k,
+            time: t - t0,
+            odometry,
+            odometry_sqrt_info,
+            observations: obs.clone(),
+            truth: interpolate(&data.groundtruth, *t),
+        });
+    }
+    let initial = steps
+        .first()
+        .and_then(|s| s.truth)
+        .unwrap_or(Pose2::new(0.0, 0.0, 0.0));
+    let landmarks = m
+        .landmarks
+        .iter()
+        .map(|l| Landmark {
+            id: l.subject,
+            position: Vector2::new(l.x, l.y),
+        })
+        .collect();
+    let without_truth = steps.iter().filter(|s| s.truth.is_none()).count();
+    Ok(Loaded {
+        source: Simulation { landmarks, steps },
+        initial,
+        notes: vec![
+            format!(
+                "MRCLAM robot {robot}: {} measurements kept; dropped {} of other robots and {} with unknown barcodes",
+                data.measurements.len(),
+                data.dropped.other_robots,
+                data.dropped.unknown_barcodes
+            ),
+            format!("{without_truth} steps fall outside the Vicon ground truth and have no error"),
+        ],
+    })
+}
+
+/// Rigid 2-D alignment (rotation and translation, least squares) of `estimate` onto `truth`
+/// and the RMSE after it: the map error in the ground-truth frame.
+pub fn aligned_rmse(pairs: &[(Vector2<f64>, Vector2<f64>)]) -> f64 {
+    let n = pairs.len() as f64;
+    if pairs.is_empty() {
+        return f64::NAN;
+    }
+    let ce = pairs.iter().map(|p| p.0).sum::<Vector2<f64>>() / n;
+    let ct = pairs.iter().map(|p| p.1).sum::<Vector2<f64>>() / n;
+    let mut h = Matrix2::zeros();
+    for (e, t) in pairs {
+        h += (e - ce) * (t - ct).transpose();
+    }
+    let angle = (h[(0, 1)] - h[(1, 0)]).atan2(h[(0, 0)] + h[(1, 1)]);
+    let r = crate::geometry::rotation(angle);
+    let sum: f64 = pairs
+        .iter()
+        .map(|(e, t)| (r * (e - ce) + ct - t).norm_squared())
+        .sum();
+    (sum / n).sqrt()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn interpolation_follows_the_shorter_arc() {
+        let truth = [
+            TimedPose {
+                t: 0.0,
+                x: 0.0,
+                y: 0.0,
+                theta: 3.0,
+            },
+            TimedPose {
+                t: 1.0,
+                x: 2.0,
+                y: 4.0,
+                theta: -3.0,
+            },
+        ];
+        let p = interpolate(&truth, 0.5).unwrap();
+        assert!((p.x - 1.0).abs() < 1e-12 && (p.y - 2.0).abs() < 1e-12);
+        assert!(p.theta.abs() > 3.1, "{}", p.theta);
+        assert!(interpolate(&truth, -0.1).is_none() && interpolate(&truth, 1.1).is_none());
+        assert_eq!(interpolate(&truth, 1.0).unwrap().x, 2.0);
+    }
+
+    #[test]
+    fn alignment_removes_a_rigid_motion() {
+        let truth: Vec<Vector2<f64>> = (0..6)
+            .map(|i| Vector2::new(i as f64, (i * i) as f64 * 0.3))
+            .collect();
+        let moved = Pose2::new(2.0, -1.0, 0.8);
+        let pairs: Vec<_> = truth
+            .iter()
+            .map(|t| (moved.transform_point(t), *t))
+            .collect();
+        assert!(aligned_rmse(&pairs) < 1e-12);
+        let mut noisy = pairs.clone();
+        noisy[0].0.x += 0.5;
+        assert!(aligned_rmse(&noisy) > 0.05);
+    }
+}
