@@ -240,6 +240,64 @@ mod tests {
     }
 
     #[test]
+    fn nees_of_a_known_gaussian_averages_to_its_dimension() {
+        use crate::estimator::{LandmarkEstimate, Snapshot, Timing};
+        use nalgebra::{Matrix2, Matrix3, Vector3};
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        // Correlated covariances; errors drawn as L·n with L Lᵀ = Σ.
+        let cov3 = Matrix3::new(0.04, 0.01, 0.002, 0.01, 0.09, -0.003, 0.002, -0.003, 0.01);
+        let cov2 = Matrix2::new(0.02, -0.005, -0.005, 0.03);
+        let (l3, l2) = (cov3.cholesky().unwrap().l(), cov2.cholesky().unwrap().l());
+        let truth = Pose2::new(1.0, 2.0, 3.1);
+        let landmarks: LandmarkTruth = [(4, Vector2::new(5.0, -1.0))].into_iter().collect();
+        let n = 20000;
+        let (mut pose_sum, mut lm_sum) = (0.0, 0.0);
+        for _ in 0..n {
+            let mut draw = || -> f64 { StandardNormal.sample(&mut rng) };
+            let e3 = l3 * Vector3::new(draw(), draw(), draw());
+            let e2 = l2 * Vector2::new(draw(), draw());
+            let snapshot = Snapshot {
+                step: 0,
+                time: 0.0,
+                truth: Some(truth),
+                // Heading wraps across ±π here: the NEES must use the wrapped error.
+                estimate: truth.boxplus(&e3),
+                covariance: Some(cov3),
+                window_poses: Vec::new(),
+                window_landmarks: vec![LandmarkEstimate {
+                    id: 4,
+                    position: landmarks[&4] + e2,
+                    covariance: Some(cov2),
+                }],
+                tracked: Vec::new(),
+                observations: Vec::new(),
+                sensor: crate::geometry::SensorModel::Xy,
+                tracking_lost: false,
+                frontend: None,
+                backend: None,
+                events: Vec::new(),
+                timing: Timing::default(),
+            };
+            let m = StepMetrics::of(&snapshot, &landmarks);
+            pose_sum += m.pose_nees.unwrap();
+            lm_sum += m.landmark_nees.unwrap();
+        }
+        // Standard errors: sqrt(2·3/n) ≈ 0.017 and sqrt(2·2/n) ≈ 0.014.
+        assert!(
+            (pose_sum / n as f64 - 3.0).abs() < 0.06,
+            "{}",
+            pose_sum / n as f64
+        );
+        assert!(
+            (lm_sum / n as f64 - 2.0).abs() < 0.05,
+            "{}",
+            lm_sum / n as f64
+        );
+    }
+
+    #[test]
     fn final_rmse_pairs_poses_by_step() {
         let truth = vec![Pose2::new(0.0, 0.0, 0.0), Pose2::new(1.0, 0.0, 0.0)];
         let traj = vec![

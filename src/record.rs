@@ -456,6 +456,25 @@ impl Recorder {
         });
     }
 
+    /// Logs the run's summary as `metrics/summary/*` scalars at the last step.
+    pub fn log_summary(&mut self, s: &RunSummary) {
+        let values = [
+            ("online_position_rmse", s.online_position_rmse),
+            ("online_heading_rmse", s.online_heading_rmse),
+            ("final_position_rmse", s.final_position_rmse),
+            ("rpe_position_rmse", s.rpe_position_rmse),
+            ("rpe_heading_rmse", s.rpe_heading_rmse),
+            ("mean_pose_nees", s.mean_pose_nees),
+            ("mean_landmark_nees", s.mean_landmark_nees),
+        ];
+        self.each(|rec, p| {
+            for (name, v) in values.iter().filter(|(_, v)| v.is_finite()) {
+                rec.log(format!("{p}metrics/summary/{name}"), &Scalars::single(*v))?;
+            }
+            Ok(())
+        });
+    }
+
     /// Logs the final trajectory of every pose's last estimate, at the last step.
     pub fn log_final(&mut self, trajectory: &[(usize, Pose2)]) {
         let pts: Vec<[f32; 2]> = trajectory
@@ -481,8 +500,9 @@ impl Observer for Recorder {
         self.log_step(snapshot, metrics);
     }
 
-    fn on_finish(&mut self, estimator: &crate::estimator::Estimator, _summary: &RunSummary) {
+    fn on_finish(&mut self, estimator: &crate::estimator::Estimator, summary: &RunSummary) {
         self.log_final(&estimator.trajectory());
+        self.log_summary(summary);
     }
 }
 

@@ -284,6 +284,106 @@ mod tests {
         }
     }
 
+    fn variant_of_seed(edit: impl FnOnce(&mut Config)) -> Config {
+        let mut c = seed();
+        edit(&mut c);
+        c
+    }
+
+    #[test]
+    fn random_world_has_the_configured_density_and_changes_with_the_seed() {
+        let c = variant_of_seed(|c| {
+            c.world.kind = WorldKind::Random;
+            c.world.density = Some(0.5);
+        });
+        let a = landmarks(&c);
+        assert_eq!(a.len(), 200); // 20 m × 20 m × 0.5
+        assert!(a
+            .iter()
+            .all(|l| (0.0..=20.0).contains(&l.position.x) && (0.0..=20.0).contains(&l.position.y)));
+        let mut c2 = c.clone();
+        c2.seed += 1;
+        assert_ne!(a, landmarks(&c2));
+        c2.world.seed = Some(c.seed);
+        assert_eq!(a, landmarks(&c2), "a fixed world seed keeps the world");
+    }
+
+    #[test]
+    fn figure_eight_turns_back_after_a_full_turn() {
+        let c = variant_of_seed(|c| {
+            c.motion.trajectory = TrajectoryKind::FigureEight;
+            c.motion.steps = 127;
+            c.motion.control = [0.6, 0.0, 0.1];
+        });
+        let (t, u) = trajectory(&c);
+        assert!(u[..63].iter().all(|m| m.z > 0.0) && u[63..126].iter().all(|m| m.z < 0.0));
+        // After one turn each way it is back where it started (63 steps of 0.1 rad
+        // overshoot a full turn by 0.017 rad, hence the 0.3 m).
+        assert!(
+            (t[126].translation() - t[0].translation()).norm() < 0.3,
+            "{:?}",
+            t[126]
+        );
+    }
+
+    #[test]
+    fn waypoints_are_visited_in_turn() {
+        let c = variant_of_seed(|c| {
+            c.motion.trajectory = TrajectoryKind::Waypoints;
+            c.motion.initial_pose = [0.0, 0.0, 0.0];
+            c.motion.control = [0.5, 0.0, 0.3];
+            c.motion.waypoints = vec![[6.0, 0.0], [6.0, 6.0]];
+            c.motion.steps = 40;
+        });
+        let (t, _) = trajectory(&c);
+        let near = |p: [f64; 2]| {
+            t.iter()
+                .any(|q| (q.translation() - Vector2::new(p[0], p[1])).norm() < 0.5)
+        };
+        assert!(near([6.0, 0.0]) && near([6.0, 6.0]));
+    }
+
+    #[test]
+    fn field_of_view_and_missed_detections_thin_the_observations() {
+        let all = Simulation::new(&seed());
+        let fov = Simulation::new(&variant_of_seed(|c| {
+            c.sensor.fov = std::f64::consts::FRAC_PI_2
+        }));
+        let miss = Simulation::new(&variant_of_seed(|c| c.sensor.p_miss = 0.3));
+        let count =
+            |s: &Simulation| s.steps.iter().map(|s| s.observations.len()).sum::<usize>() as f64;
+        for step in &fov.steps {
+            for o in &step.observations {
+                assert!(
+                    o.z.x > 0.0 && o.z.y.abs() <= o.z.x * 1.0001 + 0.2,
+                    "{:?}",
+                    o.z
+                );
+            }
+        }
+        assert!(count(&fov) < 0.4 * count(&all));
+        let ratio = count(&miss) / count(&all);
+        assert!((ratio - 0.7).abs() < 0.05, "{ratio}");
+    }
+
+    #[test]
+    fn odometry_measures_the_true_motion_with_its_noise() {
+        let c = variant_of_seed(|c| {
+            c.odometry.enabled = true;
+            c.odometry.sigma = [0.01, 0.01, 0.002];
+            c.motion.noise_sigma = [0.05, 0.05, 0.01];
+        });
+        let sim = Simulation::new(&c);
+        assert!(sim.steps[0].odometry.is_none());
+        let mut worst: f64 = 0.0;
+        for w in sim.steps.windows(2) {
+            let truth = w[0].truth.unwrap().between(&w[1].truth.unwrap());
+            let u = w[1].odometry.unwrap();
+            worst = worst.max((u - truth).amax());
+        }
+        assert!(worst < 0.06 && worst > 0.005, "{worst}");
+    }
+
     #[test]
     fn same_seed_same_measurements_other_seed_differs() {
         let mut c = seed();
