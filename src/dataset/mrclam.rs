@@ -502,6 +502,7 @@ pub fn integrate_odometry(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::dataset::assert_line_error;
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
     use std::f64::consts::{FRAC_PI_2, PI};
@@ -522,24 +523,6 @@ mod tests {
 
     fn robot(gt: &str, odo: &str, meas: &str) -> Result<RobotData, DatasetError> {
         shared().parse_robot(1, (p("G.dat"), gt), (p("O.dat"), odo), (p("M.dat"), meas))
-    }
-
-    /// Asserts a malformed-line error on `line` of `file` mentioning `needle`.
-    fn assert_line_error<T: std::fmt::Debug>(
-        result: Result<T, DatasetError>,
-        file: &str,
-        line: usize,
-        needle: &str,
-    ) {
-        match result {
-            Err(err @ DatasetError::Malformed { line: l, .. }) => {
-                let msg = err.to_string();
-                assert_eq!(l, line, "{msg}");
-                assert!(msg.starts_with(&format!("{file}:{line}: ")), "{msg}");
-                assert!(msg.contains(needle), "expected `{needle}` in `{msg}`");
-            }
-            other => panic!("expected an error on {file}:{line}, got {other:?}"),
-        }
     }
 
     #[test]

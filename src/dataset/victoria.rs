@@ -267,15 +267,7 @@ mod tests {
 
     /// Asserts that `text` fails on `line` with a message containing `needle`.
     fn assert_fails(text: &str, line: usize, needle: &str) {
-        match parse(text) {
-            Err(err @ DatasetError::Malformed { line: l, .. }) => {
-                let msg = err.to_string();
-                assert_eq!(l, line, "{msg}");
-                assert!(msg.starts_with(&format!("vp.txt:{line}: ")), "{msg}");
-                assert!(msg.contains(needle), "expected `{needle}` in `{msg}`");
-            }
-            other => panic!("{text:?}: expected an error on line {line}, got {other:?}"),
-        }
+        crate::dataset::assert_line_error(parse(text), "vp.txt", line, needle);
     }
 
     #[test]
