@@ -149,6 +149,26 @@ fn parse_id(path: &Path, line: usize, column: &str, token: &str) -> Result<usize
     })
 }
 
+/// Asserts a malformed-line error on `line` of `file` mentioning `needle` (for the parsers'
+/// tests).
+#[cfg(test)]
+pub(crate) fn assert_line_error<T: std::fmt::Debug>(
+    result: Result<T, DatasetError>,
+    file: &str,
+    line: usize,
+    needle: &str,
+) {
+    match result {
+        Err(err @ DatasetError::Malformed { line: l, .. }) => {
+            let msg = err.to_string();
+            assert_eq!(l, line, "{msg}");
+            assert!(msg.starts_with(&format!("{file}:{line}: ")), "{msg}");
+            assert!(msg.contains(needle), "expected `{needle}` in `{msg}`");
+        }
+        other => panic!("expected an error on {file}:{line}, got {other:?}"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -206,25 +226,5 @@ mod tests {
         assert!(err
             .to_string()
             .starts_with("cannot read /nonexistent/swslam/file.txt"));
-    }
-}
-
-/// Asserts a malformed-line error on `line` of `file` mentioning `needle` (for the parsers'
-/// tests).
-#[cfg(test)]
-pub(crate) fn assert_line_error<T: std::fmt::Debug>(
-    result: Result<T, DatasetError>,
-    file: &str,
-    line: usize,
-    needle: &str,
-) {
-    match result {
-        Err(err @ DatasetError::Malformed { line: l, .. }) => {
-            let msg = err.to_string();
-            assert_eq!(l, line, "{msg}");
-            assert!(msg.starts_with(&format!("{file}:{line}: ")), "{msg}");
-            assert!(msg.contains(needle), "expected `{needle}` in `{msg}`");
-        }
-        other => panic!("expected an error on {file}:{line}, got {other:?}"),
     }
 }
