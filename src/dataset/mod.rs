@@ -169,6 +169,33 @@ pub(crate) fn assert_line_error<T: std::fmt::Debug>(
     }
 }
 
+/// Applies one to five random byte edits (replace, insert, delete) to `text`, drawing new
+/// bytes mostly from `alphabet` (for the parsers' no-panic tests).
+#[cfg(test)]
+pub(crate) fn mutate(rng: &mut rand::rngs::StdRng, text: &str, alphabet: &[u8]) -> String {
+    use rand::Rng;
+    let mut bytes = text.as_bytes().to_vec();
+    for _ in 0..rng.random_range(1..6) {
+        if bytes.is_empty() {
+            break;
+        }
+        let at = rng.random_range(0..bytes.len());
+        let byte = if rng.random_range(0..4) == 0 {
+            rng.random::<u8>()
+        } else {
+            alphabet[rng.random_range(0..alphabet.len())]
+        };
+        match rng.random_range(0..3) {
+            0 => bytes[at] = byte,
+            1 => bytes.insert(at, byte),
+            _ => {
+                bytes.remove(at);
+            }
+        }
+    }
+    String::from_utf8_lossy(&bytes).into_owned()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

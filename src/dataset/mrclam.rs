@@ -732,27 +732,7 @@ mod tests {
     }
 
     fn mutate(rng: &mut StdRng, text: &str) -> String {
-        const ALPHABET: &[u8] = b"0123456789.-+eE \t\r\n#naif";
-        let mut bytes = text.as_bytes().to_vec();
-        for _ in 0..rng.random_range(1..6) {
-            if bytes.is_empty() {
-                break;
-            }
-            let at = rng.random_range(0..bytes.len());
-            let byte = if rng.random_range(0..4) == 0 {
-                rng.random::<u8>()
-            } else {
-                ALPHABET[rng.random_range(0..ALPHABET.len())]
-            };
-            match rng.random_range(0..3) {
-                0 => bytes[at] = byte,
-                1 => bytes.insert(at, byte),
-                _ => {
-                    bytes.remove(at);
-                }
-            }
-        }
-        String::from_utf8_lossy(&bytes).into_owned()
+        crate::dataset::mutate(rng, text, b"0123456789.-+eE \t\r\n#naif")
     }
 
     /// Malformed inputs must give line errors inside the text, never a panic.

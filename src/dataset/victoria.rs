@@ -428,30 +428,15 @@ mod tests {
 
     #[test]
     fn mutated_valid_lines_never_panic() {
-        const ALPHABET: &[u8] = b"0123456789.-+eE \t\r\n#ODOMETRYLANDMARKnaif";
         let base = format!("{ODO}\n{LM}\nODOMETRY 1 3 1 2 0.5 1 0.1 0.2 2 0.3 3\n");
         let mut rng = StdRng::seed_from_u64(0x5eed_0002);
         for _ in 0..5000 {
-            let mut bytes = base.clone().into_bytes();
-            for _ in 0..rng.random_range(1..6) {
-                let at = rng.random_range(0..bytes.len());
-                let byte = if rng.random_range(0..4) == 0 {
-                    rng.random::<u8>()
-                } else {
-                    ALPHABET[rng.random_range(0..ALPHABET.len())]
-                };
-                match rng.random_range(0..3) {
-                    0 => bytes[at] = byte,
-                    1 => bytes.insert(at, byte),
-                    _ => {
-                        bytes.remove(at);
-                    }
-                }
-                if bytes.is_empty() {
-                    break;
-                }
-            }
-            check_no_panic(&String::from_utf8_lossy(&bytes));
+            let text = crate::dataset::mutate(
+                &mut rng,
+                &base,
+                b"0123456789.-+eE \t\r\n#ODOMETRYLANDMARKnaif",
+            );
+            check_no_panic(&text);
         }
     }
 }
