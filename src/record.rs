@@ -37,6 +37,10 @@ pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
 /// χ² quantile for 95 % with 2 degrees of freedom: ellipses of `xᵀ P⁻¹ x = 5.991`.
 const CHI2_2DOF_95: f64 = 5.991_464_547_107_979;
 
+/// Steps between flushes of the recording streams (deterministic chunk boundaries, bounded
+/// memory).
+const FLUSH_EVERY: usize = 64;
+
 /// Trajectories are split into entities of this many steps, each logged as it grows, so the
 /// whole path stays visible while a step never re-logs more than this many points.
 const TRAJECTORY_CHUNK: usize = 64;
@@ -122,8 +126,14 @@ impl Recording {
                 );
             }
         }
+        // No flush by time or size: when those thresholds trip depends on thread timing,
+        // which would make chunk boundaries, and so `rrd compare`, differ between runs. The
+        // recorder flushes every `FLUSH_EVERY` steps instead.
         let batcher = ChunkBatcherConfig {
             flush_tick: std::time::Duration::MAX,
+            flush_num_bytes: u64::MAX,
+            flush_num_rows: u64::MAX,
+            chunk_max_rows_if_unsorted: u64::MAX,
             ..ChunkBatcherConfig::DEFAULT
         };
         let stream = RecordingStreamBuilder::new("swslam")
@@ -454,6 +464,13 @@ impl Recorder {
             log_metrics(rec, p, s, m, timing)?;
             log_events(rec, p, s)
         });
+        if (step + 1).is_multiple_of(FLUSH_EVERY) {
+            for t in &self.targets {
+                if let Err(e) = t.stream.flush_blocking() {
+                    self.errors.push(e.to_string());
+                }
+            }
+        }
     }
 
     /// Logs the run's summary as `metrics/summary/*` scalars at the last step.
