@@ -371,10 +371,7 @@ fn montecarlo(e: &Experiment, common: &Common, runs: usize, jobs: usize) -> Resu
         &[csv.clone(), summary_csv.clone(), rrd.clone()],
         common.force,
     )?;
-    std::fs::create_dir_all(&dir).map_err(|source| Error::Write {
-        path: dir.clone(),
-        source,
-    })?;
+    create_dir(&dir)?;
     let bar = if common.quiet {
         ProgressBar::hidden()
     } else {
@@ -530,10 +527,7 @@ fn execute(
         outputs.push(csv_path.clone());
     }
     check_free(&outputs, common.force)?;
-    std::fs::create_dir_all(&dir).map_err(|source| Error::Write {
-        path: dir.clone(),
-        source,
-    })?;
+    create_dir(&dir)?;
 
     let mut e = e.clone();
     let (sim, notes) = crate::runner::load_source(&mut e)?;
