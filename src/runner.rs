@@ -21,11 +21,20 @@ impl<F: FnMut(&Snapshot, &StepMetrics)> Observer for F {
 /// The steps of an experiment: simulated, or read from its dataset (which also sets the
 /// known initial pose). Returns notes worth logging.
 pub fn load_source(experiment: &mut Experiment) -> crate::Result<(Simulation, Vec<String>)> {
+    load_source_with(experiment, true)
+}
+
+/// As [`load_source`]; without `reference`, a dataset without ground truth is not solved
+/// for a reference (its steps have no truth).
+pub fn load_source_with(
+    experiment: &mut Experiment,
+    reference: bool,
+) -> crate::Result<(Simulation, Vec<String>)> {
     if experiment.config.dataset.is_none() {
         return Ok((Simulation::new(&experiment.config), Vec::new()));
     }
     use crate::dataset::DatasetError;
-    let loaded = crate::dataset::source::load(&experiment.config).map_err(|e| match e {
+    let loaded = crate::dataset::source::load_with(&experiment.config, reference).map_err(|e| match e {
         DatasetError::Malformed {
             path,
             line,

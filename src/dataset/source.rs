@@ -31,8 +31,15 @@ pub struct Loaded {
     pub notes: Vec<String>,
 }
 
-/// Loads the configured dataset into steps.
+/// Loads the configured dataset into steps, with the reference solution as the truth where
+/// the dataset has none (Victoria Park).
 pub fn load(config: &Config) -> Result<Loaded, DatasetError> {
+    load_with(config, true)
+}
+
+/// Loads the configured dataset into steps; `reference` says whether to solve for the
+/// reference of a dataset without ground truth (a one-shot solve does not need it).
+pub fn load_with(config: &Config, reference: bool) -> Result<Loaded, DatasetError> {
     let d = config
         .dataset
         .as_ref()
@@ -48,6 +55,7 @@ pub fn load(config: &Config) -> Result<Loaded, DatasetError> {
         DatasetKind::VictoriaPark => victoria(
             config,
             &VictoriaPark::load(&dir.join("victoria_park/victoria_park.txt"))?,
+            reference,
         )?,
         DatasetKind::Mrclam => {
             let m = dir.join("mrclam6");
@@ -65,7 +73,11 @@ fn odometry_sqrt_info(sigma: [f64; 3]) -> Matrix3<f64> {
 }
 
 /// Victoria Park: steps along the odometry chain, with the batch solution as the reference.
-pub fn victoria(config: &Config, vp: &VictoriaPark) -> Result<Loaded, DatasetError> {
+pub fn victoria(
+    config: &Config,
+    vp: &VictoriaPark,
+    reference: bool,
+) -> Result<Loaded, DatasetError> {
     let chain = vp.pose_chain().map_err(|message| DatasetError::Malformed {
         path: "victoria_park.txt".into(),
         line: 0,
@@ -104,18 +116,22 @@ pub fn victoria(config: &Config, vp: &VictoriaPark) -> Result<Loaded, DatasetErr
         landmarks: Vec::new(),
         steps,
     };
-    let reference = reference_solution(config, &source)?;
-    for (step, pose) in source.steps.iter_mut().zip(&reference.0) {
-        step.truth = Some(*pose);
+    let mut notes = Vec::new();
+    if reference {
+        let reference = reference_solution(config, &source)?;
+        for (step, pose) in source.steps.iter_mut().zip(&reference.0) {
+            step.truth = Some(*pose);
+        }
+        source.landmarks = reference.1;
+        notes.push(format!(
+            "Victoria Park has no ground truth: errors are against the full batch solution (χ² {:.1} after {} LM iterations)",
+            reference.2, reference.3
+        ));
     }
-    source.landmarks = reference.1;
     Ok(Loaded {
         source,
         initial: Pose2::new(0.0, 0.0, 0.0),
-        notes: vec![format!(
-            "Victoria Park has no ground truth: errors are against the full batch solution (χ² {:.1} after {} LM iterations)",
-            reference.2, reference.3
-        )],
+        notes,
     })
 }
 
