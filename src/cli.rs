@@ -3,11 +3,12 @@
 use crate::config::{Experiment, Variant};
 use crate::error::{Error, Result};
 use crate::metrics::RunSummary;
-use crate::record::{self, OpenOptions, Recorder, Recording, Target};
+use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
 use crate::runner::{run_variant, Observer};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write as _;
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, Parser)]
@@ -27,6 +28,8 @@ pub enum Command {
     Run {
         #[command(flatten)]
         common: Common,
+        #[command(flatten)]
+        record: RecordArgs,
         /// Variant to run (default: every variant listed in the experiment).
         #[arg(long)]
         variant: Option<String>,
@@ -38,6 +41,8 @@ pub enum Command {
     Ablate {
         #[command(flatten)]
         common: Common,
+        #[command(flatten)]
+        record: RecordArgs,
     },
     /// Write a run's trajectories (TUM) or its whole measurement graph (g2o).
     Export {
@@ -108,6 +113,29 @@ pub struct Common {
     pub no_timing: bool,
 }
 
+/// What `run` and `ablate` write into their recordings.
+#[derive(Debug, Args)]
+pub struct RecordArgs {
+    /// Log the map, the window and the metric curves only every K-th step (and the last);
+    /// trajectories, the final trajectory and the summary stay complete. For long runs.
+    #[arg(long, value_name = "K", default_value_t = 1)]
+    pub record_every: usize,
+    /// Write no recordings; `ablate` still writes `summary.csv`.
+    #[arg(long)]
+    pub no_record: bool,
+}
+
+impl RecordArgs {
+    /// `--record-every`, checked.
+    fn every(&self) -> Result<NonZeroUsize> {
+        NonZeroUsize::new(self.record_every).ok_or_else(|| {
+            Error::Usage(
+                "--record-every must be at least 1 (1 records every step; use --no-record to write no recording)".into(),
+            )
+        })
+    }
+}
+
 impl Common {
     fn load(&self) -> Result<Experiment> {
         let mut e = Experiment::load(&self.experiment)?;
@@ -131,9 +159,16 @@ pub fn main_with(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Run {
             common,
+            record,
             variant,
             connect,
         } => {
+            record.every()?;
+            if record.no_record && connect.is_some() {
+                return Err(Error::Usage(
+                    "--no-record writes no recording, so there is nothing to --connect; drop one of them".into(),
+                ));
+            }
             let e = common.load()?;
             let variants = match variant {
                 Some(name) => vec![e.variant(&name).map_err(|_| {
@@ -145,14 +180,15 @@ pub fn main_with(cli: Cli) -> Result<()> {
                 })?],
                 None => e.variants()?,
             };
-            let summaries = execute(&e, &common, &variants, false, connect.as_deref())?;
+            let summaries = execute(&e, &common, &record, &variants, false, connect.as_deref())?;
             print_summary(&summaries);
             Ok(())
         }
-        Command::Ablate { common } => {
+        Command::Ablate { common, record } => {
+            record.every()?;
             let e = common.load()?;
             let variants = e.variants()?;
-            let summaries = execute(&e, &common, &variants, true, None)?;
+            let summaries = execute(&e, &common, &record, &variants, true, None)?;
             print_summary(&summaries);
             Ok(())
         }
@@ -289,7 +325,7 @@ fn solve(file: &Path, max_iterations: usize, out: Option<&Path>) -> Result<()> {
     let graph = if file.extension().is_some_and(|x| x == "toml") {
         // An experiment: the graph of its source with the odometry initial guess.
         let mut e = Experiment::load(file)?;
-        let (source, _) = crate::runner::load_source(&mut e)?;
+        let (source, _) = crate::runner::load_source_with(&mut e, false)?;
         let p = e.config.motion.initial_pose;
         crate::dataset::source::odometry_graph(
             &e.config,
@@ -473,6 +509,7 @@ fn montecarlo(e: &Experiment, common: &Common, runs: usize, jobs: usize) -> Resu
         &e.resolved_toml(),
         &names,
         e.config.seed,
+        NonZeroUsize::MIN,
     )
     .map_err(err)?;
     for (i, records) in all.iter().enumerate() {
@@ -486,9 +523,10 @@ fn montecarlo(e: &Experiment, common: &Common, runs: usize, jobs: usize) -> Resu
         .map_err(err)?;
     }
     rec.finish()?;
-    for p in [&csv, &summary_csv, &rrd] {
+    for p in [&csv, &summary_csv] {
         eprintln!("wrote {}", p.display());
     }
+    eprintln!("wrote {}", describe_recording(&rrd, e.config.motion.steps));
     println!(
         "{runs} runs, {jobs} jobs, seeds {}..{}",
         e.config.seed,
@@ -509,25 +547,35 @@ fn check_free(paths: &[PathBuf], force: bool) -> Result<()> {
 }
 
 /// Runs `variants`, writing `<variant>.rrd` each, plus `compare.rrd` and `summary.csv` when
-/// `compare` is set.
+/// `compare` is set; with `--no-record`, only `summary.csv`.
 fn execute(
     e: &Experiment,
     common: &Common,
+    record: &RecordArgs,
     variants: &[Variant],
     compare: bool,
     connect: Option<&str>,
 ) -> Result<Vec<RunSummary>> {
+    let every = record.every()?;
+    let recording = !record.no_record;
     let dir = common.out_dir(e);
     let file = |v: &Variant| dir.join(format!("{}.rrd", v.name));
-    let mut outputs: Vec<PathBuf> = variants.iter().map(file).collect();
     let compare_path = dir.join("compare.rrd");
     let csv_path = dir.join("summary.csv");
+    let mut outputs: Vec<PathBuf> = Vec::new();
+    if recording {
+        outputs.extend(variants.iter().map(file));
+        if compare {
+            outputs.push(compare_path.clone());
+        }
+    }
     if compare {
-        outputs.push(compare_path.clone());
         outputs.push(csv_path.clone());
     }
     check_free(&outputs, common.force)?;
-    create_dir(&dir)?;
+    if !outputs.is_empty() {
+        create_dir(&dir)?;
+    }
 
     let mut e = e.clone();
     let (sim, notes) = crate::runner::load_source(&mut e)?;
@@ -536,6 +584,7 @@ fn execute(
     let names: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
     let seed = e.config.seed;
     let id = |what: &str| format!("swslam-{}-{what}-seed{seed}", e.name);
+    let cadence = Cadence::new(every, sim.steps.len());
 
     let steps = sim.steps.len() as u64;
     let bar = if common.quiet {
@@ -549,7 +598,7 @@ fn execute(
             .progress_chars("=> "),
     );
 
-    let comparison = if compare {
+    let comparison = if compare && recording {
         let r = Recording::create(
             &compare_path,
             OpenOptions {
@@ -558,20 +607,30 @@ fn execute(
                 blueprint: record::comparison_blueprint(&names),
             },
         )?;
-        record::log_properties(&r.stream, &e.name, &config_toml, &names, seed).map_err(|err| {
-            Error::Record {
+        record::log_properties(&r.stream, &e.name, &config_toml, &names, seed, every).map_err(
+            |err| Error::Record {
                 path: compare_path.clone(),
                 message: err.to_string(),
-            }
-        })?;
+            },
+        )?;
         Some(r)
     } else {
         None
     };
 
     let mut summaries = Vec::new();
-    let mut finished = Vec::new();
+    // Written files, with the number of steps of those that are recordings.
+    let mut finished: Vec<(PathBuf, Option<usize>)> = Vec::new();
     for (i, v) in variants.iter().enumerate() {
+        bar.set_prefix(v.name.clone());
+        if !recording {
+            let mut observer = Progress {
+                recorder: None,
+                bar: &bar,
+            };
+            summaries.push(run_variant(e, v, &sim, &mut observer));
+            continue;
+        }
         let path = file(v);
         let rec = Recording::create(
             &path,
@@ -587,6 +646,7 @@ fn execute(
             &config_toml,
             std::slice::from_ref(&v.name),
             seed,
+            every,
         )
         .map_err(|err| Error::Record {
             path: path.clone(),
@@ -604,12 +664,11 @@ fn execute(
                 series: Some((v.name.clone(), record::variant_color(i))),
             });
         }
-        let mut recorder = Recorder::new(targets, !common.no_timing);
+        let mut recorder = Recorder::new(targets, !common.no_timing, cadence);
         recorder.log_static(&sim.landmarks);
         recorder.log_notes(&notes);
-        bar.set_prefix(v.name.clone());
         let mut observer = Progress {
-            recorder: &mut recorder,
+            recorder: Some(&mut recorder),
             bar: &bar,
         };
         let summary = run_variant(e, v, &sim, &mut observer);
@@ -620,23 +679,62 @@ fn execute(
             });
         }
         drop(recorder);
-        finished.push(rec.finish()?);
+        finished.push((rec.finish()?, Some(sim.steps.len())));
         summaries.push(summary);
     }
     bar.finish_and_clear();
     if let Some(c) = comparison {
-        finished.push(c.finish()?);
-        write_csv(&csv_path, &summaries)?;
-        finished.push(csv_path);
+        finished.push((c.finish()?, Some(sim.steps.len())));
     }
-    for p in finished {
-        eprintln!("wrote {}", p.display());
+    if compare {
+        write_csv(&csv_path, &summaries)?;
+        finished.push((csv_path, None));
+    }
+    for (p, steps) in finished {
+        match steps {
+            Some(steps) => eprintln!("wrote {}", describe_recording(&p, steps)),
+            None => eprintln!("wrote {}", p.display()),
+        }
     }
     Ok(summaries)
 }
 
+/// `PATH (SIZE, SIZE/step over N steps)`: what a recording costs, to choose `--record-every`.
+fn describe_recording(path: &Path, steps: usize) -> String {
+    let Ok(meta) = std::fs::metadata(path) else {
+        return path.display().to_string();
+    };
+    let bytes = meta.len() as f64;
+    format!(
+        "{} ({}, {}/step over {steps} step{})",
+        path.display(),
+        human_bytes(bytes),
+        human_bytes(bytes / steps.max(1) as f64),
+        if steps == 1 { "" } else { "s" }
+    )
+}
+
+/// A byte count in B, KiB, MiB or GiB with three significant digits.
+fn human_bytes(bytes: f64) -> String {
+    const UNITS: [&str; 4] = ["B", "KiB", "MiB", "GiB"];
+    let mut value = bytes;
+    let mut unit = 0;
+    while value >= 1024.0 && unit + 1 < UNITS.len() {
+        value /= 1024.0;
+        unit += 1;
+    }
+    let digits = match value {
+        _ if unit == 0 => 0,
+        v if v < 10.0 => 2,
+        v if v < 100.0 => 1,
+        _ => 0,
+    };
+    format!("{value:.digits$} {}", UNITS[unit])
+}
+
+/// Passes each step to the recorder, if any, and advances the progress bar.
 struct Progress<'a> {
-    recorder: &'a mut Recorder,
+    recorder: Option<&'a mut Recorder>,
     bar: &'a ProgressBar,
 }
 
@@ -646,12 +744,16 @@ impl Observer for Progress<'_> {
         snapshot: &crate::estimator::Snapshot,
         metrics: &crate::metrics::StepMetrics,
     ) {
-        self.recorder.on_step(snapshot, metrics);
+        if let Some(r) = self.recorder.as_mut() {
+            r.on_step(snapshot, metrics);
+        }
         self.bar.inc(1);
     }
 
     fn on_finish(&mut self, estimator: &crate::estimator::Estimator, summary: &RunSummary) {
-        self.recorder.on_finish(estimator, summary);
+        if let Some(r) = self.recorder.as_mut() {
+            r.on_finish(estimator, summary);
+        }
     }
 }
 
@@ -760,5 +862,21 @@ pub fn print_table<const N: usize>(headers: &[String; N], rows: &[[String; N]]) 
     println!("{}", line(headers));
     for r in rows {
         println!("{}", line(r));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::human_bytes;
+
+    #[test]
+    fn byte_counts_read_with_three_digits() {
+        assert_eq!(human_bytes(0.0), "0 B");
+        assert_eq!(human_bytes(1023.0), "1023 B");
+        assert_eq!(human_bytes(1024.0), "1.00 KiB");
+        assert_eq!(human_bytes(13209.6), "12.9 KiB");
+        assert_eq!(human_bytes(1.23 * 1024.0 * 1024.0), "1.23 MiB");
+        assert_eq!(human_bytes(150.0 * 1024.0 * 1024.0), "150 MiB");
+        assert_eq!(human_bytes(5000.0 * 1024.0 * 1024.0 * 1024.0), "5000 GiB");
     }
 }

@@ -8,6 +8,9 @@
 //! Recordings are reproducible: a fixed recording id, no wall-clock timeline, and chunk
 //! boundaries that do not depend on wall time. Only `metrics/time/*` differs between two
 //! runs, and `--no-timing` leaves it out.
+//!
+//! Long runs stay viewable with a [`Cadence`] (`--record-every K`): the per-step map and
+//! metric entities are logged on every K-th step only, while trajectories keep every pose.
 
 use crate::error::{Error, Result};
 use crate::estimator::{Event, Snapshot};
@@ -28,6 +31,7 @@ use rerun::{
     AnyValues, Arrows2D, AsComponents, Color, LineStrips2D, Points2D, RecordingStream,
     RecordingStreamBuilder, Scalars, SeriesLines, TextLog, TextLogLevel, Transform3D,
 };
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -178,14 +182,18 @@ impl Drop for Recording {
     }
 }
 
-/// Stores the experiment's resolved configuration, variant and seed as properties.
+/// Stores the experiment's resolved configuration, variant, seed and `record_every` (the
+/// cadence of per-step entities, see [`Cadence`]) as properties.
 pub fn log_properties(
     rec: &RecordingStream,
     experiment: &str,
     config_toml: &str,
     variants: &[String],
     seed: u64,
+    record_every: NonZeroUsize,
 ) -> rerun::RecordingStreamResult<()> {
+    let u64_array =
+        |v: u64| Arc::new(rerun::external::arrow::array::UInt64Array::from(vec![v])) as ArrayRef;
     rec.send_recording_name(format!("swslam {experiment}: {}", variants.join(", ")))?;
     rec.send_property(
         "swslam",
@@ -196,10 +204,8 @@ pub fn log_properties(
                 variants.iter().map(String::as_str),
             )
             .with_component::<rerun::components::Text>("config", [config_toml])
-            .with_component_from_data(
-                "seed",
-                Arc::new(rerun::external::arrow::array::UInt64Array::from(vec![seed])) as ArrayRef,
-            ),
+            .with_component_from_data("seed", u64_array(seed))
+            .with_component_from_data("record_every", u64_array(record_every.get() as u64)),
     )
 }
 
@@ -312,26 +318,65 @@ fn u32_array(v: Vec<u32>) -> ArrayRef {
     Arc::new(UInt32Array::from(v))
 }
 
-/// Growing trajectory split into chunks of [`TRAJECTORY_CHUNK`] steps.
+/// Growing trajectory split into chunks of [`TRAJECTORY_CHUNK`] steps. Every pose is
+/// added; the recorder logs a chunk only on some steps, so the chunk remembers whether it
+/// holds points not logged yet.
 #[derive(Default)]
 struct Path2 {
     points: Vec<[f32; 2]>,
     chunk: usize,
+    unlogged: bool,
 }
 
+/// A trajectory chunk to log: its index and its points.
+type PathChunk = (usize, Vec<[f32; 2]>);
+
 impl Path2 {
-    /// Adds a point; returns the chunk index and the chunk's points (including the last
-    /// point of the previous chunk, so that chunks join).
-    fn push(&mut self, step: usize, p: [f32; 2]) -> (usize, &[[f32; 2]]) {
+    /// Adds a point. Each chunk starts with the last point of the previous one, so that
+    /// chunks join. Returns the previous chunk, complete, if this point starts a new chunk
+    /// while the previous one has points not logged yet.
+    fn push(&mut self, step: usize, p: [f32; 2]) -> Option<PathChunk> {
         let chunk = step / TRAJECTORY_CHUNK;
+        let mut finished = None;
         if chunk != self.chunk {
+            if self.unlogged {
+                finished = Some((self.chunk, self.points.clone()));
+            }
             let last = self.points.last().copied();
             self.points.clear();
             self.points.extend(last);
             self.chunk = chunk;
         }
         self.points.push(p);
-        (self.chunk, &self.points)
+        self.unlogged = true;
+        finished
+    }
+
+    /// The current chunk if it has points not logged yet; they count as logged from now on.
+    fn take_unlogged(&mut self) -> Option<PathChunk> {
+        std::mem::take(&mut self.unlogged).then(|| (self.chunk, self.points.clone()))
+    }
+}
+
+/// Which steps the recorder logs in full: every `every`-th step (by step index) and the
+/// last one. Trajectories, the final trajectory, the summary and static data are logged
+/// regardless, so a thinned recording stays complete where it matters and small where
+/// it repeats itself.
+#[derive(Debug, Clone, Copy)]
+pub struct Cadence {
+    every: NonZeroUsize,
+    steps: usize,
+}
+
+impl Cadence {
+    /// Every `every`-th step of a run of `steps` steps, and its last.
+    pub fn new(every: NonZeroUsize, steps: usize) -> Self {
+        Self { every, steps }
+    }
+
+    /// True when `step` is logged in full.
+    pub fn records(&self, step: usize) -> bool {
+        step.is_multiple_of(self.every.get()) || step + 1 >= self.steps
     }
 }
 
@@ -348,16 +393,20 @@ pub struct Target {
 pub struct Recorder {
     targets: Vec<Target>,
     timing: bool,
+    cadence: Cadence,
     truth_path: Path2,
     estimate_path: Path2,
     pub errors: Vec<String>,
 }
 
 impl Recorder {
-    pub fn new(targets: Vec<Target>, timing: bool) -> Self {
+    /// A recorder logging to `targets`, with wall-clock timings if `timing`, in full on the
+    /// steps `cadence` selects.
+    pub fn new(targets: Vec<Target>, timing: bool, cadence: Cadence) -> Self {
         Self {
             targets,
             timing,
+            cadence,
             truth_path: Path2::default(),
             estimate_path: Path2::default(),
             errors: Vec::new(),
@@ -445,23 +494,48 @@ impl Recorder {
         });
     }
 
-    /// Logs one step.
+    /// Logs one step: in full on the steps of the cadence; otherwise only its events and,
+    /// when a trajectory chunk completes, that chunk.
     pub fn log_step(&mut self, s: &Snapshot, m: &StepMetrics) {
         let step = s.step;
-        let truth_chunk = s.truth.map(|t| {
-            let (c, pts) = self.truth_path.push(step, xy(&t.translation()));
-            (c, pts.to_vec())
-        });
-        let (est_chunk, est_pts) = {
-            let (c, pts) = self.estimate_path.push(step, xy(&s.estimate.translation()));
-            (c, pts.to_vec())
-        };
+        let full = self.cadence.records(step);
+        let chunk_ends = (step + 1).is_multiple_of(TRAJECTORY_CHUNK);
+        let mut paths: Vec<(&str, [u8; 4], PathChunk)> = Vec::new();
+        for (name, color, path, point) in [
+            ("truth", TRUTH, &mut self.truth_path, s.truth),
+            (
+                "estimate",
+                ESTIMATE,
+                &mut self.estimate_path,
+                Some(s.estimate),
+            ),
+        ] {
+            if let Some(pose) = point {
+                paths.extend(
+                    path.push(step, xy(&pose.translation()))
+                        .map(|c| (name, color, c)),
+                );
+            }
+            if full || chunk_ends {
+                paths.extend(path.take_unlogged().map(|c| (name, color, c)));
+            }
+        }
         let timing = self.timing;
         self.each(|rec, p| {
             rec.set_time_sequence("step", step as i64);
             rec.set_duration_secs("time", s.time.max(0.0));
-            log_world(rec, p, s, truth_chunk.as_ref(), (est_chunk, &est_pts))?;
-            log_metrics(rec, p, s, m, timing)?;
+            for (name, color, (chunk, points)) in &paths {
+                rec.log(
+                    format!("{p}world/{name}/trajectory/{chunk:05}"),
+                    &LineStrips2D::new([points.clone()])
+                        .with_colors([*color])
+                        .with_radii([0.02f32]),
+                )?;
+            }
+            if full {
+                log_world(rec, p, s)?;
+                log_metrics(rec, p, s, m, timing)?;
+            }
             log_events(rec, p, s)
         });
         if (step + 1).is_multiple_of(FLUSH_EVERY) {
@@ -523,13 +597,8 @@ impl Observer for Recorder {
     }
 }
 
-fn log_world(
-    rec: &RecordingStream,
-    p: &str,
-    s: &Snapshot,
-    truth_path: Option<&(usize, Vec<[f32; 2]>)>,
-    est_path: (usize, &[[f32; 2]]),
-) -> rerun::RecordingStreamResult<()> {
+/// The map entities of one step (trajectories are logged by [`Recorder::log_step`]).
+fn log_world(rec: &RecordingStream, p: &str, s: &Snapshot) -> rerun::RecordingStreamResult<()> {
     if let Some(t) = s.truth {
         rec.log(
             format!("{p}world/truth/pose"),
@@ -537,14 +606,6 @@ fn log_world(
                 .with_origins([xy(&t.translation())])
                 .with_colors([TRUTH])
                 .with_radii([0.04f32]),
-        )?;
-    }
-    if let Some((chunk, pts)) = truth_path {
-        rec.log(
-            format!("{p}world/truth/trajectory/{chunk:05}"),
-            &LineStrips2D::new([pts.clone()])
-                .with_colors([TRUTH])
-                .with_radii([0.02f32]),
         )?;
     }
     let est = &s.estimate;
@@ -563,12 +624,6 @@ fn log_world(
                 .with_component_from_data("pose", f64_array(vec![est.x, est.y, est.theta]))
                 .with_component_from_data("covariance", f64_array(cov9)),
         ],
-    )?;
-    rec.log(
-        format!("{p}world/estimate/trajectory/{:05}", est_path.0),
-        &LineStrips2D::new([est_path.1.to_vec()])
-            .with_colors([ESTIMATE])
-            .with_radii([0.02f32]),
     )?;
 
     // Window poses with their covariances (row-major 3x3 each).

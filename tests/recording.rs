@@ -1,5 +1,6 @@
 //! A recording written by `swslam run` decodes back with the rerun crate and holds every
-//! entity of the recording contract with one row per step.
+//! entity of the recording contract with one row per step, or, with `--record-every K`,
+//! one row per K steps and whole trajectories.
 
 use rerun::external::re_log_encoding::DecoderApp;
 use rerun::log::{Chunk, LogMsg};
@@ -9,9 +10,35 @@ use std::process::Command;
 
 const STEPS: usize = 30;
 
+/// Entities logged once per recorded step (every step unless `--record-every`), for
+/// `window_prior` from step 0 on.
+const PER_STEP: [&str; 19] = [
+    "/world/truth/pose",
+    "/world/estimate/pose",
+    "/world/window/poses",
+    "/world/window/landmarks",
+    "/world/window/pose_covariance",
+    "/world/window/landmark_covariance",
+    "/world/frontend/tracked",
+    "/world/observations",
+    "/metrics/residual/before",
+    "/metrics/residual/after",
+    "/metrics/residual/observation",
+    "/metrics/residual/prior",
+    "/metrics/cost",
+    "/metrics/iterations",
+    "/metrics/error/position",
+    "/metrics/error/heading",
+    "/metrics/window/poses",
+    "/metrics/window/landmarks",
+    "/metrics/time/step_ms",
+];
+
 #[derive(Default, Debug)]
 struct EntityStats {
     rows: usize,
+    /// The `step` of each row, in the order decoded.
+    steps: Vec<i64>,
     static_chunks: usize,
 }
 
@@ -45,6 +72,7 @@ fn decode(path: &Path) -> Decoded {
             e.static_chunks += 1;
         } else if let Some(tc) = chunk.timelines().get(&step) {
             e.rows += tc.num_rows();
+            e.steps.extend_from_slice(tc.times_raw());
         }
         chunks.push(chunk);
     }
@@ -56,6 +84,11 @@ fn decode(path: &Path) -> Decoded {
 }
 
 fn run(out: &Path, variant: &str) -> std::path::PathBuf {
+    run_with(out, variant, STEPS, &[])
+}
+
+/// `swslam run` of `variant` over `steps` steps with `extra` arguments; the recording's path.
+fn run_with(out: &Path, variant: &str, steps: usize, extra: &[&str]) -> std::path::PathBuf {
     let status = Command::new(env!("CARGO_BIN_EXE_swslam"))
         .args([
             "run",
@@ -65,9 +98,10 @@ fn run(out: &Path, variant: &str) -> std::path::PathBuf {
             "--quiet",
             "--steps",
         ])
-        .arg(STEPS.to_string())
+        .arg(steps.to_string())
         .arg("--out")
         .arg(out)
+        .args(extra)
         .status()
         .unwrap();
     assert!(status.success());
@@ -86,28 +120,7 @@ fn recording_holds_every_entity_of_the_contract() {
         ["step", "time"]
     );
 
-    let per_step = [
-        "/world/truth/pose",
-        "/world/estimate/pose",
-        "/world/window/poses",
-        "/world/window/landmarks",
-        "/world/window/pose_covariance",
-        "/world/window/landmark_covariance",
-        "/world/frontend/tracked",
-        "/world/observations",
-        "/metrics/residual/before",
-        "/metrics/residual/after",
-        "/metrics/residual/observation",
-        "/metrics/residual/prior",
-        "/metrics/cost",
-        "/metrics/iterations",
-        "/metrics/error/position",
-        "/metrics/error/heading",
-        "/metrics/window/poses",
-        "/metrics/window/landmarks",
-        "/metrics/time/step_ms",
-    ];
-    for e in per_step {
+    for e in PER_STEP {
         let rows = d.entities.get(e).map_or(0, |s| s.rows);
         assert_eq!(rows, STEPS, "{e}: {rows} rows");
     }
@@ -173,4 +186,139 @@ fn frontend_only_recording_decodes() {
     assert_eq!(d.entities["/world/estimate/pose"].rows, STEPS);
     // The front-end solves from step 1 on.
     assert_eq!(d.entities["/metrics/residual/after"].rows, STEPS - 1);
+}
+
+/// Each trajectory chunk entity below `root` with the points of its latest row, by chunk.
+fn latest_strips(d: &Decoded, root: &str) -> BTreeMap<String, (i64, Vec<[f32; 2]>)> {
+    use rerun::external::arrow::array::{Array as _, AsArray as _};
+    use rerun::external::arrow::datatypes::Float32Type;
+    let step = rerun::TimelineName::from("step");
+    let mut latest: BTreeMap<String, (i64, Vec<[f32; 2]>)> = BTreeMap::new();
+    for c in &d.chunks {
+        let entity = c.entity_path().to_string();
+        if !entity.starts_with(&format!("{root}/")) || c.is_static() {
+            continue;
+        }
+        let times = c.timelines()[&step].times_raw();
+        let strips = c
+            .components()
+            .get_array("LineStrips2D:strips".into())
+            .expect("strips component");
+        for (row, &t) in times.iter().enumerate() {
+            if latest.get(&entity).is_some_and(|(seen, _)| *seen >= t) {
+                continue;
+            }
+            let row_strips = strips.value(row);
+            let row_strips = row_strips.as_list::<i32>();
+            assert_eq!(row_strips.len(), 1, "{entity}: one strip per row");
+            let points = row_strips.value(0);
+            let points = points.as_fixed_size_list();
+            let points = (0..points.len())
+                .map(|i| {
+                    let p = points.value(i);
+                    let p = p.as_primitive::<Float32Type>().values();
+                    [p[0], p[1]]
+                })
+                .collect();
+            latest.insert(entity.clone(), (t, points));
+        }
+    }
+    latest
+}
+
+#[test]
+fn thinned_recording_logs_every_kth_step_and_whole_trajectories() {
+    // Past the first trajectory chunk (64 steps), whose end (63) is no multiple of K, and
+    // with a last step (69) that is none either.
+    const LONG: usize = 70;
+    const K: usize = 5;
+    let dir = tempfile::tempdir().unwrap();
+    let full = decode(&run_with(
+        &dir.path().join("full"),
+        "window_prior",
+        LONG,
+        &[],
+    ));
+    let thin = decode(&run_with(
+        &dir.path().join("thin"),
+        "window_prior",
+        LONG,
+        &["--record-every", &K.to_string()],
+    ));
+    let sorted_steps = |d: &Decoded, e: &str| {
+        let mut s = d
+            .entities
+            .get(e)
+            .map(|s| s.steps.clone())
+            .unwrap_or_default();
+        s.sort_unstable();
+        s
+    };
+    let recorded: Vec<i64> = (0..LONG)
+        .filter(|k| k % K == 0 || k + 1 == LONG)
+        .map(|k| k as i64)
+        .collect();
+    assert_eq!(recorded.len(), 15);
+    for e in PER_STEP {
+        assert_eq!(
+            sorted_steps(&full, e),
+            (0..LONG as i64).collect::<Vec<_>>(),
+            "{e} (K = 1)"
+        );
+        assert_eq!(sorted_steps(&thin, e), recorded, "{e} (K = {K})");
+    }
+
+    // Trajectories: the latest strip of each chunk holds every pose, the same as with K = 1.
+    for root in ["/world/truth/trajectory", "/world/estimate/trajectory"] {
+        let f = latest_strips(&full, root);
+        let t = latest_strips(&thin, root);
+        assert_eq!(
+            f.keys().collect::<Vec<_>>(),
+            [&format!("{root}/00000"), &format!("{root}/00001")]
+        );
+        assert_eq!(t.keys().collect::<Vec<_>>(), f.keys().collect::<Vec<_>>());
+        for (entity, (step, points)) in &f {
+            assert_eq!(&t[entity].1, points, "{entity}");
+            assert_eq!(t[entity].0, *step, "{entity}: logged when complete");
+        }
+        // 64 poses in the first chunk; the second starts with its last and adds 6.
+        assert_eq!(
+            t[&format!("{root}/00000")],
+            (63, f[&format!("{root}/00000")].1.clone())
+        );
+        assert_eq!(t[&format!("{root}/00000")].1.len(), 64);
+        assert_eq!(t[&format!("{root}/00001")].1.len(), 1 + LONG - 64);
+    }
+
+    // Always logged: static landmarks, the final trajectory and the summary.
+    for d in [&full, &thin] {
+        assert!(d.entities["/world/truth/landmarks"].static_chunks > 0);
+        assert_eq!(
+            d.entities["/world/estimate/final_trajectory"].steps,
+            [LONG as i64 - 1]
+        );
+        assert_eq!(
+            d.entities["/metrics/summary/online_position_rmse"].steps,
+            [LONG as i64 - 1]
+        );
+    }
+
+    // The cadence is a recording property.
+    let record_every = |d: &Decoded| {
+        use rerun::external::arrow::array::AsArray as _;
+        use rerun::external::arrow::datatypes::UInt64Type;
+        let c = d
+            .chunks
+            .iter()
+            .find(|c| c.entity_path().to_string() == "/__properties/swslam")
+            .expect("properties");
+        let v = c
+            .components()
+            .get_array("record_every".into())
+            .expect("record_every property")
+            .value(0);
+        v.as_primitive::<UInt64Type>().value(0)
+    };
+    assert_eq!(record_every(&full), 1);
+    assert_eq!(record_every(&thin), K as u64);
 }
