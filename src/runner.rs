@@ -34,20 +34,21 @@ pub fn load_source_with(
         return Ok((Simulation::new(&experiment.config), Vec::new()));
     }
     use crate::dataset::DatasetError;
-    let loaded = crate::dataset::source::load_with(&experiment.config, reference).map_err(|e| match e {
-        DatasetError::Malformed {
-            path,
-            line,
-            message,
-        } => crate::Error::Parse {
-            path,
-            line,
-            column: 1,
-            message,
-        },
-        DatasetError::Io { path, source } => crate::Error::Read { path, source },
-        e @ DatasetError::MissingDir { .. } => crate::Error::Usage(e.to_string()),
-    })?;
+    let loaded =
+        crate::dataset::source::load_with(&experiment.config, reference).map_err(|e| match e {
+            DatasetError::Malformed {
+                path,
+                line,
+                message,
+            } => crate::Error::Parse {
+                path,
+                line,
+                column: 1,
+                message,
+            },
+            DatasetError::Io { path, source } => crate::Error::Read { path, source },
+            e @ DatasetError::MissingDir { .. } => crate::Error::Usage(e.to_string()),
+        })?;
     let p = loaded.initial;
     experiment.config.motion.initial_pose = [p.x, p.y, p.theta];
     experiment.config.motion.steps = loaded.source.steps.len();

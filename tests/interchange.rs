@@ -2,7 +2,7 @@
 
 use std::path::Path;
 use std::process::Command;
-use swslam::backend::batch::{graph_of_run, solve_graph};
+use swslam::backend::batch::{graph_of_run, solve_graph, solve_graph_incremental};
 use swslam::config::{Experiment, LmConfig, Mode, Variant};
 use swslam::estimator::Snapshot;
 use swslam::export::{load_tum, quaternion_to_yaw, yaw_to_quaternion, Graph};
@@ -154,4 +154,50 @@ fn cli_exports_g2o_and_solves_it() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("bad.g2o:1"));
+}
+
+#[test]
+fn growing_the_graph_reaches_the_one_shot_optimum_of_a_large_problem() {
+    // 300 poses: 900 pose dimensions, so the whole system goes to the sparse Cholesky.
+    let e = experiment("experiments/odometry.toml", 300);
+    let sim = Simulation::new(&e.config);
+    let graph = graph_of_run(&e, &sim).unwrap();
+    let lm = LmConfig {
+        max_iterations: 100,
+        relative_cost_tolerance: 1e-12,
+        step_tolerance: 1e-14,
+        ..LmConfig::default()
+    };
+    let one_shot = solve_graph(&graph, &lm).unwrap();
+    assert!(!one_shot.report.stop.is_failure(), "{:?}", one_shot.report);
+    for chunk in [37, 300, 1000] {
+        let grown = solve_graph_incremental(&graph, &lm, chunk).unwrap();
+        assert!(!grown.report.stop.is_failure(), "{:?}", grown.report);
+        assert!(
+            (grown.report.chi2_before - one_shot.report.chi2_before).abs()
+                <= 1e-9 * one_shot.report.chi2_before,
+            "both start from the graph's values"
+        );
+        let rel = (grown.report.chi2_after - one_shot.report.chi2_after).abs()
+            / one_shot.report.chi2_after;
+        assert!(
+            rel < 1e-8,
+            "chunk {chunk}: {:?} vs {:?}",
+            grown.report,
+            one_shot.report
+        );
+        let worst = graph
+            .poses
+            .iter()
+            .map(|(k, _)| {
+                grown
+                    .states
+                    .pose(*k)
+                    .boxminus(&one_shot.states.pose(*k))
+                    .amax()
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-6, "chunk {chunk}: largest difference {worst}");
+    }
+    assert!(solve_graph_incremental(&graph, &lm, 0).is_err());
 }

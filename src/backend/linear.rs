@@ -10,14 +10,19 @@
 //! δl_j = H_jj⁻¹ (−g_j − H_jp δp)
 //! ```
 //!
-//! so the cost of a step grows with the number of poses, not with the landmarks. `S` is
-//! factorised densely while small and with a sparse Cholesky (`faer`, AMD ordering, the
-//! symbolic analysis reused while the pattern stays the same) when large. Problems where
-//! landmarks are coupled fall back to a sparse Cholesky of the whole `H`.
+//! so the cost of a step grows with the number of poses, not with the landmarks; `S` is
+//! factorised densely. That is the right tool while the pose part is small (a window).
+//! Large problems (a full batch of thousands of poses) and problems where landmarks are
+//! coupled use a sparse Cholesky of the whole `H` instead (`faer`, AMD fill-reducing
+//! ordering): there a landmark seen from hundreds of poses would make `S` dense, while the
+//! ordering eliminates it where it fills least. The sparse pattern is analysed once and
+//! reused while it stays the same (every LM iteration of one problem): the values are
+//! scattered straight into their compressed-column slots and only the numeric
+//! factorisation is repeated.
 
 use faer::linalg::solvers::SolveCore;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
-use faer::sparse::{SparseColMat, Triplet};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, Triplet};
 use faer::{Conj, Mat, Side};
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix3x2, Vector2};
 use std::collections::HashMap;
@@ -36,63 +41,14 @@ struct LandmarkBlock {
     cross: Vec<(usize, Matrix3x2<f64>)>,
 }
 
-/// Symmetric block matrix over poses: dense while small, a map of lower 3×3 blocks when large.
-#[derive(Clone)]
-enum PoseMatrix {
-    Dense(DMatrix<f64>),
-    Blocks(HashMap<(usize, usize), Matrix3<f64>>),
-}
-
-impl PoseMatrix {
-    fn new(poses: usize) -> Self {
-        if 3 * poses <= DENSE_MAX_DIM {
-            PoseMatrix::Dense(DMatrix::zeros(3 * poses, 3 * poses))
-        } else {
-            PoseMatrix::Blocks(HashMap::new())
-        }
-    }
-
-    /// Adds `block` at pose block `(a, b)` and its transpose at `(b, a)`.
-    fn add(&mut self, a: usize, b: usize, block: &Matrix3<f64>) {
-        match self {
-            PoseMatrix::Dense(m) => {
-                let mut v = m.fixed_view_mut::<3, 3>(3 * a, 3 * b);
-                v += block;
-                if a != b {
-                    let mut w = m.fixed_view_mut::<3, 3>(3 * b, 3 * a);
-                    w += block.transpose();
-                }
-            }
-            PoseMatrix::Blocks(map) => {
-                let (key, val) = if a >= b {
-                    ((a, b), *block)
-                } else {
-                    ((b, a), block.transpose())
-                };
-                *map.entry(key).or_insert_with(Matrix3::zeros) += if a == b {
-                    0.5 * (val + val.transpose())
-                } else {
-                    val
-                };
-            }
-        }
-    }
-
-    fn diagonal(&self, poses: usize) -> Vec<f64> {
-        match self {
-            PoseMatrix::Dense(m) => m.diagonal().iter().copied().collect(),
-            PoseMatrix::Blocks(map) => {
-                let mut d = vec![0.0; 3 * poses];
-                for (&(a, b), m) in map {
-                    if a == b {
-                        for i in 0..3 {
-                            d[3 * a + i] += m[(i, i)];
-                        }
-                    }
-                }
-                d
-            }
-        }
+/// Adds `block` at pose block `(a, b)` of a dense symmetric matrix and its transpose at
+/// `(b, a)`.
+fn add_dense(m: &mut DMatrix<f64>, a: usize, b: usize, block: &Matrix3<f64>) {
+    let mut v = m.fixed_view_mut::<3, 3>(3 * a, 3 * b);
+    v += block;
+    if a != b {
+        let mut w = m.fixed_view_mut::<3, 3>(3 * b, 3 * a);
+        w += block.transpose();
     }
 }
 
@@ -105,7 +61,8 @@ struct General {
 #[derive(Clone)]
 enum Storage {
     Schur {
-        poses: PoseMatrix,
+        /// `H_pp`, dense.
+        poses: DMatrix<f64>,
         landmarks: Vec<LandmarkBlock>,
     },
     General(General),
@@ -124,7 +81,59 @@ pub struct NormalEquations {
 /// The symbolic analysis of a sparse pattern, kept across factorisations.
 #[derive(Default)]
 pub struct SymbolicCache {
-    pattern: Option<(Vec<usize>, Vec<usize>, SymbolicLlt<usize>)>,
+    pattern: Option<Pattern>,
+}
+
+/// A sparse lower-triangle pattern laid out once: where each entry of a triplet sequence
+/// goes in the compressed columns (duplicates share a slot), and the symbolic Cholesky.
+struct Pattern {
+    /// `(row, col)` of the triplets it was built from, in their order.
+    positions: Vec<(usize, usize)>,
+    /// Slot of each triplet in the values.
+    slots: Vec<usize>,
+    symbolic: SymbolicSparseColMat<usize>,
+    llt: SymbolicLlt<usize>,
+}
+
+impl Pattern {
+    fn new(dim: usize, entries: &[Triplet<usize, usize, f64>]) -> Option<Self> {
+        let positions: Vec<(usize, usize)> = entries.iter().map(|e| (e.row, e.col)).collect();
+        let mut order: Vec<usize> = (0..positions.len()).collect();
+        order.sort_unstable_by_key(|&k| (positions[k].1, positions[k].0));
+        let mut slots = vec![0; positions.len()];
+        let mut col_ptr = vec![0usize; dim + 1];
+        let mut row_idx: Vec<usize> = Vec::with_capacity(positions.len());
+        let mut last = None;
+        for &k in &order {
+            let (r, c) = positions[k];
+            if last != Some((r, c)) {
+                row_idx.push(r);
+                col_ptr[c + 1] += 1;
+                last = Some((r, c));
+            }
+            slots[k] = row_idx.len() - 1;
+        }
+        for c in 0..dim {
+            col_ptr[c + 1] += col_ptr[c];
+        }
+        let symbolic = SymbolicSparseColMat::new_checked(dim, dim, col_ptr, None, row_idx);
+        let llt = SymbolicLlt::try_new(symbolic.as_ref(), Side::Lower).ok()?;
+        Some(Self {
+            positions,
+            slots,
+            symbolic,
+            llt,
+        })
+    }
+
+    fn matches(&self, entries: &[Triplet<usize, usize, f64>]) -> bool {
+        self.positions.len() == entries.len()
+            && self
+                .positions
+                .iter()
+                .zip(entries)
+                .all(|(&(r, c), e)| r == e.row && c == e.col)
+    }
 }
 
 /// A Cholesky factorisation of a symmetric positive definite matrix.
@@ -145,20 +154,16 @@ impl Cholesky {
         entries: &[Triplet<usize, usize, f64>],
         cache: &mut SymbolicCache,
     ) -> Option<Self> {
-        let m = SparseColMat::<usize, f64>::try_new_from_triplets(dim, dim, entries).ok()?;
-        let same = cache.pattern.as_ref().is_some_and(|(cp, ri, _)| {
-            cp.as_slice() == m.symbolic().col_ptr() && ri.as_slice() == m.symbolic().row_idx()
-        });
-        if !same {
-            let symbolic = SymbolicLlt::try_new(m.symbolic(), Side::Lower).ok()?;
-            cache.pattern = Some((
-                m.symbolic().col_ptr().to_vec(),
-                m.symbolic().row_idx().to_vec(),
-                symbolic,
-            ));
+        if !cache.pattern.as_ref().is_some_and(|p| p.matches(entries)) {
+            cache.pattern = Some(Pattern::new(dim, entries)?);
         }
-        let symbolic = cache.pattern.as_ref()?.2.clone();
-        Llt::try_new_with_symbolic(symbolic, m.as_ref(), Side::Lower)
+        let pattern = cache.pattern.as_ref()?;
+        let mut values = vec![0.0; pattern.symbolic.row_idx().len()];
+        for (e, &slot) in entries.iter().zip(&pattern.slots) {
+            values[slot] += e.val;
+        }
+        let m = SparseColMatRef::new(pattern.symbolic.as_ref(), &values);
+        Llt::try_new_with_symbolic(pattern.llt.clone(), m, Side::Lower)
             .ok()
             .map(Cholesky::Sparse)
     }
@@ -198,9 +203,10 @@ impl NormalEquations {
         debug_assert!(
             !structured || (pose_dim.is_multiple_of(3) && (dim - pose_dim).is_multiple_of(2))
         );
-        let storage = if structured {
+        // Schur elimination only while the reduced system is small enough to be dense.
+        let storage = if structured && pose_dim <= DENSE_MAX_DIM {
             Storage::Schur {
-                poses: PoseMatrix::new(pose_dim / 3),
+                poses: DMatrix::zeros(pose_dim, pose_dim),
                 landmarks: vec![LandmarkBlock::default(); (dim - pose_dim) / 2],
             }
         } else {
@@ -252,9 +258,12 @@ impl NormalEquations {
                 }
             }
             Storage::Schur { poses, landmarks } => match (row < pd, col < pd) {
-                (true, true) => {
-                    poses.add(row / 3, col / 3, &Matrix3::from_fn(|i, j| block[(i, j)]))
-                }
+                (true, true) => add_dense(
+                    poses,
+                    row / 3,
+                    col / 3,
+                    &Matrix3::from_fn(|i, j| block[(i, j)]),
+                ),
                 (true, false) => add_cross(
                     landmarks,
                     (col - pd) / 2,
@@ -291,7 +300,7 @@ impl NormalEquations {
         let pd = self.pose_dim;
         if let Storage::Schur { poses, landmarks } = &mut self.storage {
             if let Some(po) = pose {
-                poses.add(po / 3, po / 3, &(jp.transpose() * jp));
+                add_dense(poses, po / 3, po / 3, &(jp.transpose() * jp));
                 let gp = jp.transpose() * r;
                 for i in 0..3 {
                     self.gradient[po + i] += gp[i];
@@ -328,7 +337,7 @@ impl NormalEquations {
     fn diagonal(&self) -> Vec<f64> {
         match &self.storage {
             Storage::Schur { poses, landmarks } => {
-                let mut d = poses.diagonal(self.pose_dim / 3);
+                let mut d: Vec<f64> = poses.diagonal().iter().copied().collect();
                 for l in landmarks {
                     d.push(l.hll[(0, 0)]);
                     d.push(l.hll[(1, 1)]);
@@ -356,18 +365,7 @@ impl NormalEquations {
         let pd = self.pose_dim;
         match &self.storage {
             Storage::Schur { poses, landmarks } => {
-                match poses {
-                    PoseMatrix::Dense(m) => h.view_mut((0, 0), (pd, pd)).copy_from(m),
-                    PoseMatrix::Blocks(map) => {
-                        for (&(a, b), m) in map {
-                            h.fixed_view_mut::<3, 3>(3 * a, 3 * b).copy_from(m);
-                            if a != b {
-                                h.fixed_view_mut::<3, 3>(3 * b, 3 * a)
-                                    .copy_from(&m.transpose());
-                            }
-                        }
-                    }
-                }
+                h.view_mut((0, 0), (pd, pd)).copy_from(poses);
                 for (j, l) in landmarks.iter().enumerate() {
                     let o = pd + 2 * j;
                     h.fixed_view_mut::<2, 2>(o, o).copy_from(&l.hll);
@@ -424,40 +422,22 @@ impl NormalEquations {
                     }
                     inv.push(a.try_inverse()?);
                 }
-                let mut s = poses.clone();
-                for (l, ai) in landmarks.iter().zip(&inv) {
-                    for (x, (a, wa)) in l.cross.iter().enumerate() {
-                        let wa_ai = wa * ai;
-                        for (b, wb) in &l.cross[x..] {
-                            s.add(*a, *b, &(-(wa_ai * wb.transpose())));
-                        }
-                    }
-                }
                 let reduced = if pd == 0 {
                     None
                 } else {
-                    Some(match s {
-                        PoseMatrix::Dense(mut m) => {
-                            for i in 0..pd {
-                                m[(i, i)] += mu * damp[i];
+                    let mut s = poses.clone();
+                    for (l, ai) in landmarks.iter().zip(&inv) {
+                        for (x, (a, wa)) in l.cross.iter().enumerate() {
+                            let wa_ai = wa * ai;
+                            for (b, wb) in &l.cross[x..] {
+                                add_dense(&mut s, *a, *b, &(-(wa_ai * wb.transpose())));
                             }
-                            Cholesky::dense(m)?
                         }
-                        PoseMatrix::Blocks(map) => {
-                            let mut t = Vec::with_capacity(map.len() * 9 + pd);
-                            for (&(a, b), m) in &map {
-                                for i in 0..3 {
-                                    for j in 0..3 {
-                                        if a != b || i >= j {
-                                            t.push(Triplet::new(3 * a + i, 3 * b + j, m[(i, j)]));
-                                        }
-                                    }
-                                }
-                            }
-                            t.extend((0..pd).map(|i| Triplet::new(i, i, mu * damp[i])));
-                            Cholesky::sparse(pd, &t, cache)?
-                        }
-                    })
+                    }
+                    for i in 0..pd {
+                        s[(i, i)] += mu * damp[i];
+                    }
+                    Some(Cholesky::dense(s)?)
                 };
                 Some(Factorization {
                     inner: FactorizationKind::Schur { reduced, inv },
@@ -700,6 +680,19 @@ mod tests {
                 assert_relative_eq!(*b, inv.view((o, o), (n, n)).into_owned(), epsilon = 1e-8);
             }
             assert_relative_eq!(ne.max_diagonal(), dense.diagonal().max(), epsilon = 1e-12);
+        }
+    }
+
+    #[test]
+    fn a_cached_pattern_is_replaced_when_the_system_changes() {
+        // One cache across sparse systems of different patterns and the same pattern again.
+        let mut cache = SymbolicCache::default();
+        for (poses, landmarks) in [(120, 40), (130, 10), (120, 40)] {
+            let (ne, dense) = system(poses, landmarks, false);
+            let x = ne.solve_damped(1e-4, &mut cache).unwrap();
+            let d = DVector::from_vec(ne.damping_diagonal());
+            let m = &dense + DMatrix::from_diagonal(&d) * 1e-4;
+            assert_relative_eq!(&m * &x, -ne.gradient(), epsilon = 1e-8);
         }
     }
 

@@ -13,7 +13,7 @@
 use super::mrclam::{integrate_odometry, Mrclam, TimedPose};
 use super::victoria::VictoriaPark;
 use super::DatasetError;
-use crate::backend::batch::solve_graph;
+use crate::backend::batch::solve_graph_incremental;
 use crate::config::{Config, DatasetKind, LmConfig};
 use crate::export::{Graph, ObservationEdge, OdometryEdge};
 use crate::geometry::{wrap_angle, Pose2};
@@ -124,8 +124,8 @@ pub fn victoria(
         }
         source.landmarks = reference.1;
         notes.push(format!(
-            "Victoria Park has no ground truth: errors are against the full batch solution (χ² {:.1} after {} LM iterations)",
-            reference.2, reference.3
+            "Victoria Park has no ground truth: errors are against the full batch solution (χ² {:.1} after {} LM iterations, grown {} poses at a time from the odometry initial guess)",
+            reference.2, reference.3, REFERENCE_CHUNK
         ));
     }
     Ok(Loaded {
@@ -182,7 +182,11 @@ pub fn odometry_graph(config: &Config, source: &Simulation, initial: Pose2) -> G
     graph
 }
 
-/// Batch solution of the whole source: poses by step, landmarks, final χ², iterations.
+/// Poses added per stage of the reference solve (see [`solve_graph_incremental`]).
+pub const REFERENCE_CHUNK: usize = 500;
+
+/// Batch solution of the whole source, grown from the odometry initial guess: poses by
+/// step, landmarks, final χ², iterations.
 fn reference_solution(
     config: &Config,
     source: &Simulation,
@@ -192,10 +196,12 @@ fn reference_solution(
         max_iterations: 100,
         ..config.backend.lm.clone()
     };
-    let sol = solve_graph(&graph, &lm).map_err(|message| DatasetError::Malformed {
-        path: "victoria_park.txt".into(),
-        line: 0,
-        message,
+    let sol = solve_graph_incremental(&graph, &lm, REFERENCE_CHUNK).map_err(|message| {
+        DatasetError::Malformed {
+            path: "victoria_park.txt".into(),
+            line: 0,
+            message,
+        }
     })?;
     let offset = source.steps.len();
     let poses = source
