@@ -65,6 +65,35 @@ pub enum Command {
         /// Write the solution as g2o here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Grow the graph this many poses at a time, each prefix solved from the last
+        /// (0: one LM over the whole graph from its initial values).
+        #[arg(long, default_value_t = 0)]
+        chunk: usize,
+    },
+    /// Time a variant per step with no recording: median, p99, the first and last tenth of
+    /// the run, memory growth; optionally across window sizes and with a recording.
+    Bench {
+        /// Experiment file (TOML).
+        experiment: PathBuf,
+        /// Variant to time.
+        #[arg(long, default_value = "window_prior")]
+        variant: String,
+        /// Override the number of steps.
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Override the experiment's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Window sizes to time, comma separated (default: the variant's window).
+        #[arg(long, value_delimiter = ',')]
+        windows: Vec<usize>,
+        /// Also time whole runs with and without a `.rrd` written, alternating this many
+        /// times, and report the ratio.
+        #[arg(long)]
+        recording: Option<usize>,
+        /// Write every step's time (seconds) as CSV here.
+        #[arg(long)]
+        csv: Option<PathBuf>,
     },
     /// Run every variant over many seeds in parallel; write `montecarlo.csv`,
     /// `montecarlo_summary.csv` and `montecarlo.rrd`.
@@ -201,7 +230,17 @@ pub fn main_with(cli: Cli) -> Result<()> {
             file,
             max_iterations,
             out,
-        } => solve(&file, max_iterations, out.as_deref()),
+            chunk,
+        } => solve(&file, max_iterations, out.as_deref(), chunk),
+        Command::Bench {
+            experiment,
+            variant,
+            steps,
+            seed,
+            windows,
+            recording,
+            csv,
+        } => bench(&experiment, &variant, steps, seed, &windows, recording, csv.as_deref()),
         Command::Montecarlo { common, runs, jobs } => {
             let e = common.load()?;
             if e.config.dataset.is_some() {
@@ -320,7 +359,7 @@ fn create_dir(dir: &Path) -> Result<()> {
     })
 }
 
-fn solve(file: &Path, max_iterations: usize, out: Option<&Path>) -> Result<()> {
+fn solve(file: &Path, max_iterations: usize, out: Option<&Path>, chunk: usize) -> Result<()> {
     use crate::export::{FormatError, Graph};
     let graph = if file.extension().is_some_and(|x| x == "toml") {
         // An experiment: the graph of its source with the odometry initial guess.
@@ -354,8 +393,12 @@ fn solve(file: &Path, max_iterations: usize, out: Option<&Path>) -> Result<()> {
         max_iterations,
         ..crate::config::LmConfig::default()
     };
-    let sol = crate::backend::batch::solve_graph(&graph, &lm)
-        .map_err(|reason| Error::Usage(format!("{}: {reason}", file.display())))?;
+    let sol = if chunk == 0 {
+        crate::backend::batch::solve_graph(&graph, &lm)
+    } else {
+        crate::backend::batch::solve_graph_incremental(&graph, &lm, chunk)
+    }
+    .map_err(|reason| Error::Usage(format!("{}: {reason}", file.display())))?;
     let r = &sol.report;
     println!(
         "{}: {} poses, {} landmarks, {} odometry and {} observation edges",
@@ -394,6 +437,92 @@ fn solve(file: &Path, max_iterations: usize, out: Option<&Path>) -> Result<()> {
         });
     }
     Ok(())
+}
+
+fn bench(
+    experiment: &Path,
+    variant: &str,
+    steps: Option<usize>,
+    seed: Option<u64>,
+    windows: &[usize],
+    recording: Option<usize>,
+    csv: Option<&Path>,
+) -> Result<()> {
+    use crate::bench as b;
+    let mut e = Experiment::load(experiment)?;
+    if let Some(seed) = seed {
+        e.config.seed = seed;
+    }
+    if let Some(steps) = steps {
+        e.config.motion.steps = steps;
+    }
+    e.validate()?;
+    let v = e.variant(variant)?;
+    if windows.contains(&0) {
+        return Err(Error::Usage("--windows: a window holds at least 1 pose".into()));
+    }
+    let t = std::time::Instant::now();
+    let (sim, _) = crate::runner::load_source(&mut e)?;
+    eprintln!(
+        "{}: {} steps prepared in {:.2} s; timing {} ({} cores available)",
+        experiment.display(),
+        sim.steps.len(),
+        t.elapsed().as_secs_f64(),
+        v.name,
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    let sizes: Vec<usize> = if windows.is_empty() {
+        vec![v.window]
+    } else {
+        windows.to_vec()
+    };
+    let mut rows = Vec::new();
+    b::print_header();
+    for &w in &sizes {
+        let vw = b::with_window(&v, w);
+        let times = b::time_steps(&e, &vw, &sim);
+        let stats = b::TimeStats::of(&times.seconds);
+        b::print_row(
+            &format!("{} W={}", vw.name, vw.window),
+            &stats,
+            times.rss_growth.last().copied(),
+        );
+        rows.push((vw, times));
+    }
+    if let Some(path) = csv {
+        let mut out = String::from("variant,window,step,seconds\n");
+        for (vw, times) in &rows {
+            for (k, s) in times.seconds.iter().enumerate() {
+                out.push_str(&format!("{},{},{k},{s:.9}\n", vw.name, vw.window));
+            }
+        }
+        write_atomic(path, out.as_bytes())?;
+        eprintln!("wrote {}", path.display());
+    }
+    if let Some(repeat) = recording {
+        let dir = tempfile_dir()?;
+        let (without, with, size) = b::recording_overhead(&e, &v, &sim, repeat, &dir)?;
+        let _ = std::fs::remove_dir(&dir);
+        println!(
+            "recording overhead ({} W={}, median of {} runs each): {:.3} s without, {:.3} s with a .rrd ({:.2} MiB, {:.1} KiB/step): ratio {:.3}",
+            v.name,
+            v.window,
+            repeat.max(1),
+            without,
+            with,
+            size as f64 / (1024.0 * 1024.0),
+            size as f64 / 1024.0 / sim.steps.len().max(1) as f64,
+            with / without
+        );
+    }
+    Ok(())
+}
+
+/// A fresh directory under the system's temporary directory.
+fn tempfile_dir() -> Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!("swslam-bench-{}", std::process::id()));
+    create_dir(&dir)?;
+    Ok(dir)
 }
 
 fn montecarlo(e: &Experiment, common: &Common, runs: usize, jobs: usize) -> Result<()> {

@@ -15,6 +15,7 @@
 //! `sim` → [`estimator`] (`frontend`, `backend`) → `record` and `metrics`, wired by `runner`.
 
 pub mod backend;
+pub mod bench;
 pub mod cli;
 pub mod config;
 pub mod dataset;
