@@ -108,7 +108,12 @@ impl Observer for Nothing {
 }
 
 /// Wall time of one whole run of `variant`, with a recording written to `path` or none.
-fn timed_run(e: &Experiment, variant: &Variant, sim: &Simulation, path: Option<&Path>) -> Result<f64> {
+fn timed_run(
+    e: &Experiment,
+    variant: &Variant,
+    sim: &Simulation,
+    path: Option<&Path>,
+) -> Result<f64> {
     let t = Instant::now();
     match path {
         None => {
@@ -193,14 +198,25 @@ pub fn print_row(label: &str, s: &TimeStats, rss: Option<i64>) {
         us(s.first_tenth_median),
         us(s.last_tenth_median),
         s.growth(),
-        rss.map_or("-".into(), |b| format!("{:.1}", b as f64 / (1024.0 * 1024.0))),
+        rss.map_or("-".into(), |b| format!(
+            "{:.1}",
+            b as f64 / (1024.0 * 1024.0)
+        )),
     );
 }
 
 pub fn print_header() {
     println!(
         "{:<28} {:>8} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7} {:>10}",
-        "run", "steps", "median us", "p99 us", "max us", "first10% us", "last10% us", "last/1st", "+RSS MiB"
+        "run",
+        "steps",
+        "median us",
+        "p99 us",
+        "max us",
+        "first10% us",
+        "last10% us",
+        "last/1st",
+        "+RSS MiB"
     );
 }
 

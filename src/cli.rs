@@ -240,7 +240,15 @@ pub fn main_with(cli: Cli) -> Result<()> {
             windows,
             recording,
             csv,
-        } => bench(&experiment, &variant, steps, seed, &windows, recording, csv.as_deref()),
+        } => bench(
+            &experiment,
+            &variant,
+            steps,
+            seed,
+            &windows,
+            recording,
+            csv.as_deref(),
+        ),
         Command::Montecarlo { common, runs, jobs } => {
             let e = common.load()?;
             if e.config.dataset.is_some() {
@@ -459,7 +467,9 @@ fn bench(
     e.validate()?;
     let v = e.variant(variant)?;
     if windows.contains(&0) {
-        return Err(Error::Usage("--windows: a window holds at least 1 pose".into()));
+        return Err(Error::Usage(
+            "--windows: a window holds at least 1 pose".into(),
+        ));
     }
     let t = std::time::Instant::now();
     let (sim, _) = crate::runner::load_source(&mut e)?;
@@ -890,7 +900,7 @@ impl Observer for Progress<'_> {
 type Column = (&'static str, &'static str, fn(&RunSummary) -> String);
 
 /// The summary's columns, shared by the printed table and `summary.csv`.
-pub const SUMMARY_COLUMNS: [Column; 13] = [
+pub const SUMMARY_COLUMNS: [Column; 14] = [
     ("variant", "variant", |s| s.variant.clone()),
     ("online pos RMSE [m]", "online_position_rmse_m", |s| {
         format!("{:.4}", s.online_position_rmse)
@@ -925,6 +935,9 @@ pub const SUMMARY_COLUMNS: [Column; 13] = [
     ("final cost", "final_cost", |s| {
         format!("{:.2}", s.final_cost)
     }),
+    ("aligned map RMSE [m]", "aligned_map_rmse_m", |s| {
+        format!("{:.4}", s.aligned_map_rmse)
+    }),
     ("losses", "tracking_losses", |s| {
         s.tracking_losses.to_string()
     }),
@@ -955,7 +968,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Prints the summary as an aligned table on stdout.
 pub fn print_summary(summaries: &[RunSummary]) {
     let headers = SUMMARY_COLUMNS.map(|c| c.0.to_string());
-    let rows: Vec<[String; 13]> = summaries
+    let rows: Vec<[String; 14]> = summaries
         .iter()
         .map(|s| SUMMARY_COLUMNS.map(|c| (c.2)(s)))
         .collect();

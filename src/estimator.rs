@@ -102,6 +102,7 @@ pub struct Estimator {
     /// Poses shown as the window of the full batch.
     display_window: usize,
     sensor: crate::geometry::SensorModel,
+    latest_map: BTreeMap<u32, Vector2<f64>>,
 }
 
 impl Estimator {
@@ -147,6 +148,7 @@ impl Estimator {
             last: None,
             display_window: variant.window,
             sensor,
+            latest_map: BTreeMap::new(),
         }
     }
 
@@ -159,6 +161,15 @@ impl Estimator {
         match &self.backend {
             Some(b) => b.trajectory(),
             None => self.trajectory.clone(),
+        }
+    }
+
+    /// Every landmark's latest estimate, by ID: the front-end's map, or for a back-end
+    /// variant each landmark's last estimate before it left the window.
+    pub fn map(&self) -> &BTreeMap<u32, Vector2<f64>> {
+        match self.backend {
+            Some(_) => &self.latest_map,
+            None => self.frontend.map(),
         }
     }
 
@@ -247,6 +258,8 @@ impl Estimator {
                 reason: format!("{:?}", report.stop),
             });
         }
+        // Every landmark's last back-end estimate, kept after it leaves the window.
+        self.latest_map.extend(backend.landmark_map());
         let (latest_step, latest) = backend.latest().expect("a pose was just added");
         let removal = backend.shrink();
         self.frontend.set_map(backend.landmark_map());

@@ -88,6 +88,9 @@ pub struct RunSummary {
     /// χ² of the back-end objective after the last solve (front-end's for `frontend_only`).
     pub final_cost: f64,
     pub tracking_losses: usize,
+    /// RMSE of the final map against the true landmarks after the rigid alignment that
+    /// fits them best (metres; NaN without true landmarks): the map's shape error.
+    pub aligned_map_rmse: f64,
 }
 
 /// Collects per-step values over a run.
@@ -167,6 +170,7 @@ impl Accumulator {
             max_step_ms: self.step_ms.iter().cloned().fold(0.0, f64::max),
             final_cost: self.final_cost,
             tracking_losses: self.tracking_losses,
+            aligned_map_rmse: f64::NAN,
         }
     }
 }

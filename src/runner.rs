@@ -72,12 +72,18 @@ pub fn run_variant(
         observer.on_step(&snapshot, &m);
     }
     let truth: Vec<_> = sim.steps.iter().filter_map(|s| s.truth).collect();
-    let summary = acc.finish(
+    let mut summary = acc.finish(
         &variant.name,
         &estimator.trajectory(),
         &truth,
         experiment.config.metrics.rpe_delta,
     );
+    let pairs: Vec<_> = estimator
+        .map()
+        .iter()
+        .filter_map(|(id, l)| truth_map.get(id).map(|t| (*l, *t)))
+        .collect();
+    summary.aligned_map_rmse = crate::dataset::source::aligned_rmse(&pairs);
     observer.on_finish(&estimator, &summary);
     summary
 }

@@ -76,3 +76,44 @@ fn marginalisation_keeps_the_window_close_to_the_batch() {
     assert!(dp < dn, "prior {dp} vs no prior {dn}");
     assert!(p.mean_pose_nees.is_finite() && n.mean_pose_nees.is_finite());
 }
+
+#[test]
+fn the_final_map_keeps_landmarks_that_left_the_window() {
+    let e = experiment(100);
+    let sim = Simulation::new(&e.config);
+    let v = variant(Mode::WindowPrior, 10);
+    let mut window_sizes = Vec::new();
+    let mut seen = std::collections::BTreeSet::new();
+    let mut map_size = 0;
+    struct Watch<'a>(
+        &'a mut Vec<usize>,
+        &'a mut std::collections::BTreeSet<u32>,
+        &'a mut usize,
+    );
+    impl swslam::runner::Observer for Watch<'_> {
+        fn on_step(&mut self, s: &Snapshot, _: &StepMetrics) {
+            self.0.push(s.window_landmarks.len());
+            self.1.extend(s.observations.iter().map(|o| o.id));
+        }
+        fn on_finish(&mut self, e: &swslam::estimator::Estimator, _: &RunSummary) {
+            *self.2 = e.map().len();
+        }
+    }
+    let summary = run_variant(
+        &e,
+        &v,
+        &sim,
+        &mut Watch(&mut window_sizes, &mut seen, &mut map_size),
+    );
+    // Every landmark ever observed has an estimate, far more than the last window holds.
+    assert_eq!(map_size, seen.len());
+    assert!(map_size > 2 * window_sizes.last().copied().unwrap());
+    // And the map has the shape of the true one to within the sensor noise's order.
+    assert!(
+        summary.aligned_map_rmse.is_finite() && summary.aligned_map_rmse < 0.3,
+        "{}",
+        summary.aligned_map_rmse
+    );
+    let (front, _) = run(&e, &variant(Mode::FrontendOnly, 10));
+    assert!(front.aligned_map_rmse > summary.aligned_map_rmse);
+}
