@@ -39,6 +39,26 @@ pub struct States {
 pub type LinearizationPoints = BTreeMap<Key, DVector<f64>>;
 
 impl States {
+    /// Only the given keys' states.
+    pub fn restricted(&self, keys: &[Key]) -> States {
+        let mut s = States::default();
+        for &k in keys {
+            match k {
+                Key::Pose(p) => {
+                    if let Some(x) = self.poses.get(&p) {
+                        s.poses.insert(p, *x);
+                    }
+                }
+                Key::Landmark(l) => {
+                    if let Some(x) = self.landmarks.get(&l) {
+                        s.landmarks.insert(l, *x);
+                    }
+                }
+            }
+        }
+        s
+    }
+
     /// These states with the given keys set to their linearisation points.
     pub fn with_points(&self, points: &LinearizationPoints) -> States {
         let mut s = self.clone();

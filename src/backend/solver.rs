@@ -18,6 +18,8 @@
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
 use super::linear::{NormalEquations, SymbolicCache};
 use crate::config::LmConfig;
+use crate::geometry::Pose2;
+use nalgebra::Vector2;
 use std::collections::{BTreeMap, BTreeSet};
 
 /// Why a solve ended.
@@ -142,13 +144,6 @@ pub fn normal_equations_fej(
     ordering: &Ordering,
     points: &LinearizationPoints,
 ) -> NormalEquations {
-    let jac_states;
-    let js = if points.is_empty() {
-        states
-    } else {
-        jac_states = states.with_points(points);
-        &jac_states
-    };
     let mut ne = NormalEquations::new(ordering.dim, ordering.pose_dim, ordering.structured);
     for f in factors {
         if let Factor::Observation(o) = f {
@@ -157,11 +152,31 @@ pub fn normal_equations_fej(
             if po.is_none() && lo.is_none() {
                 continue;
             }
-            let (jp, jl) = o.jacobians_at(&js.pose(o.pose), &js.landmark(o.landmark));
-            let r = o.residual_at(&states.pose(o.pose), &states.landmark(o.landmark));
+            let (pose, l) = (states.pose(o.pose), states.landmark(o.landmark));
+            let r = o.residual_at(&pose, &l);
+            let (jp, jl) = if points.is_empty() {
+                o.jacobians_at(&pose, &l)
+            } else {
+                o.jacobians_at(
+                    &points
+                        .get(&Key::Pose(o.pose))
+                        .map_or(pose, |v| Pose2::new(v[0], v[1], v[2])),
+                    &points
+                        .get(&Key::Landmark(o.landmark))
+                        .map_or(l, |v| Vector2::new(v[0], v[1])),
+                )
+            };
             ne.add_observation(po, lo, &jp, &jl, &r);
             continue;
         }
+        // The few other factors: Jacobians at the linearisation points of their own keys.
+        let own;
+        let js = if points.is_empty() {
+            states
+        } else {
+            own = states.restricted(&f.keys()).with_points(points);
+            &own
+        };
         let lin = f.linearize_at(states, js);
         let free: Vec<_> = lin
             .jacobians

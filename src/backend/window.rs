@@ -258,8 +258,13 @@ impl Backend {
     /// One LM solve of the current problem.
     pub fn solve(&mut self) -> SolveReport {
         let points = self.fej_points();
-        let factors: Vec<Factor> = self.factors().into_iter().cloned().collect();
-        let refs: Vec<&Factor> = factors.iter().collect();
+        // The factors borrowed field by field, so that the states can be borrowed mutably.
+        let refs: Vec<&Factor> = self
+            .observations
+            .iter()
+            .chain(self.gauge.iter())
+            .chain(self.prior.iter())
+            .collect();
         levenberg_marquardt_fej(
             &mut self.states,
             &refs,
