@@ -200,3 +200,29 @@ fn mrclam_runs_as_a_step_source_against_vicon() {
     assert!(batch.final_position_rmse < 1.0, "{batch:?}");
     assert!(batch.mean_pose_nees.is_finite());
 }
+
+#[test]
+fn victoria_park_grown_batch_solve_reaches_the_optimum() {
+    if data_dir("victoria_park_grown_batch_solve_reaches_the_optimum").is_none() {
+        return;
+    }
+    let mut e =
+        swslam::config::Experiment::load(std::path::Path::new("experiments/victoria_park.toml"))
+            .unwrap();
+    let (source, _) = swslam::runner::load_source_with(&mut e, false).unwrap();
+    assert!(source.steps.iter().all(|s| s.truth.is_none()));
+    let graph = swslam::dataset::source::odometry_graph(
+        &e.config,
+        &source,
+        swslam::geometry::Pose2::new(0.0, 0.0, 0.0),
+    );
+    let lm = swslam::config::LmConfig {
+        max_iterations: 100,
+        ..swslam::config::LmConfig::default()
+    };
+    let grown = swslam::backend::batch::solve_graph_incremental(&graph, &lm, 500).unwrap();
+    // 28184 residuals, 21206 unknowns: chi2 near its 6978 degrees of freedom.
+    let chi2 = grown.report.chi2_after;
+    assert!((5000.0..8000.0).contains(&chi2), "{:?}", grown.report);
+    assert!(grown.report.chi2_before > 1e8);
+}
