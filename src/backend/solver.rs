@@ -73,11 +73,20 @@ pub struct Ordering {
 impl Ordering {
     /// Free keys touched by `factors`, in key order (poses, then landmarks).
     pub fn new(factors: &[&Factor], fixed: &BTreeSet<Key>) -> Self {
-        let keys: BTreeSet<Key> = factors
-            .iter()
-            .flat_map(|f| f.keys())
-            .filter(|k| !fixed.contains(k))
-            .collect();
+        let mut keys: Vec<Key> = Vec::with_capacity(2 * factors.len());
+        for f in factors {
+            match f {
+                // The common case, without the allocation of `keys()`.
+                Factor::Observation(o) => {
+                    keys.push(Key::Pose(o.pose));
+                    keys.push(Key::Landmark(o.landmark));
+                }
+                _ => keys.extend(f.keys()),
+            }
+        }
+        keys.sort_unstable();
+        keys.dedup();
+        keys.retain(|k| !fixed.contains(k));
         Self::from_keys(keys, factors)
     }
 
@@ -97,12 +106,14 @@ impl Ordering {
             offsets.insert(k, dim);
             dim += k.dim();
         }
+        // An observation touches one landmark; only the other factors can couple two.
         structured &= factors.iter().all(|f| {
-            f.keys()
-                .iter()
-                .filter(|k| matches!(k, Key::Landmark(_)) && offsets.contains_key(k))
-                .count()
-                <= 1
+            matches!(f, Factor::Observation(_))
+                || f.keys()
+                    .iter()
+                    .filter(|k| matches!(k, Key::Landmark(_)) && offsets.contains_key(k))
+                    .count()
+                    <= 1
         });
         Self {
             offsets,
@@ -228,12 +239,15 @@ pub fn levenberg_marquardt_fej(
 ) -> SolveReport {
     let ordering = Ordering::new(factors, fixed);
     let chi2_before = chi2(states, factors);
-    let finish = |states: &States, iterations: usize, stop: Stop| SolveReport {
-        chi2_before,
-        chi2_after: chi2(states, factors),
-        chi2_by_kind: chi2_by_kind(states, factors),
-        iterations,
-        stop,
+    let finish = |states: &States, iterations: usize, stop: Stop| {
+        let by_kind = chi2_by_kind(states, factors);
+        SolveReport {
+            chi2_before,
+            chi2_after: by_kind.values().sum(),
+            chi2_by_kind: by_kind,
+            iterations,
+            stop,
+        }
     };
     if ordering.dim == 0 {
         return finish(states, 0, Stop::NoVariables);
