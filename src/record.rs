@@ -9,6 +9,15 @@
 //! boundaries that do not depend on wall time. Only `metrics/time/*` differs between two
 //! runs, and `--no-timing` leaves it out.
 //!
+//! Logging costs little beside the estimator: the recorder gathers each per-step entity's
+//! rows as columns over a block of steps and sends one chunk per entity and block, so
+//! there is no log call (and no message to the SDK's batching thread) per entity and step.
+//!
+//! A covariance that does not exist (a fixed pose, one not computed, the front-end's
+//! landmarks) is logged as nothing: the latest pose's `covariance` is then empty, and a
+//! window pose's or landmark's entries are nulls in the per-instance `covariance` list.
+//! No number stands in for it, so recordings compare equal run to run.
+//!
 //! Long runs stay viewable with a [`Cadence`] (`--record-every K`): the per-step map and
 //! metric entities are logged on every K-th step only, while trajectories keep every pose.
 
@@ -23,14 +32,21 @@ use rerun::blueprint::{
     Blueprint, BlueprintActivation, ContainerLike, Grid, Horizontal, Spatial2DView, TextLogView,
     TimePanel, TimeSeriesView, Vertical,
 };
-use rerun::external::arrow::array::{ArrayRef, Float64Array, UInt32Array};
+use rerun::components::{self, DrawOrder, Position2D, Radius, ShowLabels, Text, Vector2D};
+use rerun::datatypes::{Float64, UInt32};
+use rerun::external::arrow::array::{ArrayRef, UInt32Array};
 use rerun::external::re_uri::ProxyUri;
-use rerun::log::ChunkBatcherConfig;
+use rerun::log::{ChunkBatcherConfig, TimeColumn};
 use rerun::sink::{FileSink, GrpcSink, LogSink};
+use rerun::time::TimeType;
 use rerun::{
-    AnyValues, Arrows2D, AsComponents, Color, LineStrips2D, Points2D, RecordingStream,
-    RecordingStreamBuilder, Scalars, SeriesLines, TextLog, TextLogLevel, Transform3D,
+    AnyValues, Arrows2D, AsComponents, Color, ComponentDescriptor, LineStrips2D, Loggable,
+    Points2D, RecordingStream, RecordingStreamBuilder, Scalars, SerializationResult,
+    SerializedComponentBatch, SerializedComponentColumn, SeriesLines, TextLog, TextLogLevel,
+    Timeline, Transform3D,
 };
+use std::borrow::Cow;
+use std::collections::BTreeMap;
 use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -41,9 +57,13 @@ pub const DEFAULT_CONNECT_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
 /// χ² quantile for 95 % with 2 degrees of freedom: ellipses of `xᵀ P⁻¹ x = 5.991`.
 const CHI2_2DOF_95: f64 = 5.991_464_547_107_979;
 
-/// Steps between flushes of the recording streams (deterministic chunk boundaries, bounded
-/// memory).
+/// Steps per block: the recorder gathers each entity's rows over a block of this many
+/// steps and sends them as one chunk (deterministic chunk boundaries, bounded memory).
 const FLUSH_EVERY: usize = 64;
+
+/// Steps per chunk of a metric curve. A curve's rows are a few bytes each, and writing a
+/// chunk costs about the same whatever its size, so curves go in longer chunks than the map.
+const SERIES_EVERY: usize = 4 * FLUSH_EVERY;
 
 /// Trajectories are split into entities of this many steps, each logged as it grows, so the
 /// whole path stays visible while a step never re-logs more than this many points.
@@ -132,7 +152,8 @@ impl Recording {
         }
         // No flush by time or size: when those thresholds trip depends on thread timing,
         // which would make chunk boundaries, and so `rrd compare`, differ between runs. The
-        // recorder flushes every `FLUSH_EVERY` steps instead.
+        // recorder sends its per-step entities as chunks of `FLUSH_EVERY` steps (curves
+        // `SERIES_EVERY`) and flushes after each block instead.
         let batcher = ChunkBatcherConfig {
             flush_tick: std::time::Duration::MAX,
             flush_num_bytes: u64::MAX,
@@ -291,31 +312,616 @@ fn heading(p: &Pose2, length: f64) -> [f32; 2] {
     ]
 }
 
-/// The 95 % confidence ellipse of a 2-D Gaussian as a closed polyline.
-pub fn ellipse(center: &nalgebra::Vector2<f64>, cov: &Matrix2<f64>) -> Option<Vec<[f32; 2]>> {
+/// Segments of an ellipse's polyline.
+const ELLIPSE_SEGMENTS: usize = 36;
+
+/// `(cos a, sin a)` at the `ELLIPSE_SEGMENTS + 1` angles an ellipse's polyline passes
+/// through, computed once.
+fn unit_circle() -> &'static [(f64, f64); ELLIPSE_SEGMENTS + 1] {
+    static CIRCLE: std::sync::OnceLock<[(f64, f64); ELLIPSE_SEGMENTS + 1]> =
+        std::sync::OnceLock::new();
+    CIRCLE.get_or_init(|| {
+        std::array::from_fn(|k| {
+            let a = 2.0 * std::f64::consts::PI * k as f64 / ELLIPSE_SEGMENTS as f64;
+            (a.cos(), a.sin())
+        })
+    })
+}
+
+/// The points of the 95 % confidence ellipse of a 2-D Gaussian, closed (the last is the
+/// first); none unless the covariance is finite.
+fn ellipse_points(
+    center: &nalgebra::Vector2<f64>,
+    cov: &Matrix2<f64>,
+) -> Option<impl Iterator<Item = [f32; 2]>> {
     if cov.iter().any(|v| !v.is_finite()) {
         return None;
     }
     let eig = SymmetricEigen::new(*cov);
     let axes = eig.eigenvalues.map(|l| (CHI2_2DOF_95 * l.max(0.0)).sqrt());
-    let n = 36;
-    Some(
-        (0..=n)
-            .map(|k| {
-                let a = 2.0 * std::f64::consts::PI * k as f64 / n as f64;
-                let local = nalgebra::Vector2::new(axes[0] * a.cos(), axes[1] * a.sin());
-                xy(&(center + eig.eigenvectors * local))
-            })
-            .collect(),
-    )
+    let center = *center;
+    Some(unit_circle().iter().map(move |&(c, s)| {
+        let local = nalgebra::Vector2::new(axes[0] * c, axes[1] * s);
+        xy(&(center + eig.eigenvectors * local))
+    }))
 }
 
-fn f64_array(v: Vec<f64>) -> ArrayRef {
-    Arc::new(Float64Array::from(v))
+/// The 95 % confidence ellipse of a 2-D Gaussian as a closed polyline.
+pub fn ellipse(center: &nalgebra::Vector2<f64>, cov: &Matrix2<f64>) -> Option<Vec<[f32; 2]>> {
+    ellipse_points(center, cov).map(Iterator::collect)
 }
 
 fn u32_array(v: Vec<u32>) -> ArrayRef {
     Arc::new(UInt32Array::from(v))
+}
+
+/// A matrix's entries in row-major order.
+fn row_major<const R: usize, const C: usize>(
+    m: &nalgebra::SMatrix<f64, R, C>,
+) -> impl Iterator<Item = f64> + '_ {
+    (0..R).flat_map(move |i| (0..C).map(move |j| m[(i, j)]))
+}
+
+/// Row-major entries of each instance's `D × D` covariance (`N = D²` entries), nulls for an
+/// instance that has none (a fixed pose, a landmark whose covariance was not computed): no
+/// number stands in for a covariance that does not exist.
+fn covariances<'a, const D: usize, const N: usize>(
+    covs: impl Iterator<Item = Option<&'a nalgebra::SMatrix<f64, D, D>>> + 'a,
+) -> impl Iterator<Item = Option<Float64>> + 'a {
+    const { assert!(N == D * D) };
+    covs.flat_map(|c| {
+        let mut entries = [None; N];
+        if let Some(c) = c {
+            for (e, v) in entries.iter_mut().zip(row_major(c)) {
+                *e = Some(Float64(v));
+            }
+        }
+        entries
+    })
+}
+
+/// One component over the rows of a block: every row's values end to end, and how many
+/// belong to each row. Serialised once per block, not once per row.
+struct Column<T> {
+    values: Vec<Option<T>>,
+    lengths: Vec<usize>,
+}
+
+impl<T> Default for Column<T> {
+    fn default() -> Self {
+        Self {
+            values: Vec::new(),
+            lengths: Vec::new(),
+        }
+    }
+}
+
+impl<T: Loggable> Column<T> {
+    /// Adds a row of values, `None` for a null.
+    fn push_opt(&mut self, row: impl IntoIterator<Item = Option<T>>) {
+        let before = self.values.len();
+        self.values.extend(row);
+        self.lengths.push(self.values.len() - before);
+    }
+
+    /// Adds a row of values.
+    fn push(&mut self, row: impl IntoIterator<Item = impl Into<T>>) {
+        self.push_opt(row.into_iter().map(|v| Some(v.into())));
+    }
+
+    /// Adds a row of one value.
+    fn one(&mut self, value: impl Into<T>) {
+        self.push([value]);
+    }
+
+    /// The block's rows as a column of `descriptor`, none if no row has this component;
+    /// the column is empty afterwards (and keeps its allocations for the next block).
+    fn take(
+        &mut self,
+        descriptor: ComponentDescriptor,
+    ) -> SerializationResult<Option<SerializedComponentColumn>> {
+        if self.lengths.is_empty() {
+            return Ok(None);
+        }
+        let array = T::to_arrow_opt(self.values.iter().map(|v| v.as_ref().map(Cow::Borrowed)));
+        self.values.clear();
+        let lengths = self.lengths.drain(..);
+        SerializedComponentBatch::new(array?, descriptor)
+            .partitioned(lengths)
+            .map(Some)
+    }
+}
+
+/// The components of one kind of entity, as columns over a block.
+trait Components: Default {
+    /// Every component some row has, as columns; the components are empty afterwards.
+    fn take(&mut self) -> SerializationResult<Vec<SerializedComponentColumn>>;
+}
+
+/// The taken columns that exist.
+fn present(
+    columns: impl IntoIterator<Item = SerializationResult<Option<SerializedComponentColumn>>>,
+) -> SerializationResult<Vec<SerializedComponentColumn>> {
+    columns
+        .into_iter()
+        .filter_map(std::result::Result::transpose)
+        .collect()
+}
+
+/// Arrows (poses) per row and their numbers (`steps`, `pose`, `covariance`).
+#[derive(Default)]
+struct Arrows {
+    vectors: Column<Vector2D>,
+    origins: Column<Position2D>,
+    colors: Column<Color>,
+    radii: Column<Radius>,
+    steps: Column<UInt32>,
+    pose: Column<Float64>,
+    covariance: Column<Float64>,
+}
+
+impl Arrows {
+    /// A row of arrows `length` long along the headings of `poses`.
+    fn poses<'a>(
+        &mut self,
+        poses: impl Iterator<Item = &'a Pose2> + Clone,
+        length: f64,
+        color: [u8; 4],
+        radius: f32,
+    ) {
+        self.vectors.push(poses.clone().map(|p| heading(p, length)));
+        self.origins.push(poses.map(|p| xy(&p.translation())));
+        self.colors.one(color);
+        self.radii.one(radius);
+    }
+}
+
+impl Components for Arrows {
+    fn take(&mut self) -> SerializationResult<Vec<SerializedComponentColumn>> {
+        present([
+            self.vectors.take(Arrows2D::descriptor_vectors()),
+            self.origins.take(Arrows2D::descriptor_origins()),
+            self.colors.take(Arrows2D::descriptor_colors()),
+            self.radii.take(Arrows2D::descriptor_radii()),
+            self.steps.take(ComponentDescriptor::partial("steps")),
+            self.pose.take(ComponentDescriptor::partial("pose")),
+            self.covariance
+                .take(ComponentDescriptor::partial("covariance")),
+        ])
+    }
+}
+
+/// Labelled points per row and their numbers (`ids`, `covariance`).
+#[derive(Default)]
+struct Points {
+    positions: Column<Position2D>,
+    colors: Column<Color>,
+    radii: Column<Radius>,
+    labels: Column<Text>,
+    show_labels: Column<ShowLabels>,
+    draw_order: Column<DrawOrder>,
+    ids: Column<UInt32>,
+    covariance: Column<Float64>,
+}
+
+impl Points {
+    /// A row of points labelled by ID.
+    fn labelled<'a>(
+        &mut self,
+        points: impl Iterator<Item = (u32, &'a nalgebra::Vector2<f64>)> + Clone,
+        color: [u8; 4],
+        radius: f32,
+        show_labels: bool,
+    ) {
+        self.positions.push(points.clone().map(|(_, p)| xy(p)));
+        self.labels
+            .push(points.clone().map(|(id, _)| id.to_string()));
+        self.ids.push(points.map(|(id, _)| id));
+        self.colors.one(color);
+        self.radii.one(radius);
+        self.show_labels.one(show_labels);
+    }
+}
+
+impl Components for Points {
+    fn take(&mut self) -> SerializationResult<Vec<SerializedComponentColumn>> {
+        present([
+            self.positions.take(Points2D::descriptor_positions()),
+            self.radii.take(Points2D::descriptor_radii()),
+            self.colors.take(Points2D::descriptor_colors()),
+            self.labels.take(Points2D::descriptor_labels()),
+            self.show_labels.take(Points2D::descriptor_show_labels()),
+            self.draw_order.take(Points2D::descriptor_draw_order()),
+            self.ids.take(ComponentDescriptor::partial("ids")),
+            self.covariance
+                .take(ComponentDescriptor::partial("covariance")),
+        ])
+    }
+}
+
+/// Line strips over the rows of a block, their points end to end: like a
+/// `Column<LineStrip2D>` without a vector per strip.
+#[derive(Default)]
+struct StripColumn {
+    /// x, y of every point.
+    coordinates: Vec<f32>,
+    /// Points per strip.
+    points: Vec<usize>,
+    /// Strips per row.
+    lengths: Vec<usize>,
+}
+
+impl StripColumn {
+    /// Adds a row of strips.
+    fn push<S: IntoIterator<Item = [f32; 2]>>(&mut self, strips: impl IntoIterator<Item = S>) {
+        let before = self.points.len();
+        for strip in strips {
+            let start = self.coordinates.len();
+            self.coordinates.extend(strip.into_iter().flatten());
+            self.points.push((self.coordinates.len() - start) / 2);
+        }
+        self.lengths.push(self.points.len() - before);
+    }
+
+    /// The block's rows as a column of `descriptor`, as [`Column::take`] does.
+    fn take(
+        &mut self,
+        descriptor: ComponentDescriptor,
+    ) -> SerializationResult<Option<SerializedComponentColumn>> {
+        use rerun::external::arrow::array::{FixedSizeListArray, Float32Array, ListArray};
+        use rerun::external::arrow::buffer::OffsetBuffer;
+        use rerun::external::arrow::datatypes::{DataType, Field};
+        if self.lengths.is_empty() {
+            return Ok(None);
+        }
+        // The layout `LineStrip2D` serialises to: a list of `Vec2D` (two f32) per strip.
+        let coordinates = Float32Array::from(std::mem::take(&mut self.coordinates));
+        let offsets = OffsetBuffer::from_lengths(self.points.drain(..));
+        let lengths = self.lengths.drain(..);
+        let points = FixedSizeListArray::try_new(
+            Arc::new(Field::new("item", DataType::Float32, false)),
+            2,
+            Arc::new(coordinates),
+            None,
+        )?;
+        let strips = ListArray::try_new(
+            Arc::new(Field::new(
+                "item",
+                rerun::datatypes::Vec2D::arrow_datatype(),
+                false,
+            )),
+            offsets,
+            Arc::new(points),
+            None,
+        )?;
+        SerializedComponentBatch::new(Arc::new(strips), descriptor)
+            .partitioned(lengths)
+            .map(Some)
+    }
+}
+
+/// Line strips per row (ellipses, observation rays, a trajectory chunk) and their `ids`.
+#[derive(Default)]
+struct Strips {
+    strips: StripColumn,
+    colors: Column<Color>,
+    radii: Column<Radius>,
+    ids: Column<UInt32>,
+}
+
+impl Strips {
+    fn row<S: IntoIterator<Item = [f32; 2]>>(
+        &mut self,
+        strips: impl IntoIterator<Item = S>,
+        color: [u8; 4],
+        radius: f32,
+    ) {
+        self.strips.push(strips);
+        self.colors.one(color);
+        self.radii.one(radius);
+    }
+}
+
+impl Components for Strips {
+    fn take(&mut self) -> SerializationResult<Vec<SerializedComponentColumn>> {
+        present([
+            self.strips.take(LineStrips2D::descriptor_strips()),
+            self.radii.take(LineStrips2D::descriptor_radii()),
+            self.colors.take(LineStrips2D::descriptor_colors()),
+            self.ids.take(ComponentDescriptor::partial("ids")),
+        ])
+    }
+}
+
+/// One scalar per row.
+#[derive(Default)]
+struct Series {
+    scalars: Column<components::Scalar>,
+}
+
+impl Components for Series {
+    fn take(&mut self) -> SerializationResult<Vec<SerializedComponentColumn>> {
+        present([self.scalars.take(Scalars::descriptor_scalars())])
+    }
+}
+
+/// Log lines.
+#[derive(Default)]
+struct Lines {
+    text: Column<Text>,
+    level: Column<components::TextLogLevel>,
+}
+
+impl Components for Lines {
+    fn take(&mut self) -> SerializationResult<Vec<SerializedComponentColumn>> {
+        present([
+            self.text.take(TextLog::descriptor_text()),
+            self.level.take(TextLog::descriptor_level()),
+        ])
+    }
+}
+
+/// A row's place on the `step` and `time` timelines.
+#[derive(Debug, Clone, Copy)]
+struct Time {
+    step: i64,
+    /// Simulated time in nanoseconds.
+    nanos: i64,
+}
+
+impl Time {
+    fn of(s: &Snapshot) -> Self {
+        let nanos = std::time::Duration::try_from_secs_f64(s.time.max(0.0))
+            .map_or(0, |d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX));
+        Self {
+            step: s.step as i64,
+            nanos,
+        }
+    }
+
+    fn set(&self, rec: &RecordingStream) {
+        rec.set_time_sequence("step", self.step);
+        rec.set_time("time", std::time::Duration::from_nanos(self.nanos as u64));
+    }
+}
+
+/// One entity's rows over the current block of steps: their times and components.
+#[derive(Default)]
+struct Entity<C> {
+    steps: Vec<i64>,
+    nanos: Vec<i64>,
+    components: C,
+}
+
+/// A chunk to send: the entity path below the target's prefix, the rows' times, the
+/// components.
+type BlockChunk = (String, [TimeColumn; 2], Vec<SerializedComponentColumn>);
+
+impl<C: Components> Entity<C> {
+    /// Starts a row at `t`; the caller adds one row to each component this entity has.
+    fn row(&mut self, t: Time) -> &mut C {
+        self.steps.push(t.step);
+        self.nanos.push(t.nanos);
+        &mut self.components
+    }
+
+    /// The block's rows as a chunk of `path`, none if there are none.
+    fn take(&mut self, path: String) -> SerializationResult<Option<BlockChunk>> {
+        if self.steps.is_empty() {
+            return Ok(None);
+        }
+        let times = [
+            TimeColumn::new_sequence("step", self.steps.drain(..)),
+            TimeColumn::new(
+                None,
+                Timeline::new("time", TimeType::DurationNs),
+                self.nanos.drain(..).collect(),
+            ),
+        ];
+        Ok(Some((path, times, self.components.take()?)))
+    }
+}
+
+/// What the recorder logs per step, gathered over a block of [`FLUSH_EVERY`] steps and sent
+/// as one chunk per entity: a log call per entity and step (a message to the SDK's batching
+/// thread, a serialisation per row) costs more than the data.
+#[derive(Default)]
+struct Block {
+    truth_pose: Entity<Arrows>,
+    estimate_pose: Entity<Arrows>,
+    window_poses: Entity<Arrows>,
+    pose_covariance: Entity<Strips>,
+    window_landmarks: Entity<Points>,
+    landmark_covariance: Entity<Strips>,
+    tracked: Entity<Points>,
+    observations: Entity<Strips>,
+    /// `metrics/<path>` by path.
+    metrics: BTreeMap<&'static str, Entity<Series>>,
+    /// `world/<name>/trajectory/<chunk>` by name and chunk.
+    trajectories: BTreeMap<(&'static str, usize), Entity<Strips>>,
+    log: Entity<Lines>,
+}
+
+impl Block {
+    /// The map entities of one step (trajectories are added by [`Recorder::log_step`]).
+    fn world(&mut self, t: Time, s: &Snapshot) {
+        if let Some(truth) = &s.truth {
+            self.truth_pose
+                .row(t)
+                .poses(std::iter::once(truth), 0.6, TRUTH, 0.04);
+        }
+        let est = &s.estimate;
+        let row = self.estimate_pose.row(t);
+        row.poses(std::iter::once(est), 0.6, ESTIMATE, 0.05);
+        row.pose.push([est.x, est.y, est.theta]);
+        // Empty when there is none.
+        row.covariance.push(s.covariance.iter().flat_map(row_major));
+
+        // Window poses with their covariances (row-major 3x3 each).
+        let wp = &s.window_poses;
+        let row = self.window_poses.row(t);
+        row.poses(wp.iter().map(|e| &e.pose), 0.35, WINDOW, 0.025);
+        row.steps.push(wp.iter().map(|e| e.step as u32));
+        row.covariance.push_opt(covariances::<3, 9>(
+            wp.iter().map(|e| e.covariance.as_ref()),
+        ));
+        self.pose_covariance.row(t).row(
+            wp.iter().filter_map(|e| {
+                let c = e.covariance?.fixed_view::<2, 2>(0, 0).into_owned();
+                ellipse_points(&e.pose.translation(), &c)
+            }),
+            COVARIANCE,
+            0.012,
+        );
+
+        let wl = &s.window_landmarks;
+        let row = self.window_landmarks.row(t);
+        row.labelled(wl.iter().map(|l| (l.id, &l.position)), WINDOW, 0.08, false);
+        row.covariance.push_opt(covariances::<2, 4>(
+            wl.iter().map(|l| l.covariance.as_ref()),
+        ));
+        self.landmark_covariance.row(t).row(
+            wl.iter()
+                .filter_map(|l| ellipse_points(&l.position, l.covariance.as_ref()?)),
+            COVARIANCE,
+            0.01,
+        );
+
+        let row = self.tracked.row(t);
+        row.labelled(
+            s.tracked.iter().map(|(id, l)| (*id, l)),
+            TRACKED,
+            0.14,
+            true,
+        );
+        row.draw_order.one(25.0f32);
+
+        let origin = xy(&est.translation());
+        let row = self.observations.row(t);
+        row.row(
+            s.observations
+                .iter()
+                .map(|o| [origin, xy(&s.sensor.landmark(est, &o.z))]),
+            OBSERVATION,
+            0.008,
+        );
+        row.ids.push(s.observations.iter().map(|o| o.id));
+    }
+
+    /// The curves of one step.
+    fn metrics(&mut self, t: Time, s: &Snapshot, m: &StepMetrics, timing: bool) {
+        use crate::backend::factors::FactorKind;
+        let mut scalar = |path: &'static str, v: f64| {
+            self.metrics.entry(path).or_default().row(t).scalars.one(v);
+        };
+        if let Some(e) = m.position_error {
+            scalar("error/position", e);
+        }
+        if let Some(e) = m.heading_error {
+            scalar("error/heading", e);
+        }
+        if let Some(n) = m.pose_nees {
+            scalar("nees/pose", n);
+        }
+        if let Some(n) = m.landmark_nees {
+            scalar("nees/landmarks", n);
+        }
+        if let Some(r) = s.backend.as_ref().or(s.frontend.as_ref()) {
+            scalar("residual/before", r.chi2_before.sqrt());
+            scalar("residual/after", r.chi2_after.sqrt());
+            let kind = |k| r.chi2_by_kind.get(&k).copied().unwrap_or(0.0);
+            scalar("residual/observation", kind(FactorKind::Observation));
+            scalar(
+                "residual/prior",
+                kind(FactorKind::Prior) + kind(FactorKind::Gauge),
+            );
+            scalar("cost", r.chi2_after);
+            scalar("iterations", r.iterations as f64);
+        }
+        scalar("window/poses", s.window_poses.len() as f64);
+        scalar("window/landmarks", s.window_landmarks.len() as f64);
+        if timing {
+            scalar("time/step_ms", s.timing.step_ms());
+            scalar("time/frontend_ms", s.timing.frontend_ms);
+            scalar("time/backend_ms", s.timing.backend_ms);
+            scalar("time/covariance_ms", s.timing.covariance_ms);
+        }
+    }
+
+    /// The log lines of one step's events.
+    fn events(&mut self, t: Time, s: &Snapshot) {
+        for e in &s.events {
+            let (text, level) = match e {
+                Event::TrackingLost { tracked } => (
+                    format!(
+                        "step {}: tracking lost ({tracked} usable landmarks); kept the prediction",
+                        s.step
+                    ),
+                    TextLogLevel::WARN,
+                ),
+                Event::Marginalized(r) => (
+                    format!(
+                        "step {}: marginalised pose {} and {} landmarks {:?}; prior now spans {} dims",
+                        s.step,
+                        r.pose,
+                        r.landmarks.len(),
+                        r.landmarks,
+                        r.prior_dim
+                    ),
+                    TextLogLevel::DEBUG,
+                ),
+                Event::Dropped(r) => (
+                    format!(
+                        "step {}: dropped pose {} and {} landmarks {:?} without a prior",
+                        s.step,
+                        r.pose,
+                        r.landmarks.len(),
+                        r.landmarks
+                    ),
+                    TextLogLevel::DEBUG,
+                ),
+                Event::SolveFailed { stage, reason } => (
+                    format!("step {}: {stage} LM failed: {reason}", s.step),
+                    TextLogLevel::ERROR,
+                ),
+            };
+            let row = self.log.row(t);
+            row.text.one(text);
+            row.level.one(level);
+        }
+    }
+
+    /// Every entity's rows as chunks, in a fixed order, the metric curves' only if `series`;
+    /// what is taken is empty afterwards.
+    fn take(&mut self, series: bool) -> SerializationResult<Vec<BlockChunk>> {
+        let fixed = [
+            self.truth_pose.take("world/truth/pose".into()),
+            self.estimate_pose.take("world/estimate/pose".into()),
+            self.window_poses.take("world/window/poses".into()),
+            self.pose_covariance
+                .take("world/window/pose_covariance".into()),
+            self.window_landmarks.take("world/window/landmarks".into()),
+            self.landmark_covariance
+                .take("world/window/landmark_covariance".into()),
+            self.tracked.take("world/frontend/tracked".into()),
+            self.observations.take("world/observations".into()),
+            self.log.take("log".into()),
+        ];
+        let metrics = self
+            .metrics
+            .iter_mut()
+            .filter(|_| series)
+            .map(|(path, e)| e.take(format!("metrics/{path}")));
+        let trajectories = std::mem::take(&mut self.trajectories)
+            .into_iter()
+            .map(|((name, chunk), mut e)| e.take(format!("world/{name}/trajectory/{chunk:05}")));
+        fixed
+            .into_iter()
+            .chain(metrics)
+            .chain(trajectories)
+            .filter_map(std::result::Result::transpose)
+            .collect()
+    }
 }
 
 /// Growing trajectory split into chunks of [`TRAJECTORY_CHUNK`] steps. Every pose is
@@ -396,6 +1002,10 @@ pub struct Recorder {
     cadence: Cadence,
     truth_path: Path2,
     estimate_path: Path2,
+    /// The per-step entities of the steps since the last block was sent.
+    block: Block,
+    /// The last step logged: where the final trajectory and the summary go.
+    last: Option<Time>,
     pub errors: Vec<String>,
 }
 
@@ -409,6 +1019,8 @@ impl Recorder {
             cadence,
             truth_path: Path2::default(),
             estimate_path: Path2::default(),
+            block: Block::default(),
+            last: None,
             errors: Vec::new(),
         }
     }
@@ -495,12 +1107,15 @@ impl Recorder {
     }
 
     /// Logs one step: in full on the steps of the cadence; otherwise only its events and,
-    /// when a trajectory chunk completes, that chunk.
+    /// when a trajectory chunk completes, that chunk. Rows are gathered into a block, sent
+    /// every [`FLUSH_EVERY`] steps (the metric curves every [`SERIES_EVERY`]).
     pub fn log_step(&mut self, s: &Snapshot, m: &StepMetrics) {
         let step = s.step;
+        let t = Time::of(s);
+        self.last = Some(t);
         let full = self.cadence.records(step);
         let chunk_ends = (step + 1).is_multiple_of(TRAJECTORY_CHUNK);
-        let mut paths: Vec<(&str, [u8; 4], PathChunk)> = Vec::new();
+        let trajectories = &mut self.block.trajectories;
         for (name, color, path, point) in [
             ("truth", TRUTH, &mut self.truth_path, s.truth),
             (
@@ -510,39 +1125,68 @@ impl Recorder {
                 Some(s.estimate),
             ),
         ] {
-            if let Some(pose) = point {
-                paths.extend(
-                    path.push(step, xy(&pose.translation()))
-                        .map(|c| (name, color, c)),
-                );
+            let mut log = |(chunk, points): PathChunk| {
+                trajectories
+                    .entry((name, chunk))
+                    .or_default()
+                    .row(t)
+                    .row([points], color, 0.02);
+            };
+            if let Some(finished) = point.and_then(|p| path.push(step, xy(&p.translation()))) {
+                log(finished);
             }
-            if full || chunk_ends {
-                paths.extend(path.take_unlogged().map(|c| (name, color, c)));
+            if let Some(current) = (full || chunk_ends).then(|| path.take_unlogged()).flatten() {
+                log(current);
             }
         }
-        let timing = self.timing;
-        self.each(|rec, p| {
-            rec.set_time_sequence("step", step as i64);
-            rec.set_duration_secs("time", s.time.max(0.0));
-            for (name, color, (chunk, points)) in &paths {
-                rec.log(
-                    format!("{p}world/{name}/trajectory/{chunk:05}"),
-                    &LineStrips2D::new([points.clone()])
-                        .with_colors([*color])
-                        .with_radii([0.02f32]),
-                )?;
-            }
-            if full {
-                log_world(rec, p, s)?;
-                log_metrics(rec, p, s, m, timing)?;
-            }
-            log_events(rec, p, s)
-        });
+        if full {
+            self.block.world(t, s);
+            self.block.metrics(t, s, m, self.timing);
+        }
+        self.block.events(t, s);
         if (step + 1).is_multiple_of(FLUSH_EVERY) {
-            for t in &self.targets {
-                if let Err(e) = t.stream.flush_blocking() {
+            self.send_block((step + 1).is_multiple_of(SERIES_EVERY));
+        }
+    }
+
+    /// Sends the block's chunks (with the curves' if `series`) to every target, then starts
+    /// a flush of the stream without waiting for it: rows logged one by one (static data,
+    /// notes) go out, while the file sink encodes the block as the estimator runs on. The
+    /// SDK's bounded channels keep what is in flight bounded.
+    fn send_block(&mut self, series: bool) {
+        let chunks = match self.block.take(series) {
+            Ok(chunks) => chunks,
+            Err(e) => {
+                self.errors.push(e.to_string());
+                self.block = Block::default();
+                return;
+            }
+        };
+        if chunks.is_empty() {
+            return;
+        }
+        for t in &self.targets {
+            for (path, times, columns) in &chunks {
+                if let Err(e) = t.stream.send_columns(
+                    format!("{}{path}", t.prefix),
+                    times.iter().cloned(),
+                    columns.iter().cloned(),
+                ) {
                     self.errors.push(e.to_string());
                 }
+            }
+            if let Err(e) = t.stream.flush_async() {
+                self.errors.push(e.to_string());
+            }
+        }
+    }
+
+    /// Sends what is pending and sets every stream's time to the last step logged.
+    fn at_last_step(&mut self) {
+        self.send_block(true);
+        if let Some(t) = self.last {
+            for target in &self.targets {
+                t.set(&target.stream);
             }
         }
     }
@@ -558,6 +1202,7 @@ impl Recorder {
             ("mean_pose_nees", s.mean_pose_nees),
             ("mean_landmark_nees", s.mean_landmark_nees),
         ];
+        self.at_last_step();
         self.each(|rec, p| {
             for (name, v) in values.iter().filter(|(_, v)| v.is_finite()) {
                 rec.log(format!("{p}metrics/summary/{name}"), &Scalars::single(*v))?;
@@ -577,12 +1222,20 @@ impl Recorder {
             .with_colors([Color::from_rgb(0, 190, 190)])
             .with_radii([0.025f32]);
         let extra = AnyValues::default().with_component_from_data("steps", u32_array(steps));
+        self.at_last_step();
         self.each(|rec, p| {
             rec.log(
                 format!("{p}world/estimate/final_trajectory"),
                 &[&strip as &dyn AsComponents, &extra],
             )
         });
+    }
+}
+
+impl Drop for Recorder {
+    /// Sends the steps not sent yet.
+    fn drop(&mut self) {
+        self.send_block(true);
     }
 }
 
@@ -595,236 +1248,6 @@ impl Observer for Recorder {
         self.log_final(&estimator.trajectory());
         self.log_summary(summary);
     }
-}
-
-/// The map entities of one step (trajectories are logged by [`Recorder::log_step`]).
-fn log_world(rec: &RecordingStream, p: &str, s: &Snapshot) -> rerun::RecordingStreamResult<()> {
-    if let Some(t) = s.truth {
-        rec.log(
-            format!("{p}world/truth/pose"),
-            &Arrows2D::from_vectors([heading(&t, 0.6)])
-                .with_origins([xy(&t.translation())])
-                .with_colors([TRUTH])
-                .with_radii([0.04f32]),
-        )?;
-    }
-    let est = &s.estimate;
-    let cov9: Vec<f64> = s
-        .covariance
-        .map(|c| c.transpose().iter().copied().collect())
-        .unwrap_or_default();
-    rec.log(
-        format!("{p}world/estimate/pose"),
-        &[
-            &Arrows2D::from_vectors([heading(est, 0.6)])
-                .with_origins([xy(&est.translation())])
-                .with_colors([ESTIMATE])
-                .with_radii([0.05f32]) as &dyn AsComponents,
-            &AnyValues::default()
-                .with_component_from_data("pose", f64_array(vec![est.x, est.y, est.theta]))
-                .with_component_from_data("covariance", f64_array(cov9)),
-        ],
-    )?;
-
-    // Window poses with their covariances (row-major 3x3 each).
-    let wp = &s.window_poses;
-    rec.log(
-        format!("{p}world/window/poses"),
-        &[
-            &Arrows2D::from_vectors(wp.iter().map(|e| heading(&e.pose, 0.35)))
-                .with_origins(wp.iter().map(|e| xy(&e.pose.translation())))
-                .with_colors([WINDOW])
-                .with_radii([0.025f32]) as &dyn AsComponents,
-            &AnyValues::default()
-                .with_component_from_data(
-                    "steps",
-                    u32_array(wp.iter().map(|e| e.step as u32).collect()),
-                )
-                .with_component_from_data(
-                    "covariance",
-                    f64_array(
-                        wp.iter()
-                            .flat_map(|e| {
-                                e.covariance
-                                    .map(|c| c.transpose().iter().copied().collect::<Vec<_>>())
-                                    .unwrap_or_else(|| vec![f64::NAN; 9])
-                            })
-                            .collect(),
-                    ),
-                ),
-        ],
-    )?;
-    let pose_ellipses: Vec<Vec<[f32; 2]>> = wp
-        .iter()
-        .filter_map(|e| {
-            let c = e.covariance?;
-            ellipse(
-                &e.pose.translation(),
-                &c.fixed_view::<2, 2>(0, 0).into_owned(),
-            )
-        })
-        .collect();
-    rec.log(
-        format!("{p}world/window/pose_covariance"),
-        &LineStrips2D::new(pose_ellipses)
-            .with_colors([COVARIANCE])
-            .with_radii([0.012f32]),
-    )?;
-
-    let wl = &s.window_landmarks;
-    rec.log(
-        format!("{p}world/window/landmarks"),
-        &[
-            &Points2D::new(wl.iter().map(|l| xy(&l.position)))
-                .with_colors([WINDOW])
-                .with_radii([0.08f32])
-                .with_labels(wl.iter().map(|l| l.id.to_string()))
-                .with_show_labels(false) as &dyn AsComponents,
-            &AnyValues::default()
-                .with_component_from_data("ids", u32_array(wl.iter().map(|l| l.id).collect()))
-                .with_component_from_data(
-                    "covariance",
-                    f64_array(
-                        wl.iter()
-                            .flat_map(|l| {
-                                l.covariance
-                                    .map(|c| c.transpose().iter().copied().collect::<Vec<_>>())
-                                    .unwrap_or_else(|| vec![f64::NAN; 4])
-                            })
-                            .collect(),
-                    ),
-                ),
-        ],
-    )?;
-    let lm_ellipses: Vec<Vec<[f32; 2]>> = wl
-        .iter()
-        .filter_map(|l| ellipse(&l.position, &l.covariance?))
-        .collect();
-    rec.log(
-        format!("{p}world/window/landmark_covariance"),
-        &LineStrips2D::new(lm_ellipses)
-            .with_colors([COVARIANCE])
-            .with_radii([0.01f32]),
-    )?;
-
-    rec.log(
-        format!("{p}world/frontend/tracked"),
-        &[
-            &Points2D::new(s.tracked.iter().map(|(_, l)| xy(l)))
-                .with_colors([TRACKED])
-                .with_radii([0.14f32])
-                .with_labels(s.tracked.iter().map(|(id, _)| id.to_string()))
-                .with_show_labels(true)
-                .with_draw_order(25.0f32) as &dyn AsComponents,
-            &AnyValues::default().with_component_from_data(
-                "ids",
-                u32_array(s.tracked.iter().map(|(id, _)| *id).collect()),
-            ),
-        ],
-    )?;
-
-    let origin = xy(&est.translation());
-    rec.log(
-        format!("{p}world/observations"),
-        &[
-            &LineStrips2D::new(
-                s.observations
-                    .iter()
-                    .map(|o| vec![origin, xy(&s.sensor.landmark(est, &o.z))]),
-            )
-            .with_colors([OBSERVATION])
-            .with_radii([0.008f32]) as &dyn AsComponents,
-            &AnyValues::default().with_component_from_data(
-                "ids",
-                u32_array(s.observations.iter().map(|o| o.id).collect()),
-            ),
-        ],
-    )
-}
-
-fn log_metrics(
-    rec: &RecordingStream,
-    p: &str,
-    s: &Snapshot,
-    m: &StepMetrics,
-    timing: bool,
-) -> rerun::RecordingStreamResult<()> {
-    use crate::backend::factors::FactorKind;
-    let scalar = |path: &str, v: f64| rec.log(format!("{p}metrics/{path}"), &Scalars::single(v));
-    if let Some(e) = m.position_error {
-        scalar("error/position", e)?;
-    }
-    if let Some(e) = m.heading_error {
-        scalar("error/heading", e)?;
-    }
-    if let Some(n) = m.pose_nees {
-        scalar("nees/pose", n)?;
-    }
-    if let Some(n) = m.landmark_nees {
-        scalar("nees/landmarks", n)?;
-    }
-    if let Some(r) = s.backend.as_ref().or(s.frontend.as_ref()) {
-        scalar("residual/before", r.chi2_before.sqrt())?;
-        scalar("residual/after", r.chi2_after.sqrt())?;
-        let kind = |k| r.chi2_by_kind.get(&k).copied().unwrap_or(0.0);
-        scalar("residual/observation", kind(FactorKind::Observation))?;
-        scalar(
-            "residual/prior",
-            kind(FactorKind::Prior) + kind(FactorKind::Gauge),
-        )?;
-        scalar("cost", r.chi2_after)?;
-        scalar("iterations", r.iterations as f64)?;
-    }
-    scalar("window/poses", s.window_poses.len() as f64)?;
-    scalar("window/landmarks", s.window_landmarks.len() as f64)?;
-    if timing {
-        scalar("time/step_ms", s.timing.step_ms())?;
-        scalar("time/frontend_ms", s.timing.frontend_ms)?;
-        scalar("time/backend_ms", s.timing.backend_ms)?;
-        scalar("time/covariance_ms", s.timing.covariance_ms)?;
-    }
-    Ok(())
-}
-
-fn log_events(rec: &RecordingStream, p: &str, s: &Snapshot) -> rerun::RecordingStreamResult<()> {
-    for e in &s.events {
-        let (text, level) = match e {
-            Event::TrackingLost { tracked } => (
-                format!(
-                    "step {}: tracking lost ({tracked} usable landmarks); kept the prediction",
-                    s.step
-                ),
-                TextLogLevel::WARN,
-            ),
-            Event::Marginalized(r) => (
-                format!(
-                    "step {}: marginalised pose {} and {} landmarks {:?}; prior now spans {} dims",
-                    s.step,
-                    r.pose,
-                    r.landmarks.len(),
-                    r.landmarks,
-                    r.prior_dim
-                ),
-                TextLogLevel::DEBUG,
-            ),
-            Event::Dropped(r) => (
-                format!(
-                    "step {}: dropped pose {} and {} landmarks {:?} without a prior",
-                    s.step,
-                    r.pose,
-                    r.landmarks.len(),
-                    r.landmarks
-                ),
-                TextLogLevel::DEBUG,
-            ),
-            Event::SolveFailed { stage, reason } => (
-                format!("step {}: {stage} LM failed: {reason}", s.step),
-                TextLogLevel::ERROR,
-            ),
-        };
-        rec.log(format!("{p}log"), &TextLog::new(text).with_level(level))?;
-    }
-    Ok(())
 }
 
 /// Blueprint of `montecarlo.rrd`: per variant, side by side, the mean ± std position error
@@ -925,4 +1348,75 @@ pub fn log_montecarlo(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{Matrix3, Vector2};
+    use rerun::components::LineStrip2D;
+    use rerun::external::arrow::array::{Array as _, AsArray as _};
+    use rerun::external::arrow::datatypes::Float64Type;
+
+    #[test]
+    fn strip_columns_serialise_as_line_strips() {
+        let rows: [Vec<Vec<[f32; 2]>>; 3] = [
+            vec![vec![[0.0, 1.0], [2.0, 3.0]], vec![[4.0, 5.0]]],
+            vec![],
+            vec![vec![[6.0, 7.0], [8.0, 9.0], [10.0, 11.0]]],
+        ];
+        let mut column = StripColumn::default();
+        for row in &rows {
+            column.push(row.iter().map(|s| s.iter().copied()));
+        }
+        let ours = column
+            .take(LineStrips2D::descriptor_strips())
+            .unwrap()
+            .unwrap();
+        let strips: Vec<LineStrip2D> = rows.iter().flatten().map(LineStrip2D::from).collect();
+        let theirs = SerializedComponentBatch::new(
+            LineStrip2D::to_arrow(strips.iter().map(Cow::Borrowed)).unwrap(),
+            LineStrips2D::descriptor_strips(),
+        )
+        .partitioned(rows.iter().map(Vec::len))
+        .unwrap();
+        assert_eq!(ours.list_array, theirs.list_array);
+        assert!(column
+            .take(LineStrips2D::descriptor_strips())
+            .unwrap()
+            .is_none());
+    }
+
+    #[test]
+    fn missing_covariances_are_nulls_not_numbers() {
+        let c = Matrix3::new(1.0, 2.0, 3.0, 2.0, 5.0, 6.0, 3.0, 6.0, 9.0);
+        let mut column = Column::<Float64>::default();
+        column.push_opt(covariances::<3, 9>([Some(&c), None].into_iter()));
+        let taken = column
+            .take(ComponentDescriptor::partial("covariance"))
+            .unwrap()
+            .unwrap();
+        let row = taken.list_array.value(0);
+        let values = row.as_primitive::<Float64Type>();
+        assert_eq!(values.len(), 18);
+        assert_eq!(values.null_count(), 9);
+        let first: Vec<f64> = (0..9).map(|i| values.value(i)).collect();
+        assert_eq!(first, [1.0, 2.0, 3.0, 2.0, 5.0, 6.0, 3.0, 6.0, 9.0]);
+        assert!((9..18).all(|i| values.is_null(i)));
+    }
+
+    #[test]
+    fn ellipses_are_closed_and_on_the_95_percent_contour() {
+        let center = Vector2::new(1.0, -2.0);
+        let cov = Matrix2::new(0.5, 0.2, 0.2, 0.3);
+        let points = ellipse(&center, &cov).unwrap();
+        assert_eq!(points.len(), ELLIPSE_SEGMENTS + 1);
+        assert_eq!(points.first(), points.last());
+        let inv = cov.try_inverse().unwrap();
+        for p in points {
+            let d = Vector2::new(p[0] as f64, p[1] as f64) - center;
+            assert!(((d.transpose() * inv * d)[0] - CHI2_2DOF_95).abs() < 1e-4);
+        }
+        assert!(ellipse(&center, &Matrix2::new(f64::NAN, 0.0, 0.0, 1.0)).is_none());
+    }
 }

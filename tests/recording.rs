@@ -164,6 +164,17 @@ fn recording_holds_every_entity_of_the_contract() {
     }
     assert_eq!(covs, STEPS);
     // Window landmarks carry their IDs and 2×2 covariances.
+    for (n, cov) in window_landmarks(&d) {
+        assert!(n > 0);
+        assert_eq!(cov.len(), 4 * n);
+    }
+}
+
+/// Each row of `/world/window/landmarks`: how many landmarks, and their covariance entries.
+fn window_landmarks(d: &Decoded) -> Vec<(usize, rerun::external::arrow::array::Float64Array)> {
+    use rerun::external::arrow::array::{Array as _, AsArray as _};
+    use rerun::external::arrow::datatypes::Float64Type;
+    let mut rows = Vec::new();
     for c in d
         .chunks
         .iter()
@@ -172,11 +183,14 @@ fn recording_holds_every_entity_of_the_contract() {
         let ids = c.components().get_array("ids".into()).unwrap();
         let cov = c.components().get_array("covariance".into()).unwrap();
         for row in 0..ids.len() {
-            let n = ids.value(row).len();
-            assert!(n > 0);
-            assert_eq!(cov.value(row).len(), 4 * n);
+            let v = cov.value(row);
+            rows.push((
+                ids.value(row).len(),
+                v.as_primitive::<Float64Type>().clone(),
+            ));
         }
     }
+    rows
 }
 
 #[test]
@@ -186,6 +200,15 @@ fn frontend_only_recording_decodes() {
     assert_eq!(d.entities["/world/estimate/pose"].rows, STEPS);
     // The front-end solves from step 1 on.
     assert_eq!(d.entities["/metrics/residual/after"].rows, STEPS - 1);
+    // It computes no landmark covariances: each window landmark's four entries are nulls,
+    // not NaN (which would make two recordings of the same run compare unequal).
+    use rerun::external::arrow::array::Array as _;
+    let rows = window_landmarks(&d);
+    assert!(rows.iter().any(|(n, _)| *n > 0));
+    for (n, cov) in rows {
+        assert_eq!(cov.len(), 4 * n);
+        assert_eq!(cov.null_count(), 4 * n);
+    }
 }
 
 /// Each trajectory chunk entity below `root` with the points of its latest row, by chunk.
