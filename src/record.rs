@@ -744,15 +744,17 @@ struct Block {
 
 impl Block {
     /// The map entities of one step (trajectories are added by [`Recorder::log_step`]).
-    fn world(&mut self, t: Time, s: &Snapshot) {
+    /// Sizes (radii, arrow lengths) are in metres times `scale`, the scene's size.
+    fn world(&mut self, t: Time, s: &Snapshot, scale: f64) {
+        let r = |radius: f32| radius * scale as f32;
         if let Some(truth) = &s.truth {
             self.truth_pose
                 .row(t)
-                .poses(std::iter::once(truth), 0.6, TRUTH, 0.04);
+                .poses(std::iter::once(truth), 0.6 * scale, TRUTH, r(0.04));
         }
         let est = &s.estimate;
         let row = self.estimate_pose.row(t);
-        row.poses(std::iter::once(est), 0.6, ESTIMATE, 0.05);
+        row.poses(std::iter::once(est), 0.6 * scale, ESTIMATE, r(0.05));
         row.pose.push([est.x, est.y, est.theta]);
         // Empty when there is none.
         row.covariance.push(s.covariance.iter().flat_map(row_major));
@@ -760,7 +762,7 @@ impl Block {
         // Window poses with their covariances (row-major 3x3 each).
         let wp = &s.window_poses;
         let row = self.window_poses.row(t);
-        row.poses(wp.iter().map(|e| &e.pose), 0.35, WINDOW, 0.025);
+        row.poses(wp.iter().map(|e| &e.pose), 0.35 * scale, WINDOW, r(0.025));
         row.steps.push(wp.iter().map(|e| e.step as u32));
         row.covariance.push_opt(covariances::<3, 9>(
             wp.iter().map(|e| e.covariance.as_ref()),
@@ -771,12 +773,17 @@ impl Block {
                 ellipse_points(&e.pose.translation(), &c)
             }),
             COVARIANCE,
-            0.012,
+            r(0.012),
         );
 
         let wl = &s.window_landmarks;
         let row = self.window_landmarks.row(t);
-        row.labelled(wl.iter().map(|l| (l.id, &l.position)), WINDOW, 0.08, false);
+        row.labelled(
+            wl.iter().map(|l| (l.id, &l.position)),
+            WINDOW,
+            r(0.08),
+            false,
+        );
         row.covariance.push_opt(covariances::<2, 4>(
             wl.iter().map(|l| l.covariance.as_ref()),
         ));
@@ -784,14 +791,14 @@ impl Block {
             wl.iter()
                 .filter_map(|l| ellipse_points(&l.position, l.covariance.as_ref()?)),
             COVARIANCE,
-            0.01,
+            r(0.01),
         );
 
         let row = self.tracked.row(t);
         row.labelled(
             s.tracked.iter().map(|(id, l)| (*id, l)),
             TRACKED,
-            0.14,
+            r(0.14),
             true,
         );
         row.draw_order.one(25.0f32);
@@ -803,7 +810,7 @@ impl Block {
                 .iter()
                 .map(|o| [origin, xy(&s.sensor.landmark(est, &o.z))]),
             OBSERVATION,
-            0.008,
+            r(0.008),
         );
         row.ids.push(s.observations.iter().map(|o| o.id));
     }
@@ -995,6 +1002,25 @@ pub struct Target {
     pub series: Option<(String, Color)>,
 }
 
+/// The marker scale of a scene with these landmarks: 1 up to 25 m across, then growing
+/// with the extent.
+fn scene_scale(landmarks: &[Landmark]) -> f64 {
+    let (mut lo, mut hi) = (
+        nalgebra::Vector2::repeat(f64::INFINITY),
+        nalgebra::Vector2::repeat(f64::NEG_INFINITY),
+    );
+    for l in landmarks {
+        lo = lo.inf(&l.position);
+        hi = hi.sup(&l.position);
+    }
+    let extent = (hi - lo).max();
+    if extent.is_finite() {
+        (extent / 25.0).max(1.0)
+    } else {
+        1.0
+    }
+}
+
 /// Logs snapshots of one run to one or more targets.
 pub struct Recorder {
     targets: Vec<Target>,
@@ -1004,6 +1030,9 @@ pub struct Recorder {
     estimate_path: Path2,
     /// The per-step entities of the steps since the last block was sent.
     block: Block,
+    /// Size of the scene: markers and lines are drawn this many times their size in a
+    /// world of about 25 m, so that a 300 m park is as legible as the reference grid.
+    scale: f64,
     /// The last step logged: where the final trajectory and the summary go.
     last: Option<Time>,
     pub errors: Vec<String>,
@@ -1020,6 +1049,7 @@ impl Recorder {
             truth_path: Path2::default(),
             estimate_path: Path2::default(),
             block: Block::default(),
+            scale: 1.0,
             last: None,
             errors: Vec::new(),
         }
@@ -1035,8 +1065,9 @@ impl Recorder {
 
     /// Static content: the y-up transform, true landmarks and series styles.
     pub fn log_static(&mut self, landmarks: &[Landmark]) {
+        self.scale = scene_scale(landmarks);
         let pts = Points2D::new(landmarks.iter().map(|l| xy(&l.position)))
-            .with_radii([0.06f32])
+            .with_radii([0.06 * self.scale as f32])
             .with_colors([TRUTH])
             .with_labels(landmarks.iter().map(|l| l.id.to_string()))
             .with_show_labels(false);
@@ -1115,6 +1146,7 @@ impl Recorder {
         self.last = Some(t);
         let full = self.cadence.records(step);
         let chunk_ends = (step + 1).is_multiple_of(TRAJECTORY_CHUNK);
+        let scale = self.scale as f32;
         let trajectories = &mut self.block.trajectories;
         for (name, color, path, point) in [
             ("truth", TRUTH, &mut self.truth_path, s.truth),
@@ -1126,11 +1158,11 @@ impl Recorder {
             ),
         ] {
             let mut log = |(chunk, points): PathChunk| {
-                trajectories
-                    .entry((name, chunk))
-                    .or_default()
-                    .row(t)
-                    .row([points], color, 0.02);
+                trajectories.entry((name, chunk)).or_default().row(t).row(
+                    [points],
+                    color,
+                    0.02 * scale,
+                );
             };
             if let Some(finished) = point.and_then(|p| path.push(step, xy(&p.translation()))) {
                 log(finished);
@@ -1140,7 +1172,7 @@ impl Recorder {
             }
         }
         if full {
-            self.block.world(t, s);
+            self.block.world(t, s, self.scale);
             self.block.metrics(t, s, m, self.timing);
         }
         self.block.events(t, s);
@@ -1220,7 +1252,7 @@ impl Recorder {
         let steps: Vec<u32> = trajectory.iter().map(|(k, _)| *k as u32).collect();
         let strip = LineStrips2D::new([pts])
             .with_colors([Color::from_rgb(0, 190, 190)])
-            .with_radii([0.025f32]);
+            .with_radii([0.025 * self.scale as f32]);
         let extra = AnyValues::default().with_component_from_data("steps", u32_array(steps));
         self.at_last_step();
         self.each(|rec, p| {
@@ -1357,6 +1389,17 @@ mod tests {
     use rerun::components::LineStrip2D;
     use rerun::external::arrow::array::{Array as _, AsArray as _};
     use rerun::external::arrow::datatypes::Float64Type;
+
+    #[test]
+    fn markers_grow_with_the_scene_beyond_25_metres() {
+        let at = |x: f64, y: f64| Landmark {
+            id: 0,
+            position: nalgebra::Vector2::new(x, y),
+        };
+        assert_eq!(scene_scale(&[]), 1.0);
+        assert_eq!(scene_scale(&[at(0.0, 0.0), at(20.0, 20.0)]), 1.0);
+        assert_eq!(scene_scale(&[at(-100.0, 0.0), at(150.0, 40.0)]), 10.0);
+    }
 
     #[test]
     fn strip_columns_serialise_as_line_strips() {
