@@ -177,6 +177,23 @@ pub struct OdometryFactor {
 }
 
 impl OdometryFactor {
+    /// Whitened residual with the poses at `a` and `b`.
+    pub fn residual_at(&self, a: &Pose2, b: &Pose2) -> Vector3<f64> {
+        let d = a.between(b);
+        let e = Vector3::new(
+            d.x - self.z.x,
+            d.y - self.z.y,
+            crate::geometry::wrap_angle(d.z - self.z.z),
+        );
+        self.sqrt_info * e
+    }
+
+    /// Whitened Jacobians `S ∂between/∂a`, `S ∂between/∂b` at `a` and `b`.
+    pub fn whitened_jacobians_at(&self, a: &Pose2, b: &Pose2) -> (Matrix3<f64>, Matrix3<f64>) {
+        let (ja, jb) = Self::jacobians(a, b);
+        (self.sqrt_info * ja, self.sqrt_info * jb)
+    }
+
     /// Jacobians of `between(a, b)` with respect to `a` and `b`.
     pub fn jacobians(a: &Pose2, b: &Pose2) -> (Matrix3<f64>, Matrix3<f64>) {
         let (s, c) = a.theta.sin_cos();
@@ -289,13 +306,8 @@ impl Factor {
                 DVector::from_column_slice(r.as_slice())
             }
             Factor::Odometry(f) => {
-                let d = states.pose(f.from).between(&states.pose(f.to));
-                let e = Vector3::new(
-                    d.x - f.z.x,
-                    d.y - f.z.y,
-                    crate::geometry::wrap_angle(d.z - f.z.z),
-                );
-                DVector::from_column_slice((f.sqrt_info * e).as_slice())
+                let r = f.residual_at(&states.pose(f.from), &states.pose(f.to));
+                DVector::from_column_slice(r.as_slice())
             }
             Factor::PosePrior(f) => {
                 let r = f.sqrt_info * states.pose(f.pose).boxminus(&f.mean);
@@ -307,7 +319,16 @@ impl Factor {
 
     /// χ² of this factor.
     pub fn chi2(&self, states: &States) -> f64 {
-        self.residual(states).norm_squared()
+        match self {
+            // The common factors without the allocation of `residual`.
+            Factor::Observation(f) => f
+                .residual_at(&states.pose(f.pose), &states.landmark(f.landmark))
+                .norm_squared(),
+            Factor::Odometry(f) => f
+                .residual_at(&states.pose(f.from), &states.pose(f.to))
+                .norm_squared(),
+            _ => self.residual(states).norm_squared(),
+        }
     }
 
     /// Whitened residual and Jacobians at `states`.
@@ -335,15 +356,15 @@ impl Factor {
                 ]
             }
             Factor::Odometry(f) => {
-                let (ja, jb) = OdometryFactor::jacobians(&states.pose(f.from), &states.pose(f.to));
+                let (ja, jb) = f.whitened_jacobians_at(&states.pose(f.from), &states.pose(f.to));
                 vec![
                     (
                         Key::Pose(f.from),
-                        DMatrix::from_column_slice(3, 3, (f.sqrt_info * ja).as_slice()),
+                        DMatrix::from_column_slice(3, 3, ja.as_slice()),
                     ),
                     (
                         Key::Pose(f.to),
-                        DMatrix::from_column_slice(3, 3, (f.sqrt_info * jb).as_slice()),
+                        DMatrix::from_column_slice(3, 3, jb.as_slice()),
                     ),
                 ]
             }

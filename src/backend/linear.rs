@@ -24,7 +24,7 @@ use faer::linalg::solvers::SolveCore;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, Triplet};
 use faer::{Conj, Mat, Side};
-use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix3x2, Vector2};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
 use std::collections::HashMap;
 
 /// Reduced systems up to this dimension are factorised densely.
@@ -56,6 +56,43 @@ fn add_dense(m: &mut DMatrix<f64>, a: usize, b: usize, block: &Matrix3<f64>) {
 #[derive(Clone, Default)]
 struct General {
     triplets: Vec<Triplet<usize, usize, f64>>,
+    /// The diagonal of `H`, kept up to date as blocks are added.
+    diag: Vec<f64>,
+}
+
+impl General {
+    fn new(dim: usize) -> Self {
+        Self {
+            triplets: Vec::new(),
+            diag: vec![0.0; dim],
+        }
+    }
+
+    /// Adds the `rows × cols` block `get` at `(row, col)` and its transpose at the mirrored
+    /// place, storing the lower triangle only; a diagonal block (`row == col`) is symmetric
+    /// and its upper half is not stored.
+    fn add(
+        &mut self,
+        row: usize,
+        col: usize,
+        rows: usize,
+        cols: usize,
+        get: impl Fn(usize, usize) -> f64,
+    ) {
+        for j in 0..cols {
+            for i in 0..rows {
+                let (r, c, v) = (row + i, col + j, get(i, j));
+                if r == c {
+                    self.diag[r] += v;
+                    self.triplets.push(Triplet::new(r, c, v));
+                } else if r > c {
+                    self.triplets.push(Triplet::new(r, c, v));
+                } else if row != col {
+                    self.triplets.push(Triplet::new(c, r, v));
+                }
+            }
+        }
+    }
 }
 
 #[derive(Clone)]
@@ -96,10 +133,30 @@ struct Pattern {
 }
 
 impl Pattern {
+    /// The pattern of `entries` followed by the whole diagonal.
     fn new(dim: usize, entries: &[Triplet<usize, usize, f64>]) -> Option<Self> {
-        let positions: Vec<(usize, usize)> = entries.iter().map(|e| (e.row, e.col)).collect();
-        let mut order: Vec<usize> = (0..positions.len()).collect();
-        order.sort_unstable_by_key(|&k| (positions[k].1, positions[k].0));
+        let positions: Vec<(usize, usize)> = entries
+            .iter()
+            .map(|e| (e.row, e.col))
+            .chain((0..dim).map(|i| (i, i)))
+            .collect();
+        // Column-major order: bucket by column (counting sort), then sort each short column.
+        let mut start = vec![0usize; dim + 1];
+        for &(_, c) in &positions {
+            start[c + 1] += 1;
+        }
+        for c in 0..dim {
+            start[c + 1] += start[c];
+        }
+        let mut order = vec![0usize; positions.len()];
+        let mut next = start.clone();
+        for (k, &(_, c)) in positions.iter().enumerate() {
+            order[next[c]] = k;
+            next[c] += 1;
+        }
+        for c in 0..dim {
+            order[start[c]..start[c + 1]].sort_unstable_by_key(|&k| positions[k].0);
+        }
         let mut slots = vec![0; positions.len()];
         let mut col_ptr = vec![0usize; dim + 1];
         let mut row_idx: Vec<usize> = Vec::with_capacity(positions.len());
@@ -126,8 +183,9 @@ impl Pattern {
         })
     }
 
-    fn matches(&self, entries: &[Triplet<usize, usize, f64>]) -> bool {
-        self.positions.len() == entries.len()
+    /// Whether `entries` followed by a `dim`-long diagonal has this pattern.
+    fn matches(&self, dim: usize, entries: &[Triplet<usize, usize, f64>]) -> bool {
+        self.positions.len() == entries.len() + dim
             && self
                 .positions
                 .iter()
@@ -148,19 +206,30 @@ impl Cholesky {
         m.cholesky().map(Cholesky::Dense)
     }
 
-    /// Sparse factorisation from lower-triangle triplets (duplicates summed).
+    /// Sparse factorisation from lower-triangle triplets (duplicates summed) plus `diagonal`
+    /// (one value per row).
     fn sparse(
         dim: usize,
         entries: &[Triplet<usize, usize, f64>],
+        diagonal: &[f64],
         cache: &mut SymbolicCache,
     ) -> Option<Self> {
-        if !cache.pattern.as_ref().is_some_and(|p| p.matches(entries)) {
+        debug_assert_eq!(diagonal.len(), dim);
+        if !cache
+            .pattern
+            .as_ref()
+            .is_some_and(|p| p.matches(dim, entries))
+        {
             cache.pattern = Some(Pattern::new(dim, entries)?);
         }
         let pattern = cache.pattern.as_ref()?;
         let mut values = vec![0.0; pattern.symbolic.row_idx().len()];
-        for (e, &slot) in entries.iter().zip(&pattern.slots) {
+        let (entry_slots, diagonal_slots) = pattern.slots.split_at(entries.len());
+        for (e, &slot) in entries.iter().zip(entry_slots) {
             values[slot] += e.val;
+        }
+        for (v, &slot) in diagonal.iter().zip(diagonal_slots) {
+            values[slot] += v;
         }
         let m = SparseColMatRef::new(pattern.symbolic.as_ref(), &values);
         Llt::try_new_with_symbolic(pattern.llt.clone(), m, Side::Lower)
@@ -210,7 +279,7 @@ impl NormalEquations {
                 landmarks: vec![LandmarkBlock::default(); (dim - pose_dim) / 2],
             }
         } else {
-            Storage::General(General::default())
+            Storage::General(General::new(dim))
         };
         Self {
             dim,
@@ -246,16 +315,7 @@ impl NormalEquations {
         let pd = self.pose_dim;
         match &mut self.storage {
             Storage::General(g) => {
-                for i in 0..block.nrows() {
-                    for j in 0..block.ncols() {
-                        let (r, c) = (row + i, col + j);
-                        if r >= c {
-                            g.triplets.push(Triplet::new(r, c, block[(i, j)]));
-                        } else if row != col {
-                            g.triplets.push(Triplet::new(c, r, block[(i, j)]));
-                        }
-                    }
-                }
+                g.add(row, col, block.nrows(), block.ncols(), |i, j| block[(i, j)])
             }
             Storage::Schur { poses, landmarks } => match (row < pd, col < pd) {
                 (true, true) => add_dense(
@@ -319,16 +379,55 @@ impl NormalEquations {
             }
             return;
         }
-        let blocks: Vec<(usize, DMatrix<f64>)> = pose
-            .map(|o| (o, DMatrix::from_column_slice(2, 3, jp.as_slice())))
-            .into_iter()
-            .chain(landmark.map(|o| (o, DMatrix::from_column_slice(2, 2, jl.as_slice()))))
-            .collect();
-        let rv = DVector::from_column_slice(r.as_slice());
-        for (a, (oa, ja)) in blocks.iter().enumerate() {
-            self.add_gradient(*oa, (ja.transpose() * &rv).as_slice());
-            for (ob, jb) in &blocks[a..] {
-                self.add_hessian_block(*oa, *ob, &(ja.transpose() * jb));
+        let Storage::General(g) = &mut self.storage else {
+            unreachable!("the Schur storage returned above")
+        };
+        if let Some(po) = pose {
+            let hpp = jp.transpose() * jp;
+            g.add(po, po, 3, 3, |i, j| hpp[(i, j)]);
+            let gp = jp.transpose() * r;
+            for i in 0..3 {
+                self.gradient[po + i] += gp[i];
+            }
+        }
+        if let Some(lo) = landmark {
+            let hll = jl.transpose() * jl;
+            g.add(lo, lo, 2, 2, |i, j| hll[(i, j)]);
+            let gl = jl.transpose() * r;
+            self.gradient[lo] += gl.x;
+            self.gradient[lo + 1] += gl.y;
+            if let Some(po) = pose {
+                let hpl = jp.transpose() * jl;
+                g.add(po, lo, 3, 2, |i, j| hpl[(i, j)]);
+            }
+        }
+    }
+
+    /// Adds the blocks of one factor between two poses (odometry) with Jacobians `ja`, `jb`
+    /// and whitened residual `r`; `None` for a pose that is not free. No allocation.
+    pub fn add_pose_pair(
+        &mut self,
+        a: Option<usize>,
+        b: Option<usize>,
+        ja: &Matrix3<f64>,
+        jb: &Matrix3<f64>,
+        r: &Vector3<f64>,
+    ) {
+        let blocks = [a.map(|o| (o, ja)), b.map(|o| (o, jb))];
+        for (x, &(oa, ja)) in blocks.iter().flatten().enumerate() {
+            let g = ja.transpose() * r;
+            for i in 0..3 {
+                self.gradient[oa + i] += g[i];
+            }
+            for &(ob, jb) in blocks.iter().flatten().skip(x) {
+                let h = ja.transpose() * jb;
+                match &mut self.storage {
+                    Storage::Schur { poses, .. } => {
+                        debug_assert!(oa < self.pose_dim && ob < self.pose_dim);
+                        add_dense(poses, oa / 3, ob / 3, &h);
+                    }
+                    Storage::General(g) => g.add(oa, ob, 3, 3, |i, j| h[(i, j)]),
+                }
             }
         }
     }
@@ -344,13 +443,7 @@ impl NormalEquations {
                 }
                 d
             }
-            Storage::General(g) => {
-                let mut d = vec![0.0; self.dim];
-                for e in g.triplets.iter().filter(|e| e.row == e.col) {
-                    d[e.row] += e.val;
-                }
-                d
-            }
+            Storage::General(g) => g.diag.clone(),
         }
     }
 
@@ -403,10 +496,8 @@ impl NormalEquations {
         let damp = self.damping_diagonal();
         match &self.storage {
             Storage::General(g) => {
-                let mut entries = Vec::with_capacity(g.triplets.len() + self.dim);
-                entries.extend_from_slice(&g.triplets);
-                entries.extend((0..self.dim).map(|i| Triplet::new(i, i, mu * damp[i])));
-                let c = Cholesky::sparse(self.dim, &entries, cache)?;
+                let damping: Vec<f64> = damp.iter().map(|d| mu * d).collect();
+                let c = Cholesky::sparse(self.dim, &g.triplets, &damping, cache)?;
                 Some(Factorization {
                     inner: FactorizationKind::General(c),
                 })
@@ -611,12 +702,15 @@ mod tests {
         let dim = pd + 2 * landmarks;
         let mut ne = NormalEquations::new(dim, pd, structured);
         let mut dense = DMatrix::zeros(dim, dim);
+        let mut grad = DVector::zeros(dim);
         let mut k = 0usize;
         let mut v = || {
             k += 1;
             ((k as f64) * 0.618).sin()
         };
-        let mut add = |ne: &mut NormalEquations, blocks: Vec<(usize, DMatrix<f64>)>| {
+        let add = |ne: &mut NormalEquations,
+                   dense: &mut DMatrix<f64>,
+                   blocks: Vec<(usize, DMatrix<f64>)>| {
             let rows = blocks[0].1.nrows();
             let mut full = DMatrix::zeros(rows, dim);
             for (x, (oa, ja)) in blocks.iter().enumerate() {
@@ -625,15 +719,31 @@ mod tests {
                     ne.add_hessian_block(*oa, *ob, &(ja.transpose() * jb));
                 }
             }
-            dense += full.transpose() * &full;
+            *dense += full.transpose() * &full;
         };
         for a in 0..poses {
             let j = DMatrix::from_fn(3, 3, |i, c| if i == c { 1.0 } else { 0.0 } + 0.1 * v());
-            add(&mut ne, vec![(3 * a, j)]);
+            add(&mut ne, &mut dense, vec![(3 * a, j)]);
             if a + 1 < poses {
                 let ja = DMatrix::from_fn(3, 3, |_, _| v());
                 let jb = DMatrix::from_fn(3, 3, |_, _| v());
-                add(&mut ne, vec![(3 * a, ja), (3 * (a + 1), jb)]);
+                add(&mut ne, &mut dense, vec![(3 * a, ja), (3 * (a + 1), jb)]);
+            }
+            // An odometry-like factor through the allocation-free path, to the pose after
+            // next (and one with its first pose not free, as at the start of a window).
+            if a + 2 < poses {
+                let ja = Matrix3::from_fn(|_, _| v());
+                let jb = Matrix3::from_fn(|_, _| v());
+                let r = Vector3::new(v(), v(), v());
+                let first = (a % 5 != 0).then_some(3 * a);
+                ne.add_pose_pair(first, Some(3 * (a + 2)), &ja, &jb, &r);
+                let mut full = DMatrix::zeros(3, dim);
+                if first.is_some() {
+                    full.fixed_view_mut::<3, 3>(0, 3 * a).copy_from(&ja);
+                }
+                full.fixed_view_mut::<3, 3>(0, 3 * (a + 2)).copy_from(&jb);
+                dense += full.transpose() * &full;
+                grad += full.transpose() * r;
             }
         }
         for l in 0..landmarks {
@@ -646,8 +756,10 @@ mod tests {
                 full.fixed_view_mut::<2, 3>(0, 3 * a).copy_from(&jp);
                 full.fixed_view_mut::<2, 2>(0, pd + 2 * l).copy_from(&jl);
                 dense += full.transpose() * &full;
+                grad += full.transpose() * r;
             }
         }
+        assert_relative_eq!(*ne.gradient(), grad, epsilon = 1e-12);
         (ne, dense)
     }
 

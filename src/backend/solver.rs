@@ -180,7 +180,25 @@ pub fn normal_equations_fej(
             ne.add_observation(po, lo, &jp, &jl, &r);
             continue;
         }
-        // The few other factors: Jacobians at the linearisation points of their own keys.
+        if let Factor::Odometry(o) = f {
+            let oa = ordering.offsets.get(&Key::Pose(o.from)).copied();
+            let ob = ordering.offsets.get(&Key::Pose(o.to)).copied();
+            if oa.is_none() && ob.is_none() {
+                continue;
+            }
+            let (a, b) = (states.pose(o.from), states.pose(o.to));
+            let r = o.residual_at(&a, &b);
+            let at = |id: usize, current: Pose2| {
+                points
+                    .get(&Key::Pose(id))
+                    .map_or(current, |v| Pose2::new(v[0], v[1], v[2]))
+            };
+            let (ja, jb) = o.whitened_jacobians_at(&at(o.from, a), &at(o.to, b));
+            ne.add_pose_pair(oa, ob, &ja, &jb, &r);
+            continue;
+        }
+        // The few other factors (priors): Jacobians at the linearisation points of their own
+        // keys.
         let own;
         let js = if points.is_empty() {
             states
@@ -357,6 +375,76 @@ mod tests {
         assert!(report.chi2_after < report.chi2_before);
         let p = states.pose(0);
         assert_relative_eq!(p.to_vector(), truth.to_vector(), epsilon = 1e-9);
+    }
+
+    #[test]
+    fn fast_paths_build_the_same_system_as_the_generic_linearisation() {
+        // Observations and odometry take allocation-free paths in `normal_equations_fej`;
+        // they must give the H and g of the generic `linearize_at`, with first-estimate
+        // points for some keys and a fixed pose, in the Schur and the general storage.
+        use crate::backend::factors::{LinearizationPoints, OdometryFactor};
+        use nalgebra::{DMatrix, DVector, Vector3};
+        let mut states = States::default();
+        let mut factors = Vec::new();
+        for i in 0..6 {
+            let t = i as f64;
+            states
+                .poses
+                .insert(i, Pose2::new(t, 0.3 * t.sin(), 0.2 * t - 0.4));
+            states
+                .landmarks
+                .insert(i, Vector2::new(t + 0.5, 2.0 - 0.1 * t));
+            if i > 0 {
+                factors.push(Factor::Odometry(OdometryFactor {
+                    from: i - 1,
+                    to: i,
+                    z: Vector3::new(1.0, 0.1, 0.15),
+                    sqrt_info: Matrix3::new(10.0, 1.0, 0.0, 0.0, 12.0, 2.0, 0.0, 0.0, 30.0),
+                }));
+            }
+            for l in [i, (i + 2) % 6] {
+                factors.push(Factor::Observation(ObservationFactor {
+                    pose: i,
+                    landmark: l,
+                    z: Vector2::new(0.4, -0.2 * t),
+                    sqrt_info: isotropic_sqrt_info2(0.1),
+                    model: crate::geometry::SensorModel::Xy,
+                }));
+            }
+        }
+        let mut points = LinearizationPoints::new();
+        points.insert(Key::Pose(2), DVector::from_vec(vec![2.1, 0.2, 0.05]));
+        points.insert(Key::Landmark(3), DVector::from_vec(vec![3.4, 1.8]));
+        let fixed: BTreeSet<Key> = [Key::Pose(0)].into_iter().collect();
+        let refs: Vec<&Factor> = factors.iter().collect();
+        for order_landmarks_first in [false, true] {
+            let ordering = if order_landmarks_first {
+                // Landmarks before poses: no Schur structure, the general storage.
+                let mut keys: Vec<Key> = Ordering::new(&refs, &fixed).offsets.into_keys().collect();
+                keys.sort_by_key(|k| matches!(k, Key::Pose(_)));
+                Ordering::from_keys(keys, &refs)
+            } else {
+                Ordering::new(&refs, &fixed)
+            };
+            assert_eq!(ordering.structured, !order_landmarks_first);
+            let ne = normal_equations_fej(&states, &refs, &ordering, &points);
+            let mut h = DMatrix::zeros(ordering.dim, ordering.dim);
+            let mut g = DVector::zeros(ordering.dim);
+            for f in &refs {
+                let js = states.restricted(&f.keys()).with_points(&points);
+                let lin = f.linearize_at(&states, &js);
+                let mut j = DMatrix::zeros(lin.residual.len(), ordering.dim);
+                for (k, jk) in &lin.jacobians {
+                    if let Some(&o) = ordering.offsets.get(k) {
+                        j.view_mut((0, o), (jk.nrows(), jk.ncols())).copy_from(jk);
+                    }
+                }
+                h += j.transpose() * &j;
+                g += j.transpose() * &lin.residual;
+            }
+            assert_relative_eq!(ne.to_dense(), h, epsilon = 1e-9);
+            assert_relative_eq!(*ne.gradient(), g, epsilon = 1e-9);
+        }
     }
 
     #[test]
