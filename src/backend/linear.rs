@@ -23,7 +23,7 @@
 use faer::linalg::solvers::SolveCore;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, Triplet};
-use faer::{Conj, Mat, Side};
+use faer::{Conj, Side};
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
 use std::collections::HashMap;
 
@@ -196,14 +196,17 @@ impl Pattern {
 
 /// A Cholesky factorisation of a symmetric positive definite matrix.
 enum Cholesky {
-    Dense(nalgebra::Cholesky<f64, nalgebra::Dyn>),
+    /// faer's dense factorisation: its blocked triangular solves make the many right-hand
+    /// sides of a covariance extraction several times cheaper than nalgebra's column loops.
+    Dense(faer::linalg::solvers::Llt<f64>),
     Sparse(Llt<usize, f64>),
 }
 
 impl Cholesky {
-    /// Dense factorisation of a full symmetric matrix.
-    fn dense(m: DMatrix<f64>) -> Option<Self> {
-        m.cholesky().map(Cholesky::Dense)
+    /// Dense factorisation of a full symmetric matrix (its lower triangle is read).
+    fn dense(m: &DMatrix<f64>) -> Option<Self> {
+        let a = faer::MatRef::from_column_major_slice(m.as_slice(), m.nrows(), m.ncols());
+        a.llt(Side::Lower).ok().map(Cholesky::Dense)
     }
 
     /// Sparse factorisation from lower-triangle triplets (duplicates summed) plus `diagonal`
@@ -239,14 +242,13 @@ impl Cholesky {
 
     /// Solves for every column of `b`.
     fn solve(&self, b: &DMatrix<f64>) -> DMatrix<f64> {
+        let mut x = b.clone();
+        let rhs = faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), b.nrows(), b.ncols());
         match self {
-            Cholesky::Dense(c) => c.solve(b),
-            Cholesky::Sparse(llt) => {
-                let mut x = Mat::from_fn(b.nrows(), b.ncols(), |i, j| b[(i, j)]);
-                llt.solve_in_place_with_conj(Conj::No, x.as_mut());
-                DMatrix::from_fn(b.nrows(), b.ncols(), |i, j| x[(i, j)])
-            }
+            Cholesky::Dense(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
+            Cholesky::Sparse(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
         }
+        x
     }
 }
 
@@ -528,7 +530,7 @@ impl NormalEquations {
                     for i in 0..pd {
                         s[(i, i)] += mu * damp[i];
                     }
-                    Some(Cholesky::dense(s)?)
+                    Some(Cholesky::dense(&s)?)
                 };
                 Some(Factorization {
                     inner: FactorizationKind::Schur { reduced, inv },
