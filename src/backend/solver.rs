@@ -165,18 +165,10 @@ pub fn normal_equations_fej(
             }
             let (pose, l) = (states.pose(o.pose), states.landmark(o.landmark));
             let r = o.residual_at(&pose, &l);
-            let (jp, jl) = if points.is_empty() {
-                o.jacobians_at(&pose, &l)
-            } else {
-                o.jacobians_at(
-                    &points
-                        .get(&Key::Pose(o.pose))
-                        .map_or(pose, |v| Pose2::new(v[0], v[1], v[2])),
-                    &points
-                        .get(&Key::Landmark(o.landmark))
-                        .map_or(l, |v| Vector2::new(v[0], v[1])),
-                )
-            };
+            let (jp, jl) = o.jacobians_at(
+                &jacobian_pose(points, o.pose, pose),
+                &jacobian_landmark(points, o.landmark, l),
+            );
             ne.add_observation(po, lo, &jp, &jl, &r);
             continue;
         }
@@ -188,12 +180,10 @@ pub fn normal_equations_fej(
             }
             let (a, b) = (states.pose(o.from), states.pose(o.to));
             let r = o.residual_at(&a, &b);
-            let at = |id: usize, current: Pose2| {
-                points
-                    .get(&Key::Pose(id))
-                    .map_or(current, |v| Pose2::new(v[0], v[1], v[2]))
-            };
-            let (ja, jb) = o.whitened_jacobians_at(&at(o.from, a), &at(o.to, b));
+            let (ja, jb) = o.whitened_jacobians_at(
+                &jacobian_pose(points, o.from, a),
+                &jacobian_pose(points, o.to, b),
+            );
             ne.add_pose_pair(oa, ob, &ja, &jb, &r);
             continue;
         }
@@ -220,6 +210,25 @@ pub fn normal_equations_fej(
         }
     }
     ne
+}
+
+/// Where the Jacobians of pose `id` are evaluated: its first-estimate point if it has one,
+/// else its current value.
+fn jacobian_pose(points: &LinearizationPoints, id: usize, current: Pose2) -> Pose2 {
+    points
+        .get(&Key::Pose(id))
+        .map_or(current, |v| Pose2::new(v[0], v[1], v[2]))
+}
+
+/// As [`jacobian_pose`], for landmark `id`.
+fn jacobian_landmark(
+    points: &LinearizationPoints,
+    id: usize,
+    current: Vector2<f64>,
+) -> Vector2<f64> {
+    points
+        .get(&Key::Landmark(id))
+        .map_or(current, |v| Vector2::new(v[0], v[1]))
 }
 
 fn apply_step(states: &mut States, ordering: &Ordering, delta: &[f64]) {
