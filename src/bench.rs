@@ -16,7 +16,7 @@ use crate::error::{Error, Result};
 use crate::estimator::Estimator;
 use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
 use crate::runner::{run_variant, Observer};
-use crate::sim::Simulation;
+use crate::step::Source;
 use std::num::NonZeroUsize;
 use std::path::Path;
 use std::time::Instant;
@@ -38,7 +38,7 @@ pub fn resident_bytes() -> Option<i64> {
 }
 
 /// Runs `variant` over `sim` with no recording, timing every step.
-pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Simulation) -> StepTimes {
+pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes {
     let mut estimator = Estimator::new(&e.config, variant);
     let n = sim.steps.len();
     let mut seconds = Vec::with_capacity(n);
@@ -108,12 +108,7 @@ impl Observer for Nothing {
 }
 
 /// Wall time of one whole run of `variant`, with a recording written to `path` or none.
-fn timed_run(
-    e: &Experiment,
-    variant: &Variant,
-    sim: &Simulation,
-    path: Option<&Path>,
-) -> Result<f64> {
+fn timed_run(e: &Experiment, variant: &Variant, sim: &Source, path: Option<&Path>) -> Result<f64> {
     let t = Instant::now();
     match path {
         None => {
@@ -158,7 +153,7 @@ fn timed_run(
 pub fn recording_overhead(
     e: &Experiment,
     variant: &Variant,
-    sim: &Simulation,
+    sim: &Source,
     repeat: usize,
     dir: &Path,
 ) -> Result<(f64, f64, u64)> {
@@ -223,6 +218,7 @@ pub fn print_header() {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim::simulate;
 
     #[test]
     fn quantiles_are_nearest_rank() {
@@ -250,7 +246,7 @@ mod tests {
     fn timing_a_short_run_gives_one_time_per_step() {
         let mut e = Experiment::load(Path::new("experiments/seed.toml")).unwrap();
         e.config.motion.steps = 20;
-        let sim = Simulation::new(&e.config);
+        let sim = simulate(&e.config);
         let v = e.variant("window_prior").unwrap();
         let t = time_steps(&e, &with_window(&v, 5), &sim);
         assert_eq!(t.seconds.len(), 20);

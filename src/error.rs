@@ -1,10 +1,15 @@
-//! Typed errors of the library. The CLI maps [`Error::is_input`] errors to exit code 2.
+//! Typed errors of the library. The command line prints one and exits with code 2 for
+//! [`Error::is_input`] errors (the user's input is wrong) and 1 otherwise (the run failed).
 
+use crate::backend::batch::SolveError;
+use crate::dataset::DatasetError;
+use crate::graph::GraphError;
+use crate::text::TextError;
 use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    /// The experiment file could not be read.
+    /// An input file could not be read.
     #[error("cannot read {path}: {source}")]
     Read {
         path: PathBuf,
@@ -18,6 +23,10 @@ pub enum Error {
         column: usize,
         message: String,
     },
+    /// A line of a data file (dataset, g2o, TUM, CSV world) that does not follow its
+    /// format, or a file whose structure is wrong.
+    #[error(transparent)]
+    Text(TextError),
     /// A value that parses but makes no sense.
     #[error("{path}: invalid value for `{key}`: {reason}")]
     Invalid {
@@ -25,6 +34,15 @@ pub enum Error {
         key: String,
         reason: String,
     },
+    /// The dataset directory is missing.
+    #[error("{0}")]
+    MissingData(String),
+    /// A graph that is not a well-posed problem.
+    #[error("{path}: {source}")]
+    Graph { path: PathBuf, source: GraphError },
+    /// The solver gave up on a problem.
+    #[error("{what}: the solve failed: {reason}")]
+    Solve { what: String, reason: String },
     /// A command-line request that the experiment cannot satisfy.
     #[error("{0}")]
     Usage(String),
@@ -40,6 +58,9 @@ pub enum Error {
     /// The recording stream failed.
     #[error("recording {path}: {message}")]
     Record { path: PathBuf, message: String },
+    /// The worker threads could not be started.
+    #[error("cannot start the worker threads: {0}")]
+    Threads(String),
 }
 
 impl Error {
@@ -49,10 +70,47 @@ impl Error {
             self,
             Error::Read { .. }
                 | Error::Parse { .. }
+                | Error::Text(_)
                 | Error::Invalid { .. }
+                | Error::MissingData(_)
+                | Error::Graph { .. }
                 | Error::Usage(_)
                 | Error::OutputExists { .. }
         )
+    }
+
+    /// A solve of `what` (a file, a dataset) that failed: an invalid graph is the input's
+    /// fault, a solver that gives up is not.
+    pub fn solve(what: &std::path::Path, e: SolveError) -> Self {
+        match e {
+            SolveError::Invalid(source) => Error::Graph {
+                path: what.to_path_buf(),
+                source,
+            },
+            SolveError::Failed(reason) => Error::Solve {
+                what: what.display().to_string(),
+                reason,
+            },
+        }
+    }
+}
+
+impl From<TextError> for Error {
+    fn from(e: TextError) -> Self {
+        match e {
+            TextError::Io { path, source } => Error::Read { path, source },
+            other => Error::Text(other),
+        }
+    }
+}
+
+impl From<DatasetError> for Error {
+    fn from(e: DatasetError) -> Self {
+        match e {
+            DatasetError::Text(t) => t.into(),
+            e @ DatasetError::MissingDir { .. } => Error::MissingData(e.to_string()),
+            DatasetError::Reference { path, source } => Error::solve(&path, source),
+        }
     }
 }
 

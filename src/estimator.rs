@@ -4,12 +4,12 @@
 //! [`Estimator::step`] consumes a [`Step`] and returns a [`Snapshot`]: a plain description of
 //! the estimate that the recorder and the metrics read.
 
-use crate::backend::solver::SolveReport;
 use crate::backend::{Backend, BackendSettings, Horizon, Removal, Retire};
 use crate::config::{self, Config, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings};
 use crate::geometry::Pose2;
-use crate::sim::{Observation, Step};
+use crate::solver::SolveReport;
+use crate::step::{Observation, Step};
 use nalgebra::{Matrix2, Matrix3, Vector2};
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -171,10 +171,6 @@ impl Estimator {
             Some(_) => &self.latest_map,
             None => self.frontend.map(),
         }
-    }
-
-    pub fn backend(&self) -> Option<&Backend> {
-        self.backend.as_ref()
     }
 
     pub fn step(&mut self, step: &Step) -> Snapshot {

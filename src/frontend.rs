@@ -12,12 +12,13 @@
 //! tracking loss. Landmarks not yet in the map are then initialised from the pose and their
 //! observation: `l = t + R(θ) z`.
 
-use crate::backend::factors::{Factor, Key, ObservationFactor, States};
-use crate::backend::linear::NormalEquations;
-use crate::backend::solver::{levenberg_marquardt, normal_equations, Ordering, SolveReport};
 use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
-use crate::sim::Observation;
+use crate::solver::{
+    levenberg_marquardt, normal_equations, Factor, Key, NormalEquations, ObservationFactor,
+    Ordering, SolveReport, States,
+};
+use crate::step::Observation;
 use nalgebra::{Matrix2, Matrix3, Vector2};
 use std::collections::{BTreeMap, BTreeSet};
 

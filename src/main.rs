@@ -1,10 +1,10 @@
-//! `swslam`: thin entry point; see `swslam::cli`.
+//! `swslam`: thin entry point over the library's command line.
 
 use clap::Parser;
 
 fn main() -> std::process::ExitCode {
-    let cli = swslam::cli::Cli::parse();
-    match swslam::cli::main_with(cli) {
+    let cli = swslam::Cli::parse();
+    match swslam::main_with(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");

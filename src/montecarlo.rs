@@ -10,7 +10,7 @@
 use crate::config::{Experiment, Variant};
 use crate::metrics::{RunSummary, StepMetrics};
 use crate::runner::run_variant;
-use crate::sim::Simulation;
+use crate::sim::simulate;
 use crate::stats::{anees_bounds, MeanStd};
 use rayon::prelude::*;
 
@@ -77,11 +77,11 @@ pub fn run(
     runs: usize,
     jobs: usize,
     on_done: &(dyn Fn() + Sync),
-) -> Result<Vec<Vec<RunRecord>>, String> {
+) -> crate::Result<Vec<Vec<RunRecord>>> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(jobs.max(1))
         .build()
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| crate::Error::Threads(e.to_string()))?;
     let per_seed: Vec<Vec<RunRecord>> = pool.install(|| {
         (0..runs as u64)
             .into_par_iter()
@@ -89,7 +89,7 @@ pub fn run(
                 let seed = base_seed.wrapping_add(i);
                 let mut e = experiment.clone();
                 e.config.seed = seed;
-                let sim = Simulation::new(&e.config);
+                let sim = simulate(&e.config);
                 let records = variants
                     .iter()
                     .map(|v| {
@@ -247,6 +247,36 @@ pub fn runs_csv(all: &[Vec<RunRecord>]) -> String {
     out
 }
 
+/// `montecarlo_summary.csv`: one row per variant, the mean ± std over runs and the ANEES
+/// with its bounds and verdict.
+pub fn summary_csv(summaries: &[VariantSummary]) -> String {
+    let mut text = String::from("variant,runs,online_position_rmse_mean,online_position_rmse_std,online_heading_rmse_mean,online_heading_rmse_std,final_trajectory_rmse_mean,final_trajectory_rmse_std,rpe_position_rmse_mean,rpe_position_rmse_std,pose_anees,pose_anees_lower,pose_anees_upper,pose_anees_inside,landmark_anees,landmark_anees_lower,landmark_anees_upper,landmark_anees_inside\n");
+    for s in summaries {
+        text += &format!(
+            "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{},{:.4},{:.4},{:.4},{}\n",
+            s.variant,
+            s.runs,
+            s.online_position_rmse.mean,
+            s.online_position_rmse.std,
+            s.online_heading_rmse.mean,
+            s.online_heading_rmse.std,
+            s.final_position_rmse.mean,
+            s.final_position_rmse.std,
+            s.rpe_position_rmse.mean,
+            s.rpe_position_rmse.std,
+            s.pose.anees,
+            s.pose.lower,
+            s.pose.upper,
+            s.pose.inside,
+            s.landmarks.anees,
+            s.landmarks.lower,
+            s.landmarks.upper,
+            s.landmarks.inside
+        );
+    }
+    text
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -254,8 +284,7 @@ mod tests {
 
     #[test]
     fn results_do_not_depend_on_the_number_of_jobs() {
-        let mut e =
-            Experiment::from_str(Path::new("seed.toml"), crate::config::tests::SEED).unwrap();
+        let mut e = Experiment::from_str(Path::new("seed.toml"), crate::config::SEED_TOML).unwrap();
         e.config.motion.steps = 25;
         let variants = e.variants().unwrap();
         let one = run(&e, &variants, 3, 4, 1, &|| {}).unwrap();

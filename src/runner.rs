@@ -1,9 +1,12 @@
 //! Wires a source, an estimator variant, the metrics and any number of snapshot consumers.
 
-use crate::config::{Experiment, Variant};
+use crate::config::{Experiment, Mode, Variant};
+use crate::error::Result;
 use crate::estimator::{Estimator, Snapshot};
+use crate::geometry::Pose2;
 use crate::metrics::{Accumulator, LandmarkTruth, RunSummary, StepMetrics};
-use crate::sim::Simulation;
+use crate::sim::simulate;
+use crate::step::Source;
 
 /// Receives every snapshot of a run (the recorder, a progress bar, a test).
 pub trait Observer {
@@ -19,47 +22,36 @@ impl<F: FnMut(&Snapshot, &StepMetrics)> Observer for F {
 }
 
 /// The steps of an experiment: simulated, or read from its dataset (which also sets the
-/// known initial pose). Returns notes worth logging.
-pub fn load_source(experiment: &mut Experiment) -> crate::Result<(Simulation, Vec<String>)> {
-    load_source_with(experiment, true)
-}
-
-/// As [`load_source`]; without `reference`, a dataset without ground truth is not solved
-/// for a reference (its steps have no truth).
-pub fn load_source_with(
-    experiment: &mut Experiment,
-    reference: bool,
-) -> crate::Result<(Simulation, Vec<String>)> {
-    if experiment.config.dataset.is_none() {
-        return Ok((Simulation::new(&experiment.config), Vec::new()));
-    }
-    use crate::dataset::DatasetError;
-    let loaded =
-        crate::dataset::source::load_with(&experiment.config, reference).map_err(|e| match e {
-            DatasetError::Malformed {
-                path,
-                line,
-                message,
-            } => crate::Error::Parse {
-                path,
-                line,
-                column: 1,
-                message,
-            },
-            DatasetError::Io { path, source } => crate::Error::Read { path, source },
-            e @ DatasetError::MissingDir { .. } => crate::Error::Usage(e.to_string()),
-        })?;
+/// known initial pose and the number of steps). Returns notes worth logging. Without
+/// `reference`, a dataset without ground truth is not solved for a reference (its steps then
+/// have no truth).
+pub fn load_source(experiment: &mut Experiment, reference: bool) -> Result<(Source, Vec<String>)> {
+    let Some(dataset) = experiment.config.dataset.clone() else {
+        return Ok((simulate(&experiment.config), Vec::new()));
+    };
+    let loaded = crate::dataset::source::load(&experiment.config, &dataset, reference)?;
     let p = loaded.initial;
     experiment.config.motion.initial_pose = [p.x, p.y, p.theta];
     experiment.config.motion.steps = loaded.source.steps.len();
     Ok((loaded.source, loaded.notes))
 }
 
-/// Runs one variant over a simulation.
+/// The front-end's estimate of every pose: the initial values of an exported graph.
+pub fn frontend_estimates(experiment: &Experiment, source: &Source) -> Vec<Pose2> {
+    let frontend = Variant::builtin(Mode::FrontendOnly, experiment.config.backend.window);
+    let mut estimator = Estimator::new(&experiment.config, &frontend);
+    source
+        .steps
+        .iter()
+        .map(|step| estimator.step(step).estimate)
+        .collect()
+}
+
+/// Runs one variant over a source.
 pub fn run_variant(
     experiment: &Experiment,
     variant: &Variant,
-    sim: &Simulation,
+    sim: &Source,
     observer: &mut dyn Observer,
 ) -> RunSummary {
     let mut estimator = Estimator::new(&experiment.config, variant);

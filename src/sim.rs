@@ -1,43 +1,16 @@
-//! The simulator: a landmark world, a robot driven by a constant control, and a sensor that
-//! measures landmarks in its frame with Gaussian noise. It produces the same [`Step`]s that a
+//! The simulator: a landmark world (grid, random or from a CSV file), a robot driven along a
+//! circle, a figure eight or waypoints with optional process noise, a sensor that measures
+//! landmarks in range (x/y in its frame, or range and bearing) with Gaussian noise, and
+//! noisy odometry. It produces the same [`Step`]s that a
 //! dataset would, with ground truth attached.
 
 use crate::config::{Config, TrajectoryKind, WorldKind};
 use crate::geometry::{observe, wrap_angle, Pose2, SensorModel};
+use crate::step::{Landmark, Observation, Source, Step};
 use nalgebra::{Vector2, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
-
-/// A landmark with its ID.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Landmark {
-    pub id: u32,
-    pub position: Vector2<f64>,
-}
-
-/// One measurement: landmark `id` seen at `z` (x, y) in the sensor frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Observation {
-    pub id: u32,
-    pub z: Vector2<f64>,
-}
-
-/// Everything the estimator receives at one step, plus the truth for evaluation.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Step {
-    pub index: usize,
-    /// Seconds of simulated (or dataset) time.
-    pub time: f64,
-    /// Measured motion from the previous pose, in its frame (absent at step 0 and when
-    /// odometry is off).
-    pub odometry: Option<Vector3<f64>>,
-    /// Square root of the odometry information, when the source knows it (otherwise the
-    /// experiment's `odometry.sigma` applies).
-    pub odometry_sqrt_info: Option<nalgebra::Matrix3<f64>>,
-    pub observations: Vec<Observation>,
-    pub truth: Option<Pose2>,
-}
 
 /// Independent random streams, so that enabling one source of noise leaves the draws of the
 /// others unchanged. Measurement noise uses the seed itself.
@@ -158,77 +131,69 @@ pub fn trajectory(config: &Config) -> (Vec<Pose2>, Vec<Vector3<f64>>) {
 
 /// A simulated run: the world, the true trajectory and the measurements, drawn once from the
 /// seed so that every variant sees identical data.
-#[derive(Debug, Clone)]
-pub struct Simulation {
-    pub landmarks: Vec<Landmark>,
-    pub steps: Vec<Step>,
-}
-
-impl Simulation {
-    pub fn new(config: &Config) -> Self {
-        let landmarks = landmarks(config);
-        let s = &config.sensor;
-        let mut rng = StdRng::seed_from_u64(config.seed);
-        let mut miss_rng = stream(config.seed, MISS_STREAM);
-        let mut odo_rng = stream(config.seed, ODOMETRY_STREAM);
-        let [s0, s1] = s.sigmas();
-        let noise = [
-            Normal::new(0.0, s0).expect("validated: sigma > 0"),
-            Normal::new(0.0, s1).expect("validated: sigma > 0"),
-        ];
-        let odo = &config.odometry;
-        let odo_noise = odo
-            .sigma
-            .map(|s| Normal::new(0.0, s.max(0.0)).expect("validated: sigma >= 0"));
-        let (poses, motions) = trajectory(config);
-        let half_fov = 0.5 * s.fov;
-        let steps = poses
-            .iter()
-            .enumerate()
-            .map(|(index, pose)| {
-                let observations = landmarks
-                    .iter()
-                    .filter(|l| {
-                        let d = (l.position - pose.translation()).norm();
-                        d <= s.range && d >= s.min_range
-                    })
-                    .filter(|l| {
-                        half_fov >= std::f64::consts::PI || {
-                            let z = observe(pose, &l.position);
-                            z.y.atan2(z.x).abs() <= half_fov
-                        }
-                    })
-                    .filter(|_| s.p_miss == 0.0 || miss_rng.random::<f64>() >= s.p_miss)
-                    .map(|l| {
-                        let v = Vector2::new(noise[0].sample(&mut rng), noise[1].sample(&mut rng));
-                        let z = s.model.measure(pose, &l.position) + v;
-                        let z = match s.model {
-                            SensorModel::Xy => z,
-                            SensorModel::RangeBearing => Vector2::new(z.x, wrap_angle(z.y)),
-                        };
-                        Observation { id: l.id, z }
-                    })
-                    .collect();
-                let odometry = (odo.enabled && index > 0).then(|| {
-                    let u = motions[index - 1];
-                    Vector3::new(
-                        u.x + odo_noise[0].sample(&mut odo_rng),
-                        u.y + odo_noise[1].sample(&mut odo_rng),
-                        wrap_angle(u.z + odo_noise[2].sample(&mut odo_rng)),
-                    )
-                });
-                Step {
-                    index,
-                    time: index as f64 * config.motion.dt,
-                    odometry,
-                    odometry_sqrt_info: None,
-                    observations,
-                    truth: Some(*pose),
-                }
-            })
-            .collect();
-        Self { landmarks, steps }
-    }
+pub fn simulate(config: &Config) -> Source {
+    let landmarks = landmarks(config);
+    let s = &config.sensor;
+    let mut rng = StdRng::seed_from_u64(config.seed);
+    let mut miss_rng = stream(config.seed, MISS_STREAM);
+    let mut odo_rng = stream(config.seed, ODOMETRY_STREAM);
+    let [s0, s1] = s.sigmas();
+    let noise = [
+        Normal::new(0.0, s0).expect("validated: sigma > 0"),
+        Normal::new(0.0, s1).expect("validated: sigma > 0"),
+    ];
+    let odo = &config.odometry;
+    let odo_noise = odo
+        .sigma
+        .map(|s| Normal::new(0.0, s.max(0.0)).expect("validated: sigma >= 0"));
+    let (poses, motions) = trajectory(config);
+    let half_fov = 0.5 * s.fov;
+    let steps = poses
+        .iter()
+        .enumerate()
+        .map(|(index, pose)| {
+            let observations = landmarks
+                .iter()
+                .filter(|l| {
+                    let d = (l.position - pose.translation()).norm();
+                    d <= s.range && d >= s.min_range
+                })
+                .filter(|l| {
+                    half_fov >= std::f64::consts::PI || {
+                        let z = observe(pose, &l.position);
+                        z.y.atan2(z.x).abs() <= half_fov
+                    }
+                })
+                .filter(|_| s.p_miss == 0.0 || miss_rng.random::<f64>() >= s.p_miss)
+                .map(|l| {
+                    let v = Vector2::new(noise[0].sample(&mut rng), noise[1].sample(&mut rng));
+                    let z = s.model.measure(pose, &l.position) + v;
+                    let z = match s.model {
+                        SensorModel::Xy => z,
+                        SensorModel::RangeBearing => Vector2::new(z.x, wrap_angle(z.y)),
+                    };
+                    Observation { id: l.id, z }
+                })
+                .collect();
+            let odometry = (odo.enabled && index > 0).then(|| {
+                let u = motions[index - 1];
+                Vector3::new(
+                    u.x + odo_noise[0].sample(&mut odo_rng),
+                    u.y + odo_noise[1].sample(&mut odo_rng),
+                    wrap_angle(u.z + odo_noise[2].sample(&mut odo_rng)),
+                )
+            });
+            Step {
+                index,
+                time: index as f64 * config.motion.dt,
+                odometry,
+                odometry_sqrt_info: None,
+                observations,
+                truth: Some(*pose),
+            }
+        })
+        .collect();
+    Source { landmarks, steps }
 }
 
 #[cfg(test)]
@@ -239,7 +204,7 @@ mod tests {
     use std::path::Path;
 
     fn seed() -> Config {
-        Experiment::from_str(Path::new("seed.toml"), crate::config::tests::SEED)
+        Experiment::from_str(Path::new("seed.toml"), crate::config::SEED_TOML)
             .unwrap()
             .config
     }
@@ -270,7 +235,7 @@ mod tests {
     #[test]
     fn sensor_sees_only_landmarks_in_range_with_bounded_noise() {
         let c = seed();
-        let sim = Simulation::new(&c);
+        let sim = simulate(&c);
         for step in &sim.steps {
             let pose = step.truth.unwrap();
             assert!(!step.observations.is_empty());
@@ -345,13 +310,12 @@ mod tests {
 
     #[test]
     fn field_of_view_and_missed_detections_thin_the_observations() {
-        let all = Simulation::new(&seed());
-        let fov = Simulation::new(&variant_of_seed(|c| {
+        let all = simulate(&seed());
+        let fov = simulate(&variant_of_seed(|c| {
             c.sensor.fov = std::f64::consts::FRAC_PI_2
         }));
-        let miss = Simulation::new(&variant_of_seed(|c| c.sensor.p_miss = 0.3));
-        let count =
-            |s: &Simulation| s.steps.iter().map(|s| s.observations.len()).sum::<usize>() as f64;
+        let miss = simulate(&variant_of_seed(|c| c.sensor.p_miss = 0.3));
+        let count = |s: &Source| s.steps.iter().map(|s| s.observations.len()).sum::<usize>() as f64;
         for step in &fov.steps {
             for o in &step.observations {
                 assert!(
@@ -373,7 +337,7 @@ mod tests {
             c.odometry.sigma = [0.01, 0.01, 0.002];
             c.motion.noise_sigma = [0.05, 0.05, 0.01];
         });
-        let sim = Simulation::new(&c);
+        let sim = simulate(&c);
         assert!(sim.steps[0].odometry.is_none());
         let mut worst: f64 = 0.0;
         for w in sim.steps.windows(2) {
@@ -387,11 +351,11 @@ mod tests {
     #[test]
     fn same_seed_same_measurements_other_seed_differs() {
         let mut c = seed();
-        let a = Simulation::new(&c);
-        let b = Simulation::new(&c);
+        let a = simulate(&c);
+        let b = simulate(&c);
         assert_eq!(a.steps, b.steps);
         c.seed += 1;
-        let d = Simulation::new(&c);
+        let d = simulate(&c);
         assert_ne!(a.steps, d.steps);
         assert_eq!(
             a.steps[5].observations.len(),

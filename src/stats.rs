@@ -179,6 +179,7 @@ fn gamma_pq(a: f64, x: f64) -> (f64, f64) {
     }
 }
 
+#[cfg(test)]
 /// Regularised lower incomplete gamma `P(a, x) = γ(a, x) / Γ(a) = (1/Γ(a)) ∫₀ˣ tᵃ⁻¹ e⁻ᵗ dt`
 /// for a > 0, x >= 0 (series for x < a+1, continued fraction otherwise), accurate to ~1e-12.
 ///
@@ -187,6 +188,7 @@ pub fn gamma_p(a: f64, x: f64) -> f64 {
     gamma_pq(a, x).0
 }
 
+#[cfg(test)]
 /// CDF of the chi-square distribution with `dof` degrees of freedom: `F(x) = P(dof/2, x/2)`.
 ///
 /// `dof` may be fractional. Returns 0 for `x ≤ 0`, and NaN for `dof ≤ 0` or NaN arguments.
@@ -344,6 +346,7 @@ impl MeanStd {
         self.m2 += delta * (x - self.mean);
     }
 
+    #[cfg(test)]
     /// Adds all samples of `other`, as if they had been pushed here:
     /// with `δ = x̄_b − x̄_a`, `x̄ = x̄_a + δ·n_b/n` and `m2 = m2_a + m2_b + δ²·n_a·n_b/n`.
     pub fn merge(&mut self, other: &Self) {

@@ -354,11 +354,11 @@ fn bad_recording_options_are_usage_errors() {
     for (args, message) in [
         (
             vec!["run", "--record-every", "0"],
-            "--record-every must be at least 1",
+            "'--record-every <K>': must be at least 1",
         ),
         (
             vec!["ablate", "--record-every", "0"],
-            "--record-every must be at least 1",
+            "'--record-every <K>': must be at least 1",
         ),
         (vec!["run", "--no-record", "--connect"], "--no-record"),
     ] {

@@ -8,9 +8,9 @@
 use std::collections::HashSet;
 use std::path::PathBuf;
 
-use swslam::dataset::mrclam::{integrate_odometry, Mrclam, ROBOTS};
-use swslam::dataset::victoria::VictoriaPark;
-use swslam::dataset::{require_data_dir, DatasetError};
+use swslam::VictoriaPark;
+use swslam::{integrate_odometry, Mrclam, MRCLAM_ROBOTS as ROBOTS};
+use swslam::{require_data_dir, DatasetError};
 
 /// The data directory, or `None` (after telling why) when it is missing outside CI.
 fn data_dir(test: &str) -> Option<PathBuf> {
@@ -138,29 +138,25 @@ fn mrclam_all_robots_load() {
     }
     assert!(matches!(
         m.load_robot(&dir, 6),
-        Err(DatasetError::Io { .. })
+        Err(DatasetError::Text(swslam::TextError::Invalid { .. }))
     ));
 }
 
 /// Runs a dataset experiment with `max_steps` through the estimator.
-fn run_dataset(
-    file: &str,
-    max_steps: usize,
-    mode: swslam::config::Mode,
-) -> swslam::metrics::RunSummary {
-    let mut e = swslam::config::Experiment::load(std::path::Path::new(file)).unwrap();
+fn run_dataset(file: &str, max_steps: usize, mode: swslam::Mode) -> swslam::RunSummary {
+    let mut e = swslam::Experiment::load(std::path::Path::new(file)).unwrap();
     if let Some(d) = e.config.dataset.as_mut() {
         d.max_steps = Some(max_steps);
     }
-    let (source, notes) = swslam::runner::load_source(&mut e).unwrap();
+    let (source, notes) = swslam::load_source(&mut e, true).unwrap();
     assert!(!notes.is_empty());
     assert_eq!(source.steps.len(), max_steps);
-    let v = swslam::config::Variant::builtin(mode, e.config.backend.window);
-    swslam::runner::run_variant(
+    let v = swslam::Variant::builtin(mode, e.config.backend.window);
+    swslam::run_variant(
         &e,
         &v,
         &source,
-        &mut |s: &swslam::estimator::Snapshot, _: &swslam::metrics::StepMetrics| {
+        &mut |s: &swslam::Snapshot, _: &swslam::StepMetrics| {
             assert!(s.estimate.is_finite());
         },
     )
@@ -175,13 +171,13 @@ fn victoria_park_runs_as_a_step_source_against_the_batch_reference() {
     let batch = run_dataset(
         "experiments/victoria_park.toml",
         300,
-        swslam::config::Mode::FullBatch,
+        swslam::Mode::FullBatch,
     );
     assert!(batch.final_position_rmse < 0.05, "{batch:?}");
     let window = run_dataset(
         "experiments/victoria_park.toml",
         300,
-        swslam::config::Mode::WindowPrior,
+        swslam::Mode::WindowPrior,
     );
     assert!(window.online_position_rmse.is_finite());
 }
@@ -191,11 +187,7 @@ fn mrclam_runs_as_a_step_source_against_vicon() {
     if data_dir("mrclam_runs_as_a_step_source_against_vicon").is_none() {
         return;
     }
-    let batch = run_dataset(
-        "experiments/mrclam.toml",
-        300,
-        swslam::config::Mode::FullBatch,
-    );
+    let batch = run_dataset("experiments/mrclam.toml", 300, swslam::Mode::FullBatch);
     // Range-bearing SLAM on the real data stays within a metre of Vicon.
     assert!(batch.final_position_rmse < 1.0, "{batch:?}");
     assert!(batch.mean_pose_nees.is_finite());
@@ -207,22 +199,66 @@ fn victoria_park_grown_batch_solve_reaches_the_optimum() {
         return;
     }
     let mut e =
-        swslam::config::Experiment::load(std::path::Path::new("experiments/victoria_park.toml"))
-            .unwrap();
-    let (source, _) = swslam::runner::load_source_with(&mut e, false).unwrap();
+        swslam::Experiment::load(std::path::Path::new("experiments/victoria_park.toml")).unwrap();
+    let (source, _) = swslam::load_source(&mut e, false).unwrap();
     assert!(source.steps.iter().all(|s| s.truth.is_none()));
-    let graph = swslam::dataset::source::odometry_graph(
-        &e.config,
-        &source,
-        swslam::geometry::Pose2::new(0.0, 0.0, 0.0),
-    );
-    let lm = swslam::config::LmConfig {
+    let graph = swslam::odometry_graph(&e.config, &source, swslam::Pose2::new(0.0, 0.0, 0.0));
+    let lm = swslam::LmConfig {
         max_iterations: 100,
-        ..swslam::config::LmConfig::default()
+        ..swslam::LmConfig::default()
     };
-    let grown = swslam::backend::batch::solve_graph_incremental(&graph, &lm, 500).unwrap();
+    let grown =
+        swslam::solve_graph_incremental(&graph, &lm, std::num::NonZeroUsize::new(500).unwrap())
+            .unwrap();
     // 28184 residuals, 21206 unknowns: chi2 near its 6978 degrees of freedom.
     let chi2 = grown.report.chi2_after;
     assert!((5000.0..8000.0).contains(&chi2), "{:?}", grown.report);
     assert!(grown.report.chi2_before > 1e8);
+}
+
+/// `solve EXPERIMENT` (the dataset's graph from the odometry initial guess, one LM or grown
+/// `chunk` poses at a time) and the online full batch, run pose by pose from the front-end,
+/// minimise the same objective: the same sensor model, noise and odometry information. They
+/// must end at the same χ².
+fn solve_and_online_full_batch_agree(file: &str, chunk: Option<usize>) {
+    let path = std::path::Path::new(file);
+    let mut e = swslam::Experiment::load(path).unwrap();
+    let (source, _) = swslam::load_source(&mut e, false).unwrap();
+    let p = e.config.motion.initial_pose;
+    let graph = swslam::odometry_graph(&e.config, &source, swslam::Pose2::new(p[0], p[1], p[2]));
+    let lm = swslam::LmConfig {
+        max_iterations: 100,
+        ..swslam::LmConfig::default()
+    };
+    let solved = match chunk {
+        None => swslam::solve_graph(&graph, &lm),
+        Some(c) => swslam::solve_graph_incremental(&graph, &lm, c.try_into().unwrap()),
+    }
+    .unwrap();
+    let v = swslam::Variant::builtin(swslam::Mode::FullBatch, e.config.backend.window);
+    let online = swslam::run_variant(
+        &e,
+        &v,
+        &source,
+        &mut |_: &swslam::Snapshot, _: &swslam::StepMetrics| {},
+    );
+    let (a, b) = (solved.report.chi2_after, online.final_cost);
+    assert!(
+        (a - b).abs() <= 1e-6 * a,
+        "{file}: solve ends at χ² {a}, the online full batch at {b}"
+    );
+}
+
+#[test]
+fn mrclam_solve_and_the_online_full_batch_end_at_the_same_chi2() {
+    if data_dir("mrclam_solve_and_the_online_full_batch_end_at_the_same_chi2").is_some() {
+        solve_and_online_full_batch_agree("experiments/mrclam.toml", None);
+    }
+}
+
+#[test]
+fn victoria_park_solve_and_the_online_full_batch_end_at_the_same_chi2() {
+    if data_dir("victoria_park_solve_and_the_online_full_batch_end_at_the_same_chi2").is_some() {
+        solve_and_online_full_batch_agree("experiments/victoria_park.toml", Some(500));
+    }
 }

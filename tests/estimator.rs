@@ -1,12 +1,12 @@
 //! Whole runs of the estimator variants on the reference experiment.
 
 use std::path::Path;
-use swslam::config::{Experiment, Mode, Variant};
-use swslam::estimator::Snapshot;
-use swslam::geometry::Pose2;
-use swslam::metrics::{RunSummary, StepMetrics};
-use swslam::runner::run_variant;
-use swslam::sim::Simulation;
+use swslam::run_variant;
+use swslam::simulate;
+use swslam::Pose2;
+use swslam::Snapshot;
+use swslam::{Experiment, Mode, Variant};
+use swslam::{RunSummary, StepMetrics};
 
 fn experiment(steps: usize) -> Experiment {
     let mut e = Experiment::load(Path::new("experiments/seed.toml")).unwrap();
@@ -20,7 +20,7 @@ fn variant(mode: Mode, window: usize) -> Variant {
 
 /// Runs a variant, returning its summary and the online estimates.
 fn run(e: &Experiment, v: &Variant) -> (RunSummary, Vec<Pose2>) {
-    let sim = Simulation::new(&e.config);
+    let sim = simulate(&e.config);
     let mut estimates = Vec::new();
     let summary = run_variant(e, v, &sim, &mut |s: &Snapshot, _: &StepMetrics| {
         assert!(s.estimate.is_finite());
@@ -80,7 +80,7 @@ fn marginalisation_keeps_the_window_close_to_the_batch() {
 #[test]
 fn the_final_map_keeps_landmarks_that_left_the_window() {
     let e = experiment(100);
-    let sim = Simulation::new(&e.config);
+    let sim = simulate(&e.config);
     let v = variant(Mode::WindowPrior, 10);
     let mut window_sizes = Vec::new();
     let mut seen = std::collections::BTreeSet::new();
@@ -90,12 +90,12 @@ fn the_final_map_keeps_landmarks_that_left_the_window() {
         &'a mut std::collections::BTreeSet<u32>,
         &'a mut usize,
     );
-    impl swslam::runner::Observer for Watch<'_> {
+    impl swslam::Observer for Watch<'_> {
         fn on_step(&mut self, s: &Snapshot, _: &StepMetrics) {
             self.0.push(s.window_landmarks.len());
             self.1.extend(s.observations.iter().map(|o| o.id));
         }
-        fn on_finish(&mut self, e: &swslam::estimator::Estimator, _: &RunSummary) {
+        fn on_finish(&mut self, e: &swslam::Estimator, _: &RunSummary) {
             *self.2 = e.map().len();
         }
     }

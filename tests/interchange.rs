@@ -1,23 +1,28 @@
-//! Interchange: g2o export → solve equals `full_batch`; TUM export round-trips.
+//! Interchange: g2o export → solve equals `full_batch`; a g2o file is minimised under g2o's
+//! own error; TUM export round-trips.
 
+use std::num::NonZeroUsize;
 use std::path::Path;
 use std::process::Command;
-use swslam::backend::batch::{graph_of_run, solve_graph, solve_graph_incremental};
-use swslam::config::{Experiment, LmConfig, Mode, Variant};
-use swslam::estimator::Snapshot;
-use swslam::export::{load_tum, quaternion_to_yaw, yaw_to_quaternion, Graph};
-use swslam::metrics::StepMetrics;
-use swslam::runner::{run_variant, Observer};
-use swslam::sim::Simulation;
+use swslam::{
+    frontend_estimates, load_tum, parse_g2o, quaternion_to_yaw, run_variant, simulate, solve_graph,
+    solve_graph_incremental, write_g2o, yaw_to_quaternion, Experiment, Graph, LmConfig, Mode,
+    Observer, Snapshot, Source, StepMetrics, Variant,
+};
 
 /// Keeps the final trajectory of a run.
-struct Final(Vec<(usize, swslam::geometry::Pose2)>);
+struct Final(Vec<(usize, swslam::Pose2)>);
 
 impl Observer for Final {
     fn on_step(&mut self, _: &Snapshot, _: &StepMetrics) {}
-    fn on_finish(&mut self, e: &swslam::estimator::Estimator, _: &swslam::metrics::RunSummary) {
+    fn on_finish(&mut self, e: &swslam::Estimator, _: &swslam::RunSummary) {
         self.0 = e.trajectory();
     }
+}
+
+/// The measurement graph of a simulated run, from the front-end's estimates.
+fn run_graph(e: &Experiment, sim: &Source) -> Graph {
+    Graph::of_steps(&e.config, &sim.steps, &frontend_estimates(e, sim))
 }
 
 fn experiment(file: &str, steps: usize) -> Experiment {
@@ -32,16 +37,25 @@ fn experiment(file: &str, steps: usize) -> Experiment {
 fn g2o_export_then_solve_gives_the_full_batch_optimum() {
     for file in ["experiments/seed.toml", "experiments/odometry.toml"] {
         let e = experiment(file, 40);
-        let sim = Simulation::new(&e.config);
+        let sim = simulate(&e.config);
         let mut batch = Final(Vec::new());
         run_variant(&e, &Variant::builtin(Mode::FullBatch, 20), &sim, &mut batch);
 
-        let graph = graph_of_run(&e, &sim).unwrap();
+        let graph = run_graph(&e, &sim);
         let mut text = Vec::new();
-        graph.write_g2o(&mut text).unwrap();
-        let parsed =
-            Graph::parse_g2o(Path::new("run.g2o"), std::str::from_utf8(&text).unwrap()).unwrap();
-        assert_eq!(parsed, graph);
+        write_g2o(&graph, &mut text).unwrap();
+        let parsed = parse_g2o(Path::new("run.g2o"), std::str::from_utf8(&text).unwrap()).unwrap();
+        assert_eq!(parsed.poses, graph.poses);
+        assert_eq!(parsed.observations, graph.observations);
+        // Written in g2o's convention, read back as g2o: the same objective.
+        let (a, b) = (
+            swslam::graph_chi2(&graph).unwrap(),
+            swslam::graph_chi2(&parsed).unwrap(),
+        );
+        assert!(
+            (a - b).abs() <= 1e-9 * a,
+            "{file}: χ² {a} written, {b} read"
+        );
         let lm = LmConfig {
             max_iterations: 100,
             relative_cost_tolerance: 1e-12,
@@ -87,7 +101,7 @@ fn cli_exports_tum_that_gives_back_the_headings() {
     // The reference trajectory turns 0.1 rad per step; the quaternions give it back.
     for (k, (t, p)) in truth.iter().enumerate() {
         assert_eq!(*t, k as f64);
-        let expected = swslam::geometry::wrap_angle(0.1 * k as f64);
+        let expected = swslam::wrap_angle(0.1 * k as f64);
         assert!(
             (p.theta - expected).abs() < 1e-9,
             "{k}: {} vs {expected}",
@@ -160,8 +174,8 @@ fn cli_exports_g2o_and_solves_it() {
 fn growing_the_graph_reaches_the_one_shot_optimum_of_a_large_problem() {
     // 300 poses: 900 pose dimensions, so the whole system goes to the sparse Cholesky.
     let e = experiment("experiments/odometry.toml", 300);
-    let sim = Simulation::new(&e.config);
-    let graph = graph_of_run(&e, &sim).unwrap();
+    let sim = simulate(&e.config);
+    let graph = run_graph(&e, &sim);
     let lm = LmConfig {
         max_iterations: 100,
         relative_cost_tolerance: 1e-12,
@@ -171,7 +185,8 @@ fn growing_the_graph_reaches_the_one_shot_optimum_of_a_large_problem() {
     let one_shot = solve_graph(&graph, &lm).unwrap();
     assert!(!one_shot.report.stop.is_failure(), "{:?}", one_shot.report);
     for chunk in [37, 300, 1000] {
-        let grown = solve_graph_incremental(&graph, &lm, chunk).unwrap();
+        let grown =
+            solve_graph_incremental(&graph, &lm, NonZeroUsize::new(chunk).unwrap()).unwrap();
         assert!(!grown.report.stop.is_failure(), "{:?}", grown.report);
         assert!(
             (grown.report.chi2_before - one_shot.report.chi2_before).abs()
@@ -199,5 +214,145 @@ fn growing_the_graph_reaches_the_one_shot_optimum_of_a_large_problem() {
             .fold(0.0, f64::max);
         assert!(worst < 1e-6, "chunk {chunk}: largest difference {worst}");
     }
-    assert!(solve_graph_incremental(&graph, &lm, 0).is_err());
+}
+
+/// g2o's EDGE_SE2 error written out by hand: the translation residual rotated into the
+/// measurement's frame, `R(zθ)ᵀ (R(θᵢ)ᵀ (tⱼ − tᵢ) − z_t)`, the heading residual wrapped.
+fn g2o_edge_se2_error(xi: [f64; 3], xj: [f64; 3], z: [f64; 3]) -> [f64; 3] {
+    let (si, ci) = xi[2].sin_cos();
+    let (dx, dy) = (xj[0] - xi[0], xj[1] - xi[1]);
+    // R(θᵢ)ᵀ (tⱼ − tᵢ) − z_t
+    let (ux, uy) = (ci * dx + si * dy - z[0], -si * dx + ci * dy - z[1]);
+    let (sz, cz) = z[2].sin_cos();
+    let mut a = xj[2] - xi[2] - z[2];
+    while a > std::f64::consts::PI {
+        a -= 2.0 * std::f64::consts::PI;
+    }
+    while a <= -std::f64::consts::PI {
+        a += 2.0 * std::f64::consts::PI;
+    }
+    [cz * ux + sz * uy, -sz * ux + cz * uy, a]
+}
+
+/// g2o's EDGE_SE2_XY error: `R(θᵢ)ᵀ (l − tᵢ) − z`.
+fn g2o_edge_se2_xy_error(xi: [f64; 3], l: [f64; 2], z: [f64; 2]) -> [f64; 2] {
+    let (s, c) = xi[2].sin_cos();
+    let (dx, dy) = (l[0] - xi[0], l[1] - xi[1]);
+    [c * dx + s * dy - z[0], -s * dx + c * dy - z[1]]
+}
+
+fn quadratic<const N: usize>(e: [f64; N], info: [[f64; N]; N]) -> f64 {
+    (0..N)
+        .map(|i| (0..N).map(|j| e[i] * info[i][j] * e[j]).sum::<f64>())
+        .sum()
+}
+
+/// The χ² g2o computes for the small file below, at `poses` (ids 0, 1, 2) and `l` (id 3).
+fn hand_chi2(poses: [[f64; 3]; 3], l: [f64; 2]) -> f64 {
+    let odo_info = [[400.0, 30.0, 0.0], [30.0, 2500.0, 0.0], [0.0, 0.0, 900.0]];
+    let xy_info = [[50.0, 10.0], [10.0, 200.0]];
+    quadratic(
+        g2o_edge_se2_error(poses[0], poses[1], [1.0, 0.2, 0.9]),
+        odo_info,
+    ) + quadratic(
+        g2o_edge_se2_error(poses[1], poses[2], [0.8, -0.1, 1.3]),
+        odo_info,
+    ) + quadratic(g2o_edge_se2_xy_error(poses[0], l, [1.5, 1.1]), xy_info)
+        + quadratic(g2o_edge_se2_xy_error(poses[1], l, [0.9, 0.3]), xy_info)
+        + quadratic(g2o_edge_se2_xy_error(poses[2], l, [-0.2, -0.6]), xy_info)
+}
+
+const SMALL_G2O: &str = "\
+VERTEX_SE2 0 0 0 0
+VERTEX_SE2 1 1.1 0.1 0.8
+VERTEX_SE2 2 1.5 1.0 2.3
+VERTEX_XY 3 1.6 1.0
+FIX 0
+EDGE_SE2 0 1 1.0 0.2 0.9 400 30 0 2500 0 900
+EDGE_SE2 1 2 0.8 -0.1 1.3 400 30 0 2500 0 900
+EDGE_SE2_XY 0 3 1.5 1.1 50 10 200
+EDGE_SE2_XY 1 3 0.9 0.3 50 10 200
+EDGE_SE2_XY 2 3 -0.2 -0.6 50 10 200
+";
+
+#[test]
+fn a_g2o_file_is_minimised_under_g2os_own_error() {
+    // Rotated odometry measurements (0.9 and 1.3 rad) and anisotropic, correlated
+    // information: g2o's error and the component-wise `between ⊟ z` differ here.
+    let graph = parse_g2o(Path::new("small.g2o"), SMALL_G2O).unwrap();
+    let initial = [[0.0, 0.0, 0.0], [1.1, 0.1, 0.8], [1.5, 1.0, 2.3]];
+    let expected = hand_chi2(initial, [1.6, 1.0]);
+    let chi2 = swslam::graph_chi2(&graph).unwrap();
+    assert!(
+        (chi2 - expected).abs() <= 1e-9 * expected,
+        "{chi2} vs {expected}"
+    );
+
+    let lm = LmConfig {
+        max_iterations: 100,
+        relative_cost_tolerance: 1e-15,
+        step_tolerance: 1e-15,
+        ..LmConfig::default()
+    };
+    let sol = solve_graph(&graph, &lm).unwrap();
+    let at = |k: usize| {
+        let p = sol.states.pose(k);
+        [p.x, p.y, p.theta]
+    };
+    let l = sol.states.landmark(3);
+    let poses = [at(0), at(1), at(2)];
+    let l = [l.x, l.y];
+    let best = hand_chi2(poses, l);
+    assert!(
+        (sol.report.chi2_after - best).abs() <= 1e-9 * best.max(1e-12),
+        "reported {} vs by hand {best}",
+        sol.report.chi2_after
+    );
+    assert_eq!(poses[0], initial[0], "FIX 0 holds the first pose");
+    // The solution is a minimum of g2o's objective: no free coordinate lowers it.
+    let h = 1e-5;
+    for k in 1..3 {
+        for c in 0..3 {
+            for d in [-h, h] {
+                let mut moved = poses;
+                moved[k][c] += d;
+                assert!(
+                    hand_chi2(moved, l) >= best - 1e-9,
+                    "pose {k} coordinate {c}"
+                );
+            }
+        }
+    }
+    for c in 0..2 {
+        for d in [-h, h] {
+            let mut moved = l;
+            moved[c] += d;
+            assert!(
+                hand_chi2(poses, moved) >= best - 1e-9,
+                "landmark coordinate {c}"
+            );
+        }
+    }
+    // Minimising the component-wise error instead lands elsewhere on this file.
+    let mut between = graph.clone();
+    between.odometry_residual = swslam::OdometryResidual::Between;
+    let other = solve_graph(&between, &lm).unwrap();
+    let p = other.states.pose(2);
+    let q = other.states.landmark(3);
+    let theirs = hand_chi2(
+        [
+            at(0),
+            [
+                other.states.pose(1).x,
+                other.states.pose(1).y,
+                other.states.pose(1).theta,
+            ],
+            [p.x, p.y, p.theta],
+        ],
+        [q.x, q.y],
+    );
+    assert!(
+        theirs > best + 1e-6,
+        "g2o's objective {best} vs {theirs} at the other minimum"
+    );
 }

@@ -1,74 +1,26 @@
-//! One-shot batch problems: the full measurement graph of a run, and its solution.
-//!
-//! [`graph_of_run`] collects every observation and odometry measurement of a simulated run
-//! into a [`Graph`] (g2o vertices and edges with information matrices), initialised with
-//! the front-end's estimates; [`solve_graph`] minimises it with the back-end's LM, holding
-//! `FIX` vertices fixed. With the first pose fixed this is the problem `full_batch` solves at
-//! its last step.
+//! Whole measurement graphs solved in one go: [`solve_graph`] minimises a [`Graph`] with the
+//! LM of [`crate::solver`] from its vertices' values, holding its fixed vertices;
+//! [`solve_graph_incremental`] grows it pose by pose in chunks, which is how a long
+//! dead-reckoned drive reaches the right minimum. With the first pose fixed, the graph of a
+//! run ([`Graph::of_steps`]) is the problem `full_batch` solves at its last step.
 
-use super::factors::{Factor, Key, ObservationFactor, OdometryFactor, States};
-use super::solver::{levenberg_marquardt, SolveReport};
-use crate::config::{Experiment, Mode, Variant};
-use crate::estimator::Estimator;
-use crate::export::{Graph, ObservationEdge, OdometryEdge};
 use crate::geometry::Pose2;
-use crate::sim::Simulation;
-use nalgebra::{Cholesky, Matrix2, Matrix3, Vector2};
+use crate::graph::{Graph, GraphError, OdometryResidual};
+use crate::solver::{
+    levenberg_marquardt, Factor, Key, ObservationFactor, OdometryFactor, SolveReport, States,
+};
+use nalgebra::{Cholesky, Matrix3, Vector2};
 use std::collections::{BTreeMap, BTreeSet};
 
-/// The graph of a run: pose `k` is vertex `k`; landmark ID `i` is vertex `poses + i`. The
-/// first pose is fixed (the known initial pose). g2o's `EDGE_SE2_XY` holds x/y measurements,
-/// so only the x/y sensor model can be exported.
-pub fn graph_of_run(experiment: &Experiment, sim: &Simulation) -> Result<Graph, String> {
-    let config = &experiment.config;
-    if config.sensor.model != crate::geometry::SensorModel::Xy {
-        return Err(
-            "g2o export needs sensor.model = \"xy\" (EDGE_SE2_XY holds x/y measurements)".into(),
-        );
-    }
-    let frontend = Variant::builtin(Mode::FrontendOnly, config.backend.window);
-    let mut estimator = Estimator::new(config, &frontend);
-    let mut poses = Vec::with_capacity(sim.steps.len());
-    for step in &sim.steps {
-        poses.push((step.index, estimator.step(step).estimate));
-    }
-    let offset = sim.steps.len();
-    let obs_info = Matrix2::identity() / config.sensor.noise_sigma.powi(2);
-    let odo_info = Matrix3::from_diagonal(&nalgebra::Vector3::from(
-        config.odometry.sigma.map(|s| 1.0 / (s * s)),
-    ));
-    let mut graph = Graph {
-        fixed: vec![0],
-        ..Graph::default()
-    };
-    let mut landmarks: BTreeMap<u32, Vector2<f64>> = BTreeMap::new();
-    for (step, &(k, pose)) in sim.steps.iter().zip(&poses) {
-        for o in &step.observations {
-            landmarks
-                .entry(o.id)
-                .or_insert_with(|| pose.transform_point(&o.z));
-            graph.observations.push(ObservationEdge {
-                pose: k,
-                landmark: offset + o.id as usize,
-                xy: o.z,
-                information: obs_info,
-            });
-        }
-        if let (Some(u), true) = (step.odometry, k > 0) {
-            graph.odometry.push(OdometryEdge {
-                from: k - 1,
-                to: k,
-                delta: u,
-                information: odo_info,
-            });
-        }
-    }
-    graph.poses = poses;
-    graph.landmarks = landmarks
-        .into_iter()
-        .map(|(id, l)| (offset + id as usize, l))
-        .collect();
-    Ok(graph)
+/// Why a graph could not be solved.
+#[derive(Debug, thiserror::Error)]
+pub enum SolveError {
+    /// The graph is not a well-posed problem (see [`Graph::validate`]).
+    #[error("{0}")]
+    Invalid(#[from] GraphError),
+    /// LM gave up.
+    #[error("{0}")]
+    Failed(String),
 }
 
 /// Outcome of a batch solve.
@@ -87,7 +39,12 @@ fn sqrt_info<const N: usize>(
 }
 
 /// The states, factors and fixed keys of a graph; vertex ids are used as state ids.
-fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, BTreeSet<Key>), String> {
+///
+/// An odometry factor's residual is `S (between(xᵢ, xⱼ) ⊟ z)`. For an edge in g2o's
+/// convention, whose error is `e_g2o = Bᵀ e_between` with `B = blockdiag(R(z_θ), 1)`, the
+/// square root information is taken as `S = chol(Ω)ᵀ Bᵀ`: the same χ² as g2o's for every
+/// state, with one kind of factor.
+fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, BTreeSet<Key>), GraphError> {
     let mut states = States::default();
     for &(id, p) in &graph.poses {
         states.poses.insert(id, p);
@@ -100,19 +57,30 @@ fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, BTreeSet<Key>), Str
         factors.push(Factor::Observation(ObservationFactor {
             pose: e.pose,
             landmark: e.landmark,
-            z: e.xy,
-            model: crate::geometry::SensorModel::Xy,
-            sqrt_info: sqrt_info(&e.information)
-                .ok_or("observation information is not positive definite")?,
+            z: e.z,
+            model: graph.sensor,
+            sqrt_info: sqrt_info(&e.information).ok_or_else(|| {
+                GraphError("observation information is not positive definite".into())
+            })?,
         }));
     }
     for e in &graph.odometry {
+        let sqrt = sqrt_info(&e.information)
+            .ok_or_else(|| GraphError("odometry information is not positive definite".into()))?;
+        let sqrt_info = match graph.odometry_residual {
+            OdometryResidual::Between => sqrt,
+            OdometryResidual::G2o => {
+                let mut bt = Matrix3::identity();
+                bt.fixed_view_mut::<2, 2>(0, 0)
+                    .copy_from(&crate::geometry::rotation(e.delta.z).transpose());
+                sqrt * bt
+            }
+        };
         factors.push(Factor::Odometry(OdometryFactor {
             from: e.from,
             to: e.to,
             z: e.delta,
-            sqrt_info: sqrt_info(&e.information)
-                .ok_or("odometry information is not positive definite")?,
+            sqrt_info,
         }));
     }
     let landmark_ids: BTreeSet<usize> = graph.landmarks.iter().map(|(id, _)| *id).collect();
@@ -131,14 +99,17 @@ fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, BTreeSet<Key>), Str
 }
 
 /// χ² of a graph at its vertices' values.
-pub fn initial_chi2(graph: &Graph) -> Result<f64, String> {
+pub fn graph_chi2(graph: &Graph) -> Result<f64, GraphError> {
     let (states, factors, _) = problem_of(graph)?;
     Ok(factors.iter().map(|f| f.chi2(&states)).sum())
 }
 
 /// Solves a graph with LM in one shot from its vertices' values; vertex ids are used as
 /// state ids.
-pub fn solve_graph(graph: &Graph, lm: &crate::config::LmConfig) -> Result<BatchSolution, String> {
+pub fn solve_graph(
+    graph: &Graph,
+    lm: &crate::config::LmConfig,
+) -> Result<BatchSolution, SolveError> {
     graph.validate()?;
     let (mut states, factors, fixed) = problem_of(graph)?;
     let refs: Vec<&Factor> = factors.iter().collect();
@@ -163,12 +134,10 @@ pub fn solve_graph(graph: &Graph, lm: &crate::config::LmConfig) -> Result<BatchS
 pub fn solve_graph_incremental(
     graph: &Graph,
     lm: &crate::config::LmConfig,
-    chunk: usize,
-) -> Result<BatchSolution, String> {
+    chunk: std::num::NonZeroUsize,
+) -> Result<BatchSolution, SolveError> {
     graph.validate()?;
-    if chunk == 0 {
-        return Err("the chunk size must be at least 1".into());
-    }
+    let chunk = chunk.get();
     let t = std::time::Instant::now();
     let mut order: Vec<(usize, Pose2)> = graph.poses.clone();
     order.sort_by_key(|p| p.0);
@@ -218,6 +187,8 @@ pub fn solve_graph_incremental(
                 .map(|&(id, _)| (id, values[&id]))
                 .collect(),
             fixed: graph.fixed.clone(),
+            sensor: graph.sensor,
+            odometry_residual: graph.odometry_residual,
             ..Graph::default()
         };
         sub.odometry = graph
@@ -249,10 +220,10 @@ pub fn solve_graph_incremental(
         let sol = solve_graph(&sub, if last { lm } else { &stage_lm })?;
         iterations += sol.report.iterations;
         if sol.report.stop.is_failure() {
-            return Err(format!(
+            return Err(SolveError::Failed(format!(
                 "the solve of the first {end} poses failed: {:?}",
                 sol.report.stop
-            ));
+            )));
         }
         for &(id, _) in &sub.poses {
             solved.insert(id, sol.states.pose(id));
@@ -264,8 +235,8 @@ pub fn solve_graph_incremental(
             report = Some(sol);
         }
     }
-    let mut sol = report.ok_or("the graph has no poses")?;
-    sol.report.chi2_before = initial_chi2(graph)?;
+    let mut sol = report.ok_or_else(|| SolveError::Failed("the graph has no poses".into()))?;
+    sol.report.chi2_before = graph_chi2(graph)?;
     sol.report.iterations = iterations;
     sol.seconds = t.elapsed().as_secs_f64();
     Ok(sol)

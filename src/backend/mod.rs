@@ -1,11 +1,7 @@
-//! The back-end: factors, the linear solver, Levenberg–Marquardt, marginalisation and the
-//! sliding window that ties them together.
+//! The back-ends: the sliding window (or the whole run) re-optimised at every step, and the
+//! one-shot solves of whole measurement graphs. Both are built on [`crate::solver`].
 
 pub mod batch;
-pub mod factors;
-pub mod linear;
-pub mod marginalize;
-pub mod solver;
-pub mod window;
+mod window;
 
-pub use window::{Backend, BackendSettings, Covariances, Horizon, Removal, Retire};
+pub use window::{Backend, BackendSettings, Horizon, Removal, Retire};

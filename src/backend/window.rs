@@ -4,21 +4,20 @@
 //! Every landmark state is *anchored* by the pose that first observed it. When the window
 //! holds more than `W` poses, the oldest pose and the landmarks it anchors leave:
 //! - with a prior, every factor touching them (their observations, the gauge, the previous
-//!   prior) is marginalised into one new prior ([`super::marginalize`]);
+//!   prior) is marginalised into one new prior ([`crate::solver::marginalize`]);
 //! - without, those factors are dropped and the oldest remaining pose is held fixed to
 //!   keep the gauge.
 //!
 //! A landmark ID observed again after its state left gets a new state.
 
-use super::factors::{
-    diagonal_sqrt_info3, Factor, Key, LinearizationPoints, ObservationFactor, OdometryFactor,
-    PosePriorFactor, States,
-};
-use super::marginalize::marginalize_fej;
-use super::solver::{levenberg_marquardt_fej, normal_equations_fej, Ordering, SolveReport};
 use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
-use crate::sim::Observation;
+use crate::solver::{
+    diagonal_sqrt_info3, levenberg_marquardt_fej, marginalize_fej, normal_equations_fej, Factor,
+    Key, LinearizationPoints, ObservationFactor, OdometryFactor, Ordering, PosePriorFactor,
+    SolveReport, States,
+};
+use crate::step::Observation;
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -151,18 +150,6 @@ impl Backend {
             .collect()
     }
 
-    /// The dimension of the current prior (0 without one).
-    pub fn prior_dim(&self) -> usize {
-        match &self.prior {
-            Some(Factor::Linear(p)) => p.dim(),
-            _ => 0,
-        }
-    }
-
-    pub fn prior(&self) -> Option<&Factor> {
-        self.prior.as_ref()
-    }
-
     /// Every pose's last estimate: those that left the window, then the window.
     pub fn trajectory(&self) -> Vec<(usize, Pose2)> {
         let mut out = self.retired.clone();
@@ -272,11 +259,6 @@ impl Backend {
             &self.settings.lm,
             &points,
         )
-    }
-
-    /// χ² of the current problem at the current estimate.
-    pub fn chi2(&self) -> f64 {
-        self.factors().iter().map(|f| f.chi2(&self.states)).sum()
     }
 
     /// If the window holds more than `W` poses, removes the oldest with the landmarks it
@@ -419,5 +401,227 @@ impl Backend {
             }
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::observe;
+
+    /// A window of `size` poses over noisy x/y observations of a small grid, with or
+    /// without a prior, landmarks retired as `retire`.
+    fn backend(size: usize, prior: bool, retire: Retire) -> Backend {
+        Backend::new(BackendSettings {
+            horizon: Horizon::Window {
+                size,
+                prior,
+                retire,
+                fej: true,
+            },
+            gauge_sigma: [1e-3; 3],
+            sensor: SensorModel::Xy,
+            observation_sqrt_info: Matrix2::identity() / 0.05,
+            odometry_sigma: None,
+            lm: LmConfig {
+                relative_cost_tolerance: 1e-14,
+                step_tolerance: 1e-14,
+                ..LmConfig::default()
+            },
+        })
+    }
+
+    fn truth(k: usize) -> Pose2 {
+        Pose2::new(0.5 * k as f64, 0.1 * k as f64, 0.05 * k as f64)
+    }
+
+    /// Landmark ID `i` at `(i mod 6, i div 6)`: a 6 × 3 grid.
+    fn landmark(id: u32) -> Vector2<f64> {
+        Vector2::new(f64::from(id % 6), f64::from(id / 6))
+    }
+
+    /// Observations from pose `k` of the landmarks within 2.5 m, with a deterministic
+    /// perturbation so that solves move the estimates.
+    fn observations(k: usize) -> Vec<Observation> {
+        (0..18u32)
+            .filter(|&id| (landmark(id) - truth(k).translation()).norm() < 2.5)
+            .map(|id| {
+                let wobble = 0.03 * ((k as f64) * 1.7 + f64::from(id) * 0.9).sin();
+                Observation {
+                    id,
+                    z: observe(&truth(k), &landmark(id)) + Vector2::new(wobble, -wobble),
+                }
+            })
+            .collect()
+    }
+
+    /// Adds pose `k` (initialised at a perturbed truth) and solves.
+    fn step(b: &mut Backend, k: usize) -> SolveReport {
+        let guess = truth(k).boxplus(&Vector3::new(0.05, -0.03, 0.02));
+        b.add_pose(k, guess, &observations(k), None, &BTreeMap::new());
+        b.solve()
+    }
+
+    fn observed_poses(b: &Backend) -> BTreeSet<usize> {
+        b.observations
+            .iter()
+            .filter_map(|f| match f {
+                Factor::Observation(o) => Some(o.pose),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_window_that_fits_does_not_shrink() {
+        let mut b = backend(3, true, Retire::Anchored);
+        for k in 0..3 {
+            step(&mut b, k);
+            assert_eq!(b.shrink(), None);
+        }
+        assert_eq!(b.states.poses.len(), 3);
+        assert!(b.prior.is_none());
+    }
+
+    #[test]
+    fn marginalising_moves_the_oldest_pose_and_its_landmarks_into_the_prior() {
+        let mut b = backend(3, true, Retire::Anchored);
+        for k in 0..4 {
+            step(&mut b, k);
+        }
+        let anchored: Vec<u32> = b
+            .info
+            .values()
+            .filter(|i| i.anchor == 0)
+            .map(|i| i.id)
+            .collect();
+        assert!(!anchored.is_empty());
+        let removal = b.shrink().expect("four poses in a window of three");
+        assert_eq!(removal.pose, 0);
+        let mut ids = removal.landmarks.clone();
+        ids.sort_unstable();
+        assert_eq!(ids, anchored, "exactly the landmarks pose 0 anchored");
+        // The states, the factors and the landmark bookkeeping agree.
+        assert_eq!(
+            b.states.poses.keys().copied().collect::<Vec<_>>(),
+            [1, 2, 3]
+        );
+        assert!(!observed_poses(&b).contains(&0));
+        for id in &anchored {
+            assert!(!b.active.contains_key(id), "landmark {id} left the window");
+        }
+        assert!(b.info.keys().all(|s| b.states.landmarks.contains_key(s)));
+        assert!(b.gauge.is_none(), "the gauge left with pose 0");
+        assert_eq!(b.retired, vec![(0, b.trajectory()[0].1)]);
+        // The prior spans what the removed factors connected to, and nothing removed.
+        let Some(Factor::Linear(p)) = &b.prior else {
+            panic!("a prior after marginalisation")
+        };
+        assert_eq!(removal.prior_dim, p.jacobian.nrows());
+        assert!(p.keys.iter().all(|k| match k {
+            Key::Pose(s) => b.states.poses.contains_key(s),
+            Key::Landmark(s) => b.states.landmarks.contains_key(s),
+        }));
+        assert!(p.keys.contains(&Key::Pose(1)));
+        assert!(b.fixed.is_empty(), "with a prior nothing is held fixed");
+        // A landmark seen again after it left gets a new state.
+        let before = b.next_landmark;
+        let id = anchored[0];
+        b.add_pose(
+            4,
+            truth(4),
+            &[Observation {
+                id,
+                z: observe(&truth(4), &landmark(id)),
+            }],
+            None,
+            &BTreeMap::new(),
+        );
+        assert_eq!(b.active[&id], before);
+    }
+
+    #[test]
+    fn the_prior_holds_the_solution_where_it_was_made() {
+        // Marginalising at the optimum loses nothing to first order: solving the smaller
+        // problem again leaves every remaining state where it was.
+        let mut b = backend(3, true, Retire::Anchored);
+        for k in 0..4 {
+            step(&mut b, k);
+        }
+        let before = b.states.clone();
+        b.shrink();
+        let report = b.solve();
+        assert!(!report.stop.is_failure(), "{report:?}");
+        for (k, p) in &b.states.poses {
+            let moved = p.boxminus(&before.poses[k]).amax();
+            assert!(moved < 1e-7, "pose {k} moved {moved}");
+        }
+        for (s, l) in &b.states.landmarks {
+            assert!(
+                (l - before.landmarks[s]).amax() < 1e-7,
+                "landmark state {s}"
+            );
+        }
+    }
+
+    #[test]
+    fn without_a_prior_the_oldest_remaining_pose_holds_the_gauge() {
+        let mut b = backend(3, false, Retire::Unobserved);
+        for k in 0..4 {
+            step(&mut b, k);
+        }
+        let removal = b.shrink().unwrap();
+        assert_eq!(removal.prior_dim, 0);
+        assert!(b.prior.is_none() && b.gauge.is_none());
+        assert_eq!(b.fixed, [Key::Pose(1)].into_iter().collect());
+        let held = b.states.pose(1);
+        let report = step(&mut b, 4);
+        assert!(!report.stop.is_failure(), "{report:?}");
+        assert_eq!(b.states.pose(1), held, "the fixed pose does not move");
+        // With the gauge held the information matrix is regular: every free state has a
+        // covariance.
+        let cov = b.covariances(true);
+        assert_eq!(cov.poses[&1], None, "a fixed pose has no covariance");
+        for k in 2..5 {
+            let c = cov.poses[&k].expect("a free pose has a covariance");
+            assert!(
+                c.iter().all(|v| v.is_finite()) && c[(0, 0)] > 0.0,
+                "{k}: {c}"
+            );
+        }
+        // The next shrink moves the gauge to the next oldest pose.
+        b.shrink();
+        assert_eq!(b.fixed, [Key::Pose(2)].into_iter().collect());
+    }
+
+    #[test]
+    fn unobserved_retirement_re_anchors_landmarks_later_poses_still_see() {
+        let mut b = backend(3, false, Retire::Unobserved);
+        for k in 0..4 {
+            step(&mut b, k);
+        }
+        let seen_later: BTreeSet<u32> = (1..4)
+            .flat_map(|k| observations(k).into_iter().map(|o| o.id))
+            .collect();
+        let anchored: Vec<(usize, u32)> = b
+            .info
+            .iter()
+            .filter(|(_, i)| i.anchor == 0)
+            .map(|(&s, i)| (s, i.id))
+            .collect();
+        assert!(anchored.iter().any(|(_, id)| seen_later.contains(id)));
+        let removal = b.shrink().unwrap();
+        for (s, id) in anchored {
+            if seen_later.contains(&id) {
+                // Kept, re-anchored to its oldest remaining observer, its observations too.
+                let first = (1..4).find(|&k| observations(k).iter().any(|o| o.id == id));
+                assert_eq!(b.info[&s].anchor, first.unwrap(), "landmark {id}");
+                assert!(b.states.landmarks.contains_key(&s));
+                assert!(!removal.landmarks.contains(&id));
+            } else {
+                assert!(removal.landmarks.contains(&id), "landmark {id} retired");
+                assert!(!b.states.landmarks.contains_key(&s));
+            }
+        }
     }
 }

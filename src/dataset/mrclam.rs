@@ -25,7 +25,8 @@ use std::path::Path;
 
 use nalgebra::{Matrix2, Matrix3, Matrix3x2, Vector3};
 
-use super::{data_lines, malformed, parse_f64, read_text, DatasetError};
+use super::DatasetError;
+use crate::text::{self, read as read_text, Separator, TextError};
 
 /// Subject numbers of the robots; the landmarks are the other subjects (6–20).
 pub const ROBOTS: std::ops::RangeInclusive<u32> = 1..=5;
@@ -124,18 +125,14 @@ impl Mrclam {
     /// Reads `RobotN_Groundtruth.dat`, `RobotN_Odometry.dat` and `RobotN_Measurement.dat`
     /// for `robot` in 1..=5 from `dir`, mapping barcodes to subjects and dropping detections
     /// that are not landmarks (see [`Dropped`]). A robot number outside 1..=5 is reported
-    /// as an [`DatasetError::Io`] error of kind `InvalidInput` on the file it would need.
+    /// as a whole-file error ([`TextError::Invalid`]) of the folder.
     pub fn load_robot(&self, dir: &Path, robot: u32) -> Result<RobotData, DatasetError> {
         let file = |table: &str| dir.join(format!("Robot{robot}_{table}.dat"));
         let (g, o, m) = (file("Groundtruth"), file("Odometry"), file("Measurement"));
         if !ROBOTS.contains(&robot) {
-            return Err(DatasetError::Io {
-                path: g,
-                source: std::io::Error::new(
-                    std::io::ErrorKind::InvalidInput,
-                    format!("MRCLAM has robots 1 to 5, not {robot}"),
-                ),
-            });
+            return Err(
+                TextError::invalid(dir, format!("MRCLAM has robots 1 to 5, not {robot}")).into(),
+            );
         }
         self.parse_robot(
             robot,
@@ -299,6 +296,7 @@ impl Mrclam {
     }
 }
 
+#[cfg(test)]
 /// Parses a table of `columns` numbers per line, returning each row with its 1-based line
 /// number. Lines starting with `#` (the four header lines of every MRCLAM file) and blank
 /// lines are skipped; CRLF endings, trailing blanks and mixed tabs/spaces are accepted.
@@ -319,26 +317,13 @@ fn parse_named(
     text: &str,
     names: &[&str],
 ) -> Result<Vec<(usize, Vec<f64>)>, DatasetError> {
-    data_lines(text)
-        .map(|(line, fields)| {
-            if fields.len() != names.len() {
-                return Err(malformed(
-                    path,
-                    line,
-                    format!(
-                        "expected {} columns ({}), found {}",
-                        names.len(),
-                        names.join(" "),
-                        fields.len()
-                    ),
-                ));
-            }
-            let row = fields
-                .iter()
-                .zip(names)
-                .map(|(token, name)| parse_f64(path, line, name, token))
+    text::lines(path, text, Separator::Blanks)
+        .map(|line| {
+            line.expect_fields("", names)?;
+            let row = (0..names.len())
+                .map(|k| line.number(k, names[k]))
                 .collect::<Result<Vec<_>, _>>()?;
-            Ok((line, row))
+            Ok((line.number, row))
         })
         .collect()
 }
@@ -364,6 +349,11 @@ fn parse_timed(
         }
     }
     Ok(rows)
+}
+
+/// A problem on `line` of `path`.
+fn malformed(path: &Path, line: usize, message: impl Into<String>) -> DatasetError {
+    TextError::malformed(path, line, message).into()
 }
 
 /// A parsed value that must be a non-negative integer fitting in `u32` (subjects, barcodes).
@@ -722,9 +712,7 @@ mod tests {
         for bad in [0, 6] {
             let err = shared().load_robot(p("/nonexistent"), bad).unwrap_err();
             match &err {
-                DatasetError::Io { source, .. } => {
-                    assert_eq!(source.kind(), std::io::ErrorKind::InvalidInput)
-                }
+                DatasetError::Text(TextError::Invalid { .. }) => {}
                 other => panic!("{other:?}"),
             }
             assert!(err.to_string().contains("robots 1 to 5"), "{err}");
@@ -739,7 +727,7 @@ mod tests {
     fn check<T>(result: Result<T, DatasetError>, text: &str) {
         match result {
             Ok(_) => {}
-            Err(DatasetError::Malformed { line, message, .. }) => {
+            Err(DatasetError::Text(TextError::Malformed { line, message, .. })) => {
                 assert!(
                     (1..=text.lines().count().max(1)).contains(&line),
                     "{line}: {message}"
@@ -772,7 +760,7 @@ mod tests {
                     let _ =
                         m.parse_robot(1, (p("G"), GT_TXT), (p("O"), ODO_TXT), (p("M"), MEAS_TXT));
                 }
-                Err(DatasetError::Malformed { line, .. }) => {
+                Err(DatasetError::Text(TextError::Malformed { line, .. })) => {
                     assert!(line >= 1 && line <= b.lines().count().max(l.lines().count()))
                 }
                 Err(other) => panic!("unexpected {other}"),

@@ -14,36 +14,29 @@ use super::mrclam::{integrate_odometry, Mrclam, TimedPose};
 use super::victoria::VictoriaPark;
 use super::DatasetError;
 use crate::backend::batch::solve_graph_incremental;
-use crate::config::{Config, DatasetKind, LmConfig};
-use crate::export::{Graph, ObservationEdge, OdometryEdge};
+use crate::config::{Config, DatasetConfig, DatasetKind, LmConfig};
 use crate::geometry::{wrap_angle, Pose2};
-use crate::sim::{Landmark, Observation, Simulation, Step};
+use crate::graph::{dead_reckoning, Graph};
+use crate::step::{Landmark, Observation, Source, Step};
+use crate::text::TextError;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use std::collections::BTreeMap;
+use std::num::NonZeroUsize;
 
 /// What a dataset source adds to the steps.
 #[derive(Debug, Clone)]
 pub struct Loaded {
-    pub source: Simulation,
+    pub source: Source,
     /// The known initial pose.
     pub initial: Pose2,
     /// Notes for the log (what was dropped, where the reference comes from).
     pub notes: Vec<String>,
 }
 
-/// Loads the configured dataset into steps, with the reference solution as the truth where
-/// the dataset has none (Victoria Park).
-pub fn load(config: &Config) -> Result<Loaded, DatasetError> {
-    load_with(config, true)
-}
-
 /// Loads the configured dataset into steps; `reference` says whether to solve for the
-/// reference of a dataset without ground truth (a one-shot solve does not need it).
-pub fn load_with(config: &Config, reference: bool) -> Result<Loaded, DatasetError> {
-    let d = config
-        .dataset
-        .as_ref()
-        .expect("load is only called for dataset experiments");
+/// reference of a dataset without ground truth (Victoria Park), which then stands in for
+/// the truth (a one-shot solve of the dataset does not need it).
+pub fn load(config: &Config, d: &DatasetConfig, reference: bool) -> Result<Loaded, DatasetError> {
     let dir = match &d.dir {
         Some(dir) => dir.clone(),
         None => super::require_data_dir()?,
@@ -52,14 +45,13 @@ pub fn load_with(config: &Config, reference: bool) -> Result<Loaded, DatasetErro
         return Err(DatasetError::MissingDir { dir });
     }
     let mut loaded = match d.kind {
-        DatasetKind::VictoriaPark => victoria(
-            config,
-            &VictoriaPark::load(&dir.join("victoria_park/victoria_park.txt"))?,
-            reference,
-        )?,
+        DatasetKind::VictoriaPark => {
+            let file = dir.join("victoria_park/victoria_park.txt");
+            victoria(config, &VictoriaPark::load(&file)?, &file, reference)?
+        }
         DatasetKind::Mrclam => {
             let m = dir.join("mrclam6");
-            mrclam(config, &Mrclam::load(&m)?, &m, d.robot)?
+            mrclam(config, d, &Mrclam::load(&m)?, &m)?
         }
     };
     if let Some(n) = d.max_steps {
@@ -68,21 +60,16 @@ pub fn load_with(config: &Config, reference: bool) -> Result<Loaded, DatasetErro
     Ok(loaded)
 }
 
-fn odometry_sqrt_info(sigma: [f64; 3]) -> Matrix3<f64> {
-    crate::backend::factors::diagonal_sqrt_info3(sigma)
-}
-
 /// Victoria Park: steps along the odometry chain, with the batch solution as the reference.
 pub fn victoria(
     config: &Config,
     vp: &VictoriaPark,
+    path: &std::path::Path,
     reference: bool,
 ) -> Result<Loaded, DatasetError> {
-    let chain = vp.pose_chain().map_err(|message| DatasetError::Malformed {
-        path: "victoria_park.txt".into(),
-        line: 0,
-        message,
-    })?;
+    let chain = vp
+        .pose_chain()
+        .map_err(|message| TextError::invalid(path, message))?;
     let index: BTreeMap<usize, usize> = chain.iter().enumerate().map(|(k, &p)| (p, k)).collect();
     let mut steps: Vec<Step> = chain
         .iter()
@@ -110,15 +97,20 @@ pub fn victoria(
         }
     }
     if let Some(n) = config.dataset.as_ref().and_then(|d| d.max_steps) {
+        // Before the reference solve, which then covers these steps only.
         steps.truncate(n);
     }
-    let mut source = Simulation {
+    let mut source = Source {
         landmarks: Vec::new(),
         steps,
     };
     let mut notes = Vec::new();
     if reference {
-        let reference = reference_solution(config, &source)?;
+        let reference =
+            reference_solution(config, &source).map_err(|source| DatasetError::Reference {
+                path: path.to_path_buf(),
+                source,
+            })?;
         for (step, pose) in source.steps.iter_mut().zip(&reference.0) {
             step.truth = Some(*pose);
         }
@@ -135,74 +127,31 @@ pub fn victoria(
     })
 }
 
-/// The graph of a step source with the odometry initial guess (poses composed from the
-/// odometry, landmarks from their first observation), pose 0 fixed.
-pub fn odometry_graph(config: &Config, source: &Simulation, initial: Pose2) -> Graph {
-    let offset = source.steps.len();
-    let obs_info = {
-        let s = config.sensor.sqrt_info();
-        s.transpose() * s
-    };
-    let mut graph = Graph {
-        fixed: vec![0],
-        ..Graph::default()
-    };
-    let mut pose = initial;
-    let mut landmarks: BTreeMap<u32, Vector2<f64>> = BTreeMap::new();
-    for s in &source.steps {
-        if let Some(u) = s.odometry.filter(|_| s.index > 0) {
-            pose = pose.compose(&u);
-            let sqrt = s
-                .odometry_sqrt_info
-                .unwrap_or_else(|| odometry_sqrt_info(config.odometry.sigma));
-            graph.odometry.push(OdometryEdge {
-                from: s.index - 1,
-                to: s.index,
-                delta: u,
-                information: sqrt.transpose() * sqrt,
-            });
-        }
-        graph.poses.push((s.index, pose));
-        for o in &s.observations {
-            landmarks
-                .entry(o.id)
-                .or_insert_with(|| config.sensor.model.landmark(&pose, &o.z));
-            graph.observations.push(ObservationEdge {
-                pose: s.index,
-                landmark: offset + o.id as usize,
-                xy: o.z,
-                information: obs_info,
-            });
-        }
-    }
-    graph.landmarks = landmarks
-        .into_iter()
-        .map(|(id, l)| (offset + id as usize, l))
-        .collect();
-    graph
+/// The graph of a source with the dead-reckoning initial guess (poses composed from the
+/// odometry from `initial`, landmarks from their first observation), pose 0 fixed.
+pub fn odometry_graph(config: &Config, source: &Source, initial: Pose2) -> Graph {
+    Graph::of_steps(
+        config,
+        &source.steps,
+        &dead_reckoning(&source.steps, initial),
+    )
 }
 
 /// Poses added per stage of the reference solve (see [`solve_graph_incremental`]).
-pub const REFERENCE_CHUNK: usize = 500;
+pub const REFERENCE_CHUNK: NonZeroUsize = NonZeroUsize::new(500).expect("500 > 0");
 
 /// Batch solution of the whole source, grown from the odometry initial guess: poses by
 /// step, landmarks, final χ², iterations.
 fn reference_solution(
     config: &Config,
-    source: &Simulation,
-) -> Result<(Vec<Pose2>, Vec<Landmark>, f64, usize), DatasetError> {
+    source: &Source,
+) -> Result<(Vec<Pose2>, Vec<Landmark>, f64, usize), crate::backend::batch::SolveError> {
     let graph = odometry_graph(config, source, Pose2::new(0.0, 0.0, 0.0));
     let lm = LmConfig {
         max_iterations: 100,
         ..config.backend.lm.clone()
     };
-    let sol = solve_graph_incremental(&graph, &lm, REFERENCE_CHUNK).map_err(|message| {
-        DatasetError::Malformed {
-            path: "victoria_park.txt".into(),
-            line: 0,
-            message,
-        }
-    })?;
+    let sol = solve_graph_incremental(&graph, &lm, REFERENCE_CHUNK)?;
     let offset = source.steps.len();
     let poses = source
         .steps
@@ -245,12 +194,12 @@ pub fn interpolate(truth: &[TimedPose], t: f64) -> Option<Pose2> {
 /// UTIAS MRCLAM: one step per measurement time of `robot`.
 pub fn mrclam(
     config: &Config,
+    d: &DatasetConfig,
     m: &Mrclam,
     dir: &std::path::Path,
-    robot: u32,
 ) -> Result<Loaded, DatasetError> {
+    let robot = d.robot;
     let data = m.load_robot(dir, robot)?;
-    let d = config.dataset.as_ref().expect("dataset experiment");
     // Measurement times, grouped; the first step is the first time with ground truth.
     let mut groups: Vec<(f64, Vec<Observation>)> = Vec::new();
     for meas in &data.measurements {
@@ -316,7 +265,7 @@ pub fn mrclam(
         .collect();
     let without_truth = steps.iter().filter(|s| s.truth.is_none()).count();
     Ok(Loaded {
-        source: Simulation { landmarks, steps },
+        source: Source { landmarks, steps },
         initial,
         notes: vec![
             format!(

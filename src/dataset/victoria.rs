@@ -16,7 +16,8 @@
 use std::collections::HashSet;
 use std::path::Path;
 
-use super::{data_lines, malformed, parse_f64, parse_id, read_text, DatasetError};
+use super::DatasetError;
+use crate::text::{self, Line, Separator, TextError};
 
 /// Field names of an `ODOMETRY` record after the keyword, used in error messages.
 const ODOMETRY_FIELDS: [&str; 11] = [
@@ -63,41 +64,41 @@ impl VictoriaPark {
     /// that tests can run on strings.
     pub fn parse(path: &Path, text: &str) -> Result<Self, DatasetError> {
         let mut data = Self::default();
-        for (line, fields) in data_lines(text) {
-            let Some((&kind, values)) = fields.split_first() else {
+        for line in text::lines(path, text, Separator::Blanks) {
+            let Some((kind, v)) = line.split_tag() else {
                 continue;
             };
             match kind {
                 "ODOMETRY" => {
-                    let v = Record::new(path, line, kind, &ODOMETRY_FIELDS, values)?;
-                    let [xx, xy, xt, yy, yt, tt] = v.numbers::<6>(5)?;
+                    v.expect_fields(kind, &ODOMETRY_FIELDS)?;
+                    let [xx, xy, xt, yy, yt, tt] = v.numbers::<6>(5, &ODOMETRY_FIELDS)?;
                     let covariance = [[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]];
-                    v.check_positive_definite(&covariance)?;
+                    check_positive_definite(&v, kind, &covariance)?;
                     data.odometry.push(VictoriaOdometry {
-                        from: v.id(0)?,
-                        to: v.id(1)?,
-                        delta: v.numbers::<3>(2)?,
+                        from: v.id(0, "i")?,
+                        to: v.id(1, "j")?,
+                        delta: v.numbers::<3>(2, &ODOMETRY_FIELDS)?,
                         covariance,
                     });
                 }
                 "LANDMARK" => {
-                    let v = Record::new(path, line, kind, &LANDMARK_FIELDS, values)?;
-                    let [xx, xy, yy] = v.numbers::<3>(4)?;
+                    v.expect_fields(kind, &LANDMARK_FIELDS)?;
+                    let [xx, xy, yy] = v.numbers::<3>(4, &LANDMARK_FIELDS)?;
                     let covariance = [[xx, xy], [xy, yy]];
-                    v.check_positive_definite(&covariance)?;
+                    check_positive_definite(&v, kind, &covariance)?;
                     data.observations.push(VictoriaObservation {
-                        pose: v.id(0)?,
-                        landmark: v.id(1)?,
-                        xy: v.numbers::<2>(2)?,
+                        pose: v.id(0, "i")?,
+                        landmark: v.id(1, "l")?,
+                        xy: v.numbers::<2>(2, &LANDMARK_FIELDS)?,
                         covariance,
                     });
                 }
                 other => {
-                    return Err(malformed(
-                        path,
-                        line,
-                        format!("unknown record type `{other}`; expected ODOMETRY or LANDMARK"),
-                    ))
+                    return Err(v
+                        .error(format!(
+                            "unknown record type `{other}`; expected ODOMETRY or LANDMARK"
+                        ))
+                        .into())
                 }
             }
         }
@@ -106,7 +107,7 @@ impl VictoriaPark {
 
     /// Reads and parses a dataset file.
     pub fn load(path: &Path) -> Result<Self, DatasetError> {
-        Self::parse(path, &read_text(path)?)
+        Self::parse(path, &text::read(path)?)
     }
 
     /// Checks the structure and returns the poses in chain order.
@@ -181,74 +182,17 @@ impl VictoriaPark {
     }
 }
 
-/// The fields of one record after its keyword, with enough context for error messages.
-struct Record<'a> {
-    path: &'a Path,
-    line: usize,
-    kind: &'a str,
-    names: &'a [&'a str],
-    values: &'a [&'a str],
-}
-
-impl<'a> Record<'a> {
-    /// Checks the field count against `names`.
-    fn new(
-        path: &'a Path,
-        line: usize,
-        kind: &'a str,
-        names: &'a [&'a str],
-        values: &'a [&'a str],
-    ) -> Result<Self, DatasetError> {
-        if values.len() != names.len() {
-            return Err(malformed(
-                path,
-                line,
-                format!(
-                    "{kind} expects {} fields ({}), found {}",
-                    names.len(),
-                    names.join(" "),
-                    values.len()
-                ),
-            ));
-        }
-        Ok(Self {
-            path,
-            line,
-            kind,
-            names,
-            values,
-        })
-    }
-
-    fn id(&self, index: usize) -> Result<usize, DatasetError> {
-        parse_id(self.path, self.line, self.names[index], self.values[index])
-    }
-
-    /// `N` consecutive finite numbers starting at field `start`.
-    fn numbers<const N: usize>(&self, start: usize) -> Result<[f64; N], DatasetError> {
-        let mut out = [0.0; N];
-        for (k, slot) in out.iter_mut().enumerate() {
-            let i = start + k;
-            *slot = parse_f64(self.path, self.line, self.names[i], self.values[i])?;
-        }
-        Ok(out)
-    }
-
-    /// A covariance must be invertible to whiten residuals: checked by Cholesky.
-    fn check_positive_definite<const N: usize>(
-        &self,
-        matrix: &[[f64; N]; N],
-    ) -> Result<(), DatasetError> {
-        let m = nalgebra::SMatrix::<f64, N, N>::from_fn(|r, c| matrix[r][c]);
-        if m.cholesky().is_some() {
-            Ok(())
-        } else {
-            Err(malformed(
-                self.path,
-                self.line,
-                format!("{} covariance is not positive definite", self.kind),
-            ))
-        }
+/// A covariance must be invertible to whiten residuals: checked by Cholesky.
+fn check_positive_definite<const N: usize>(
+    line: &Line<'_>,
+    kind: &str,
+    matrix: &[[f64; N]; N],
+) -> Result<(), TextError> {
+    let m = nalgebra::SMatrix::<f64, N, N>::from_fn(|r, c| matrix[r][c]);
+    if m.cholesky().is_some() {
+        Ok(())
+    } else {
+        Err(line.error(format!("{kind} covariance is not positive definite")))
     }
 }
 
@@ -308,13 +252,16 @@ mod tests {
         let case = |bad: &str, needle: &str| assert_fails(&format!("{ok}{bad}\n{LM}\n"), 3, needle);
         case(
             "ODOMETRY 0 1 0.1 0 0 0.0001 0 0 4e-06 0",
-            "expects 11 fields",
+            "ODOMETRY: expected 11 columns",
         );
         case(
             "ODOMETRY 0 1 0.1 0 0 0.0001 0 0 4e-06 0 4e-06 7",
             "found 12",
         );
-        case("LANDMARK 1 2 11.5 -3.2 0.4 0", "LANDMARK expects 7 fields");
+        case(
+            "LANDMARK 1 2 11.5 -3.2 0.4 0",
+            "LANDMARK: expected 7 columns",
+        );
         case("LANDMARK", "found 0");
         case(
             "ODOMETRY 0 1 abc 0 0 0.0001 0 0 4e-06 0 4e-06",
@@ -409,7 +356,7 @@ mod tests {
             Ok(data) => {
                 let _ = data.pose_chain();
             }
-            Err(DatasetError::Malformed { line, message, .. }) => {
+            Err(DatasetError::Text(TextError::Malformed { line, message, .. })) => {
                 assert!((1..=lines).contains(&line), "line {line}: {message}")
             }
             Err(other) => panic!("unexpected error kind {other}"),

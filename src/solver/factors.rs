@@ -331,6 +331,7 @@ impl Factor {
         }
     }
 
+    #[cfg(test)]
     /// Whitened residual and Jacobians at `states`.
     pub fn linearize(&self, states: &States) -> Linearized {
         self.linearize_at(states, states)
@@ -392,6 +393,7 @@ impl Factor {
     }
 }
 
+#[cfg(test)]
 /// Square root of the information of an isotropic Gaussian: `S = I/σ`.
 pub fn isotropic_sqrt_info2(sigma: f64) -> Matrix2<f64> {
     Matrix2::identity() / sigma

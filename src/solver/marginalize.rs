@@ -16,7 +16,7 @@
 //! `Jᵀr₀ = −b_p`.
 
 use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
-use super::solver::{normal_equations_fej, Ordering};
+use super::linearize::{normal_equations_fej, Ordering};
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use std::collections::BTreeSet;
 
@@ -37,6 +37,7 @@ fn pseudo_inverse(h: &DMatrix<f64>) -> DMatrix<f64> {
     &eig.eigenvectors * DMatrix::from_diagonal(&inv) * eig.eigenvectors.transpose()
 }
 
+#[cfg(test)]
 /// Marginalises `remove` out of `factors` (which must include every factor touching
 /// `remove`), at `states`. Returns the prior on the states the factors connect to, or
 /// `None` when they connect to nothing else.
@@ -120,7 +121,7 @@ pub fn marginalize_fej(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backend::solver::{normal_equations, Ordering};
+    use crate::solver::linearize::{normal_equations, Ordering};
     use approx::assert_relative_eq;
     use nalgebra::Vector2;
 

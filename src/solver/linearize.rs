@@ -1,61 +1,15 @@
-//! Levenberg–Marquardt over a set of factors.
+//! The free states of a problem and its linearisation: the [`Ordering`] of the states in
+//! the stacked tangent vector, and the normal equations `H = Σ JᵢᵀJᵢ`, `g = Σ Jᵢᵀrᵢ` of a set
+//! of factors, accumulated block by block (no Jacobian of the whole problem is ever formed).
 //!
-//! The normal equations `H δ = −g` with `H = Σ JᵢᵀJᵢ`, `g = Σ Jᵢᵀrᵢ` are accumulated from
-//! per-factor blocks (no Jacobian of the whole problem is ever formed) and solved with
-//! Marquardt's scaled damping `(H + μD) δ = −g`, `D = diag(H)`, which does not depend on the
-//! units of the states (a stiff gauge prior does not slow the landmarks down). The damping
-//! follows Nielsen's gain-ratio rule:
-//!
-//! ```text
-//! ρ = (F(x) − F(x ⊞ δ)) / (L(0) − L(δ)),   L(0) − L(δ) = ½ δᵀ(μDδ − g),   F = ½χ²
-//! ρ > 0: accept, μ ← μ · max(1/3, 1 − (2ρ − 1)³), ν ← 2
-//! else:  reject, μ ← μ · ν, ν ← 2ν
-//! ```
-//!
-//! It stops when an accepted step lowers the cost by less than a relative tolerance, when
-//! the step is small against the state, or after a maximum number of iterations.
+//! With first-estimate Jacobians, the states that carry a linearisation point have every
+//! Jacobian evaluated there while the residuals use the current values.
 
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
-use super::linear::{NormalEquations, SymbolicCache};
-use crate::config::LmConfig;
+use super::normal_equations::NormalEquations;
 use crate::geometry::Pose2;
 use nalgebra::Vector2;
 use std::collections::{BTreeMap, BTreeSet};
-
-/// Why a solve ended.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Stop {
-    /// Relative cost decrease below tolerance.
-    CostConverged,
-    /// Step norm below tolerance.
-    StepConverged,
-    /// Iteration limit reached.
-    MaxIterations,
-    /// Nothing to optimise.
-    NoVariables,
-    /// The damped system could not be solved even with large damping.
-    Failed(String),
-}
-
-impl Stop {
-    pub fn is_failure(&self) -> bool {
-        matches!(self, Stop::Failed(_))
-    }
-}
-
-/// Outcome of one solve.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SolveReport {
-    /// χ² at the start.
-    pub chi2_before: f64,
-    /// χ² at the end.
-    pub chi2_after: f64,
-    /// χ² at the end, by factor kind.
-    pub chi2_by_kind: BTreeMap<FactorKind, f64>,
-    /// Linear solves performed.
-    pub iterations: usize,
-    pub stop: Stop,
-}
 
 /// Position of every free state in the stacked tangent vector.
 ///
@@ -231,167 +185,19 @@ fn jacobian_landmark(
         .map_or(current, |v| Vector2::new(v[0], v[1]))
 }
 
-fn apply_step(states: &mut States, ordering: &Ordering, delta: &[f64]) {
-    for (&k, &o) in &ordering.offsets {
-        states.retract(k, &delta[o..o + k.dim()]);
-    }
-}
-
-fn state_norm(states: &States, ordering: &Ordering) -> f64 {
-    ordering
-        .offsets
-        .keys()
-        .map(|&k| states.value(k).norm_squared())
-        .sum::<f64>()
-        .sqrt()
-}
-
-/// Minimises `Σ ‖rᵢ‖²` over the states that are not `fixed`, in place.
-pub fn levenberg_marquardt(
-    states: &mut States,
-    factors: &[&Factor],
-    fixed: &BTreeSet<Key>,
-    cfg: &LmConfig,
-) -> SolveReport {
-    levenberg_marquardt_fej(states, factors, fixed, cfg, &LinearizationPoints::new())
-}
-
-/// As [`levenberg_marquardt`], with first-estimate Jacobians for the keys in `points`.
-pub fn levenberg_marquardt_fej(
-    states: &mut States,
-    factors: &[&Factor],
-    fixed: &BTreeSet<Key>,
-    cfg: &LmConfig,
-    points: &LinearizationPoints,
-) -> SolveReport {
-    let ordering = Ordering::new(factors, fixed);
-    let chi2_before = chi2(states, factors);
-    let finish = |states: &States, iterations: usize, stop: Stop| {
-        let by_kind = chi2_by_kind(states, factors);
-        SolveReport {
-            chi2_before,
-            chi2_after: by_kind.values().sum(),
-            chi2_by_kind: by_kind,
-            iterations,
-            stop,
-        }
-    };
-    if ordering.dim == 0 {
-        return finish(states, 0, Stop::NoVariables);
-    }
-    if !chi2_before.is_finite() {
-        return finish(
-            states,
-            0,
-            Stop::Failed("the initial cost is not finite".into()),
-        );
-    }
-
-    let mut ne = normal_equations_fej(states, factors, &ordering, points);
-    let mut cache = SymbolicCache::default();
-    let mut cost = 0.5 * chi2_before;
-    let mut mu = cfg.initial_damping;
-    let mut nu = 2.0;
-    let mut iterations = 0;
-    while iterations < cfg.max_iterations {
-        iterations += 1;
-        let Some(delta) = ne.solve_damped(mu, &mut cache) else {
-            mu *= nu;
-            nu *= 2.0;
-            if !mu.is_finite() || mu > 1e30 {
-                return finish(
-                    states,
-                    iterations,
-                    Stop::Failed("the damped system is singular".into()),
-                );
-            }
-            continue;
-        };
-        let step_norm = delta.norm();
-        let x_norm = state_norm(states, &ordering);
-        if step_norm <= cfg.step_tolerance * (x_norm + cfg.step_tolerance) {
-            return finish(states, iterations, Stop::StepConverged);
-        }
-        let mut candidate = states.clone();
-        apply_step(&mut candidate, &ordering, delta.as_slice());
-        let new_cost = 0.5 * chi2(&candidate, factors);
-        let d = nalgebra::DVector::from_vec(ne.damping_diagonal());
-        let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - ne.gradient()));
-        let rho = if predicted > 0.0 {
-            (cost - new_cost) / predicted
-        } else {
-            -1.0
-        };
-        if new_cost.is_finite() && rho > 0.0 {
-            let decrease = cost - new_cost;
-            *states = candidate;
-            cost = new_cost;
-            mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
-            nu = 2.0;
-            if decrease <= cfg.relative_cost_tolerance * (cost + decrease) {
-                return finish(states, iterations, Stop::CostConverged);
-            }
-            ne = normal_equations_fej(states, factors, &ordering, points);
-        } else {
-            mu *= nu;
-            nu *= 2.0;
-            if !mu.is_finite() || mu > 1e30 {
-                return finish(
-                    states,
-                    iterations,
-                    Stop::Failed("no step lowers the cost".into()),
-                );
-            }
-        }
-    }
-    finish(states, iterations, Stop::MaxIterations)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backend::factors::{isotropic_sqrt_info2, ObservationFactor, PosePriorFactor};
-    use crate::geometry::{observe, Pose2};
+    use crate::solver::factors::{isotropic_sqrt_info2, ObservationFactor};
     use approx::assert_relative_eq;
     use nalgebra::{Matrix3, Vector2};
-
-    #[test]
-    fn recovers_a_pose_from_exact_observations() {
-        let truth = Pose2::new(1.0, 2.0, 0.8);
-        let lms = [
-            Vector2::new(3.0, 2.0),
-            Vector2::new(1.0, 5.0),
-            Vector2::new(-1.0, 0.0),
-        ];
-        let mut states = States::default();
-        states.poses.insert(0, Pose2::new(0.6, 2.4, 0.4));
-        let mut factors = Vec::new();
-        for (i, l) in lms.iter().enumerate() {
-            states.landmarks.insert(i, *l);
-            factors.push(Factor::Observation(ObservationFactor {
-                pose: 0,
-                landmark: i,
-                z: observe(&truth, l),
-                sqrt_info: isotropic_sqrt_info2(0.05),
-                model: crate::geometry::SensorModel::Xy,
-            }));
-        }
-        let fixed = (0..lms.len()).map(Key::Landmark).collect();
-        let refs: Vec<&Factor> = factors.iter().collect();
-        let report = levenberg_marquardt(&mut states, &refs, &fixed, &LmConfig::default());
-        assert!(!report.stop.is_failure(), "{report:?}");
-        assert!(report.chi2_after < 1e-16, "{report:?}");
-        assert!(report.chi2_after < report.chi2_before);
-        let p = states.pose(0);
-        assert_relative_eq!(p.to_vector(), truth.to_vector(), epsilon = 1e-9);
-    }
 
     #[test]
     fn fast_paths_build_the_same_system_as_the_generic_linearisation() {
         // Observations and odometry take allocation-free paths in `normal_equations_fej`;
         // they must give the H and g of the generic `linearize_at`, with first-estimate
         // points for some keys and a fixed pose, in the Schur and the general storage.
-        use crate::backend::factors::{LinearizationPoints, OdometryFactor};
+        use crate::solver::factors::OdometryFactor;
         use nalgebra::{DMatrix, DVector, Vector3};
         let mut states = States::default();
         let mut factors = Vec::new();
@@ -454,20 +260,5 @@ mod tests {
             assert_relative_eq!(ne.to_dense(), h, epsilon = 1e-9);
             assert_relative_eq!(*ne.gradient(), g, epsilon = 1e-9);
         }
-    }
-
-    #[test]
-    fn reports_no_variables_when_all_are_fixed() {
-        let mut states = States::default();
-        states.poses.insert(0, Pose2::new(0.0, 0.0, 0.0));
-        let f = Factor::PosePrior(PosePriorFactor {
-            pose: 0,
-            mean: Pose2::new(1.0, 0.0, 0.0),
-            sqrt_info: Matrix3::identity(),
-        });
-        let fixed = [Key::Pose(0)].into_iter().collect();
-        let report = levenberg_marquardt(&mut states, &[&f], &fixed, &LmConfig::default());
-        assert_eq!(report.stop, Stop::NoVariables);
-        assert_relative_eq!(report.chi2_after, 1.0);
     }
 }

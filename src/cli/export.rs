@@ -1,0 +1,122 @@
+//! `swslam export`: a run's trajectories as TUM files (for evo), or its whole measurement
+//! graph as g2o with the front-end's estimates as initial values.
+
+use super::{ExperimentArgs, OutputArgs};
+use crate::error::{Error, Result};
+use crate::export::{write_g2o, write_tum};
+use crate::graph::Graph;
+use crate::output::{check_free, create_dir, write_atomic};
+use crate::runner::{frontend_estimates, run_variant, Observer};
+use clap::Args;
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ExportFormat {
+    /// `t x y z qx qy qz qw` per pose, for evo (`evo_ape tum truth.tum v.final.tum`).
+    Tum,
+    /// The full measurement graph with front-end initial values.
+    G2o,
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    #[command(flatten)]
+    experiment: ExperimentArgs,
+    #[command(flatten)]
+    output: OutputArgs,
+    /// Variant whose estimates to write (TUM).
+    #[arg(long)]
+    variant: Option<String>,
+    #[arg(long, value_enum)]
+    format: ExportFormat,
+}
+
+pub fn export(args: ExportArgs) -> Result<()> {
+    let mut e = args.experiment.load()?;
+    let dir = args.output.dir(&e);
+    let force = args.output.force;
+    let mut written = Vec::new();
+    match args.format {
+        ExportFormat::G2o => {
+            let path = dir.join(format!("{}.g2o", e.name));
+            check_free(std::slice::from_ref(&path), force)?;
+            let (source, _) = crate::runner::load_source(&mut e, true)?;
+            let graph = Graph::of_steps(&e.config, &source.steps, &frontend_estimates(&e, &source));
+            let mut bytes = Vec::new();
+            write_g2o(&graph, &mut bytes).map_err(|source| match source.kind() {
+                std::io::ErrorKind::InvalidInput => Error::Usage(format!(
+                    "{}: cannot export as g2o: {source}",
+                    e.path.display()
+                )),
+                _ => Error::Write {
+                    path: path.clone(),
+                    source,
+                },
+            })?;
+            create_dir(&dir)?;
+            write_atomic(&path, &bytes)?;
+            written.push(path);
+        }
+        ExportFormat::Tum => {
+            let name = args
+                .variant
+                .as_deref()
+                .ok_or_else(|| Error::Usage("--format tum needs --variant NAME".into()))?;
+            let v = e.variant(name)?;
+            let paths = [
+                dir.join(format!("{name}.online.tum")),
+                dir.join(format!("{name}.final.tum")),
+                dir.join("truth.tum"),
+            ];
+            check_free(&paths, force)?;
+            let (sim, _) = crate::runner::load_source(&mut e, true)?;
+            let mut collect = Collect::default();
+            run_variant(&e, &v, &sim, &mut collect);
+            let time_of = |k: usize| sim.steps.get(k).map_or(0.0, |s| s.time);
+            let final_traj: Vec<_> = collect
+                .final_trajectory
+                .into_iter()
+                .map(|(k, p)| (time_of(k), p))
+                .collect();
+            let truth: Vec<_> = sim
+                .steps
+                .iter()
+                .filter_map(|s| s.truth.map(|t| (s.time, t)))
+                .collect();
+            create_dir(&dir)?;
+            for (path, poses) in paths.iter().zip([&collect.online, &final_traj, &truth]) {
+                let mut bytes = Vec::new();
+                write_tum(&mut bytes, poses).map_err(|source| Error::Write {
+                    path: path.clone(),
+                    source,
+                })?;
+                write_atomic(path, &bytes)?;
+                written.push(path.clone());
+            }
+        }
+    }
+    for p in written {
+        eprintln!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+/// The online estimates with their times, and the final trajectory.
+#[derive(Default)]
+struct Collect {
+    online: Vec<(f64, crate::geometry::Pose2)>,
+    final_trajectory: Vec<(usize, crate::geometry::Pose2)>,
+}
+
+impl Observer for Collect {
+    fn on_step(&mut self, s: &crate::estimator::Snapshot, _: &crate::metrics::StepMetrics) {
+        self.online.push((s.time, s.estimate));
+    }
+
+    fn on_finish(
+        &mut self,
+        estimator: &crate::estimator::Estimator,
+        _: &crate::metrics::RunSummary,
+    ) {
+        self.final_trajectory = estimator.trajectory();
+    }
+}

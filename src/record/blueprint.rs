@@ -1,0 +1,93 @@
+//! Blueprints: the layout a recording opens with.
+
+use rerun::blueprint::{
+    Blueprint, ContainerLike, Grid, Horizontal, Spatial2DView, TextLogView, TimePanel,
+    TimeSeriesView, Vertical,
+};
+
+/// Blueprint of a single-variant recording: the map, the curves and the log.
+pub fn variant_blueprint() -> Blueprint {
+    let map = Spatial2DView::new("map")
+        .with_origin("/")
+        .with_contents(["+ /world/**"]);
+    let errors = TimeSeriesView::new("error").with_origin("/metrics/error");
+    let residual = TimeSeriesView::new("whitened residual norm")
+        .with_contents(["+ /metrics/residual/before", "+ /metrics/residual/after"]);
+    let chi2 = TimeSeriesView::new("χ² by factor").with_contents([
+        "+ /metrics/residual/observation",
+        "+ /metrics/residual/prior",
+        "+ /metrics/cost",
+    ]);
+    let time = TimeSeriesView::new("time [ms]").with_origin("/metrics/time");
+    let log = TextLogView::new("log").with_origin("/log");
+    let side: ContainerLike = Vertical::new([
+        errors.into(),
+        residual.into(),
+        chi2.into(),
+        time.into(),
+        log.into(),
+    ])
+    .into();
+    Blueprint::new(Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]))
+        .with_auto_views(false)
+        .with_auto_layout(false)
+        .with_time_panel(TimePanel::new().with_timeline("step"))
+}
+
+/// Blueprint of a comparison: the variants' maps side by side above overlaid curves.
+pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
+    let maps: Vec<ContainerLike> = variants
+        .iter()
+        .map(|v| {
+            Spatial2DView::new(v.as_str())
+                .with_origin(format!("/{v}"))
+                .with_contents(["+ $origin/world/**"])
+                .into()
+        })
+        .collect();
+    let overlay = |title: &str, path: &str| -> ContainerLike {
+        TimeSeriesView::new(title)
+            .with_contents(variants.iter().map(|v| format!("+ /{v}/{path}")))
+            .into()
+    };
+    let columns = if variants.len() <= 4 {
+        variants.len()
+    } else {
+        variants.len().div_ceil(2)
+    };
+    let maps: ContainerLike = Grid::new(maps)
+        .with_grid_columns(columns.max(1) as u32)
+        .into();
+    let curves: ContainerLike = Horizontal::new([
+        overlay("position error [m]", "metrics/error/position"),
+        overlay("heading error [rad]", "metrics/error/heading"),
+        overlay("residual after solve", "metrics/residual/after"),
+        overlay("step time [ms]", "metrics/time/step_ms"),
+    ])
+    .into();
+    Blueprint::new(Vertical::new([maps, curves]).with_row_shares(vec![3.0, 1.2]))
+        .with_auto_views(false)
+        .with_auto_layout(false)
+        .with_time_panel(TimePanel::new().with_timeline("step"))
+}
+
+/// Blueprint of `montecarlo.rrd`: per variant, side by side, the mean ± std position error
+/// and the pose and landmark ANEES against their 95 % bounds.
+pub fn montecarlo_blueprint(variants: &[String]) -> Blueprint {
+    let columns: Vec<ContainerLike> = variants
+        .iter()
+        .map(|v| {
+            let err = TimeSeriesView::new(format!("{v}: position error [m]"))
+                .with_origin(format!("/{v}/position_error"));
+            let pose = TimeSeriesView::new(format!("{v}: pose ANEES"))
+                .with_origin(format!("/{v}/anees/pose"));
+            let lms = TimeSeriesView::new(format!("{v}: landmark ANEES"))
+                .with_origin(format!("/{v}/anees/landmarks"));
+            Vertical::new([err.into(), pose.into(), lms.into()]).into()
+        })
+        .collect();
+    Blueprint::new(Horizontal::new(columns))
+        .with_auto_views(false)
+        .with_auto_layout(false)
+        .with_time_panel(TimePanel::new().with_timeline("step"))
+}

@@ -1,0 +1,83 @@
+//! `montecarlo.rrd`: per variant, the mean ± std position error and the pose and landmark
+//! ANEES against their 95 % bounds, over the steps.
+
+use rerun::{Color, RecordingStream, Scalars, SeriesLines};
+
+/// Logs one variant's Monte Carlo curves under `/<variant>/`.
+pub fn log_montecarlo(
+    rec: &RecordingStream,
+    variant: &str,
+    color: Color,
+    stats: &crate::montecarlo::StepStats,
+    runs: usize,
+) -> rerun::RecordingStreamResult<()> {
+    let faded = {
+        let [r, g, b, _] = color.to_array();
+        Color::from_unmultiplied_rgba(r, g, b, 110)
+    };
+    let bound = Color::from_rgb(120, 120, 120);
+    let style = |path: String, name: &str, c: Color, width: f32| {
+        rec.log_static(
+            path,
+            &SeriesLines::new()
+                .with_names([name])
+                .with_colors([c])
+                .with_widths([width]),
+        )
+    };
+    let p = |s: &str| format!("{variant}/{s}");
+    style(p("position_error/mean"), "mean", color, 2.0)?;
+    style(p("position_error/mean_plus_std"), "mean + std", faded, 1.0)?;
+    style(p("position_error/mean_minus_std"), "mean − std", faded, 1.0)?;
+    for kind in ["pose", "landmarks"] {
+        style(p(&format!("anees/{kind}/anees")), "ANEES", color, 2.0)?;
+        style(
+            p(&format!("anees/{kind}/upper_bound")),
+            "95 % upper bound",
+            bound,
+            1.0,
+        )?;
+        style(
+            p(&format!("anees/{kind}/lower_bound")),
+            "95 % lower bound",
+            bound,
+            1.0,
+        )?;
+    }
+    let (pl, pu) = crate::stats::anees_bounds(3, runs, crate::montecarlo::CONFIDENCE);
+    let (ll, lu) = crate::stats::anees_bounds(2, runs, crate::montecarlo::CONFIDENCE);
+    for (k, e) in stats.position_error.iter().enumerate() {
+        rec.set_time_sequence("step", k as i64);
+        if e.count() > 0 {
+            rec.log(p("position_error/mean"), &Scalars::single(e.mean()))?;
+            rec.log(
+                p("position_error/mean_plus_std"),
+                &Scalars::single(e.mean() + e.std()),
+            )?;
+            rec.log(
+                p("position_error/mean_minus_std"),
+                &Scalars::single(e.mean() - e.std()),
+            )?;
+        }
+        for (kind, m, lo, hi) in [
+            ("pose", &stats.pose_nees[k], pl, pu),
+            ("landmarks", &stats.landmark_nees[k], ll, lu),
+        ] {
+            if m.count() == runs && runs > 0 {
+                rec.log(
+                    p(&format!("anees/{kind}/anees")),
+                    &Scalars::single(m.mean()),
+                )?;
+                rec.log(
+                    p(&format!("anees/{kind}/upper_bound")),
+                    &Scalars::single(hi),
+                )?;
+                rec.log(
+                    p(&format!("anees/{kind}/lower_bound")),
+                    &Scalars::single(lo),
+                )?;
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,26 @@
+//! The solver core shared by the front-end and every back-end: states and whitened factors,
+//! their linearisation into normal equations, the Schur complement and Cholesky
+//! factorisations that solve them, Levenberg–Marquardt, and marginalisation.
+//!
+//! ```text
+//! factors ──▶ linearize ──▶ normal_equations ──▶ cholesky
+//!                 │                 ▲
+//!                 ▼                 │
+//!                lm          marginalize
+//! ```
+
+mod cholesky;
+mod factors;
+mod linearize;
+mod lm;
+mod marginalize;
+mod normal_equations;
+
+pub use factors::{
+    diagonal_sqrt_info3, Factor, FactorKind, Key, LinearizationPoints, ObservationFactor,
+    OdometryFactor, PosePriorFactor, States,
+};
+pub use linearize::{normal_equations, normal_equations_fej, Ordering};
+pub use lm::{levenberg_marquardt, levenberg_marquardt_fej, SolveReport, Stop};
+pub use marginalize::marginalize_fej;
+pub use normal_equations::NormalEquations;
