@@ -11,7 +11,7 @@ use crate::geometry::Pose2;
 use crate::solver::SolveReport;
 use crate::step::{Observation, Step};
 use nalgebra::{Matrix2, Matrix3, Vector2};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;
 
 /// A pose in the window with its marginal covariance (when it is not fixed).
@@ -33,10 +33,21 @@ pub struct LandmarkEstimate {
 /// Something worth a line in the log.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
-    TrackingLost { tracked: usize },
+    TrackingLost {
+        tracked: usize,
+    },
     Marginalized(Removal),
     Dropped(Removal),
-    SolveFailed { stage: &'static str, reason: String },
+    SolveFailed {
+        stage: &'static str,
+        reason: String,
+    },
+    /// A landmark state observed again after more than `W` steps unseen: a revisit that
+    /// the state remembers.
+    LoopClosure {
+        landmark: u32,
+        unseen_steps: usize,
+    },
 }
 
 /// Wall time of the parts of a step, milliseconds.
@@ -68,6 +79,12 @@ pub struct Snapshot {
     pub window_poses: Vec<PoseEstimate>,
     /// Landmarks of the window, by ID.
     pub window_landmarks: Vec<LandmarkEstimate>,
+    /// Landmarks a map-keeping window holds that no window pose observes, by ID (`None`
+    /// for variants without a map).
+    pub map_landmarks: Option<Vec<LandmarkEstimate>>,
+    /// Loop closures so far: landmark states observed again after more than `W` steps
+    /// unseen (`None` without a back-end).
+    pub loop_closures: Option<usize>,
     /// Landmarks the front-end tracked with, at their map positions.
     pub tracked: Vec<(u32, Vector2<f64>)>,
     pub observations: Vec<Observation>,
@@ -103,6 +120,7 @@ pub struct Estimator {
     display_window: usize,
     sensor: crate::geometry::SensorModel,
     latest_map: BTreeMap<u32, Vector2<f64>>,
+    loop_closures: usize,
 }
 
 impl Estimator {
@@ -127,6 +145,11 @@ impl Estimator {
                     fej: variant.mode != Mode::WindowPriorNofej,
                 })
             }
+            Mode::WindowMap | Mode::WindowMapNofej => Some(Horizon::MapWindow {
+                size: variant.window,
+                fej: variant.mode == Mode::WindowMap,
+                max_landmarks: variant.max_landmarks,
+            }),
         };
         let backend = horizon.map(|horizon| {
             Backend::new(BackendSettings {
@@ -136,6 +159,7 @@ impl Estimator {
                 observation_sqrt_info: sqrt_info,
                 odometry_sigma: config.odometry.enabled.then_some(config.odometry.sigma),
                 lm: config.backend.lm.clone(),
+                loop_gap: variant.window,
             })
         });
         let m = &config.motion;
@@ -149,6 +173,7 @@ impl Estimator {
             display_window: variant.window,
             sensor,
             latest_map: BTreeMap::new(),
+            loop_closures: 0,
         }
     }
 
@@ -206,6 +231,8 @@ impl Estimator {
             covariance: track.covariance,
             window_poses: Vec::new(),
             window_landmarks: Vec::new(),
+            map_landmarks: None,
+            loop_closures: None,
             tracked: track.tracked.clone(),
             observations: step.observations.clone(),
             sensor: self.sensor,
@@ -240,13 +267,21 @@ impl Estimator {
         };
 
         let t = Instant::now();
-        backend.add_pose(
+        let closures = backend.add_pose(
             step.index,
             track.pose,
             &step.observations,
             step.odometry.map(|u| (u, step.odometry_sqrt_info)),
             &track.initialised,
         );
+        self.loop_closures += closures.len();
+        snapshot.loop_closures = Some(self.loop_closures);
+        snapshot
+            .events
+            .extend(closures.into_iter().map(|c| Event::LoopClosure {
+                landmark: c.landmark,
+                unseen_steps: c.unseen_steps,
+            }));
         let report = backend.solve();
         if report.stop.is_failure() {
             snapshot.events.push(Event::SolveFailed {
@@ -289,27 +324,39 @@ impl Estimator {
                 covariance: cov.poses.get(&k).copied().flatten(),
             })
             .collect();
-        let shown: std::collections::BTreeSet<usize> = if full {
-            let poses: std::collections::BTreeSet<usize> =
-                snapshot.window_poses.iter().map(|p| p.step).collect();
+        let keeps_map = self.variant.mode.keeps_map();
+        let shown: BTreeSet<usize> = if full || keeps_map {
+            let poses: BTreeSet<usize> = snapshot.window_poses.iter().map(|p| p.step).collect();
             backend.landmarks_observed_by(&poses)
         } else {
             states.landmarks.keys().copied().collect()
         };
-        let mut landmarks: BTreeMap<u32, LandmarkEstimate> = BTreeMap::new();
-        for s in shown {
-            if let Some(info) = backend.landmark_info(s) {
-                landmarks.insert(
-                    info.id,
-                    LandmarkEstimate {
-                        id: info.id,
-                        position: states.landmark(s),
-                        covariance: cov.landmarks.get(&s).copied().flatten(),
-                    },
-                );
+        let estimates = |ids: &mut dyn Iterator<Item = usize>| -> Vec<LandmarkEstimate> {
+            let mut by_id: BTreeMap<u32, LandmarkEstimate> = BTreeMap::new();
+            for s in ids {
+                if let Some(info) = backend.landmark_info(s) {
+                    by_id.insert(
+                        info.id,
+                        LandmarkEstimate {
+                            id: info.id,
+                            position: states.landmark(s),
+                            covariance: cov.landmarks.get(&s).copied().flatten(),
+                        },
+                    );
+                }
             }
+            by_id.into_values().collect()
+        };
+        snapshot.window_landmarks = estimates(&mut shown.iter().copied());
+        if keeps_map {
+            snapshot.map_landmarks = Some(estimates(
+                &mut states
+                    .landmarks
+                    .keys()
+                    .copied()
+                    .filter(|s| !shown.contains(s)),
+            ));
         }
-        snapshot.window_landmarks = landmarks.into_values().collect();
         snapshot.estimate = latest;
         snapshot.covariance = cov.poses.get(&latest_step).copied().flatten();
         snapshot.backend = Some(report);

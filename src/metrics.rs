@@ -88,6 +88,9 @@ pub struct RunSummary {
     /// χ² of the back-end objective after the last solve (front-end's for `frontend_only`).
     pub final_cost: f64,
     pub tracking_losses: usize,
+    /// Landmark states observed again after more than `W` steps unseen (0 for variants
+    /// whose states do not outlive the window).
+    pub loop_closures: usize,
     /// RMSE of the final map against the true landmarks after the rigid alignment that
     /// fits them best (metres; NaN without true landmarks): the map's shape error.
     pub aligned_map_rmse: f64,
@@ -109,6 +112,7 @@ pub struct Accumulator {
     step_ms: Vec<f64>,
     final_cost: f64,
     tracking_losses: usize,
+    loop_closures: usize,
 }
 
 fn rms(sum_sq: f64, n: usize) -> f64 {
@@ -142,6 +146,7 @@ impl Accumulator {
             self.solves += 1;
         }
         self.tracking_losses += usize::from(snapshot.tracking_lost);
+        self.loop_closures = snapshot.loop_closures.unwrap_or(0);
     }
 
     /// Closes the run with every pose's final estimate and the true trajectory.
@@ -170,6 +175,7 @@ impl Accumulator {
             max_step_ms: self.step_ms.iter().cloned().fold(0.0, f64::max),
             final_cost: self.final_cost,
             tracking_losses: self.tracking_losses,
+            loop_closures: self.loop_closures,
             aligned_map_rmse: f64::NAN,
         }
     }
@@ -275,6 +281,8 @@ mod tests {
                     position: landmarks[&4] + e2,
                     covariance: Some(cov2),
                 }],
+                map_landmarks: None,
+                loop_closures: None,
                 tracked: Vec::new(),
                 observations: Vec::new(),
                 sensor: crate::geometry::SensorModel::Xy,

@@ -43,7 +43,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 type Column = (&'static str, &'static str, fn(&RunSummary) -> String);
 
 /// The summary's columns, shared by the printed table and `summary.csv`.
-pub const SUMMARY_COLUMNS: [Column; 14] = [
+pub const SUMMARY_COLUMNS: [Column; 15] = [
     ("variant", "variant", |s| s.variant.clone()),
     ("online pos RMSE [m]", "online_position_rmse_m", |s| {
         format!("{:.4}", s.online_position_rmse)
@@ -84,6 +84,9 @@ pub const SUMMARY_COLUMNS: [Column; 14] = [
     ("losses", "tracking_losses", |s| {
         s.tracking_losses.to_string()
     }),
+    ("loop closures", "loop_closures", |s| {
+        s.loop_closures.to_string()
+    }),
 ];
 
 /// Writes the summary as CSV.
@@ -98,7 +101,7 @@ pub fn write_summary_csv(path: &Path, summaries: &[RunSummary]) -> Result<()> {
 /// Prints the summary as an aligned table on stdout.
 pub fn print_summary(summaries: &[RunSummary]) {
     let headers = SUMMARY_COLUMNS.map(|c| c.0.to_string());
-    let rows: Vec<[String; 14]> = summaries
+    let rows: Vec<[String; 15]> = summaries
         .iter()
         .map(|s| SUMMARY_COLUMNS.map(|c| (c.2)(s)))
         .collect();

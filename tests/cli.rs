@@ -160,6 +160,7 @@ fn ablate_writes_every_variant_compare_and_summary() {
         "full_batch.rrd",
         "window_no_prior.rrd",
         "window_prior.rrd",
+        "window_map.rrd",
         "compare.rrd",
         "summary.csv",
     ] {
@@ -172,7 +173,7 @@ fn ablate_writes_every_variant_compare_and_summary() {
         .unwrap()
         .starts_with("variant,online_position_rmse_m,"));
     let rows: Vec<&str> = lines.collect();
-    assert_eq!(rows.len(), 4);
+    assert_eq!(rows.len(), 5);
     for r in rows {
         let cells: Vec<&str> = r.split(',').collect();
         let rmse: f64 = cells[1].parse().unwrap();
@@ -282,7 +283,7 @@ fn record_every_thins_the_recordings_but_not_the_summary() {
     let summary = |dir: &Path| {
         summary_without_timing(&std::fs::read_to_string(dir.join("summary.csv")).unwrap())
     };
-    assert_eq!(summary(&full).len(), 5);
+    assert_eq!(summary(&full).len(), 6);
     assert_eq!(summary(&thin), summary(&full));
 }
 
@@ -318,7 +319,7 @@ fn no_record_writes_the_summary_and_no_recording() {
         "earlier"
     );
     let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
-    assert_eq!(csv.lines().count(), 5, "{csv}");
+    assert_eq!(csv.lines().count(), 6, "{csv}");
     assert!(String::from_utf8_lossy(&o.stdout).contains("window_prior"));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!err.contains(".rrd"), "{err}");

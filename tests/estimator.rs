@@ -40,7 +40,7 @@ fn max_difference(a: &[Pose2], b: &[Pose2]) -> f64 {
 fn a_window_as_long_as_the_run_is_the_full_batch() {
     let e = experiment(24);
     let (batch, b) = run(&e, &variant(Mode::FullBatch, 20));
-    for mode in [Mode::WindowPrior, Mode::WindowNoPrior] {
+    for mode in [Mode::WindowPrior, Mode::WindowNoPrior, Mode::WindowMap] {
         let (window, w) = run(&e, &variant(mode, 24));
         assert!(
             max_difference(&b, &w) < 1e-9,
@@ -116,4 +116,55 @@ fn the_final_map_keeps_landmarks_that_left_the_window() {
     );
     let (front, _) = run(&e, &variant(Mode::FrontendOnly, 10));
     assert!(front.aligned_map_rmse > summary.aligned_map_rmse);
+}
+
+#[test]
+fn the_window_that_keeps_its_map_closes_the_loop() {
+    // The circle comes back to its first landmarks after about 60 steps: the map-keeping
+    // window re-observes their states and logs the loop closures, ends close to the batch,
+    // and far closer than the window that forgets its map.
+    let e = experiment(100);
+    let collect = |v: &Variant| {
+        let sim = simulate(&e.config);
+        let mut closures = Vec::new();
+        let mut states = 0usize;
+        let summary = run_variant(&e, v, &sim, &mut |s: &Snapshot, _: &StepMetrics| {
+            for ev in &s.events {
+                if let swslam::Event::LoopClosure { unseen_steps, .. } = ev {
+                    assert!(*unseen_steps > v.window, "{ev:?}");
+                    closures.push(s.step);
+                }
+            }
+            states =
+                states.max(s.window_landmarks.len() + s.map_landmarks.as_ref().map_or(0, Vec::len));
+        });
+        (summary, closures, states)
+    };
+    let (batch, batch_closures, _) = collect(&variant(Mode::FullBatch, 20));
+    let (map, closures, _) = collect(&variant(Mode::WindowMap, 20));
+    let (window, none, _) = collect(&variant(Mode::WindowPrior, 20));
+    assert!(none.is_empty(), "window_prior cannot close a loop");
+    assert_eq!(window.loop_closures, 0);
+    assert!(!closures.is_empty());
+    assert_eq!(closures, batch_closures, "the same revisits as the batch");
+    assert_eq!(map.loop_closures, closures.len());
+    assert!(
+        map.online_position_rmse < 1.1 * batch.online_position_rmse,
+        "{} vs {}",
+        map.online_position_rmse,
+        batch.online_position_rmse
+    );
+    assert!(map.online_position_rmse < 0.8 * window.online_position_rmse);
+
+    // With a map budget the state never holds more landmarks than the budget (W = 5 keeps
+    // fewer landmarks in view than the budget of 60).
+    let budget = Variant {
+        max_landmarks: Some(60),
+        ..variant(Mode::WindowMap, 5)
+    };
+    let (bounded, _, most) = collect(&budget);
+    assert!(most <= 60, "{most} landmarks held");
+    let (_, _, unbounded) = collect(&variant(Mode::WindowMap, 5));
+    assert!(unbounded > 60, "the budget binds: {unbounded} without it");
+    assert!(bounded.online_position_rmse.is_finite());
 }

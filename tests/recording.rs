@@ -345,3 +345,82 @@ fn thinned_recording_logs_every_kth_step_and_whole_trajectories() {
     assert_eq!(record_every(&full), 1);
     assert_eq!(record_every(&thin), K as u64);
 }
+
+/// Every log line with the step it is logged at.
+fn log_lines(d: &Decoded) -> Vec<(i64, String)> {
+    use rerun::external::arrow::array::{Array as _, AsArray as _};
+    let step = rerun::TimelineName::from("step");
+    let mut out = Vec::new();
+    for c in d
+        .chunks
+        .iter()
+        .filter(|c| c.entity_path().to_string() == "/log")
+    {
+        let Some(times) = c.timelines().get(&step) else {
+            continue;
+        };
+        let text = c
+            .components()
+            .get_array("TextLog:text".into())
+            .expect("log text");
+        for (row, &t) in times.times_raw().iter().enumerate() {
+            let v = text.value(row);
+            let v = v.as_string::<i32>();
+            for i in 0..v.len() {
+                out.push((t, v.value(i).to_string()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn a_loop_closure_is_logged_at_the_step_it_happens() {
+    // Where the estimator reports the revisits (the library, on the same experiment).
+    let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
+    e.config.motion.steps = 100;
+    let (source, _) = swslam::load_source(&mut e, true).unwrap();
+    let mut expected: BTreeMap<usize, usize> = BTreeMap::new();
+    swslam::run_variant(
+        &e,
+        &swslam::Variant::builtin(swslam::Mode::WindowMap, e.config.backend.window),
+        &source,
+        &mut |s: &swslam::Snapshot, _: &swslam::StepMetrics| {
+            let n = s
+                .events
+                .iter()
+                .filter(|e| matches!(e, swslam::Event::LoopClosure { .. }))
+                .count();
+            if n > 0 {
+                expected.insert(s.step, n);
+            }
+        },
+    );
+    assert!(
+        !expected.is_empty(),
+        "the circle comes back to its landmarks"
+    );
+
+    let dir = tempfile::tempdir().unwrap();
+    let d = decode(&run_with(dir.path(), "window_map", 100, &[]));
+    let logged: BTreeMap<usize, usize> = log_lines(&d)
+        .into_iter()
+        .filter(|(_, text)| text.contains("loop closure"))
+        .map(|(t, text)| {
+            let n: usize = text
+                .split("loop closure: ")
+                .nth(1)
+                .and_then(|r| r.split(' ').next())
+                .and_then(|n| n.parse().ok())
+                .expect("the line counts its landmarks");
+            (t as usize, n)
+        })
+        .collect();
+    assert_eq!(logged, expected);
+    // The map outside the window is drawn once the first pose has left.
+    let map = &d.entities["/world/map/landmarks"];
+    assert_eq!(map.rows, 100);
+    assert!(d.entities["/world/map/landmark_covariance"].rows > 0);
+    assert_eq!(d.entities["/metrics/loop_closures"].rows, 100);
+}

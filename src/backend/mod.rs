@@ -2,6 +2,7 @@
 //! one-shot solves of whole measurement graphs. Both are built on [`crate::solver`].
 
 pub mod batch;
+mod map_prior;
 mod window;
 
 pub use window::{Backend, BackendSettings, Horizon, Removal, Retire};

@@ -9,7 +9,15 @@
 //!   keep the gauge.
 //!
 //! A landmark ID observed again after its state left gets a new state.
+//!
+//! A window that keeps its map ([`Horizon::MapWindow`]) marginalises only the oldest pose:
+//! its landmarks stay, with the information of the marginalised factors in a prior over the
+//! map ([`super::map_prior`]), so a landmark seen again reuses its state and a revisit closes
+//! the loop. At most `max_landmarks` landmarks are kept; beyond that the ones unseen for
+//! longest are marginalised into the prior. `W = 1` with no budget is EKF-SLAM's state (one
+//! pose and the whole map); a window without a map is the other end.
 
+use super::map_prior::MapPrior;
 use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
 use crate::solver::{
@@ -38,6 +46,14 @@ pub enum Horizon {
         /// scheme, which gains spurious information.
         fej: bool,
     },
+    /// Keep the latest `size` poses and the map: only poses leave, marginalised into a prior
+    /// over the landmarks they saw; beyond `max_landmarks` landmarks, those unseen longest
+    /// are marginalised too.
+    MapWindow {
+        size: usize,
+        fej: bool,
+        max_landmarks: Option<usize>,
+    },
 }
 
 /// Which landmarks leave the window with the oldest pose.
@@ -62,6 +78,15 @@ pub struct BackendSettings {
     /// Standard deviations of odometry factors (`None`: no odometry factors).
     pub odometry_sigma: Option<[f64; 3]>,
     pub lm: LmConfig,
+    /// A state observed again after more than this many steps unseen is a loop closure.
+    pub loop_gap: usize,
+}
+
+/// A landmark state observed again after more than [`BackendSettings::loop_gap`] steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LoopClosure {
+    pub landmark: u32,
+    pub unseen_steps: usize,
 }
 
 /// A landmark state and where it came from.
@@ -100,6 +125,11 @@ pub struct Backend {
     prior: Option<Factor>,
     fixed: BTreeSet<Key>,
     retired: Vec<(usize, Pose2)>,
+    /// The map-keeping window's prior (covariance form); `prior` then holds its marginal
+    /// over the states the window touches.
+    map_prior: MapPrior,
+    /// Last step each landmark state was observed.
+    last_seen: BTreeMap<usize, usize>,
 }
 
 impl Backend {
@@ -115,6 +145,8 @@ impl Backend {
             prior: None,
             fixed: BTreeSet::new(),
             retired: Vec::new(),
+            map_prior: MapPrior::default(),
+            last_seen: BTreeMap::new(),
         }
     }
 
@@ -167,7 +199,8 @@ impl Backend {
 
     /// Adds pose `step` with its initial estimate and all its observations. Landmark IDs
     /// without a state get one, initialised from `new_landmarks` (the front-end's map).
-    /// The first pose is anchored by the gauge prior at `pose`.
+    /// The first pose is anchored by the gauge prior at `pose`. Returns the loop closures:
+    /// states observed again after more than `loop_gap` steps unseen.
     pub fn add_pose(
         &mut self,
         step: usize,
@@ -175,7 +208,8 @@ impl Backend {
         observations: &[Observation],
         odometry: Option<(Vector3<f64>, Option<Matrix3<f64>>)>,
         new_landmarks: &BTreeMap<u32, Vector2<f64>>,
-    ) {
+    ) -> Vec<LoopClosure> {
+        let mut closures = Vec::new();
         if let (Some((z, sqrt)), Some(sigma), Some((prev, _))) =
             (odometry, self.settings.odometry_sigma, self.latest())
         {
@@ -218,6 +252,15 @@ impl Backend {
                     s
                 }
             };
+            if let Some(last) = self.last_seen.insert(state, step) {
+                let unseen = step.saturating_sub(last);
+                if unseen > self.settings.loop_gap {
+                    closures.push(LoopClosure {
+                        landmark: o.id,
+                        unseen_steps: unseen,
+                    });
+                }
+            }
             self.observations
                 .push(Factor::Observation(ObservationFactor {
                     pose: step,
@@ -227,6 +270,7 @@ impl Backend {
                     model,
                 }));
         }
+        closures
     }
 
     /// The linearisation points that Jacobians must use (with FEJ: the prior's).
@@ -238,12 +282,42 @@ impl Backend {
                 .copied()
                 .zip(p.x_lin.iter().cloned())
                 .collect(),
+            (Horizon::MapWindow { fej: true, .. }, _) => self.map_prior.points(),
             _ => LinearizationPoints::new(),
         }
     }
 
-    /// One LM solve of the current problem.
+    /// The map prior's keys that the window's factors touch: its marginal over them is the
+    /// window's prior.
+    fn map_keys_in_window(&self) -> Vec<Key> {
+        let touched: BTreeSet<Key> = self
+            .observations
+            .iter()
+            .chain(self.gauge.iter())
+            .flat_map(|f| f.keys())
+            .collect();
+        self.map_prior
+            .keys()
+            .iter()
+            .copied()
+            .filter(|k| touched.contains(k))
+            .collect()
+    }
+
+    /// For a map-keeping window: the window's prior, the map prior's marginal over the states
+    /// the window touches.
+    fn refresh_map_marginal(&mut self) {
+        if matches!(self.settings.horizon, Horizon::MapWindow { .. }) {
+            let keys = self.map_keys_in_window();
+            self.prior = self.map_prior.marginal(&keys).map(Factor::Linear);
+        }
+    }
+
+    /// One LM solve of the current problem. A map-keeping window solves its poses and the
+    /// landmarks they observe with the map prior's marginal, then moves the rest of the map
+    /// to its conditional mean.
     pub fn solve(&mut self) -> SolveReport {
+        self.refresh_map_marginal();
         let points = self.fej_points();
         // The factors borrowed field by field, so that the states can be borrowed mutably.
         let refs: Vec<&Factor> = self
@@ -252,26 +326,38 @@ impl Backend {
             .chain(self.gauge.iter())
             .chain(self.prior.iter())
             .collect();
-        levenberg_marquardt_fej(
+        let report = levenberg_marquardt_fej(
             &mut self.states,
             &refs,
             &self.fixed,
             &self.settings.lm,
             &points,
-        )
+        );
+        if let (Horizon::MapWindow { .. }, Some(Factor::Linear(p))) =
+            (self.settings.horizon, &self.prior)
+        {
+            let known = p.keys.clone();
+            self.map_prior.condition(&known, &mut self.states);
+        }
+        report
     }
 
     /// If the window holds more than `W` poses, removes the oldest with the landmarks it
     /// anchors (marginalised or dropped, as configured).
     pub fn shrink(&mut self) -> Option<Removal> {
-        let Horizon::Window {
-            size,
-            prior,
-            retire,
-            ..
-        } = self.settings.horizon
-        else {
-            return None;
+        let (size, prior, retire) = match self.settings.horizon {
+            Horizon::Full => return None,
+            Horizon::MapWindow {
+                size,
+                fej,
+                max_landmarks,
+            } => return self.shrink_keeping_the_map(size, fej, max_landmarks),
+            Horizon::Window {
+                size,
+                prior,
+                retire,
+                ..
+            } => (size, prior, retire),
         };
         if self.states.poses.len() <= size {
             return None;
@@ -345,6 +431,73 @@ impl Backend {
         })
     }
 
+    /// [`Self::shrink`] for a map-keeping window: the oldest pose is marginalised into the
+    /// map prior with every factor touching it; its landmarks stay. Then, beyond
+    /// `max_landmarks`, the landmarks unseen longest (and observed by no window pose) are
+    /// marginalised too.
+    fn shrink_keeping_the_map(
+        &mut self,
+        size: usize,
+        fej: bool,
+        max_landmarks: Option<usize>,
+    ) -> Option<Removal> {
+        if self.states.poses.len() <= size {
+            return None;
+        }
+        let (&oldest, &oldest_pose) = self.states.poses.iter().next()?;
+        let key = Key::Pose(oldest);
+        let touching: Vec<&Factor> = self
+            .observations
+            .iter()
+            .chain(self.gauge.iter())
+            .filter(|f| f.touches(key))
+            .collect();
+        self.map_prior.absorb(&self.states, &touching, key, fej);
+        self.observations.retain(|f| !f.touches(key));
+        if self.gauge.as_ref().is_some_and(|g| g.touches(key)) {
+            self.gauge = None;
+        }
+        self.states.poses.remove(&oldest);
+        self.retired.push((oldest, oldest_pose));
+        let mut ids = Vec::new();
+        if let Some(max) = max_landmarks {
+            let in_window: BTreeSet<usize> = self
+                .observations
+                .iter()
+                .filter_map(|f| match f {
+                    Factor::Observation(o) => Some(o.landmark),
+                    _ => None,
+                })
+                .collect();
+            let excess = self.states.landmarks.len().saturating_sub(max);
+            let mut unseen: Vec<(usize, usize)> = self
+                .states
+                .landmarks
+                .keys()
+                .filter(|s| !in_window.contains(s))
+                .map(|&s| (self.last_seen.get(&s).copied().unwrap_or(0), s))
+                .collect();
+            unseen.sort_unstable();
+            let gone: Vec<usize> = unseen.into_iter().take(excess).map(|(_, s)| s).collect();
+            self.map_prior
+                .remove(&gone.iter().map(|&s| Key::Landmark(s)).collect());
+            for s in gone {
+                self.states.landmarks.remove(&s);
+                self.last_seen.remove(&s);
+                if let Some(info) = self.info.remove(&s) {
+                    self.active.remove(&info.id);
+                    ids.push(info.id);
+                }
+            }
+        }
+        self.refresh_map_marginal();
+        Some(Removal {
+            pose: oldest,
+            landmarks: ids,
+            prior_dim: self.map_prior.dim(),
+        })
+    }
+
     /// Marginal covariances from the information matrix of the current problem (prior
     /// included) at the current estimate: of every state (`all`), or of the latest pose and
     /// the landmarks it observes.
@@ -376,15 +529,46 @@ impl Backend {
             .iter()
             .map(|k| (ordering.offsets[k], k.dim()))
             .collect();
-        let blocks = if ranges.is_empty() {
-            Some(Vec::new())
-        } else {
-            normal_equations_fej(&self.states, &factors, &ordering, &self.fej_points())
-                .covariance_blocks(&ranges)
+        let ne = (!ranges.is_empty())
+            .then(|| normal_equations_fej(&self.states, &factors, &ordering, &self.fej_points()));
+        let blocks = match &ne {
+            None => Some(Vec::new()),
+            Some(ne) => ne.covariance_blocks(&ranges),
         };
         let mut by_key: BTreeMap<Key, DMatrix<f64>> = BTreeMap::new();
         if let Some(blocks) = blocks {
             by_key.extend(free.into_iter().zip(blocks));
+        }
+        if all && matches!(self.settings.horizon, Horizon::MapWindow { .. }) {
+            // The map outside the window: the prior's covariance given what the window's
+            // solve knows about the states it shares with the prior.
+            let known: Vec<Key> = match &self.prior {
+                Some(Factor::Linear(p)) => p.keys.clone(),
+                _ => Vec::new(),
+            };
+            let dims: Vec<usize> = known
+                .iter()
+                .flat_map(|k| {
+                    let o = ordering.offsets.get(k).copied().unwrap_or(0);
+                    o..o + k.dim()
+                })
+                .collect();
+            let p_known = match &ne {
+                Some(ne) if !dims.is_empty() => ne.covariance_columns(&dims),
+                _ => Some(DMatrix::zeros(0, 0)),
+            };
+            let map: Vec<Key> = self
+                .map_prior
+                .keys()
+                .iter()
+                .copied()
+                .filter(|k| matches!(k, Key::Landmark(_)) && !ordering.offsets.contains_key(k))
+                .collect();
+            if let Some(blocks) =
+                p_known.and_then(|p| self.map_prior.posterior_blocks(&known, &p, &map))
+            {
+                by_key.extend(map.into_iter().zip(blocks));
+            }
         }
         let mut out = Covariances::default();
         for k in wanted {
@@ -428,6 +612,7 @@ mod tests {
                 step_tolerance: 1e-14,
                 ..LmConfig::default()
             },
+            loop_gap: size,
         })
     }
 
@@ -622,6 +807,99 @@ mod tests {
                 assert!(removal.landmarks.contains(&id), "landmark {id} retired");
                 assert!(!b.states.landmarks.contains_key(&s));
             }
+        }
+    }
+
+    fn keeping_the_map(size: usize) -> Backend {
+        let mut b = backend(size, true, Retire::Anchored);
+        b.settings.horizon = Horizon::MapWindow {
+            size,
+            fej: true,
+            max_landmarks: None,
+        };
+        b
+    }
+
+    #[test]
+    fn a_landmark_seen_again_keeps_its_state_only_in_the_map_keeping_window() {
+        for keeps in [true, false] {
+            let mut b = if keeps {
+                keeping_the_map(3)
+            } else {
+                backend(3, true, Retire::Anchored)
+            };
+            for k in 0..9 {
+                step(&mut b, k);
+                b.shrink();
+            }
+            // Landmark 0 was last seen from pose 4 and left window_prior's window with pose
+            // 0, its anchor; it is observed again at step 9.
+            let id = 0u32;
+            assert!((5..9).all(|k| !observations(k).iter().any(|o| o.id == id)));
+            let before = b.active.get(&id).copied();
+            let closures = b.add_pose(
+                9,
+                truth(9),
+                &[Observation {
+                    id,
+                    z: observe(&truth(9), &landmark(id)),
+                }],
+                None,
+                &BTreeMap::new(),
+            );
+            let after = b.active[&id];
+            if keeps {
+                assert_eq!(before, Some(after), "the map keeps landmark 0's state");
+                assert!(b.map_prior.contains(Key::Landmark(after)));
+                assert_eq!(
+                    closures,
+                    [LoopClosure {
+                        landmark: id,
+                        unseen_steps: 5
+                    }]
+                );
+            } else {
+                assert_eq!(before, None, "window_prior marginalised it with pose 0");
+                assert!(!b.map_prior.contains(Key::Landmark(after)));
+                assert!(closures.is_empty(), "a new state closes no loop");
+            }
+        }
+    }
+
+    #[test]
+    fn the_map_keeping_window_marginalises_only_poses() {
+        let mut b = keeping_the_map(3);
+        let mut landmarks = BTreeSet::new();
+        for k in 0..6 {
+            step(&mut b, k);
+            landmarks.extend(observations(k).iter().map(|o| o.id));
+            let removal = b.shrink();
+            if k >= 3 {
+                let r = removal.expect("one pose leaves per step");
+                assert_eq!(r.pose, k - 3);
+                assert!(r.landmarks.is_empty(), "no budget: no landmark leaves");
+            }
+        }
+        let kept: BTreeSet<u32> = b.active.keys().copied().collect();
+        assert_eq!(kept, landmarks, "every landmark ever seen is a state");
+        assert_eq!(b.states.poses.len(), 3);
+        // Without odometry no marginalised factor reaches a window pose: the prior holds the
+        // map only.
+        assert!(b
+            .map_prior
+            .keys()
+            .iter()
+            .all(|k| matches!(k, Key::Landmark(_))));
+        // Landmarks no window pose observes are in the prior and follow the solve.
+        let report = step(&mut b, 6);
+        assert!(!report.stop.is_failure(), "{report:?}");
+        let cov = b.covariances(true);
+        for s in b.states.landmarks.keys() {
+            let c = cov.landmarks[s].expect("every map landmark has a covariance");
+            assert!(
+                c[(0, 0)] > 0.0 && c[(1, 1)] > 0.0,
+                "landmark state {s}: {c}"
+            );
         }
     }
 }

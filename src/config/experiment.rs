@@ -121,10 +121,14 @@ impl Experiment {
                 mode: def.mode,
                 window: def.window.unwrap_or(backend.window),
                 retire: def.retire.unwrap_or(def.mode.default_retire()),
+                max_landmarks: def.max_landmarks.or(backend.max_landmarks),
             });
         }
         match Mode::ALL.iter().find(|m| m.name() == name) {
-            Some(&mode) => Ok(Variant::builtin(mode, backend.window)),
+            Some(&mode) => Ok(Variant {
+                max_landmarks: backend.max_landmarks,
+                ..Variant::builtin(mode, backend.window)
+            }),
             None => {
                 let mut known: Vec<String> = Mode::ALL.iter().map(|m| m.name().into()).collect();
                 known.extend(self.config.variants.define.keys().cloned());
@@ -197,7 +201,8 @@ mod tests {
                 "frontend_only",
                 "full_batch",
                 "window_no_prior",
-                "window_prior"
+                "window_prior",
+                "window_map"
             ]
         );
         assert_eq!(e.output_dir(), PathBuf::from("runs/test"));

@@ -260,6 +260,10 @@ fn default_min_tracked() -> usize {
 pub struct BackendConfig {
     /// Number of poses in the sliding window.
     pub window: usize,
+    /// Map budget of the map-keeping windows: at most this many landmarks in the state;
+    /// beyond it the landmarks unseen longest are marginalised (default: the whole map).
+    #[serde(default)]
+    pub max_landmarks: Option<usize>,
     /// Standard deviations `[x, y, θ]` of the prior that anchors the first pose (the gauge).
     pub gauge_sigma: [f64; 3],
     #[serde(default)]
@@ -315,15 +319,22 @@ pub enum Mode {
     /// As `window_prior`, but the prior is re-linearised at the current estimate before
     /// every solve (no first-estimate Jacobians): the classic inconsistent scheme.
     WindowPriorNofej,
+    /// Sliding window that keeps its map: only poses are marginalised, landmarks stay (up to
+    /// `max_landmarks`), so revisits close loops.
+    WindowMap,
+    /// As `window_map`, every Jacobian at the current estimate (no FEJ).
+    WindowMapNofej,
 }
 
 impl Mode {
-    pub const ALL: [Mode; 5] = [
+    pub const ALL: [Mode; 7] = [
         Mode::FrontendOnly,
         Mode::FullBatch,
         Mode::WindowNoPrior,
         Mode::WindowPrior,
         Mode::WindowPriorNofej,
+        Mode::WindowMap,
+        Mode::WindowMapNofej,
     ];
 
     pub fn name(self) -> &'static str {
@@ -333,7 +344,14 @@ impl Mode {
             Mode::WindowNoPrior => "window_no_prior",
             Mode::WindowPrior => "window_prior",
             Mode::WindowPriorNofej => "window_prior_nofej",
+            Mode::WindowMap => "window_map",
+            Mode::WindowMapNofej => "window_map_nofej",
         }
+    }
+
+    /// Whether the mode keeps its map (and so has a map budget).
+    pub fn keeps_map(self) -> bool {
+        matches!(self, Mode::WindowMap | Mode::WindowMapNofej)
     }
 }
 
@@ -366,6 +384,8 @@ pub struct VariantDef {
     pub window: Option<usize>,
     /// Overrides which landmarks leave with the oldest pose (`window_no_prior` only).
     pub retire: Option<Retire>,
+    /// Overrides `backend.max_landmarks` (map-keeping modes only).
+    pub max_landmarks: Option<usize>,
 }
 
 /// A variant resolved against the experiment: its name and estimator settings.
@@ -375,16 +395,19 @@ pub struct Variant {
     pub mode: Mode,
     pub window: usize,
     pub retire: Retire,
+    /// Map budget of a map-keeping window (`None`: the whole map stays).
+    pub max_landmarks: Option<usize>,
 }
 
 impl Variant {
-    /// A built-in variant with the given window.
+    /// A built-in variant with the given window and no map budget.
     pub fn builtin(mode: Mode, window: usize) -> Self {
         Self {
             name: mode.name().to_string(),
             mode,
             window,
             retire: mode.default_retire(),
+            max_landmarks: None,
         }
     }
 }

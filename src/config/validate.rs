@@ -166,6 +166,9 @@ impl Experiment {
         if b.window < 2 {
             return Err(self.invalid("backend.window", format!("{} must be at least 2", b.window)));
         }
+        if b.max_landmarks == Some(0) {
+            return Err(self.invalid("backend.max_landmarks", "must be at least 1"));
+        }
         for (k, v) in b.gauge_sigma.iter().enumerate() {
             positive(&format!("backend.gauge_sigma[{k}]"), *v)?;
         }
@@ -182,6 +185,18 @@ impl Experiment {
                         format!("{w} must be at least 2"),
                     ));
                 }
+            }
+            if def.max_landmarks.is_some() && !def.mode.keeps_map() {
+                return Err(self.invalid(
+                    &format!("variants.define.{name}.max_landmarks"),
+                    "only a map-keeping variant (`window_map`, `window_map_nofej`) has a map budget",
+                ));
+            }
+            if def.max_landmarks == Some(0) {
+                return Err(self.invalid(
+                    &format!("variants.define.{name}.max_landmarks"),
+                    "must be at least 1",
+                ));
             }
             if def.retire.is_some() && def.mode != Mode::WindowNoPrior {
                 return Err(self.invalid(

@@ -5,7 +5,7 @@
 use super::columns::{
     covariances, row_major, xy, Arrows, BlockChunk, Entity, Lines, Points, Series, Strips, Time,
 };
-use super::{COVARIANCE, ESTIMATE, OBSERVATION, TRACKED, TRUTH, WINDOW};
+use super::{COVARIANCE, ESTIMATE, MAP, MAP_COVARIANCE, OBSERVATION, TRACKED, TRUTH, WINDOW};
 use crate::estimator::{Event, Snapshot};
 use crate::metrics::StepMetrics;
 use nalgebra::{Matrix2, SymmetricEigen};
@@ -66,6 +66,8 @@ pub(super) struct Block {
     pub(super) pose_covariance: Entity<Strips>,
     pub(super) window_landmarks: Entity<Points>,
     pub(super) landmark_covariance: Entity<Strips>,
+    pub(super) map_landmarks: Entity<Points>,
+    pub(super) map_covariance: Entity<Strips>,
     pub(super) tracked: Entity<Points>,
     pub(super) observations: Entity<Strips>,
     /// `metrics/<path>` by path.
@@ -127,6 +129,20 @@ impl Block {
             r(0.01),
         );
 
+        if let Some(map) = &s.map_landmarks {
+            let row = self.map_landmarks.row(t);
+            row.labelled(map.iter().map(|l| (l.id, &l.position)), MAP, r(0.07), false);
+            row.covariance.push_opt(covariances::<2, 4>(
+                map.iter().map(|l| l.covariance.as_ref()),
+            ));
+            self.map_covariance.row(t).row(
+                map.iter()
+                    .filter_map(|l| ellipse_points(&l.position, l.covariance.as_ref()?)),
+                MAP_COVARIANCE,
+                r(0.008),
+            );
+        }
+
         let row = self.tracked.row(t);
         row.labelled(
             s.tracked.iter().map(|(id, l)| (*id, l)),
@@ -178,6 +194,12 @@ impl Block {
             scalar("cost", r.chi2_after);
             scalar("iterations", r.iterations as f64);
         }
+        if let Some(n) = s.loop_closures {
+            scalar("loop_closures", n as f64);
+        }
+        if let Some(map) = &s.map_landmarks {
+            scalar("window/map_landmarks", map.len() as f64);
+        }
         scalar("window/poses", s.window_poses.len() as f64);
         scalar("window/landmarks", s.window_landmarks.len() as f64);
         if timing {
@@ -188,10 +210,37 @@ impl Block {
         }
     }
 
-    /// The log lines of one step's events.
+    /// The log lines of one step's events (its loop closures on one line).
     pub(super) fn events(&mut self, t: Time, s: &Snapshot) {
+        let closures: Vec<(u32, usize)> = s
+            .events
+            .iter()
+            .filter_map(|e| match e {
+                Event::LoopClosure {
+                    landmark,
+                    unseen_steps,
+                } => Some((*landmark, *unseen_steps)),
+                _ => None,
+            })
+            .collect();
+        if !closures.is_empty() {
+            let list: Vec<String> = closures
+                .iter()
+                .map(|(id, gap)| format!("{id} ({gap} steps)"))
+                .collect();
+            let row = self.log.row(t);
+            row.text.one(format!(
+                "step {}: loop closure: {} landmark{} seen again after more than the window: {}",
+                s.step,
+                closures.len(),
+                if closures.len() == 1 { "" } else { "s" },
+                list.join(", ")
+            ));
+            row.level.one(TextLogLevel::INFO);
+        }
         for e in &s.events {
             let (text, level) = match e {
+                Event::LoopClosure { .. } => continue,
                 Event::TrackingLost { tracked } => (
                     format!(
                         "step {}: tracking lost ({tracked} usable landmarks); kept the prediction",
@@ -243,6 +292,9 @@ impl Block {
             self.window_landmarks.take("world/window/landmarks".into()),
             self.landmark_covariance
                 .take("world/window/landmark_covariance".into()),
+            self.map_landmarks.take("world/map/landmarks".into()),
+            self.map_covariance
+                .take("world/map/landmark_covariance".into()),
             self.tracked.take("world/frontend/tracked".into()),
             self.observations.take("world/observations".into()),
             self.log.take("log".into()),

@@ -48,6 +48,9 @@ pub(crate) const WINDOW: [u8; 4] = [240, 140, 20, 255];
 pub(crate) const TRACKED: [u8; 4] = [220, 40, 60, 255];
 pub(crate) const OBSERVATION: [u8; 4] = [40, 170, 90, 150];
 pub(crate) const COVARIANCE: [u8; 4] = [200, 60, 200, 220];
+/// A map-keeping window's landmarks outside the window, and their ellipses.
+pub(crate) const MAP: [u8; 4] = [120, 80, 200, 255];
+pub(crate) const MAP_COVARIANCE: [u8; 4] = [120, 80, 200, 150];
 
 /// A colour per variant in comparisons.
 pub fn variant_color(index: usize) -> Color {

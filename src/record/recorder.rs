@@ -200,6 +200,8 @@ impl Recorder {
                 ("metrics/iterations", "LM iterations"),
                 ("metrics/nees/pose", "pose NEES"),
                 ("metrics/nees/landmarks", "landmark NEES"),
+                ("metrics/loop_closures", "loop closures"),
+                ("metrics/window/map_landmarks", "map landmarks"),
                 ("metrics/window/poses", "window poses"),
                 ("metrics/window/landmarks", "window landmarks"),
                 ("metrics/time/step_ms", "step"),

@@ -87,6 +87,23 @@ impl States {
         self.landmarks[&k]
     }
 
+    /// Sets one state from a flat value (see [`States::value`]); a key without a state is
+    /// ignored.
+    pub fn set_value(&mut self, key: Key, v: &DVector<f64>) {
+        match key {
+            Key::Pose(k) => {
+                if let Some(p) = self.poses.get_mut(&k) {
+                    *p = Pose2::new(v[0], v[1], v[2]);
+                }
+            }
+            Key::Landmark(k) => {
+                if let Some(l) = self.landmarks.get_mut(&k) {
+                    *l = Vector2::new(v[0], v[1]);
+                }
+            }
+        }
+    }
+
     /// `x ⊞ δ` for one state, `delta` holding `key.dim()` values.
     pub fn retract(&mut self, key: Key, delta: &[f64]) {
         match key {
@@ -234,9 +251,21 @@ pub struct LinearPrior {
     pub x_lin: Vec<DVector<f64>>,
     pub jacobian: DMatrix<f64>,
     pub r0: DVector<f64>,
+    /// `(JᵀJ, Jᵀr₀)` when kept: the normal equations then take the information matrix as it
+    /// is instead of multiplying the Jacobian out block by block at every iteration, which
+    /// is what a prior over hundreds of landmarks needs.
+    pub information: Option<(DMatrix<f64>, DVector<f64>)>,
 }
 
 impl LinearPrior {
+    /// Keeps `(JᵀJ, Jᵀr₀)` for the normal equations.
+    pub fn with_information(mut self) -> Self {
+        let jt = self.jacobian.transpose();
+        let h = &jt * &self.jacobian;
+        self.information = Some((0.5 * (&h + h.transpose()), jt * &self.r0));
+        self
+    }
+
     pub fn dim(&self) -> usize {
         self.keys.iter().map(|k| k.dim()).sum()
     }
@@ -496,6 +525,7 @@ mod tests {
         let jacobian = DMatrix::from_fn(5, 5, |i, j| ((i * 5 + j) as f64 * 0.37).sin());
         let r0 = DVector::from_vec(vec![0.1, -0.2, 0.3, 0.0, 0.5]);
         let f = Factor::Linear(LinearPrior {
+            information: None,
             keys,
             x_lin,
             jacobian,

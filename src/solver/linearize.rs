@@ -13,19 +13,23 @@ use std::collections::{BTreeMap, BTreeSet};
 
 /// Position of every free state in the stacked tangent vector.
 ///
-/// Keys are ordered poses first, landmarks last; `structured` records whether the landmarks
-/// can be eliminated by the Schur complement (no factor couples two of them).
+/// Keys are ordered poses first, then the landmarks a factor other than an observation
+/// touches (a prior over the map couples them), then the other landmarks; `structured`
+/// records whether the landmarks after the leading run (`pose_dim`, poses and coupled
+/// landmarks) can be eliminated by the Schur complement.
 #[derive(Debug, Clone, Default)]
 pub struct Ordering {
     pub offsets: BTreeMap<Key, usize>,
     pub dim: usize,
-    /// Dimension of the leading run of poses.
+    /// Dimension of the leading run kept in the reduced system: the poses, and the landmarks
+    /// that a prior couples.
     pub pose_dim: usize,
     pub structured: bool,
 }
 
 impl Ordering {
-    /// Free keys touched by `factors`, in key order (poses, then landmarks).
+    /// Free keys touched by `factors`: poses, landmarks that a non-observation factor (a
+    /// prior) touches, other landmarks, each in key order.
     pub fn new(factors: &[&Factor], fixed: &BTreeSet<Key>) -> Self {
         let mut keys: Vec<Key> = Vec::with_capacity(2 * factors.len());
         for f in factors {
@@ -41,7 +45,25 @@ impl Ordering {
         keys.sort_unstable();
         keys.dedup();
         keys.retain(|k| !fixed.contains(k));
-        Self::from_keys(keys, factors)
+        let coupled: BTreeSet<Key> = factors
+            .iter()
+            .filter(|f| !matches!(f, Factor::Observation(_) | Factor::Odometry(_)))
+            .flat_map(|f| f.keys())
+            .filter(|k| matches!(k, Key::Landmark(_)))
+            .collect();
+        if coupled.is_empty() {
+            return Self::from_keys(keys, factors);
+        }
+        // Coupled landmarks join the poses in the reduced system.
+        let (mut lead, rest): (Vec<Key>, Vec<Key>) = keys
+            .into_iter()
+            .partition(|k| matches!(k, Key::Pose(_)) || coupled.contains(k));
+        let reduced: usize = lead.iter().map(|k| k.dim()).sum();
+        lead.extend(rest);
+        let mut ordering = Self::from_keys(lead, factors);
+        ordering.pose_dim = reduced;
+        ordering.structured = true;
+        ordering
     }
 
     /// The given keys in the given order.
@@ -140,6 +162,22 @@ pub fn normal_equations_fej(
             );
             ne.add_pose_pair(oa, ob, &ja, &jb, &r);
             continue;
+        }
+        if let Factor::Linear(p) = f {
+            if let Some((h, g0)) = &p.information {
+                // A prior that keeps its information: H as it is, g = H δ + Jᵀr₀.
+                let g = h * p.delta(states) + g0;
+                let mut at = Vec::with_capacity(p.keys.len());
+                let mut o = 0;
+                for k in &p.keys {
+                    if let Some(&ne_offset) = ordering.offsets.get(k) {
+                        at.push((ne_offset, o, k.dim()));
+                    }
+                    o += k.dim();
+                }
+                ne.add_information(&at, h, &g);
+                continue;
+            }
         }
         // The few other factors (priors): Jacobians at the linearisation points of their own
         // keys.

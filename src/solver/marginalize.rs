@@ -112,6 +112,7 @@ pub fn marginalize_fej(
         x_lin,
         jacobian,
         r0,
+        information: None,
     };
     let shift = &prior.jacobian * prior.delta(states);
     prior.r0 -= shift;
@@ -158,6 +159,7 @@ mod tests {
                 x_lin,
                 jacobian,
                 r0,
+                information: None,
             }));
         };
         linear(vec![Key::Landmark(0)], &mut factors);

@@ -17,8 +17,8 @@ mod marginalize;
 mod normal_equations;
 
 pub use factors::{
-    diagonal_sqrt_info3, Factor, FactorKind, Key, LinearizationPoints, ObservationFactor,
-    OdometryFactor, PosePriorFactor, States,
+    diagonal_sqrt_info3, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,
+    ObservationFactor, OdometryFactor, PosePriorFactor, States,
 };
 pub use linearize::{normal_equations, normal_equations_fej, Ordering};
 pub use lm::{levenberg_marquardt, levenberg_marquardt_fej, SolveReport, Stop};

@@ -28,7 +28,8 @@ const DENSE_MAX_DIM: usize = 300;
 /// Smallest damping scale of a state.
 const DAMPING_FLOOR: f64 = 1e-9;
 
-/// One landmark's blocks: `H_jj`, `g_j`, and `H_pj` for every pose that observes it.
+/// One eliminated landmark's blocks: `H_jj`, `g_j`, and `H_pj` for every pose that observes
+/// it, by the pose's offset in the reduced system.
 #[derive(Clone, Default)]
 struct LandmarkBlock {
     hll: Matrix2<f64>,
@@ -36,13 +37,18 @@ struct LandmarkBlock {
     cross: Vec<(usize, Matrix3x2<f64>)>,
 }
 
-/// Adds `block` at pose block `(a, b)` of a dense symmetric matrix and its transpose at
-/// `(b, a)`.
-fn add_dense(m: &mut DMatrix<f64>, a: usize, b: usize, block: &Matrix3<f64>) {
-    let mut v = m.fixed_view_mut::<3, 3>(3 * a, 3 * b);
+/// Adds the `R × C` `block` at offsets `(a, b)` of a dense symmetric matrix and its
+/// transpose at `(b, a)` (once on the diagonal, `a == b`).
+fn add_dense<const R: usize, const C: usize>(
+    m: &mut DMatrix<f64>,
+    a: usize,
+    b: usize,
+    block: &nalgebra::SMatrix<f64, R, C>,
+) {
+    let mut v = m.fixed_view_mut::<R, C>(a, b);
     v += block;
     if a != b {
-        let mut w = m.fixed_view_mut::<3, 3>(3 * b, 3 * a);
+        let mut w = m.fixed_view_mut::<C, R>(b, a);
         w += block.transpose();
     }
 }
@@ -126,12 +132,12 @@ enum FactorizationKind {
 }
 
 impl NormalEquations {
-    /// Normal equations over `pose_dim` pose dimensions followed by `dim − pose_dim`
-    /// landmark dimensions; `structured` is false when some factor couples landmarks.
+    /// Normal equations over a reduced part of `pose_dim` dimensions (the poses, and any
+    /// landmarks a prior couples) followed by `dim − pose_dim` dimensions of landmarks that
+    /// only observations touch, eliminated by the Schur complement; `structured` is false when
+    /// that split does not hold (then the whole system goes to the sparse Cholesky).
     pub fn new(dim: usize, pose_dim: usize, structured: bool) -> Self {
-        debug_assert!(
-            !structured || (pose_dim.is_multiple_of(3) && (dim - pose_dim).is_multiple_of(2))
-        );
+        debug_assert!(!structured || (dim - pose_dim).is_multiple_of(2));
         // Schur elimination only while the reduced system is small enough to be dense.
         let storage = if structured && pose_dim <= DENSE_MAX_DIM {
             Storage::Schur {
@@ -174,22 +180,25 @@ impl NormalEquations {
                 g.add(row, col, block.nrows(), block.ncols(), |i, j| block[(i, j)])
             }
             Storage::Schur { poses, landmarks } => match (row < pd, col < pd) {
-                (true, true) => add_dense(
-                    poses,
-                    row / 3,
-                    col / 3,
-                    &Matrix3::from_fn(|i, j| block[(i, j)]),
-                ),
+                (true, true) => {
+                    let (r, c) = (block.nrows(), block.ncols());
+                    let mut v = poses.view_mut((row, col), (r, c));
+                    v += block;
+                    if row != col {
+                        let mut w = poses.view_mut((col, row), (c, r));
+                        w += block.transpose();
+                    }
+                }
                 (true, false) => add_cross(
                     landmarks,
                     (col - pd) / 2,
-                    row / 3,
+                    row,
                     Matrix3x2::from_fn(|i, j| block[(i, j)]),
                 ),
                 (false, true) => add_cross(
                     landmarks,
                     (row - pd) / 2,
-                    col / 3,
+                    col,
                     Matrix3x2::from_fn(|i, j| block[(j, i)]),
                 ),
                 (false, false) => {
@@ -200,6 +209,42 @@ impl NormalEquations {
                     landmarks[(row - pd) / 2].hll += Matrix2::from_fn(|i, j| block[(i, j)]);
                 }
             },
+        }
+    }
+
+    /// Adds a dense information matrix `h` and gradient `g` over blocks `(offset here, offset
+    /// in h and g, size)`, in one pass without forming a block at a time.
+    pub fn add_information(
+        &mut self,
+        at: &[(usize, usize, usize)],
+        h: &DMatrix<f64>,
+        g: &DVector<f64>,
+    ) {
+        let pd = self.pose_dim;
+        for &(o, p, n) in at {
+            self.add_gradient(o, &g.as_slice()[p..p + n]);
+        }
+        for (x, &(oa, pa, na)) in at.iter().enumerate() {
+            for &(ob, pb, nb) in &at[x..] {
+                match &mut self.storage {
+                    Storage::General(gen) => gen.add(oa, ob, na, nb, |i, j| h[(pa + i, pb + j)]),
+                    Storage::Schur { poses, .. } if oa < pd && ob < pd => {
+                        for j in 0..nb {
+                            for i in 0..na {
+                                let v = h[(pa + i, pb + j)];
+                                poses[(oa + i, ob + j)] += v;
+                                if oa != ob {
+                                    poses[(ob + j, oa + i)] += v;
+                                }
+                            }
+                        }
+                    }
+                    Storage::Schur { .. } => {
+                        let block = h.view((pa, pb), (na, nb)).into_owned();
+                        self.add_hessian_block(oa, ob, &block);
+                    }
+                }
+            }
         }
     }
 
@@ -216,11 +261,22 @@ impl NormalEquations {
         let pd = self.pose_dim;
         if let Storage::Schur { poses, landmarks } = &mut self.storage {
             if let Some(po) = pose {
-                add_dense(poses, po / 3, po / 3, &(jp.transpose() * jp));
+                add_dense(poses, po, po, &(jp.transpose() * jp));
                 let gp = jp.transpose() * r;
                 for i in 0..3 {
                     self.gradient[po + i] += gp[i];
                 }
+            }
+            if let Some(lo) = landmark.filter(|&lo| lo < pd) {
+                // A landmark a prior couples: kept in the reduced system.
+                let gl = jl.transpose() * r;
+                add_dense(poses, lo, lo, &(jl.transpose() * jl));
+                self.gradient[lo] += gl.x;
+                self.gradient[lo + 1] += gl.y;
+                if let Some(po) = pose {
+                    add_dense(poses, po, lo, &(jp.transpose() * jl));
+                }
+                return;
             }
             if let Some(lo) = landmark {
                 let j = (lo - pd) / 2;
@@ -230,7 +286,7 @@ impl NormalEquations {
                 self.gradient[lo] += gl.x;
                 self.gradient[lo + 1] += gl.y;
                 if let Some(po) = pose {
-                    add_cross(landmarks, j, po / 3, jp.transpose() * jl);
+                    add_cross(landmarks, j, po, jp.transpose() * jl);
                 }
             }
             return;
@@ -280,7 +336,7 @@ impl NormalEquations {
                 match &mut self.storage {
                     Storage::Schur { poses, .. } => {
                         debug_assert!(oa < self.pose_dim && ob < self.pose_dim);
-                        add_dense(poses, oa / 3, ob / 3, &h);
+                        add_dense(poses, oa, ob, &h);
                     }
                     Storage::General(g) => g.add(oa, ob, 3, 3, |i, j| h[(i, j)]),
                 }
@@ -320,8 +376,8 @@ impl NormalEquations {
                     let o = pd + 2 * j;
                     h.fixed_view_mut::<2, 2>(o, o).copy_from(&l.hll);
                     for (a, w) in &l.cross {
-                        h.fixed_view_mut::<3, 2>(3 * a, o).copy_from(w);
-                        h.fixed_view_mut::<2, 3>(o, 3 * a).copy_from(&w.transpose());
+                        h.fixed_view_mut::<3, 2>(*a, o).copy_from(w);
+                        h.fixed_view_mut::<2, 3>(o, *a).copy_from(&w.transpose());
                     }
                 }
             }
@@ -420,7 +476,7 @@ impl NormalEquations {
                     for (a, w) in &l.cross {
                         let v = w * t;
                         for i in 0..3 {
-                            rhs[3 * a + i] -= v[i];
+                            rhs[a + i] -= v[i];
                         }
                     }
                 }
@@ -431,7 +487,7 @@ impl NormalEquations {
                 for (j, (l, ai)) in landmarks.iter().zip(inv).enumerate() {
                     let mut bj = Vector2::new(b[pd + 2 * j], b[pd + 2 * j + 1]);
                     for (a, w) in &l.cross {
-                        bj -= w.transpose() * x.fixed_rows::<3>(3 * a);
+                        bj -= w.transpose() * x.fixed_rows::<3>(*a);
                     }
                     let xj = ai * bj;
                     x[pd + 2 * j] = xj.x;
@@ -445,6 +501,25 @@ impl NormalEquations {
         }
     }
 
+    /// The block of `H⁻¹` over the dimensions `dims` (in that order, rows and columns), from
+    /// one solve per dimension; `None` if `H` is singular.
+    pub fn covariance_columns(&self, dims: &[usize]) -> Option<DMatrix<f64>> {
+        let f = self.factorize(0.0, &mut SymbolicCache::default())?;
+        let mut out = DMatrix::zeros(dims.len(), dims.len());
+        let mut e = DVector::zeros(self.dim);
+        for (c, &d) in dims.iter().enumerate() {
+            e[d] = 1.0;
+            let x = self.solve_with(&f, &e);
+            e[d] = 0.0;
+            for (r, &i) in dims.iter().enumerate() {
+                out[(r, c)] = x[i];
+            }
+        }
+        out.iter()
+            .all(|v| v.is_finite())
+            .then(|| 0.5 * (&out + out.transpose()))
+    }
+
     /// Diagonal blocks of `H⁻¹` for the given `(offset, size)` ranges; `None` if `H` is
     /// singular.
     pub fn covariance_blocks(&self, ranges: &[(usize, usize)]) -> Option<Vec<DMatrix<f64>>> {
@@ -452,27 +527,32 @@ impl NormalEquations {
         let pd = self.pose_dim;
         let out: Vec<DMatrix<f64>> = match (&f.inner, &self.storage) {
             (FactorizationKind::Schur { reduced, inv }, Storage::Schur { landmarks, .. }) => {
-                // Poses whose rows of S⁻¹ are needed: requested poses and the observers of
-                // requested landmarks.
-                let mut needed: Vec<usize> = Vec::new();
-                for &(o, _) in ranges {
+                // Blocks of the reduced system whose columns of S⁻¹ are needed, by offset and
+                // size: the requested ones, and the observers of requested landmarks.
+                let mut needed: Vec<(usize, usize)> = Vec::new();
+                for &(o, n) in ranges {
                     if o < pd {
-                        needed.push(o / 3);
+                        needed.push((o, n));
                     } else {
-                        needed.extend(landmarks[(o - pd) / 2].cross.iter().map(|(a, _)| *a));
+                        needed.extend(landmarks[(o - pd) / 2].cross.iter().map(|(a, _)| (*a, 3)));
                     }
                 }
                 needed.sort_unstable();
                 needed.dedup();
-                let col: HashMap<usize, usize> =
-                    needed.iter().enumerate().map(|(i, &a)| (a, i)).collect();
-                // Columns of S⁻¹ for the needed poses: S X = E.
+                // Column of S⁻¹'s extract where each needed block starts.
+                let mut col: HashMap<usize, usize> = HashMap::new();
+                let mut width = 0;
+                for &(a, n) in &needed {
+                    col.insert(a, width);
+                    width += n;
+                }
+                // Columns of S⁻¹ for the needed blocks: S X = E.
                 let sinv = match reduced {
                     Some(c) if !needed.is_empty() => {
-                        let mut e = DMatrix::zeros(pd, 3 * needed.len());
-                        for (i, &a) in needed.iter().enumerate() {
-                            for k in 0..3 {
-                                e[(3 * a + k, 3 * i + k)] = 1.0;
+                        let mut e = DMatrix::zeros(pd, width);
+                        for &(a, n) in &needed {
+                            for k in 0..n {
+                                e[(a + k, col[&a] + k)] = 1.0;
                             }
                         }
                         c.solve(&e)
@@ -483,8 +563,7 @@ impl NormalEquations {
                     .iter()
                     .map(|&(o, n)| {
                         if o < pd {
-                            let i = col[&(o / 3)];
-                            sinv.view((o, 3 * i), (n, n)).into_owned()
+                            sinv.view((o, col[&o]), (n, n)).into_owned()
                         } else {
                             // Σ_jj = A⁻¹ + A⁻¹ H_jp S⁻¹ H_pj A⁻¹
                             let j = (o - pd) / 2;
@@ -494,7 +573,7 @@ impl NormalEquations {
                             for (a, wa) in cross {
                                 for (b, wb) in cross {
                                     let block: Matrix3<f64> =
-                                        sinv.fixed_view::<3, 3>(3 * a, 3 * col[b]).into_owned();
+                                        sinv.fixed_view::<3, 3>(*a, col[b]).into_owned();
                                     m += wa.transpose() * block * wb;
                                 }
                             }
