@@ -300,15 +300,6 @@ pub struct Linearized {
 }
 
 impl Factor {
-    pub fn kind(&self) -> FactorKind {
-        match self {
-            Factor::Observation(_) => FactorKind::Observation,
-            Factor::Odometry(_) => FactorKind::Odometry,
-            Factor::PosePrior(_) => FactorKind::Gauge,
-            Factor::Linear(_) => FactorKind::Prior,
-        }
-    }
-
     pub fn keys(&self) -> Vec<Key> {
         match self {
             Factor::Observation(f) => vec![Key::Pose(f.pose), Key::Landmark(f.landmark)],

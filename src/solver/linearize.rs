@@ -5,10 +5,9 @@
 //! With first-estimate Jacobians, the states that carry a linearisation point have every
 //! Jacobian evaluated there while the residuals use the current values.
 
-use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
+use super::factors::{Factor, Key, LinearizationPoints, States};
 use super::normal_equations::NormalEquations;
-use crate::geometry::Pose2;
-use nalgebra::Vector2;
+use super::problem::Problem;
 use std::collections::{BTreeMap, BTreeSet};
 
 /// Position of every free state in the stacked tangent vector.
@@ -100,20 +99,6 @@ impl Ordering {
     }
 }
 
-/// χ² of all factors.
-pub fn chi2(states: &States, factors: &[&Factor]) -> f64 {
-    factors.iter().map(|f| f.chi2(states)).sum()
-}
-
-/// χ² by factor kind.
-pub fn chi2_by_kind(states: &States, factors: &[&Factor]) -> BTreeMap<FactorKind, f64> {
-    let mut out = BTreeMap::new();
-    for f in factors {
-        *out.entry(f.kind()).or_insert(0.0) += f.chi2(states);
-    }
-    out
-}
-
 /// Accumulates `H` and `g` of `factors` at `states` over the free keys of `ordering`.
 pub fn normal_equations(
     states: &States,
@@ -131,101 +116,16 @@ pub fn normal_equations_fej(
     ordering: &Ordering,
     points: &LinearizationPoints,
 ) -> NormalEquations {
-    let mut ne = NormalEquations::new(ordering.dim, ordering.pose_dim, ordering.structured);
-    for f in factors {
-        if let Factor::Observation(o) = f {
-            let po = ordering.offsets.get(&Key::Pose(o.pose)).copied();
-            let lo = ordering.offsets.get(&Key::Landmark(o.landmark)).copied();
-            if po.is_none() && lo.is_none() {
-                continue;
-            }
-            let (pose, l) = (states.pose(o.pose), states.landmark(o.landmark));
-            let r = o.residual_at(&pose, &l);
-            let (jp, jl) = o.jacobians_at(
-                &jacobian_pose(points, o.pose, pose),
-                &jacobian_landmark(points, o.landmark, l),
-            );
-            ne.add_observation(po, lo, &jp, &jl, &r);
-            continue;
-        }
-        if let Factor::Odometry(o) = f {
-            let oa = ordering.offsets.get(&Key::Pose(o.from)).copied();
-            let ob = ordering.offsets.get(&Key::Pose(o.to)).copied();
-            if oa.is_none() && ob.is_none() {
-                continue;
-            }
-            let (a, b) = (states.pose(o.from), states.pose(o.to));
-            let r = o.residual_at(&a, &b);
-            let (ja, jb) = o.whitened_jacobians_at(
-                &jacobian_pose(points, o.from, a),
-                &jacobian_pose(points, o.to, b),
-            );
-            ne.add_pose_pair(oa, ob, &ja, &jb, &r);
-            continue;
-        }
-        if let Factor::Linear(p) = f {
-            if let Some((h, g0)) = &p.information {
-                // A prior that keeps its information: H as it is, g = H δ + Jᵀr₀.
-                let g = h * p.delta(states) + g0;
-                let mut at = Vec::with_capacity(p.keys.len());
-                let mut o = 0;
-                for k in &p.keys {
-                    if let Some(&ne_offset) = ordering.offsets.get(k) {
-                        at.push((ne_offset, o, k.dim()));
-                    }
-                    o += k.dim();
-                }
-                ne.add_information(&at, h, &g);
-                continue;
-            }
-        }
-        // The few other factors (priors): Jacobians at the linearisation points of their own
-        // keys.
-        let own;
-        let js = if points.is_empty() {
-            states
-        } else {
-            own = states.restricted(&f.keys()).with_points(points);
-            &own
-        };
-        let lin = f.linearize_at(states, js);
-        let free: Vec<_> = lin
-            .jacobians
-            .iter()
-            .filter_map(|(k, j)| ordering.offsets.get(k).map(|&o| (o, j)))
-            .collect();
-        for (a, &(oa, ja)) in free.iter().enumerate() {
-            ne.add_gradient(oa, (ja.transpose() * &lin.residual).as_slice());
-            for &(ob, jb) in &free[a..] {
-                ne.add_hessian_block(oa, ob, &(ja.transpose() * jb));
-            }
-        }
-    }
+    let (problem, values) = Problem::with_ordering(states, factors, ordering.clone(), points);
+    let mut ne = problem.new_normal_equations();
+    problem.normal_equations(&values, &mut ne);
     ne
-}
-
-/// Where the Jacobians of pose `id` are evaluated: its first-estimate point if it has one,
-/// else its current value.
-fn jacobian_pose(points: &LinearizationPoints, id: usize, current: Pose2) -> Pose2 {
-    points
-        .get(&Key::Pose(id))
-        .map_or(current, |v| Pose2::new(v[0], v[1], v[2]))
-}
-
-/// As [`jacobian_pose`], for landmark `id`.
-fn jacobian_landmark(
-    points: &LinearizationPoints,
-    id: usize,
-    current: Vector2<f64>,
-) -> Vector2<f64> {
-    points
-        .get(&Key::Landmark(id))
-        .map_or(current, |v| Vector2::new(v[0], v[1]))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Pose2;
     use crate::solver::factors::{isotropic_sqrt_info2, ObservationFactor};
     use approx::assert_relative_eq;
     use nalgebra::{Matrix3, Vector2};

@@ -17,7 +17,7 @@
 
 use super::cholesky::SymbolicCache;
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
-use super::linearize::{chi2, chi2_by_kind, normal_equations_fej, Ordering};
+use super::problem::{Problem, Values};
 use crate::config::LmConfig;
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -56,21 +56,6 @@ pub struct SolveReport {
     pub stop: Stop,
 }
 
-fn apply_step(states: &mut States, ordering: &Ordering, delta: &[f64]) {
-    for (&k, &o) in &ordering.offsets {
-        states.retract(k, &delta[o..o + k.dim()]);
-    }
-}
-
-fn state_norm(states: &States, ordering: &Ordering) -> f64 {
-    ordering
-        .offsets
-        .keys()
-        .map(|&k| states.value(k).norm_squared())
-        .sum::<f64>()
-        .sqrt()
-}
-
 /// Minimises `Σ ‖rᵢ‖²` over the states that are not `fixed`, in place.
 pub fn levenberg_marquardt(
     states: &mut States,
@@ -81,7 +66,8 @@ pub fn levenberg_marquardt(
     levenberg_marquardt_fej(states, factors, fixed, cfg, &LinearizationPoints::new())
 }
 
-/// As [`levenberg_marquardt`], with first-estimate Jacobians for the keys in `points`.
+/// As [`levenberg_marquardt`], with first-estimate Jacobians for the keys in `points`. The
+/// factors are compiled once ([`Problem`]); the iterations run on contiguous states.
 pub fn levenberg_marquardt_fej(
     states: &mut States,
     factors: &[&Factor],
@@ -89,10 +75,11 @@ pub fn levenberg_marquardt_fej(
     cfg: &LmConfig,
     points: &LinearizationPoints,
 ) -> SolveReport {
-    let ordering = Ordering::new(factors, fixed);
-    let chi2_before = chi2(states, factors);
-    let finish = |states: &States, iterations: usize, stop: Stop| {
-        let by_kind = chi2_by_kind(states, factors);
+    let (problem, mut values) = Problem::new(states, factors, fixed, points);
+    let chi2_before = problem.chi2(&values);
+    let finish = |values: &Values, states: &mut States, iterations: usize, stop: Stop| {
+        problem.write_back(values, states);
+        let by_kind = problem.chi2_by_kind(values);
         SolveReport {
             chi2_before,
             chi2_after: by_kind.values().sum(),
@@ -101,19 +88,22 @@ pub fn levenberg_marquardt_fej(
             stop,
         }
     };
-    if ordering.dim == 0 {
-        return finish(states, 0, Stop::NoVariables);
+    if problem.ordering.dim == 0 {
+        return finish(&values, states, 0, Stop::NoVariables);
     }
     if !chi2_before.is_finite() {
         return finish(
+            &values,
             states,
             0,
             Stop::Failed("the initial cost is not finite".into()),
         );
     }
 
-    let mut ne = normal_equations_fej(states, factors, &ordering, points);
+    let mut ne = problem.new_normal_equations();
+    problem.normal_equations(&values, &mut ne);
     let mut cache = SymbolicCache::default();
+    let mut candidate = values.clone();
     let mut cost = 0.5 * chi2_before;
     let mut mu = cfg.initial_damping;
     let mut nu = 2.0;
@@ -125,6 +115,7 @@ pub fn levenberg_marquardt_fej(
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
                 return finish(
+                    &values,
                     states,
                     iterations,
                     Stop::Failed("the damped system is singular".into()),
@@ -133,13 +124,13 @@ pub fn levenberg_marquardt_fej(
             continue;
         };
         let step_norm = delta.norm();
-        let x_norm = state_norm(states, &ordering);
+        let x_norm = problem.state_norm(&values);
         if step_norm <= cfg.step_tolerance * (x_norm + cfg.step_tolerance) {
-            return finish(states, iterations, Stop::StepConverged);
+            return finish(&values, states, iterations, Stop::StepConverged);
         }
-        let mut candidate = states.clone();
-        apply_step(&mut candidate, &ordering, delta.as_slice());
-        let new_cost = 0.5 * chi2(&candidate, factors);
+        candidate.clone_from(&values);
+        problem.retract(&mut candidate, delta.as_slice());
+        let new_cost = 0.5 * problem.chi2(&candidate);
         let d = nalgebra::DVector::from_vec(ne.damping_diagonal());
         let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - ne.gradient()));
         let rho = if predicted > 0.0 {
@@ -149,19 +140,20 @@ pub fn levenberg_marquardt_fej(
         };
         if new_cost.is_finite() && rho > 0.0 {
             let decrease = cost - new_cost;
-            *states = candidate;
+            std::mem::swap(&mut values, &mut candidate);
             cost = new_cost;
             mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
             nu = 2.0;
             if decrease <= cfg.relative_cost_tolerance * (cost + decrease) {
-                return finish(states, iterations, Stop::CostConverged);
+                return finish(&values, states, iterations, Stop::CostConverged);
             }
-            ne = normal_equations_fej(states, factors, &ordering, points);
+            problem.normal_equations(&values, &mut ne);
         } else {
             mu *= nu;
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
                 return finish(
+                    &values,
                     states,
                     iterations,
                     Stop::Failed("no step lowers the cost".into()),
@@ -169,7 +161,7 @@ pub fn levenberg_marquardt_fej(
             }
         }
     }
-    finish(states, iterations, Stop::MaxIterations)
+    finish(&values, states, iterations, Stop::MaxIterations)
 }
 
 #[cfg(test)]

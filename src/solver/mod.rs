@@ -15,6 +15,7 @@ mod linearize;
 mod lm;
 mod marginalize;
 mod normal_equations;
+mod problem;
 
 pub use factors::{
     diagonal_sqrt_info3, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,

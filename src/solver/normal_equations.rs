@@ -155,6 +155,25 @@ impl NormalEquations {
         }
     }
 
+    /// Zeroes `H` and `g`, keeping the storage for the next linearisation.
+    pub fn clear(&mut self) {
+        self.gradient.fill(0.0);
+        match &mut self.storage {
+            Storage::Schur { poses, landmarks } => {
+                poses.fill(0.0);
+                for l in landmarks {
+                    l.hll = Matrix2::zeros();
+                    l.g = Vector2::zeros();
+                    l.cross.clear();
+                }
+            }
+            Storage::General(g) => {
+                g.triplets.clear();
+                g.diag.fill(0.0);
+            }
+        }
+    }
+
     pub fn gradient(&self) -> &DVector<f64> {
         &self.gradient
     }

@@ -1,0 +1,58 @@
+//! Heap allocations per estimator step, counted by a global allocator: what a step costs
+//! beyond arithmetic. `cargo bench --bench allocations`.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn main() {
+    for (file, variant) in [
+        ("experiments/seed.toml", "frontend_only"),
+        ("experiments/seed.toml", "window_prior"),
+        ("experiments/seed.toml", "window_map"),
+        ("experiments/victoria_park.toml", "window_prior"),
+        ("experiments/victoria_park.toml", "window_map"),
+    ] {
+        let mut e = swslam::Experiment::load(Path::new(file)).unwrap();
+        if file.contains("victoria") {
+            if let Some(d) = e.config.dataset.as_mut() {
+                d.max_steps = Some(2000);
+            }
+        }
+        let (source, _) = swslam::load_source(&mut e, true).unwrap();
+        let v = e.variant(variant).unwrap();
+        let mut estimator = swslam::Estimator::new(&e.config, &v);
+        let n = source.steps.len();
+        let warm = n / 2;
+        for s in &source.steps[..warm] {
+            std::hint::black_box(estimator.step(s));
+        }
+        let before = ALLOCATIONS.load(Ordering::Relaxed);
+        for s in &source.steps[warm..] {
+            std::hint::black_box(estimator.step(s));
+        }
+        let per_step = (ALLOCATIONS.load(Ordering::Relaxed) - before) as f64 / (n - warm) as f64;
+        println!("{file} {variant}: {per_step:.1} allocations per step over steps {warm}..{n}");
+    }
+}

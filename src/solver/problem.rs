@@ -1,0 +1,393 @@
+//! A factor list compiled for the solver's inner loops.
+//!
+//! [`States`] keeps values by key in ordered maps, which is what the back-ends need to add
+//! and remove states. An LM iteration instead touches every factor several times (its
+//! residual, its Jacobians, the χ² of a candidate step): there each map lookup costs more
+//! than the arithmetic. A [`Problem`] resolves every factor's states to slots in contiguous
+//! arrays and to offsets in the normal equations once per solve; the iterations then run
+//! over plain arrays, and a candidate step is a copy of two vectors rather than of two maps.
+//!
+//! The factors are kept in the order given and evaluated with the same formulas as
+//! [`Factor::chi2`] and [`Factor::linearize_at`], so a compiled solve makes the same
+//! decisions as one on the maps.
+
+use super::factors::{
+    Factor, FactorKind, Key, LinearPrior, LinearizationPoints, ObservationFactor, OdometryFactor,
+    PosePriorFactor, States,
+};
+use super::linearize::Ordering;
+use super::normal_equations::NormalEquations;
+use crate::geometry::Pose2;
+use nalgebra::{DMatrix, DVector, Vector2, Vector3};
+use std::collections::{BTreeMap, BTreeSet};
+
+/// A state's place in the arrays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Slot {
+    Pose(usize),
+    Landmark(usize),
+}
+
+/// One factor, its states resolved to slots.
+enum Compiled<'a> {
+    Observation {
+        f: &'a ObservationFactor,
+        pose: usize,
+        landmark: usize,
+    },
+    Odometry {
+        f: &'a OdometryFactor,
+        from: usize,
+        to: usize,
+    },
+    PosePrior {
+        f: &'a PosePriorFactor,
+        pose: usize,
+    },
+    Linear {
+        f: &'a LinearPrior,
+        slots: Vec<Slot>,
+    },
+}
+
+/// The values a solve works on: poses and landmarks by slot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Values {
+    pub poses: Vec<Pose2>,
+    pub landmarks: Vec<Vector2<f64>>,
+}
+
+/// A factor list over contiguous states, with the normal equations' layout.
+pub struct Problem<'a> {
+    pub ordering: Ordering,
+    factors: Vec<Compiled<'a>>,
+    pose_keys: Vec<usize>,
+    landmark_keys: Vec<usize>,
+    /// Offset of each slot in the normal equations (`None`: fixed).
+    pose_offsets: Vec<Option<usize>>,
+    landmark_offsets: Vec<Option<usize>>,
+    /// Where each slot's Jacobians are evaluated when it has a first-estimate point.
+    pose_points: Vec<Option<Pose2>>,
+    landmark_points: Vec<Option<Vector2<f64>>>,
+    /// Slots of the free states in key order (poses, then landmarks).
+    free: Vec<Slot>,
+}
+
+impl<'a> Problem<'a> {
+    /// Compiles `factors` at `states`, holding `fixed`, with first-estimate Jacobians at
+    /// `points`; returns the problem and the states' values in its slots.
+    pub fn new(
+        states: &States,
+        factors: &[&'a Factor],
+        fixed: &BTreeSet<Key>,
+        points: &LinearizationPoints,
+    ) -> (Self, Values) {
+        let ordering = Ordering::new(factors, fixed);
+        Self::with_ordering(states, factors, ordering, points)
+    }
+
+    /// As [`Problem::new`] with a given ordering (its keys are the free states).
+    pub fn with_ordering(
+        states: &States,
+        factors: &[&'a Factor],
+        ordering: Ordering,
+        points: &LinearizationPoints,
+    ) -> (Self, Values) {
+        let mut pose_slot: BTreeMap<usize, usize> = BTreeMap::new();
+        let mut landmark_slot: BTreeMap<usize, usize> = BTreeMap::new();
+        for f in factors {
+            match f {
+                Factor::Observation(o) => {
+                    pose_slot.insert(o.pose, 0);
+                    landmark_slot.insert(o.landmark, 0);
+                }
+                _ => {
+                    for k in f.keys() {
+                        match k {
+                            Key::Pose(p) => pose_slot.insert(p, 0),
+                            Key::Landmark(l) => landmark_slot.insert(l, 0),
+                        };
+                    }
+                }
+            }
+        }
+        for (i, v) in pose_slot.values_mut().enumerate() {
+            *v = i;
+        }
+        for (i, v) in landmark_slot.values_mut().enumerate() {
+            *v = i;
+        }
+        let pose_keys: Vec<usize> = pose_slot.keys().copied().collect();
+        let landmark_keys: Vec<usize> = landmark_slot.keys().copied().collect();
+        let values = Values {
+            poses: pose_keys.iter().map(|&k| states.pose(k)).collect(),
+            landmarks: landmark_keys.iter().map(|&k| states.landmark(k)).collect(),
+        };
+        let pose_offsets = pose_keys
+            .iter()
+            .map(|&k| ordering.offsets.get(&Key::Pose(k)).copied())
+            .collect();
+        let landmark_offsets = landmark_keys
+            .iter()
+            .map(|&k| ordering.offsets.get(&Key::Landmark(k)).copied())
+            .collect();
+        let pose_points = pose_keys
+            .iter()
+            .map(|&k| {
+                points
+                    .get(&Key::Pose(k))
+                    .map(|v| Pose2::new(v[0], v[1], v[2]))
+            })
+            .collect();
+        let landmark_points = landmark_keys
+            .iter()
+            .map(|&k| {
+                points
+                    .get(&Key::Landmark(k))
+                    .map(|v| Vector2::new(v[0], v[1]))
+            })
+            .collect();
+        let slot = |k: &Key| match *k {
+            Key::Pose(p) => Slot::Pose(pose_slot[&p]),
+            Key::Landmark(l) => Slot::Landmark(landmark_slot[&l]),
+        };
+        let compiled = factors
+            .iter()
+            .map(|f| match f {
+                Factor::Observation(o) => Compiled::Observation {
+                    f: o,
+                    pose: pose_slot[&o.pose],
+                    landmark: landmark_slot[&o.landmark],
+                },
+                Factor::Odometry(o) => Compiled::Odometry {
+                    f: o,
+                    from: pose_slot[&o.from],
+                    to: pose_slot[&o.to],
+                },
+                Factor::PosePrior(p) => Compiled::PosePrior {
+                    f: p,
+                    pose: pose_slot[&p.pose],
+                },
+                Factor::Linear(p) => Compiled::Linear {
+                    f: p,
+                    slots: p.keys.iter().map(slot).collect(),
+                },
+            })
+            .collect();
+        let free = ordering.offsets.keys().map(slot).collect();
+        (
+            Self {
+                ordering,
+                factors: compiled,
+                pose_keys,
+                landmark_keys,
+                pose_offsets,
+                landmark_offsets,
+                pose_points,
+                landmark_points,
+                free,
+            },
+            values,
+        )
+    }
+
+    /// `x ⊟ x_lin` of a linear prior at `v`.
+    fn linear_delta(f: &LinearPrior, slots: &[Slot], v: &Values) -> DVector<f64> {
+        let mut d = DVector::zeros(f.dim());
+        let mut o = 0;
+        for (slot, x0) in slots.iter().zip(&f.x_lin) {
+            match *slot {
+                Slot::Pose(p) => {
+                    let e = v.poses[p].boxminus(&Pose2::new(x0[0], x0[1], x0[2]));
+                    d.rows_mut(o, 3).copy_from(&e);
+                    o += 3;
+                }
+                Slot::Landmark(l) => {
+                    let e = v.landmarks[l] - Vector2::new(x0[0], x0[1]);
+                    d.rows_mut(o, 2).copy_from(&e);
+                    o += 2;
+                }
+            }
+        }
+        d
+    }
+
+    /// χ² of one factor at `v`.
+    fn factor_chi2(c: &Compiled<'_>, v: &Values) -> f64 {
+        match c {
+            Compiled::Observation { f, pose, landmark } => f
+                .residual_at(&v.poses[*pose], &v.landmarks[*landmark])
+                .norm_squared(),
+            Compiled::Odometry { f, from, to } => {
+                f.residual_at(&v.poses[*from], &v.poses[*to]).norm_squared()
+            }
+            Compiled::PosePrior { f, pose } => {
+                let r = f.sqrt_info * v.poses[*pose].boxminus(&f.mean);
+                DVector::from_column_slice(r.as_slice()).norm_squared()
+            }
+            Compiled::Linear { f, slots } => {
+                (&f.r0 + &f.jacobian * Self::linear_delta(f, slots, v)).norm_squared()
+            }
+        }
+    }
+
+    /// χ² of all factors at `v`, summed in the factors' order.
+    pub fn chi2(&self, v: &Values) -> f64 {
+        self.factors.iter().map(|c| Self::factor_chi2(c, v)).sum()
+    }
+
+    /// χ² by factor kind at `v`.
+    pub fn chi2_by_kind(&self, v: &Values) -> BTreeMap<FactorKind, f64> {
+        let mut out = BTreeMap::new();
+        for c in &self.factors {
+            let kind = match c {
+                Compiled::Observation { .. } => FactorKind::Observation,
+                Compiled::Odometry { .. } => FactorKind::Odometry,
+                Compiled::PosePrior { .. } => FactorKind::Gauge,
+                Compiled::Linear { .. } => FactorKind::Prior,
+            };
+            *out.entry(kind).or_insert(0.0) += Self::factor_chi2(c, v);
+        }
+        out
+    }
+
+    /// Accumulates `H` and `g` at `v` into `ne` (cleared first).
+    pub fn normal_equations(&self, v: &Values, ne: &mut NormalEquations) {
+        ne.clear();
+        let jp = |slot: usize, current: &Pose2| self.pose_points[slot].unwrap_or(*current);
+        for c in &self.factors {
+            match c {
+                Compiled::Observation { f, pose, landmark } => {
+                    let po = self.pose_offsets[*pose];
+                    let lo = self.landmark_offsets[*landmark];
+                    if po.is_none() && lo.is_none() {
+                        continue;
+                    }
+                    let (p, l) = (&v.poses[*pose], &v.landmarks[*landmark]);
+                    let r = f.residual_at(p, l);
+                    let (j_pose, j_lm) = f.jacobians_at(
+                        &jp(*pose, p),
+                        &self.landmark_points[*landmark].unwrap_or(*l),
+                    );
+                    ne.add_observation(po, lo, &j_pose, &j_lm, &r);
+                }
+                Compiled::Odometry { f, from, to } => {
+                    let oa = self.pose_offsets[*from];
+                    let ob = self.pose_offsets[*to];
+                    if oa.is_none() && ob.is_none() {
+                        continue;
+                    }
+                    let (a, b) = (&v.poses[*from], &v.poses[*to]);
+                    let r = f.residual_at(a, b);
+                    let (ja, jb) = f.whitened_jacobians_at(&jp(*from, a), &jp(*to, b));
+                    ne.add_pose_pair(oa, ob, &ja, &jb, &r);
+                }
+                Compiled::PosePrior { f, pose } => {
+                    let Some(o) = self.pose_offsets[*pose] else {
+                        continue;
+                    };
+                    // The wrap in ⊟ has unit derivative away from ±π.
+                    let r = f.sqrt_info * v.poses[*pose].boxminus(&f.mean);
+                    let j = DMatrix::from_column_slice(3, 3, f.sqrt_info.as_slice());
+                    let rv = DVector::from_column_slice(r.as_slice());
+                    ne.add_gradient(o, (j.transpose() * &rv).as_slice());
+                    ne.add_hessian_block(o, o, &(j.transpose() * &j));
+                }
+                Compiled::Linear { f, slots } => {
+                    let offset = |s: &Slot| match *s {
+                        Slot::Pose(p) => self.pose_offsets[p],
+                        Slot::Landmark(l) => self.landmark_offsets[l],
+                    };
+                    let delta = Self::linear_delta(f, slots, v);
+                    if let Some((h, g0)) = &f.information {
+                        // A prior that keeps its information: H as it is, g = H δ + Jᵀr₀.
+                        let g = h * delta + g0;
+                        let mut at = Vec::with_capacity(slots.len());
+                        let mut o = 0;
+                        for s in slots {
+                            let n = if matches!(s, Slot::Pose(_)) { 3 } else { 2 };
+                            if let Some(ne_offset) = offset(s) {
+                                at.push((ne_offset, o, n));
+                            }
+                            o += n;
+                        }
+                        ne.add_information(&at, h, &g);
+                        continue;
+                    }
+                    let residual = &f.r0 + &f.jacobian * delta;
+                    let mut free = Vec::with_capacity(slots.len());
+                    let mut o = 0;
+                    for s in slots {
+                        let n = if matches!(s, Slot::Pose(_)) { 3 } else { 2 };
+                        if let Some(ne_offset) = offset(s) {
+                            free.push((ne_offset, f.jacobian.columns(o, n).into_owned()));
+                        }
+                        o += n;
+                    }
+                    for (a, (oa, ja)) in free.iter().enumerate() {
+                        ne.add_gradient(*oa, (ja.transpose() * &residual).as_slice());
+                        for (ob, jb) in &free[a..] {
+                            ne.add_hessian_block(*oa, *ob, &(ja.transpose() * jb));
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// `v ⊞ δ` over the free states.
+    pub fn retract(&self, v: &mut Values, delta: &[f64]) {
+        for slot in &self.free {
+            match *slot {
+                Slot::Pose(p) => {
+                    let Some(o) = self.pose_offsets[p] else {
+                        continue;
+                    };
+                    v.poses[p] =
+                        v.poses[p].boxplus(&Vector3::new(delta[o], delta[o + 1], delta[o + 2]));
+                }
+                Slot::Landmark(l) => {
+                    let Some(o) = self.landmark_offsets[l] else {
+                        continue;
+                    };
+                    v.landmarks[l] += Vector2::new(delta[o], delta[o + 1]);
+                }
+            }
+        }
+    }
+
+    /// Norm of the free states' values, in key order.
+    pub fn state_norm(&self, v: &Values) -> f64 {
+        self.free
+            .iter()
+            .map(|s| match *s {
+                Slot::Pose(p) => v.poses[p].to_vector().norm_squared(),
+                Slot::Landmark(l) => v.landmarks[l].norm_squared(),
+            })
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    /// Writes `v` back into `states`.
+    pub fn write_back(&self, v: &Values, states: &mut States) {
+        for (k, p) in self.pose_keys.iter().zip(&v.poses) {
+            if let Some(x) = states.poses.get_mut(k) {
+                *x = *p;
+            }
+        }
+        for (k, l) in self.landmark_keys.iter().zip(&v.landmarks) {
+            if let Some(x) = states.landmarks.get_mut(k) {
+                *x = *l;
+            }
+        }
+    }
+
+    /// Fresh normal equations with this problem's layout.
+    pub fn new_normal_equations(&self) -> NormalEquations {
+        NormalEquations::new(
+            self.ordering.dim,
+            self.ordering.pose_dim,
+            self.ordering.structured,
+        )
+    }
+}
