@@ -1,7 +1,10 @@
 //! `swslam bench`: what a step costs, measured the way a user pays for it.
 //!
-//! Every number is wall-clock time of [`Estimator::step`] (front-end, back-end, covariances
-//! and the snapshot) on this machine, in this process, with the source prepared beforehand.
+//! Every number is wall-clock time of one estimator step as an online user runs it
+//! ([`Estimator::step_with`] with [`Detail::Latest`]: front-end, back-end solve,
+//! marginalisation, the latest pose's covariance and the snapshot), on this machine, in
+//! this process, with the source prepared beforehand. The window's other covariances (for a
+//! recording's ellipses and the landmark NEES) are not in it.
 //! Three measurements:
 //!
 //! - **per-step time** of a variant: median, p99 and maximum, and the median of the first
@@ -13,7 +16,7 @@
 
 use crate::config::{Experiment, Mode, Variant};
 use crate::error::{Error, Result};
-use crate::estimator::Estimator;
+use crate::estimator::{Detail, Estimator};
 use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
 use crate::runner::{run_variant, Observer};
 use crate::step::Source;
@@ -46,7 +49,7 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
     let mut rss_growth = Vec::new();
     for (k, step) in sim.steps.iter().enumerate() {
         let t = Instant::now();
-        let snapshot = estimator.step(step);
+        let snapshot = estimator.step_with(step, Detail::Latest);
         seconds.push(t.elapsed().as_secs_f64());
         std::hint::black_box(&snapshot);
         if n >= 10 && (k + 1) % (n / 10) == 0 && rss_growth.len() < 10 {

@@ -4,7 +4,7 @@
 //! [`Estimator::step`] consumes a [`Step`] and returns a [`Snapshot`]: a plain description of
 //! the estimate that the recorder and the metrics read.
 
-use crate::backend::{Backend, BackendSettings, Horizon, Removal, Retire};
+use crate::backend::{Backend, BackendSettings, Horizon, Removal, Retire, Scope};
 use crate::config::{self, Config, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings};
 use crate::geometry::Pose2;
@@ -48,6 +48,16 @@ pub enum Event {
         landmark: u32,
         unseen_steps: usize,
     },
+}
+
+/// Which covariances a step computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Detail {
+    /// Of every window state (the ellipses of a recording, the landmark NEES); for the full
+    /// batch, of the latest pose and the landmarks it observes.
+    Window,
+    /// Of the latest pose only (its NEES): what a consumer of the online estimate pays.
+    Latest,
 }
 
 /// Wall time of the parts of a step, milliseconds.
@@ -198,7 +208,13 @@ impl Estimator {
         }
     }
 
+    /// One step with every covariance a recording or the landmark NEES needs.
     pub fn step(&mut self, step: &Step) -> Snapshot {
+        self.step_with(step, Detail::Window)
+    }
+
+    /// One step, with the covariances `detail` asks for.
+    pub fn step_with(&mut self, step: &Step, detail: Detail) -> Snapshot {
         let mut events = Vec::new();
         let mut timing = Timing::default();
 
@@ -306,7 +322,11 @@ impl Estimator {
 
         let t = Instant::now();
         let full = matches!(self.variant.mode, Mode::FullBatch);
-        let cov = backend.covariances(!full);
+        let cov = backend.covariances(match detail {
+            Detail::Latest => Scope::Latest,
+            Detail::Window if full => Scope::LatestAndItsLandmarks,
+            Detail::Window => Scope::All,
+        });
         snapshot.timing.covariance_ms = ms(t);
 
         let states = backend.states();

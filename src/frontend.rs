@@ -13,14 +13,13 @@
 //! observation: `l = t + R(θ) z`.
 
 use crate::config::LmConfig;
-use crate::geometry::{Pose2, SensorModel};
+use crate::geometry::{Heading, Pose2, SensorModel};
 use crate::solver::{
-    levenberg_marquardt, normal_equations, Factor, Key, NormalEquations, ObservationFactor,
-    Ordering, SolveReport, States,
+    minimise, FactorKind, Objective, ObservationFactor, SolveReport, DAMPING_FLOOR,
 };
 use crate::step::Observation;
-use nalgebra::{Matrix2, Matrix3, Vector2};
-use std::collections::{BTreeMap, BTreeSet};
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+use std::collections::BTreeMap;
 
 #[derive(Debug, Clone)]
 pub struct FrontendSettings {
@@ -51,7 +50,8 @@ pub struct Track {
 pub struct Frontend {
     settings: FrontendSettings,
     map: BTreeMap<u32, Vector2<f64>>,
-    previous: BTreeSet<u32>,
+    /// IDs the previous frame saw, sorted.
+    previous: Vec<u32>,
     seen: BTreeMap<u32, usize>,
 }
 
@@ -60,7 +60,7 @@ impl Frontend {
         Self {
             settings,
             map: BTreeMap::new(),
-            previous: BTreeSet::new(),
+            previous: Vec::new(),
             seen: BTreeMap::new(),
         }
     }
@@ -81,50 +81,61 @@ impl Frontend {
 
     /// Tracks a frame from the predicted pose.
     pub fn track(&mut self, predicted: Pose2, observations: &[Observation]) -> Track {
-        let mut candidates: Vec<&Observation> = observations
+        // Usable landmarks with their map positions and how often they were seen, looked up
+        // once; the longest-tracked first (stable sort, ties by ID).
+        let mut candidates: Vec<Candidate<'_>> = observations
             .iter()
-            .filter(|o| self.previous.contains(&o.id) && self.map.contains_key(&o.id))
+            .filter(|o| self.previous.binary_search(&o.id).is_ok())
+            .filter_map(|o| {
+                Some(Candidate {
+                    observation: o,
+                    position: *self.map.get(&o.id)?,
+                    seen: self.seen.get(&o.id).copied().unwrap_or(0),
+                })
+            })
             .collect();
-        candidates.sort_by_key(|o| {
-            (
-                std::cmp::Reverse(self.seen.get(&o.id).copied().unwrap_or(0)),
-                o.id,
-            )
-        });
-        let candidates = spread(&candidates, &self.map, self.settings.tracked);
-        let tracked: Vec<(u32, Vector2<f64>)> =
-            candidates.iter().map(|o| (o.id, self.map[&o.id])).collect();
+        candidates.sort_by_key(|c| (std::cmp::Reverse(c.seen), c.observation.id));
+        let candidates = spread(&candidates, self.settings.tracked);
+        let tracked: Vec<(u32, Vector2<f64>)> = candidates
+            .iter()
+            .map(|c| (c.observation.id, c.position))
+            .collect();
         if candidates.len() < self.settings.min_tracked {
             return self.finish(predicted, None, tracked, true, None, observations);
         }
 
-        let mut states = States::default();
-        states.poses.insert(0, predicted);
-        let sqrt_info = self.settings.observation_sqrt_info;
-        let model = self.settings.sensor;
-        let factors: Vec<Factor> = candidates
-            .iter()
-            .enumerate()
-            .map(|(i, o)| {
-                states.landmarks.insert(i, self.map[&o.id]);
-                Factor::Observation(ObservationFactor {
-                    pose: 0,
-                    landmark: i,
-                    z: o.z,
-                    sqrt_info,
-                    model,
+        let mut tracking = Tracking {
+            pairs: candidates
+                .iter()
+                .map(|c| {
+                    let f = ObservationFactor {
+                        pose: 0,
+                        landmark: 0,
+                        z: c.observation.z,
+                        sqrt_info: self.settings.observation_sqrt_info,
+                        model: self.settings.sensor,
+                    };
+                    (f, c.position)
                 })
-            })
-            .collect();
-        let refs: Vec<&Factor> = factors.iter().collect();
-        let fixed: BTreeSet<Key> = (0..factors.len()).map(Key::Landmark).collect();
-        let report = levenberg_marquardt(&mut states, &refs, &fixed, &self.settings.lm);
-        let pose = states.pose(0);
+                .collect(),
+            h: Matrix3::zeros(),
+            g: Vector3::zeros(),
+        };
+        let mut pose = predicted;
+        let m = minimise(&mut tracking, &mut pose, &self.settings.lm);
+        let chi2 = tracking.chi2(&pose);
+        let report = SolveReport {
+            chi2_before: m.chi2_before,
+            chi2_after: chi2,
+            chi2_by_kind: [(FactorKind::Observation, chi2)].into_iter().collect(),
+            iterations: m.iterations,
+            stop: m.stop,
+        };
         if report.stop.is_failure() || !pose.is_finite() {
             return self.finish(predicted, None, tracked, true, Some(report), observations);
         }
-        let ordering = Ordering::new(&refs, &fixed);
-        let covariance = pose_covariance(&normal_equations(&states, &refs, &ordering));
+        tracking.linearize(&pose);
+        let covariance = tracking.h.cholesky().map(|c| c.inverse());
         self.finish(pose, covariance, tracked, false, Some(report), observations)
     }
 
@@ -146,7 +157,9 @@ impl Frontend {
                 initialised.insert(o.id, l);
             }
         }
-        self.previous = observations.iter().map(|o| o.id).collect();
+        self.previous.clear();
+        self.previous.extend(observations.iter().map(|o| o.id));
+        self.previous.sort_unstable();
         Track {
             pose,
             covariance,
@@ -158,29 +171,33 @@ impl Frontend {
     }
 }
 
+/// A landmark the front-end could track with.
+#[derive(Clone, Copy)]
+struct Candidate<'a> {
+    observation: &'a Observation,
+    position: Vector2<f64>,
+    seen: usize,
+}
+
 /// Picks `n` of `candidates` (ordered by preference) that are spread out: the first, then
 /// repeatedly the one farthest from those already picked (ties to the earlier). Clustered
 /// landmarks constrain the heading poorly; spread ones constrain it well.
-fn spread<'a>(
-    candidates: &[&'a Observation],
-    map: &BTreeMap<u32, Vector2<f64>>,
-    n: usize,
-) -> Vec<&'a Observation> {
-    let mut picked: Vec<&Observation> = Vec::with_capacity(n.min(candidates.len()));
-    let mut rest: Vec<&Observation> = candidates.to_vec();
+fn spread<'a>(candidates: &[Candidate<'a>], n: usize) -> Vec<Candidate<'a>> {
+    let mut picked: Vec<Candidate<'a>> = Vec::with_capacity(n.min(candidates.len()));
+    let mut rest: Vec<Candidate<'a>> = candidates.to_vec();
     while picked.len() < n && !rest.is_empty() {
         let best = if picked.is_empty() {
             0
         } else {
-            let gap = |o: &Observation| {
+            let gap = |c: &Candidate<'_>| {
                 picked
                     .iter()
-                    .map(|p| (map[&p.id] - map[&o.id]).norm_squared())
+                    .map(|p| (p.position - c.position).norm_squared())
                     .fold(f64::INFINITY, f64::min)
             };
             let mut best = 0;
-            for (i, o) in rest.iter().enumerate() {
-                if gap(o) > gap(rest[best]) {
+            for (i, c) in rest.iter().enumerate() {
+                if gap(c) > gap(&rest[best]) {
                     best = i;
                 }
             }
@@ -191,10 +208,62 @@ fn spread<'a>(
     picked
 }
 
-fn pose_covariance(ne: &NormalEquations) -> Option<Matrix3<f64>> {
-    let blocks = ne.covariance_blocks(&[(0, 3)])?;
-    let b = blocks.first()?;
-    Some(Matrix3::from_fn(|i, j| b[(i, j)]))
+/// The pose of one frame from its tracked landmarks, held fixed:
+/// `min over p of Σᵢ ‖S (h(p, lᵢ) ⊟ zᵢ)‖²`, three unknowns and closed-form 3×3 normal
+/// equations.
+struct Tracking {
+    /// Each tracked observation with its landmark's map position.
+    pairs: Vec<(ObservationFactor, Vector2<f64>)>,
+    h: Matrix3<f64>,
+    g: Vector3<f64>,
+}
+
+impl Objective for Tracking {
+    type Values = Pose2;
+
+    fn dim(&self) -> usize {
+        3
+    }
+
+    fn chi2(&self, p: &Pose2) -> f64 {
+        let heading = Heading::of(p.theta);
+        self.pairs
+            .iter()
+            .map(|(f, l)| f.residual_with(p, heading, l, f.isotropic()).norm_squared())
+            .sum()
+    }
+
+    fn linearize(&mut self, p: &Pose2) {
+        let heading = Heading::of(p.theta);
+        self.h = Matrix3::zeros();
+        self.g = Vector3::zeros();
+        for (f, l) in &self.pairs {
+            let iso = f.isotropic();
+            let r = f.residual_with(p, heading, l, iso);
+            let (jp, _) = f.jacobians_with(p, heading, l, iso);
+            self.h += jp.transpose() * jp;
+            self.g += jp.transpose() * r;
+        }
+    }
+
+    fn solve_damped(&mut self, mu: f64) -> Option<(Vec<f64>, f64)> {
+        let d = self.h.diagonal().map(|v| v.max(DAMPING_FLOOR));
+        let a = self.h + Matrix3::from_diagonal(&(d * mu));
+        let delta = -a.cholesky()?.solve(&self.g);
+        if !delta.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - self.g));
+        Some((delta.as_slice().to_vec(), predicted))
+    }
+
+    fn retract(&self, p: &Pose2, delta: &[f64], out: &mut Pose2) {
+        *out = p.boxplus(&Vector3::new(delta[0], delta[1], delta[2]));
+    }
+
+    fn state_norm(&self, p: &Pose2) -> f64 {
+        p.to_vector().norm()
+    }
 }
 
 #[cfg(test)]

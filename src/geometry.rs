@@ -93,14 +93,44 @@ impl Pose2 {
     }
 }
 
+/// The sine and cosine of a pose's heading, computed once for the many residuals and
+/// Jacobians that use them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Heading {
+    pub sin: f64,
+    pub cos: f64,
+}
+
+impl Heading {
+    pub fn of(theta: f64) -> Self {
+        let (sin, cos) = theta.sin_cos();
+        Self { sin, cos }
+    }
+}
+
 /// `h(p, l) = R(θ)ᵀ (l − t)`, the landmark in the sensor frame.
 pub fn observe(pose: &Pose2, landmark: &Vector2<f64>) -> Vector2<f64> {
-    rotation(pose.theta).transpose() * (landmark - pose.translation())
+    observe_with(pose, Heading::of(pose.theta), landmark)
+}
+
+/// [`observe`] with the heading's sine and cosine given.
+pub fn observe_with(pose: &Pose2, h: Heading, landmark: &Vector2<f64>) -> Vector2<f64> {
+    Matrix2::new(h.cos, h.sin, -h.sin, h.cos) * (landmark - pose.translation())
 }
 
 /// Jacobians of [`observe`] with respect to the pose `(x, y, θ)` and the landmark.
+#[cfg(test)]
 pub fn observe_jacobians(pose: &Pose2, landmark: &Vector2<f64>) -> (Matrix2x3<f64>, Matrix2<f64>) {
-    let (s, c) = pose.theta.sin_cos();
+    observe_jacobians_with(pose, Heading::of(pose.theta), landmark)
+}
+
+/// [`observe_jacobians`] with the heading's sine and cosine given.
+pub fn observe_jacobians_with(
+    pose: &Pose2,
+    h: Heading,
+    landmark: &Vector2<f64>,
+) -> (Matrix2x3<f64>, Matrix2<f64>) {
+    let (s, c) = (h.sin, h.cos);
     let rt = Matrix2::new(c, s, -s, c);
     let d = landmark - pose.translation();
     // d/dθ of Rᵀ = [[-s, c], [-c, -s]].
@@ -128,7 +158,17 @@ pub enum SensorModel {
 impl SensorModel {
     /// The predicted measurement.
     pub fn measure(self, pose: &Pose2, landmark: &Vector2<f64>) -> Vector2<f64> {
-        let h = observe(pose, landmark);
+        self.measure_with(pose, Heading::of(pose.theta), landmark)
+    }
+
+    /// [`Self::measure`] with the heading's sine and cosine given.
+    pub fn measure_with(
+        self,
+        pose: &Pose2,
+        heading: Heading,
+        landmark: &Vector2<f64>,
+    ) -> Vector2<f64> {
+        let h = observe_with(pose, heading, landmark);
         match self {
             SensorModel::Xy => h,
             SensorModel::RangeBearing => Vector2::new(h.norm(), h.y.atan2(h.x)),
@@ -141,11 +181,21 @@ impl SensorModel {
         pose: &Pose2,
         landmark: &Vector2<f64>,
     ) -> (Matrix2x3<f64>, Matrix2<f64>) {
-        let (jp, jl) = observe_jacobians(pose, landmark);
+        self.jacobians_with(pose, Heading::of(pose.theta), landmark)
+    }
+
+    /// [`Self::jacobians`] with the heading's sine and cosine given.
+    pub fn jacobians_with(
+        self,
+        pose: &Pose2,
+        heading: Heading,
+        landmark: &Vector2<f64>,
+    ) -> (Matrix2x3<f64>, Matrix2<f64>) {
+        let (jp, jl) = observe_jacobians_with(pose, heading, landmark);
         match self {
             SensorModel::Xy => (jp, jl),
             SensorModel::RangeBearing => {
-                let h = observe(pose, landmark);
+                let h = observe_with(pose, heading, landmark);
                 let r2 = h.norm_squared().max(1e-18);
                 let r = r2.sqrt();
                 let d = Matrix2::new(h.x / r, h.y / r, -h.y / r2, h.x / r2);

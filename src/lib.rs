@@ -116,7 +116,7 @@ pub use dataset::source::odometry_graph;
 pub use dataset::victoria::VictoriaPark;
 pub use dataset::{data_dir, require_data_dir, DatasetError};
 pub use error::{Error, Result};
-pub use estimator::{Estimator, Event, LandmarkEstimate, PoseEstimate, Snapshot, Timing};
+pub use estimator::{Detail, Estimator, Event, LandmarkEstimate, PoseEstimate, Snapshot, Timing};
 pub use export::{
     load_g2o, load_tum, parse_g2o, parse_tum, quaternion_to_yaw, write_g2o, write_tum,
     yaw_to_quaternion,

@@ -5,4 +5,4 @@ pub mod batch;
 mod map_prior;
 mod window;
 
-pub use window::{Backend, BackendSettings, Horizon, Removal, Retire};
+pub use window::{Backend, BackendSettings, Horizon, Removal, Retire, Scope};

@@ -106,6 +106,17 @@ pub struct Removal {
     pub prior_dim: usize,
 }
 
+/// Which marginal covariances [`Backend::covariances`] computes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope {
+    /// Every state: the window's ellipses and the landmark NEES.
+    All,
+    /// The latest pose and the landmarks it observes.
+    LatestAndItsLandmarks,
+    /// The latest pose only: what a consumer of the online estimate needs.
+    Latest,
+}
+
 /// Marginal covariances at the last solution. `None` marks a fixed state.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Covariances {
@@ -402,7 +413,7 @@ impl Backend {
             touching.extend(self.prior.iter());
             let new_prior = marginalize_fej(&self.states, &touching, &remove, &self.fej_points());
             prior_dim = new_prior.as_ref().map_or(0, |p| p.dim());
-            self.prior = new_prior.map(Factor::Linear);
+            self.prior = new_prior.map(|p| Factor::Linear(p.with_information()));
         }
         self.observations.retain(|f| !touches(f));
         if self.gauge.as_ref().is_some_and(touches) {
@@ -499,15 +510,17 @@ impl Backend {
     }
 
     /// Marginal covariances from the information matrix of the current problem (prior
-    /// included) at the current estimate: of every state (`all`), or of the latest pose and
-    /// the landmarks it observes.
-    pub fn covariances(&self, all: bool) -> Covariances {
+    /// included) at the current estimate, of the states `scope` names.
+    pub fn covariances(&self, scope: Scope) -> Covariances {
+        let all = scope == Scope::All;
         let factors = self.factors();
         let ordering = Ordering::new(&factors, &self.fixed);
         let mut wanted: Vec<Key> = Vec::new();
         if all {
             wanted.extend(self.states.poses.keys().map(|&k| Key::Pose(k)));
             wanted.extend(self.states.landmarks.keys().map(|&k| Key::Landmark(k)));
+        } else if let Some((latest, _)) = self.latest().filter(|_| scope == Scope::Latest) {
+            wanted.push(Key::Pose(latest));
         } else if let Some((latest, _)) = self.latest() {
             wanted.push(Key::Pose(latest));
             let seen: BTreeSet<usize> = self
@@ -765,7 +778,7 @@ mod tests {
         assert_eq!(b.states.pose(1), held, "the fixed pose does not move");
         // With the gauge held the information matrix is regular: every free state has a
         // covariance.
-        let cov = b.covariances(true);
+        let cov = b.covariances(Scope::All);
         assert_eq!(cov.poses[&1], None, "a fixed pose has no covariance");
         for k in 2..5 {
             let c = cov.poses[&k].expect("a free pose has a covariance");
@@ -893,7 +906,7 @@ mod tests {
         // Landmarks no window pose observes are in the prior and follow the solve.
         let report = step(&mut b, 6);
         assert!(!report.stop.is_failure(), "{report:?}");
-        let cov = b.covariances(true);
+        let cov = b.covariances(Scope::All);
         for s in b.states.landmarks.keys() {
             let c = cov.landmarks[s].expect("every map landmark has a covariance");
             assert!(

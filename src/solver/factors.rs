@@ -4,7 +4,7 @@
 //! `S` is the square root of the information matrix (`SᵀS = Σ⁻¹`), so the objective is
 //! `χ² = Σ ‖rᵢ‖²` with no further weighting.
 
-use crate::geometry::{Pose2, SensorModel};
+use crate::geometry::{Heading, Pose2, SensorModel};
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2, Vector3};
 use std::collections::BTreeMap;
 
@@ -165,7 +165,7 @@ pub struct ObservationFactor {
 impl ObservationFactor {
     /// Whitened residual at `(pose, l)`.
     pub fn residual_at(&self, pose: &Pose2, l: &Vector2<f64>) -> Vector2<f64> {
-        self.sqrt_info * self.model.error(&self.model.measure(pose, l), &self.z)
+        self.residual_with(pose, Heading::of(pose.theta), l, None)
     }
 
     /// Whitened Jacobians at `(pose, l)`.
@@ -174,8 +174,48 @@ impl ObservationFactor {
         pose: &Pose2,
         l: &Vector2<f64>,
     ) -> (nalgebra::Matrix2x3<f64>, Matrix2<f64>) {
-        let (jp, jl) = self.model.jacobians(pose, l);
-        (self.sqrt_info * jp, self.sqrt_info * jl)
+        self.jacobians_with(pose, Heading::of(pose.theta), l, None)
+    }
+
+    /// `S = s I` when the square root information is isotropic: whitening is then a scalar
+    /// product (the same numbers as the matrix product, whose off-diagonal terms are zeros).
+    pub fn isotropic(&self) -> Option<f64> {
+        let m = &self.sqrt_info;
+        (m[(0, 1)] == 0.0 && m[(1, 0)] == 0.0 && m[(0, 0)] == m[(1, 1)]).then_some(m[(0, 0)])
+    }
+
+    /// [`Self::residual_at`] with the pose's heading given, and `iso` from
+    /// [`Self::isotropic`] when known.
+    pub fn residual_with(
+        &self,
+        pose: &Pose2,
+        heading: Heading,
+        l: &Vector2<f64>,
+        iso: Option<f64>,
+    ) -> Vector2<f64> {
+        let e = self
+            .model
+            .error(&self.model.measure_with(pose, heading, l), &self.z);
+        match iso {
+            Some(s) => e * s,
+            None => self.sqrt_info * e,
+        }
+    }
+
+    /// [`Self::jacobians_at`] with the pose's heading given, and `iso` as in
+    /// [`Self::residual_with`].
+    pub fn jacobians_with(
+        &self,
+        pose: &Pose2,
+        heading: Heading,
+        l: &Vector2<f64>,
+        iso: Option<f64>,
+    ) -> (nalgebra::Matrix2x3<f64>, Matrix2<f64>) {
+        let (jp, jl) = self.model.jacobians_with(pose, heading, l);
+        match iso {
+            Some(s) => (jp * s, jl * s),
+            None => (self.sqrt_info * jp, self.sqrt_info * jl),
+        }
     }
 }
 

@@ -100,6 +100,7 @@ impl Ordering {
 }
 
 /// Accumulates `H` and `g` of `factors` at `states` over the free keys of `ordering`.
+#[cfg(test)]
 pub fn normal_equations(
     states: &States,
     factors: &[&Factor],

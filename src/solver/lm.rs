@@ -17,6 +17,7 @@
 
 use super::cholesky::SymbolicCache;
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
+use super::normal_equations::NormalEquations;
 use super::problem::{Problem, Values};
 use crate::config::LmConfig;
 use std::collections::{BTreeMap, BTreeSet};
@@ -56,6 +57,151 @@ pub struct SolveReport {
     pub stop: Stop,
 }
 
+/// What Levenberg–Marquardt needs of a least-squares problem: its χ², its normal equations
+/// at the current values, their damped solution, and how a step moves the values. The factor
+/// graphs of the back-ends ([`Problem`]) and the front-end's single pose implement it; both
+/// are minimised by the one loop in [`minimise`].
+pub trait Objective {
+    /// The unknowns' values.
+    type Values: Clone;
+
+    /// Number of unknowns (0: nothing to optimise).
+    fn dim(&self) -> usize;
+
+    /// `Σ ‖rᵢ‖²` at `v`.
+    fn chi2(&self, v: &Self::Values) -> f64;
+
+    /// Builds the normal equations `H`, `g` at `v`.
+    fn linearize(&mut self, v: &Self::Values);
+
+    /// Solves `(H + μD) δ = −g` with `D` the damping scale (the floored diagonal of `H`);
+    /// returns `δ` and the predicted decrease `½ δᵀ(μDδ − g)`, or `None` if the damped
+    /// system is not positive definite.
+    fn solve_damped(&mut self, mu: f64) -> Option<(Vec<f64>, f64)>;
+
+    /// `out = v ⊞ δ`.
+    fn retract(&self, v: &Self::Values, delta: &[f64], out: &mut Self::Values);
+
+    /// Norm of the unknowns' values (for the step tolerance).
+    fn state_norm(&self, v: &Self::Values) -> f64;
+}
+
+/// Outcome of [`minimise`]: iterations, why it stopped, χ² before.
+pub struct Minimised {
+    pub iterations: usize,
+    pub stop: Stop,
+    pub chi2_before: f64,
+}
+
+/// Minimises `objective` from `values`, in place, with Nielsen's damping rule.
+pub fn minimise<O: Objective>(
+    objective: &mut O,
+    values: &mut O::Values,
+    cfg: &LmConfig,
+) -> Minimised {
+    let chi2_before = objective.chi2(values);
+    let done = |iterations, stop| Minimised {
+        iterations,
+        stop,
+        chi2_before,
+    };
+    if objective.dim() == 0 {
+        return done(0, Stop::NoVariables);
+    }
+    if !chi2_before.is_finite() {
+        return done(0, Stop::Failed("the initial cost is not finite".into()));
+    }
+    objective.linearize(values);
+    let mut candidate = values.clone();
+    let mut cost = 0.5 * chi2_before;
+    let mut mu = cfg.initial_damping;
+    let mut nu = 2.0;
+    let mut iterations = 0;
+    while iterations < cfg.max_iterations {
+        iterations += 1;
+        let Some((delta, predicted)) = objective.solve_damped(mu) else {
+            mu *= nu;
+            nu *= 2.0;
+            if !mu.is_finite() || mu > 1e30 {
+                return done(
+                    iterations,
+                    Stop::Failed("the damped system is singular".into()),
+                );
+            }
+            continue;
+        };
+        let step_norm = delta.iter().map(|d| d * d).sum::<f64>().sqrt();
+        let x_norm = objective.state_norm(values);
+        if step_norm <= cfg.step_tolerance * (x_norm + cfg.step_tolerance) {
+            return done(iterations, Stop::StepConverged);
+        }
+        objective.retract(values, &delta, &mut candidate);
+        let new_cost = 0.5 * objective.chi2(&candidate);
+        let rho = if predicted > 0.0 {
+            (cost - new_cost) / predicted
+        } else {
+            -1.0
+        };
+        if new_cost.is_finite() && rho > 0.0 {
+            let decrease = cost - new_cost;
+            std::mem::swap(values, &mut candidate);
+            cost = new_cost;
+            mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
+            nu = 2.0;
+            if decrease <= cfg.relative_cost_tolerance * (cost + decrease) {
+                return done(iterations, Stop::CostConverged);
+            }
+            objective.linearize(values);
+        } else {
+            mu *= nu;
+            nu *= 2.0;
+            if !mu.is_finite() || mu > 1e30 {
+                return done(iterations, Stop::Failed("no step lowers the cost".into()));
+            }
+        }
+    }
+    done(iterations, Stop::MaxIterations)
+}
+
+/// A compiled factor problem with its normal equations, as an [`Objective`].
+struct FactorObjective<'p, 'a> {
+    problem: &'p Problem<'a>,
+    ne: NormalEquations,
+    cache: SymbolicCache,
+}
+
+impl Objective for FactorObjective<'_, '_> {
+    type Values = Values;
+
+    fn dim(&self) -> usize {
+        self.problem.ordering.dim
+    }
+
+    fn chi2(&self, v: &Values) -> f64 {
+        self.problem.chi2(v)
+    }
+
+    fn linearize(&mut self, v: &Values) {
+        self.problem.normal_equations(v, &mut self.ne);
+    }
+
+    fn solve_damped(&mut self, mu: f64) -> Option<(Vec<f64>, f64)> {
+        let delta = self.ne.solve_damped(mu, &mut self.cache)?;
+        let d = nalgebra::DVector::from_vec(self.ne.damping_diagonal());
+        let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - self.ne.gradient()));
+        Some((delta.data.into(), predicted))
+    }
+
+    fn retract(&self, v: &Values, delta: &[f64], out: &mut Values) {
+        out.clone_from(v);
+        self.problem.retract(out, delta);
+    }
+
+    fn state_norm(&self, v: &Values) -> f64 {
+        self.problem.state_norm(v)
+    }
+}
+
 /// Minimises `Σ ‖rᵢ‖²` over the states that are not `fixed`, in place.
 pub fn levenberg_marquardt(
     states: &mut States,
@@ -76,92 +222,21 @@ pub fn levenberg_marquardt_fej(
     points: &LinearizationPoints,
 ) -> SolveReport {
     let (problem, mut values) = Problem::new(states, factors, fixed, points);
-    let chi2_before = problem.chi2(&values);
-    let finish = |values: &Values, states: &mut States, iterations: usize, stop: Stop| {
-        problem.write_back(values, states);
-        let by_kind = problem.chi2_by_kind(values);
-        SolveReport {
-            chi2_before,
-            chi2_after: by_kind.values().sum(),
-            chi2_by_kind: by_kind,
-            iterations,
-            stop,
-        }
+    let mut objective = FactorObjective {
+        problem: &problem,
+        ne: problem.new_normal_equations(),
+        cache: SymbolicCache::default(),
     };
-    if problem.ordering.dim == 0 {
-        return finish(&values, states, 0, Stop::NoVariables);
+    let m = minimise(&mut objective, &mut values, cfg);
+    problem.write_back(&values, states);
+    let by_kind = problem.chi2_by_kind(&values);
+    SolveReport {
+        chi2_before: m.chi2_before,
+        chi2_after: by_kind.values().sum(),
+        chi2_by_kind: by_kind,
+        iterations: m.iterations,
+        stop: m.stop,
     }
-    if !chi2_before.is_finite() {
-        return finish(
-            &values,
-            states,
-            0,
-            Stop::Failed("the initial cost is not finite".into()),
-        );
-    }
-
-    let mut ne = problem.new_normal_equations();
-    problem.normal_equations(&values, &mut ne);
-    let mut cache = SymbolicCache::default();
-    let mut candidate = values.clone();
-    let mut cost = 0.5 * chi2_before;
-    let mut mu = cfg.initial_damping;
-    let mut nu = 2.0;
-    let mut iterations = 0;
-    while iterations < cfg.max_iterations {
-        iterations += 1;
-        let Some(delta) = ne.solve_damped(mu, &mut cache) else {
-            mu *= nu;
-            nu *= 2.0;
-            if !mu.is_finite() || mu > 1e30 {
-                return finish(
-                    &values,
-                    states,
-                    iterations,
-                    Stop::Failed("the damped system is singular".into()),
-                );
-            }
-            continue;
-        };
-        let step_norm = delta.norm();
-        let x_norm = problem.state_norm(&values);
-        if step_norm <= cfg.step_tolerance * (x_norm + cfg.step_tolerance) {
-            return finish(&values, states, iterations, Stop::StepConverged);
-        }
-        candidate.clone_from(&values);
-        problem.retract(&mut candidate, delta.as_slice());
-        let new_cost = 0.5 * problem.chi2(&candidate);
-        let d = nalgebra::DVector::from_vec(ne.damping_diagonal());
-        let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - ne.gradient()));
-        let rho = if predicted > 0.0 {
-            (cost - new_cost) / predicted
-        } else {
-            -1.0
-        };
-        if new_cost.is_finite() && rho > 0.0 {
-            let decrease = cost - new_cost;
-            std::mem::swap(&mut values, &mut candidate);
-            cost = new_cost;
-            mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
-            nu = 2.0;
-            if decrease <= cfg.relative_cost_tolerance * (cost + decrease) {
-                return finish(&values, states, iterations, Stop::CostConverged);
-            }
-            problem.normal_equations(&values, &mut ne);
-        } else {
-            mu *= nu;
-            nu *= 2.0;
-            if !mu.is_finite() || mu > 1e30 {
-                return finish(
-                    &values,
-                    states,
-                    iterations,
-                    Stop::Failed("no step lowers the cost".into()),
-                );
-            }
-        }
-    }
-    finish(&values, states, iterations, Stop::MaxIterations)
 }
 
 #[cfg(test)]

@@ -21,7 +21,9 @@ pub use factors::{
     diagonal_sqrt_info3, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,
     ObservationFactor, OdometryFactor, PosePriorFactor, States,
 };
-pub use linearize::{normal_equations, normal_equations_fej, Ordering};
-pub use lm::{levenberg_marquardt, levenberg_marquardt_fej, SolveReport, Stop};
+pub use linearize::{normal_equations_fej, Ordering};
+pub use lm::{
+    levenberg_marquardt, levenberg_marquardt_fej, minimise, Objective, SolveReport, Stop,
+};
 pub use marginalize::marginalize_fej;
-pub use normal_equations::NormalEquations;
+pub use normal_equations::DAMPING_FLOOR;

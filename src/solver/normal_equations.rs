@@ -26,7 +26,7 @@ use std::collections::HashMap;
 const DENSE_MAX_DIM: usize = 300;
 
 /// Smallest damping scale of a state.
-const DAMPING_FLOOR: f64 = 1e-9;
+pub const DAMPING_FLOOR: f64 = 1e-9;
 
 /// One eliminated landmark's blocks: `H_jj`, `g_j`, and `H_pj` for every pose that observes
 /// it, by the pose's offset in the reduced system.
@@ -35,6 +35,9 @@ struct LandmarkBlock {
     hll: Matrix2<f64>,
     g: Vector2<f64>,
     cross: Vec<(usize, Matrix3x2<f64>)>,
+    /// The observers were laid out beforehand ([`NormalEquations::lay_out_cross`]): clearing
+    /// zeroes their blocks and keeps them.
+    laid_out: bool,
 }
 
 /// Adds the `R × C` `block` at offsets `(a, b)` of a dense symmetric matrix and its
@@ -157,14 +160,20 @@ impl NormalEquations {
 
     /// Zeroes `H` and `g`, keeping the storage for the next linearisation.
     pub fn clear(&mut self) {
-        self.gradient.fill(0.0);
+        self.gradient.as_mut_slice().fill(0.0);
         match &mut self.storage {
             Storage::Schur { poses, landmarks } => {
-                poses.fill(0.0);
+                poses.as_mut_slice().fill(0.0);
                 for l in landmarks {
                     l.hll = Matrix2::zeros();
                     l.g = Vector2::zeros();
-                    l.cross.clear();
+                    if l.laid_out {
+                        for (_, w) in &mut l.cross {
+                            *w = Matrix3x2::zeros();
+                        }
+                    } else {
+                        l.cross.clear();
+                    }
                 }
             }
             Storage::General(g) => {
@@ -267,12 +276,41 @@ impl NormalEquations {
         }
     }
 
+    /// Lays out the cross blocks of the eliminated landmark at offset `landmark`: one per
+    /// pose offset in `poses`, in that order, so that [`Self::add_observation_at`] adds into
+    /// them by index.
+    pub fn lay_out_cross(&mut self, landmark: usize, poses: &[usize]) {
+        let pd = self.pose_dim;
+        if let Storage::Schur { landmarks, .. } = &mut self.storage {
+            if landmark >= pd {
+                let l = &mut landmarks[(landmark - pd) / 2];
+                l.cross = poses.iter().map(|&p| (p, Matrix3x2::zeros())).collect();
+                l.laid_out = true;
+            }
+        }
+    }
+
     /// Adds the blocks of one pose–landmark observation with Jacobians `jp`, `jl` and
     /// whitened residual `r` (the hot path: no allocation).
+    #[cfg(test)]
     pub fn add_observation(
         &mut self,
         pose: Option<usize>,
         landmark: Option<usize>,
+        jp: &nalgebra::Matrix2x3<f64>,
+        jl: &Matrix2<f64>,
+        r: &Vector2<f64>,
+    ) {
+        self.add_observation_at(pose, landmark, None, jp, jl, r);
+    }
+
+    /// [`Self::add_observation`] with the pose's index among the landmark's laid-out cross
+    /// blocks, when known.
+    pub fn add_observation_at(
+        &mut self,
+        pose: Option<usize>,
+        landmark: Option<usize>,
+        cross: Option<usize>,
         jp: &nalgebra::Matrix2x3<f64>,
         jl: &Matrix2<f64>,
         r: &Vector2<f64>,
@@ -305,7 +343,11 @@ impl NormalEquations {
                 self.gradient[lo] += gl.x;
                 self.gradient[lo + 1] += gl.y;
                 if let Some(po) = pose {
-                    add_cross(landmarks, j, po, jp.transpose() * jl);
+                    let w = jp.transpose() * jl;
+                    match cross {
+                        Some(i) if landmarks[j].laid_out => landmarks[j].cross[i].1 += w,
+                        _ => add_cross(landmarks, j, po, w),
+                    }
                 }
             }
             return;
@@ -450,10 +492,18 @@ impl NormalEquations {
                 } else {
                     let mut s = poses.clone();
                     for (l, ai) in landmarks.iter().zip(&inv) {
+                        // Only the lower triangle: the Cholesky reads no more.
                         for (x, (a, wa)) in l.cross.iter().enumerate() {
                             let wa_ai = wa * ai;
                             for (b, wb) in &l.cross[x..] {
-                                add_dense(&mut s, *a, *b, &(-(wa_ai * wb.transpose())));
+                                let block = -(wa_ai * wb.transpose());
+                                if a >= b {
+                                    let mut v = s.fixed_view_mut::<3, 3>(*a, *b);
+                                    v += block;
+                                } else {
+                                    let mut v = s.fixed_view_mut::<3, 3>(*b, *a);
+                                    v += block.transpose();
+                                }
                             }
                         }
                     }

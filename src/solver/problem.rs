@@ -17,7 +17,7 @@ use super::factors::{
 };
 use super::linearize::Ordering;
 use super::normal_equations::NormalEquations;
-use crate::geometry::Pose2;
+use crate::geometry::{Heading, Pose2};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -34,6 +34,10 @@ enum Compiled<'a> {
         f: &'a ObservationFactor,
         pose: usize,
         landmark: usize,
+        /// `Some(s)` when the whitening is `s I`.
+        iso: Option<f64>,
+        /// Index of the pose in the landmark's cross blocks of the normal equations.
+        cross: Option<usize>,
     },
     Odometry {
         f: &'a OdometryFactor,
@@ -50,11 +54,24 @@ enum Compiled<'a> {
     },
 }
 
-/// The values a solve works on: poses and landmarks by slot.
+/// The values a solve works on: poses and landmarks by slot, with the sine and cosine of
+/// every pose's heading.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Values {
     pub poses: Vec<Pose2>,
     pub landmarks: Vec<Vector2<f64>>,
+    pub headings: Vec<Heading>,
+}
+
+impl Values {
+    fn new(poses: Vec<Pose2>, landmarks: Vec<Vector2<f64>>) -> Self {
+        let headings = poses.iter().map(|p| Heading::of(p.theta)).collect();
+        Self {
+            poses,
+            landmarks,
+            headings,
+        }
+    }
 }
 
 /// A factor list over contiguous states, with the normal equations' layout.
@@ -67,10 +84,13 @@ pub struct Problem<'a> {
     pose_offsets: Vec<Option<usize>>,
     landmark_offsets: Vec<Option<usize>>,
     /// Where each slot's Jacobians are evaluated when it has a first-estimate point.
-    pose_points: Vec<Option<Pose2>>,
+    pose_points: Vec<Option<(Pose2, Heading)>>,
     landmark_points: Vec<Option<Vector2<f64>>>,
     /// Slots of the free states in key order (poses, then landmarks).
     free: Vec<Slot>,
+    /// Observer pose offsets of each eliminated landmark (by its offset), in cross-block
+    /// order.
+    cross_lists: Vec<(usize, Vec<usize>)>,
 }
 
 impl<'a> Problem<'a> {
@@ -93,50 +113,50 @@ impl<'a> Problem<'a> {
         ordering: Ordering,
         points: &LinearizationPoints,
     ) -> (Self, Values) {
-        let mut pose_slot: BTreeMap<usize, usize> = BTreeMap::new();
-        let mut landmark_slot: BTreeMap<usize, usize> = BTreeMap::new();
+        // Slots: the keys the factors touch, sorted; found by binary search.
+        let mut pose_keys: Vec<usize> = Vec::with_capacity(factors.len());
+        let mut landmark_keys: Vec<usize> = Vec::with_capacity(factors.len());
         for f in factors {
             match f {
                 Factor::Observation(o) => {
-                    pose_slot.insert(o.pose, 0);
-                    landmark_slot.insert(o.landmark, 0);
+                    pose_keys.push(o.pose);
+                    landmark_keys.push(o.landmark);
                 }
                 _ => {
                     for k in f.keys() {
                         match k {
-                            Key::Pose(p) => pose_slot.insert(p, 0),
-                            Key::Landmark(l) => landmark_slot.insert(l, 0),
-                        };
+                            Key::Pose(p) => pose_keys.push(p),
+                            Key::Landmark(l) => landmark_keys.push(l),
+                        }
                     }
                 }
             }
         }
-        for (i, v) in pose_slot.values_mut().enumerate() {
-            *v = i;
+        for keys in [&mut pose_keys, &mut landmark_keys] {
+            keys.sort_unstable();
+            keys.dedup();
         }
-        for (i, v) in landmark_slot.values_mut().enumerate() {
-            *v = i;
-        }
-        let pose_keys: Vec<usize> = pose_slot.keys().copied().collect();
-        let landmark_keys: Vec<usize> = landmark_slot.keys().copied().collect();
-        let values = Values {
-            poses: pose_keys.iter().map(|&k| states.pose(k)).collect(),
-            landmarks: landmark_keys.iter().map(|&k| states.landmark(k)).collect(),
-        };
-        let pose_offsets = pose_keys
+        let pose_slot = |id: usize| pose_keys.partition_point(|&k| k < id);
+        let landmark_slot = |id: usize| landmark_keys.partition_point(|&k| k < id);
+        let values = Values::new(
+            pose_keys.iter().map(|&k| states.pose(k)).collect(),
+            landmark_keys.iter().map(|&k| states.landmark(k)).collect(),
+        );
+        let pose_offsets: Vec<Option<usize>> = pose_keys
             .iter()
             .map(|&k| ordering.offsets.get(&Key::Pose(k)).copied())
             .collect();
-        let landmark_offsets = landmark_keys
+        let landmark_offsets: Vec<Option<usize>> = landmark_keys
             .iter()
             .map(|&k| ordering.offsets.get(&Key::Landmark(k)).copied())
             .collect();
         let pose_points = pose_keys
             .iter()
             .map(|&k| {
-                points
-                    .get(&Key::Pose(k))
-                    .map(|v| Pose2::new(v[0], v[1], v[2]))
+                points.get(&Key::Pose(k)).map(|v| {
+                    let p = Pose2::new(v[0], v[1], v[2]);
+                    (p, Heading::of(p.theta))
+                })
             })
             .collect();
         let landmark_points = landmark_keys
@@ -148,36 +168,64 @@ impl<'a> Problem<'a> {
             })
             .collect();
         let slot = |k: &Key| match *k {
-            Key::Pose(p) => Slot::Pose(pose_slot[&p]),
-            Key::Landmark(l) => Slot::Landmark(landmark_slot[&l]),
+            Key::Pose(p) => Slot::Pose(pose_slot(p)),
+            Key::Landmark(l) => Slot::Landmark(landmark_slot(l)),
         };
-        let compiled = factors
-            .iter()
-            .map(|f| match f {
-                Factor::Observation(o) => Compiled::Observation {
-                    f: o,
-                    pose: pose_slot[&o.pose],
-                    landmark: landmark_slot[&o.landmark],
-                },
+        // The cross blocks of each eliminated landmark, in the order the observations add
+        // them: each observation's index among them is fixed for the whole solve.
+        let mut cross: Vec<Vec<usize>> = vec![Vec::new(); landmark_keys.len()];
+        let eliminates = |lo: usize| ordering.structured && lo >= ordering.pose_dim;
+        let mut compiled: Vec<Compiled<'a>> = Vec::with_capacity(factors.len());
+        for f in factors {
+            compiled.push(match f {
+                Factor::Observation(o) => {
+                    let (ps, ls) = (pose_slot(o.pose), landmark_slot(o.landmark));
+                    let index = match (pose_offsets[ps], landmark_offsets[ls]) {
+                        (Some(po), Some(lo)) if eliminates(lo) => {
+                            let list = &mut cross[ls];
+                            Some(match list.iter().position(|&a| a == po) {
+                                Some(i) => i,
+                                None => {
+                                    list.push(po);
+                                    list.len() - 1
+                                }
+                            })
+                        }
+                        _ => None,
+                    };
+                    Compiled::Observation {
+                        f: o,
+                        pose: ps,
+                        landmark: ls,
+                        iso: o.isotropic(),
+                        cross: index,
+                    }
+                }
                 Factor::Odometry(o) => Compiled::Odometry {
                     f: o,
-                    from: pose_slot[&o.from],
-                    to: pose_slot[&o.to],
+                    from: pose_slot(o.from),
+                    to: pose_slot(o.to),
                 },
                 Factor::PosePrior(p) => Compiled::PosePrior {
                     f: p,
-                    pose: pose_slot[&p.pose],
+                    pose: pose_slot(p.pose),
                 },
                 Factor::Linear(p) => Compiled::Linear {
                     f: p,
                     slots: p.keys.iter().map(slot).collect(),
                 },
-            })
-            .collect();
+            });
+        }
         let free = ordering.offsets.keys().map(slot).collect();
+        let cross_lists = cross
+            .into_iter()
+            .zip(&landmark_offsets)
+            .filter_map(|(list, lo)| Some((lo.filter(|&lo| eliminates(lo))?, list)))
+            .collect();
         (
             Self {
                 ordering,
+                cross_lists,
                 factors: compiled,
                 pose_keys,
                 landmark_keys,
@@ -215,8 +263,19 @@ impl<'a> Problem<'a> {
     /// χ² of one factor at `v`.
     fn factor_chi2(c: &Compiled<'_>, v: &Values) -> f64 {
         match c {
-            Compiled::Observation { f, pose, landmark } => f
-                .residual_at(&v.poses[*pose], &v.landmarks[*landmark])
+            Compiled::Observation {
+                f,
+                pose,
+                landmark,
+                iso,
+                ..
+            } => f
+                .residual_with(
+                    &v.poses[*pose],
+                    v.headings[*pose],
+                    &v.landmarks[*landmark],
+                    *iso,
+                )
                 .norm_squared(),
             Compiled::Odometry { f, from, to } => {
                 f.residual_at(&v.poses[*from], &v.poses[*to]).norm_squared()
@@ -254,22 +313,31 @@ impl<'a> Problem<'a> {
     /// Accumulates `H` and `g` at `v` into `ne` (cleared first).
     pub fn normal_equations(&self, v: &Values, ne: &mut NormalEquations) {
         ne.clear();
-        let jp = |slot: usize, current: &Pose2| self.pose_points[slot].unwrap_or(*current);
+        let jp = |slot: usize, current: &Pose2| self.pose_points[slot].map_or(*current, |(p, _)| p);
         for c in &self.factors {
             match c {
-                Compiled::Observation { f, pose, landmark } => {
+                Compiled::Observation {
+                    f,
+                    pose,
+                    landmark,
+                    iso,
+                    cross,
+                } => {
                     let po = self.pose_offsets[*pose];
                     let lo = self.landmark_offsets[*landmark];
                     if po.is_none() && lo.is_none() {
                         continue;
                     }
                     let (p, l) = (&v.poses[*pose], &v.landmarks[*landmark]);
-                    let r = f.residual_at(p, l);
-                    let (j_pose, j_lm) = f.jacobians_at(
-                        &jp(*pose, p),
+                    let r = f.residual_with(p, v.headings[*pose], l, *iso);
+                    let (at, heading) = self.pose_points[*pose].unwrap_or((*p, v.headings[*pose]));
+                    let (j_pose, j_lm) = f.jacobians_with(
+                        &at,
+                        heading,
                         &self.landmark_points[*landmark].unwrap_or(*l),
+                        *iso,
                     );
-                    ne.add_observation(po, lo, &j_pose, &j_lm, &r);
+                    ne.add_observation_at(po, lo, *cross, &j_pose, &j_lm, &r);
                 }
                 Compiled::Odometry { f, from, to } => {
                     let oa = self.pose_offsets[*from];
@@ -345,6 +413,7 @@ impl<'a> Problem<'a> {
                     };
                     v.poses[p] =
                         v.poses[p].boxplus(&Vector3::new(delta[o], delta[o + 1], delta[o + 2]));
+                    v.headings[p] = Heading::of(v.poses[p].theta);
                 }
                 Slot::Landmark(l) => {
                     let Some(o) = self.landmark_offsets[l] else {
@@ -382,12 +451,17 @@ impl<'a> Problem<'a> {
         }
     }
 
-    /// Fresh normal equations with this problem's layout.
+    /// Fresh normal equations with this problem's layout, the cross blocks of every
+    /// eliminated landmark laid out.
     pub fn new_normal_equations(&self) -> NormalEquations {
-        NormalEquations::new(
+        let mut ne = NormalEquations::new(
             self.ordering.dim,
             self.ordering.pose_dim,
             self.ordering.structured,
-        )
+        );
+        for (lo, poses) in &self.cross_lists {
+            ne.lay_out_cross(*lo, poses);
+        }
+        ne
     }
 }
