@@ -96,12 +96,93 @@ pub(super) enum Cholesky {
     /// faer's dense factorisation: its blocked triangular solves make the many right-hand
     /// sides of a covariance extraction several times cheaper than nalgebra's column loops.
     Dense(faer::linalg::solvers::Llt<f64>),
+    /// A factor that stays inside the matrix's envelope (see [`Envelope`]).
+    Envelope(Envelope),
     Sparse(Llt<usize, f64>),
 }
 
+/// Below this share of the lower triangle, a matrix's envelope is factorised on its own.
+const ENVELOPE_SHARE: f64 = 0.35;
+
+/// `L` with `LLᵀ = A` kept inside `A`'s envelope: row `i` of `L` is zero before the first
+/// non-zero `first[i]` of row `i` of `A`'s lower triangle (no fill-in happens left of it).
+/// A window's reduced pose system is nearly banded when the poses are ordered in time —
+/// odometry links neighbours, a landmark links the few poses that see it — so its envelope
+/// is a small part of the triangle and its factorisation costs `Σ (i − first[i])²`
+/// instead of `n³/3`.
+pub(super) struct Envelope {
+    /// The factor, row-major in a dense `n × n` buffer (only the envelope is written).
+    l: Vec<f64>,
+    first: Vec<usize>,
+    n: usize,
+}
+
+impl Envelope {
+    /// First non-zero column of each row of the lower triangle of `m`.
+    fn profile(m: &DMatrix<f64>) -> Vec<usize> {
+        (0..m.nrows())
+            .map(|i| (0..i).find(|&j| m[(i, j)] != 0.0).unwrap_or(i))
+            .collect()
+    }
+
+    /// Factorises `m` (lower triangle read) within `first`.
+    fn factor(m: &DMatrix<f64>, first: Vec<usize>) -> Option<Self> {
+        let n = m.nrows();
+        let mut l = vec![0.0; n * n];
+        for i in 0..n {
+            let fi = first[i];
+            for j in fi..i {
+                let fj = first[j].max(fi);
+                let mut sum = m[(i, j)];
+                for k in fj..j {
+                    sum -= l[i * n + k] * l[j * n + k];
+                }
+                l[i * n + j] = sum / l[j * n + j];
+            }
+            let mut d = m[(i, i)];
+            for k in fi..i {
+                d -= l[i * n + k] * l[i * n + k];
+            }
+            if !(d > 0.0 && d.is_finite()) {
+                return None;
+            }
+            l[i * n + i] = d.sqrt();
+        }
+        Some(Self { l, first, n })
+    }
+
+    /// Solves `LLᵀ x = b` in place.
+    fn solve_in_place(&self, b: &mut [f64]) {
+        let (n, l) = (self.n, &self.l);
+        for i in 0..n {
+            let mut sum = b[i];
+            for k in self.first[i]..i {
+                sum -= l[i * n + k] * b[k];
+            }
+            b[i] = sum / l[i * n + i];
+        }
+        for i in (0..n).rev() {
+            b[i] /= l[i * n + i];
+            let xi = b[i];
+            for k in self.first[i]..i {
+                b[k] -= l[i * n + k] * xi;
+            }
+        }
+    }
+}
+
 impl Cholesky {
-    /// Dense factorisation of a full symmetric matrix (its lower triangle is read).
+    /// Dense factorisation of a full symmetric matrix (its lower triangle is read), within
+    /// its envelope when that is a small part of the triangle.
     pub(super) fn dense(m: &DMatrix<f64>) -> Option<Self> {
+        let n = m.nrows();
+        if n > 24 {
+            let first = Envelope::profile(m);
+            let area: usize = first.iter().enumerate().map(|(i, f)| i - f + 1).sum();
+            if (area as f64) < ENVELOPE_SHARE * (n * (n + 1) / 2) as f64 {
+                return Envelope::factor(m, first).map(Cholesky::Envelope);
+            }
+        }
         let a = faer::MatRef::from_column_major_slice(m.as_slice(), m.nrows(), m.ncols());
         a.llt(Side::Lower).ok().map(Cholesky::Dense)
     }
@@ -143,8 +224,60 @@ impl Cholesky {
         let rhs = faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), b.nrows(), b.ncols());
         match self {
             Cholesky::Dense(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
+            Cholesky::Envelope(e) => {
+                for c in 0..b.ncols() {
+                    e.solve_in_place(x.column_mut(c).as_mut_slice());
+                }
+            }
             Cholesky::Sparse(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
         }
         x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A banded symmetric positive definite matrix with a few far entries, as a window's
+    /// reduced system is: neighbours coupled, one pose linked to a distant one.
+    fn banded(n: usize) -> DMatrix<f64> {
+        let mut m = DMatrix::zeros(n, n);
+        for i in 0..n {
+            m[(i, i)] = 10.0 + (i as f64 * 0.37).sin();
+            for d in 1..=4 {
+                if i + d < n {
+                    let v = ((i * 7 + d) as f64 * 0.61).cos();
+                    m[(i + d, i)] = v;
+                    m[(i, i + d)] = v;
+                }
+            }
+        }
+        m[(n - 1, 2)] = 0.5;
+        m[(2, n - 1)] = 0.5;
+        m
+    }
+
+    #[test]
+    fn the_envelope_factor_solves_like_the_dense_one() {
+        let m = banded(60);
+        let c = Cholesky::dense(&m).unwrap();
+        assert!(
+            matches!(c, Cholesky::Envelope(_)),
+            "a banded matrix takes the envelope"
+        );
+        let b = DMatrix::from_fn(60, 3, |i, j| ((i + 3 * j) as f64 * 0.3).sin());
+        let x = c.solve(&b);
+        assert!((&m * &x - &b).amax() < 1e-10);
+        // A dense matrix does not.
+        let full = &m + DMatrix::from_fn(60, 60, |i, j| 0.01 / (1.0 + (i + j) as f64));
+        assert!(matches!(
+            Cholesky::dense(&full).unwrap(),
+            Cholesky::Dense(_)
+        ));
+        // An indefinite matrix is refused on either path.
+        let mut bad = m.clone();
+        bad[(30, 30)] = -1.0;
+        assert!(Cholesky::dense(&bad).is_none());
     }
 }
