@@ -208,6 +208,12 @@ impl Estimator {
         }
     }
 
+    /// The back-end's current problem for the kernel benchmarks (`None` without one).
+    #[doc(hidden)]
+    pub fn kernels(&self) -> Option<crate::solver::Kernels> {
+        self.backend.as_ref()?.kernels()
+    }
+
     /// One step with every covariance a recording or the landmark NEES needs.
     pub fn step(&mut self, step: &Step) -> Snapshot {
         self.step_with(step, Detail::Window)

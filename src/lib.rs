@@ -133,6 +133,8 @@ pub use montecarlo::{
 pub use runner::{frontend_estimates, load_source, run_variant, Observer};
 pub use sim::simulate;
 pub use solver::{FactorKind, SolveReport, Stop};
+#[doc(hidden)]
+pub use solver::{Kernels, NormalEquations};
 pub use stats::anees_bounds;
 pub use step::{Landmark, Observation, Source, Step};
 pub use text::TextError;

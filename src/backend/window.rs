@@ -22,8 +22,8 @@ use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
 use crate::solver::{
     diagonal_sqrt_info3, levenberg_marquardt_fej, marginalize_fej, normal_equations_fej, Factor,
-    Key, LinearizationPoints, ObservationFactor, OdometryFactor, Ordering, PosePriorFactor,
-    SolveReport, States,
+    Kernels, Key, LinearizationPoints, ObservationFactor, OdometryFactor, Ordering,
+    PosePriorFactor, SolveReport, States,
 };
 use crate::step::Observation;
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
@@ -440,6 +440,29 @@ impl Backend {
             landmarks: ids,
             prior_dim,
         })
+    }
+
+    /// The current problem for the kernel benchmarks: states, factors, fixed states,
+    /// first-estimate points, and what a shrink of a window with a prior would remove (the
+    /// oldest pose and the landmarks it anchors).
+    pub fn kernels(&self) -> Option<Kernels> {
+        let (&oldest, _) = self.states.poses.iter().next()?;
+        let (latest, _) = self.latest()?;
+        let mut remove: BTreeSet<Key> = self
+            .info
+            .iter()
+            .filter(|(s, i)| i.anchor == oldest && self.states.landmarks.contains_key(s))
+            .map(|(&s, _)| Key::Landmark(s))
+            .collect();
+        remove.insert(Key::Pose(oldest));
+        Some(Kernels::new(
+            self.states.clone(),
+            self.factors().into_iter().cloned().collect(),
+            self.fixed.clone(),
+            self.fej_points(),
+            remove,
+            Key::Pose(latest),
+        ))
     }
 
     /// [`Self::shrink`] for a map-keeping window: the oldest pose is marginalised into the

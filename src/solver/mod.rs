@@ -11,6 +11,7 @@
 
 mod cholesky;
 mod factors;
+mod kernels;
 mod linearize;
 mod lm;
 mod marginalize;
@@ -21,9 +22,10 @@ pub use factors::{
     diagonal_sqrt_info3, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,
     ObservationFactor, OdometryFactor, PosePriorFactor, States,
 };
+pub use kernels::Kernels;
 pub use linearize::{normal_equations_fej, Ordering};
 pub use lm::{
     levenberg_marquardt, levenberg_marquardt_fej, minimise, Objective, SolveReport, Stop,
 };
 pub use marginalize::marginalize_fej;
-pub use normal_equations::DAMPING_FLOOR;
+pub use normal_equations::{NormalEquations, DAMPING_FLOOR};

@@ -22,6 +22,10 @@ use faer::sparse::Triplet;
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
 use std::collections::HashMap;
 
+/// The inverse of each damped landmark block, and the reduced pose system (lower
+/// triangle) when there are poses.
+type SchurComplement = (Vec<Matrix2<f64>>, Option<DMatrix<f64>>);
+
 /// Reduced systems up to this dimension are factorised densely.
 const DENSE_MAX_DIM: usize = 300;
 
@@ -466,7 +470,6 @@ impl NormalEquations {
     /// Cholesky factorisation of `H + μD` (Marquardt's scaled damping, `D` from
     /// [`Self::damping_diagonal`]); `None` if it is not positive definite.
     pub fn factorize(&self, mu: f64, cache: &mut SymbolicCache) -> Option<Factorization> {
-        let pd = self.pose_dim;
         let damp = self.damping_diagonal();
         match &self.storage {
             Storage::General(g) => {
@@ -476,47 +479,67 @@ impl NormalEquations {
                     inner: FactorizationKind::General(c),
                 })
             }
-            Storage::Schur { poses, landmarks } => {
-                let mut inv = Vec::with_capacity(landmarks.len());
-                for (j, l) in landmarks.iter().enumerate() {
-                    let o = pd + 2 * j;
-                    let a = l.hll + Matrix2::new(mu * damp[o], 0.0, 0.0, mu * damp[o + 1]);
-                    // Positive definite 2×2: positive determinant and trace.
-                    if !(a.determinant() > 0.0 && a.trace() > 0.0) {
-                        return None;
-                    }
-                    inv.push(a.try_inverse()?);
-                }
-                let reduced = if pd == 0 {
-                    None
-                } else {
-                    let mut s = poses.clone();
-                    for (l, ai) in landmarks.iter().zip(&inv) {
-                        // Only the lower triangle: the Cholesky reads no more.
-                        for (x, (a, wa)) in l.cross.iter().enumerate() {
-                            let wa_ai = wa * ai;
-                            for (b, wb) in &l.cross[x..] {
-                                let block = -(wa_ai * wb.transpose());
-                                if a >= b {
-                                    let mut v = s.fixed_view_mut::<3, 3>(*a, *b);
-                                    v += block;
-                                } else {
-                                    let mut v = s.fixed_view_mut::<3, 3>(*b, *a);
-                                    v += block.transpose();
-                                }
-                            }
-                        }
-                    }
-                    for i in 0..pd {
-                        s[(i, i)] += mu * damp[i];
-                    }
-                    Some(Cholesky::dense(&s)?)
+            Storage::Schur { .. } => {
+                let (inv, s) = self.schur_complement(mu, &damp)?;
+                let reduced = match s {
+                    None => None,
+                    Some(s) => Some(Cholesky::dense(&s)?),
                 };
                 Some(Factorization {
                     inner: FactorizationKind::Schur { reduced, inv },
                 })
             }
         }
+    }
+
+    /// The landmarks eliminated from `H + μD`: the inverse of each damped landmark block
+    /// and the reduced system `S` (its lower triangle; `None` without a reduced part);
+    /// `None` if a landmark block is not positive definite. The general storage has none.
+    fn schur_complement(&self, mu: f64, damp: &[f64]) -> Option<SchurComplement> {
+        let pd = self.pose_dim;
+        let Storage::Schur { poses, landmarks } = &self.storage else {
+            return None;
+        };
+        let mut inv = Vec::with_capacity(landmarks.len());
+        for (j, l) in landmarks.iter().enumerate() {
+            let o = pd + 2 * j;
+            let a = l.hll + Matrix2::new(mu * damp[o], 0.0, 0.0, mu * damp[o + 1]);
+            // Positive definite 2×2: positive determinant and trace.
+            if !(a.determinant() > 0.0 && a.trace() > 0.0) {
+                return None;
+            }
+            inv.push(a.try_inverse()?);
+        }
+        if pd == 0 {
+            return Some((inv, None));
+        }
+        let mut s = poses.clone();
+        for (l, ai) in landmarks.iter().zip(&inv) {
+            // Only the lower triangle: the Cholesky reads no more.
+            for (x, (a, wa)) in l.cross.iter().enumerate() {
+                let wa_ai = wa * ai;
+                for (b, wb) in &l.cross[x..] {
+                    let block = -(wa_ai * wb.transpose());
+                    if a >= b {
+                        let mut v = s.fixed_view_mut::<3, 3>(*a, *b);
+                        v += block;
+                    } else {
+                        let mut v = s.fixed_view_mut::<3, 3>(*b, *a);
+                        v += block.transpose();
+                    }
+                }
+            }
+        }
+        for i in 0..pd {
+            s[(i, i)] += mu * damp[i];
+        }
+        Some((inv, Some(s)))
+    }
+
+    /// The reduced system of `H + μD` (lower triangle), for timing the Schur complement
+    /// apart from the factorisation.
+    pub fn reduced_system(&self, mu: f64) -> Option<DMatrix<f64>> {
+        self.schur_complement(mu, &self.damping_diagonal())?.1
     }
 
     /// Solves `(H + μD) δ = −g`; `None` if the system is not positive definite or the

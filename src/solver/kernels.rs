@@ -1,0 +1,100 @@
+//! The solver's inner kernels on one real problem, for `cargo bench --bench kernels`: each
+//! runs exactly what a window step runs, so a regression in one shows up as a number.
+
+use super::cholesky::{Cholesky, SymbolicCache};
+use super::factors::{Factor, Key, LinearizationPoints, States};
+use super::linearize::{normal_equations_fej, Ordering};
+use super::marginalize::marginalize_fej;
+use super::normal_equations::NormalEquations;
+use nalgebra::DMatrix;
+use std::collections::BTreeSet;
+
+/// A window's problem as the back-end holds it before it shrinks: the states, every factor,
+/// the fixed states, the first-estimate points, and what the shrink removes.
+pub struct Kernels {
+    states: States,
+    factors: Vec<Factor>,
+    fixed: BTreeSet<Key>,
+    points: LinearizationPoints,
+    remove: BTreeSet<Key>,
+    latest: Key,
+}
+
+impl Kernels {
+    pub(crate) fn new(
+        states: States,
+        factors: Vec<Factor>,
+        fixed: BTreeSet<Key>,
+        points: LinearizationPoints,
+        remove: BTreeSet<Key>,
+        latest: Key,
+    ) -> Self {
+        Self {
+            states,
+            factors,
+            fixed,
+            points,
+            remove,
+            latest,
+        }
+    }
+
+    fn refs(&self) -> Vec<&Factor> {
+        self.factors.iter().collect()
+    }
+
+    /// Poses, landmarks and factors of the problem.
+    pub fn size(&self) -> (usize, usize, usize) {
+        (
+            self.states.poses.len(),
+            self.states.landmarks.len(),
+            self.factors.len(),
+        )
+    }
+
+    /// The normal equations at the current values.
+    pub fn normal_equations(&self) -> NormalEquations {
+        let refs = self.refs();
+        let ordering = Ordering::new(&refs, &self.fixed);
+        normal_equations_fej(&self.states, &refs, &ordering, &self.points)
+    }
+
+    /// Linearise: every factor's residual and Jacobians into `H` and `g`; returns `‖g‖`.
+    pub fn linearize(&self) -> f64 {
+        self.normal_equations().gradient().norm()
+    }
+
+    /// The Schur complement of the landmarks: the reduced system of `ne` at damping `mu`.
+    pub fn schur(ne: &NormalEquations, mu: f64) -> Option<DMatrix<f64>> {
+        ne.reduced_system(mu)
+    }
+
+    /// Cholesky factorisation of a reduced system; returns whether it succeeded.
+    pub fn factorize(reduced: &DMatrix<f64>) -> bool {
+        Cholesky::dense(reduced).is_some()
+    }
+
+    /// One damped solve (Schur complement, factorisation, back-substitution); returns `‖δ‖`.
+    pub fn solve(ne: &NormalEquations, mu: f64) -> Option<f64> {
+        ne.solve_damped(mu, &mut SymbolicCache::default())
+            .map(|d| d.norm())
+    }
+
+    /// Marginalise what the shrink removes into a prior; returns the prior's dimension.
+    pub fn marginalize(&self) -> usize {
+        let touching: Vec<&Factor> = self
+            .factors
+            .iter()
+            .filter(|f| self.remove.iter().any(|&k| f.touches(k)))
+            .collect();
+        marginalize_fej(&self.states, &touching, &self.remove, &self.points).map_or(0, |p| p.dim())
+    }
+
+    /// The latest pose's marginal covariance (3 × 3) from `ne`.
+    pub fn covariance(&self, ne: &NormalEquations) -> Option<DMatrix<f64>> {
+        let refs = self.refs();
+        let ordering = Ordering::new(&refs, &self.fixed);
+        let o = *ordering.offsets.get(&self.latest)?;
+        ne.covariance_blocks(&[(o, 3)])?.pop()
+    }
+}
