@@ -61,6 +61,18 @@ pub enum Error {
     /// The worker threads could not be started.
     #[error("cannot start the worker threads: {0}")]
     Threads(String),
+    /// Another process is writing the output directory (it holds its lock).
+    #[error("{dir} is being written by {holder}; wait for it to finish or choose another --out")]
+    Busy { dir: PathBuf, holder: String },
+    /// A run whose state or metrics left the finite numbers: the experiment's magnitudes
+    /// overflow `f64` (its validated values combine into more than it can hold).
+    #[error("{variant}, step {step}: {what} is not finite ({value}); the experiment's magnitudes overflow f64 (check its noise, motion and dataset values)")]
+    NonFinite {
+        variant: String,
+        step: usize,
+        what: String,
+        value: f64,
+    },
 }
 
 impl Error {
@@ -76,6 +88,8 @@ impl Error {
                 | Error::Graph { .. }
                 | Error::Usage(_)
                 | Error::OutputExists { .. }
+                | Error::Busy { .. }
+                | Error::NonFinite { .. }
         )
     }
 

@@ -218,8 +218,19 @@ pub fn summarize(records: &[RunRecord]) -> VariantSummary {
     }
 }
 
+/// A metric with `digits` decimals for a CSV file, or an empty field when it is undefined
+/// (NaN: no step or run had what it needs), which CSV readers (pandas, polars) read as
+/// missing.
+pub(crate) fn csv_metric(value: f64, digits: usize) -> String {
+    if value.is_nan() {
+        String::new()
+    } else {
+        format!("{value:.digits$}")
+    }
+}
+
 /// `montecarlo.csv`: one row per run and variant (no timings, so that the file does not
-/// depend on the machine or the number of jobs).
+/// depend on the machine or the number of jobs); undefined metrics are empty fields.
 pub fn runs_csv(all: &[Vec<RunRecord>]) -> String {
     let mut out = String::from(
         "variant,seed,online_position_rmse_m,online_heading_rmse_rad,final_trajectory_rmse_m,rpe_position_rmse_m,rpe_heading_rmse_rad,mean_pose_nees,mean_landmark_nees,mean_iterations,final_cost,tracking_losses\n",
@@ -228,18 +239,18 @@ pub fn runs_csv(all: &[Vec<RunRecord>]) -> String {
         for r in records {
             let s = &r.summary;
             out += &format!(
-                "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.3},{:.4},{}\n",
+                "{},{},{},{},{},{},{},{},{},{},{},{}\n",
                 s.variant,
                 r.seed,
-                s.online_position_rmse,
-                s.online_heading_rmse,
-                s.final_position_rmse,
-                s.rpe_position_rmse,
-                s.rpe_heading_rmse,
-                s.mean_pose_nees,
-                s.mean_landmark_nees,
-                s.mean_iterations,
-                s.final_cost,
+                csv_metric(s.online_position_rmse, 6),
+                csv_metric(s.online_heading_rmse, 6),
+                csv_metric(s.final_position_rmse, 6),
+                csv_metric(s.rpe_position_rmse, 6),
+                csv_metric(s.rpe_heading_rmse, 6),
+                csv_metric(s.mean_pose_nees, 4),
+                csv_metric(s.mean_landmark_nees, 4),
+                csv_metric(s.mean_iterations, 3),
+                csv_metric(s.final_cost, 4),
                 s.tracking_losses
             );
         }
@@ -248,30 +259,38 @@ pub fn runs_csv(all: &[Vec<RunRecord>]) -> String {
 }
 
 /// `montecarlo_summary.csv`: one row per variant, the mean ± std over runs and the ANEES
-/// with its bounds and verdict.
+/// with its bounds and verdict; undefined values (and the verdict on an undefined ANEES)
+/// are empty fields.
 pub fn summary_csv(summaries: &[VariantSummary]) -> String {
+    let verdict = |c: &Consistency| {
+        if c.anees.is_nan() {
+            String::new()
+        } else {
+            c.inside.to_string()
+        }
+    };
     let mut text = String::from("variant,runs,online_position_rmse_mean,online_position_rmse_std,online_heading_rmse_mean,online_heading_rmse_std,final_trajectory_rmse_mean,final_trajectory_rmse_std,rpe_position_rmse_mean,rpe_position_rmse_std,pose_anees,pose_anees_lower,pose_anees_upper,pose_anees_inside,landmark_anees,landmark_anees_lower,landmark_anees_upper,landmark_anees_inside\n");
     for s in summaries {
         text += &format!(
-            "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{},{:.4},{:.4},{:.4},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             s.variant,
             s.runs,
-            s.online_position_rmse.mean,
-            s.online_position_rmse.std,
-            s.online_heading_rmse.mean,
-            s.online_heading_rmse.std,
-            s.final_position_rmse.mean,
-            s.final_position_rmse.std,
-            s.rpe_position_rmse.mean,
-            s.rpe_position_rmse.std,
-            s.pose.anees,
-            s.pose.lower,
-            s.pose.upper,
-            s.pose.inside,
-            s.landmarks.anees,
-            s.landmarks.lower,
-            s.landmarks.upper,
-            s.landmarks.inside
+            csv_metric(s.online_position_rmse.mean, 6),
+            csv_metric(s.online_position_rmse.std, 6),
+            csv_metric(s.online_heading_rmse.mean, 6),
+            csv_metric(s.online_heading_rmse.std, 6),
+            csv_metric(s.final_position_rmse.mean, 6),
+            csv_metric(s.final_position_rmse.std, 6),
+            csv_metric(s.rpe_position_rmse.mean, 6),
+            csv_metric(s.rpe_position_rmse.std, 6),
+            csv_metric(s.pose.anees, 4),
+            csv_metric(s.pose.lower, 4),
+            csv_metric(s.pose.upper, 4),
+            verdict(&s.pose),
+            csv_metric(s.landmarks.anees, 4),
+            csv_metric(s.landmarks.lower, 4),
+            csv_metric(s.landmarks.upper, 4),
+            verdict(&s.landmarks)
         );
     }
     text
@@ -298,5 +317,41 @@ mod tests {
         assert_eq!(s.runs, 4);
         assert!(s.pose.lower < 3.0 && s.pose.upper > 3.0);
         assert!(s.online_position_rmse.mean > 0.0 && s.online_position_rmse.std > 0.0);
+    }
+
+    #[test]
+    fn undefined_metrics_are_empty_csv_fields() {
+        let mut e = Experiment::from_str(Path::new("seed.toml"), crate::config::SEED_TOML).unwrap();
+        e.config.motion.steps = 10;
+        let variants = e.variants().unwrap();
+        let all = run(&e, &variants, 0, 2, 1, &|| {}).unwrap();
+        let runs = runs_csv(&all);
+        let summaries: Vec<_> = all.iter().map(|r| summarize(r)).collect();
+        let summary = summary_csv(&summaries);
+        for text in [&runs, &summary] {
+            assert!(!text.to_lowercase().contains("nan"), "{text}");
+        }
+        // The front-end has no landmark covariances: its landmark NEES and ANEES, and the
+        // verdict on it, are undefined.
+        let row = runs
+            .lines()
+            .find(|l| l.starts_with("frontend_only,"))
+            .unwrap();
+        let cells: Vec<&str> = row.split(',').collect();
+        assert_eq!(cells[8], "", "{row}");
+        assert!(
+            cells[7].parse::<f64>().is_ok(),
+            "its pose NEES is defined: {row}"
+        );
+        let row = summary
+            .lines()
+            .find(|l| l.starts_with("frontend_only,"))
+            .unwrap();
+        let cells: Vec<&str> = row.split(',').collect();
+        assert_eq!((cells[14], cells[17]), ("", ""), "{row}");
+        assert!(
+            cells[15].parse::<f64>().is_ok(),
+            "the bounds stay defined: {row}"
+        );
     }
 }

@@ -1,8 +1,20 @@
 //! What the command line writes: files written whole or not at all, the summary table and
 //! its CSV, and sizes a reader can compare.
+//!
+//! An output directory is written as one [`OutputSet`] ([`staging`]): locked against a
+//! second writer ([`lock`]), its files staged and published together, and on SIGINT or
+//! SIGTERM nothing left behind ([`interrupt`]). A single file (`solve --out`, `bench
+//! --csv`) is written by [`write_atomic`].
+
+pub mod interrupt;
+mod lock;
+mod staging;
+
+pub use staging::OutputSet;
 
 use crate::error::{Error, Result};
 use crate::metrics::RunSummary;
+use interrupt::Temporary;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -25,19 +37,42 @@ pub fn create_dir(dir: &Path) -> Result<()> {
     })
 }
 
-/// Writes through a temporary file beside `path` and renames it into place, so that `path`
-/// never holds a partial file.
+/// Writes through a hidden temporary file beside `path` and renames it into place, so that
+/// `path` never holds a partial file. On failure, and on a signal meanwhile, the temporary
+/// file is removed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("partial-{}", std::process::id()));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
     let err = |source| Error::Write {
         path: path.to_path_buf(),
         source,
     };
-    std::fs::File::create(&tmp)
+    let registration = interrupt::register(
+        path.display().to_string(),
+        vec![Temporary::File(tmp.clone())],
+    );
+    let written = std::fs::File::create(&tmp)
         .and_then(|mut f| f.write_all(bytes).and_then(|_| f.sync_all()))
-        .map_err(err)?;
-    std::fs::rename(&tmp, path).map_err(err)
+        .map_err(err);
+    let result = written.and_then(|()| {
+        interrupt::publish(&registration, || std::fs::rename(&tmp, path)).map_err(err)
+    });
+    if result.is_err() {
+        interrupt::quietly(|| {
+            let _ = std::fs::remove_file(&tmp);
+        });
+    }
+    result
 }
+
+/// A metric with `digits` decimals, or an empty field when it is undefined (NaN).
+pub(crate) use crate::montecarlo::csv_metric as metric;
+
+/// How the printed tables show an undefined metric.
+pub const UNDEFINED: &str = "—";
 
 /// A column of the summary: table header, CSV name, formatter.
 type Column = (&'static str, &'static str, fn(&RunSummary) -> String);
@@ -46,61 +81,62 @@ type Column = (&'static str, &'static str, fn(&RunSummary) -> String);
 pub const SUMMARY_COLUMNS: [Column; 14] = [
     ("variant", "variant", |s| s.variant.clone()),
     ("online pos RMSE [m]", "online_position_rmse_m", |s| {
-        format!("{:.4}", s.online_position_rmse)
+        metric(s.online_position_rmse, 4)
     }),
     ("online hdg RMSE [rad]", "online_heading_rmse_rad", |s| {
-        format!("{:.4}", s.online_heading_rmse)
+        metric(s.online_heading_rmse, 4)
     }),
     ("final traj RMSE [m]", "final_trajectory_rmse_m", |s| {
-        format!("{:.4}", s.final_position_rmse)
+        metric(s.final_position_rmse, 4)
     }),
     ("RPE pos [m]", "rpe_position_rmse_m", |s| {
-        format!("{:.4}", s.rpe_position_rmse)
+        metric(s.rpe_position_rmse, 4)
     }),
     ("RPE hdg [rad]", "rpe_heading_rmse_rad", |s| {
-        format!("{:.4}", s.rpe_heading_rmse)
+        metric(s.rpe_heading_rmse, 4)
     }),
     ("pose NEES", "mean_pose_nees", |s| {
-        format!("{:.2}", s.mean_pose_nees)
+        metric(s.mean_pose_nees, 2)
     }),
     ("landmark NEES", "mean_landmark_nees", |s| {
-        format!("{:.2}", s.mean_landmark_nees)
+        metric(s.mean_landmark_nees, 2)
     }),
     ("mean step [ms]", "mean_step_ms", |s| {
-        format!("{:.3}", s.mean_step_ms)
+        metric(s.mean_step_ms, 3)
     }),
-    ("max step [ms]", "max_step_ms", |s| {
-        format!("{:.3}", s.max_step_ms)
-    }),
+    ("max step [ms]", "max_step_ms", |s| metric(s.max_step_ms, 3)),
     ("LM iters", "mean_iterations", |s| {
-        format!("{:.2}", s.mean_iterations)
+        metric(s.mean_iterations, 2)
     }),
-    ("final cost", "final_cost", |s| {
-        format!("{:.2}", s.final_cost)
-    }),
+    ("final cost", "final_cost", |s| metric(s.final_cost, 2)),
     ("aligned map RMSE [m]", "aligned_map_rmse_m", |s| {
-        format!("{:.4}", s.aligned_map_rmse)
+        metric(s.aligned_map_rmse, 4)
     }),
     ("losses", "tracking_losses", |s| {
         s.tracking_losses.to_string()
     }),
 ];
 
-/// Writes the summary as CSV.
-pub fn write_summary_csv(path: &Path, summaries: &[RunSummary]) -> Result<()> {
+/// The summary as CSV; undefined metrics are empty fields.
+pub fn summary_csv(summaries: &[RunSummary]) -> String {
     let mut text = SUMMARY_COLUMNS.map(|c| c.1).join(",") + "\n";
     for s in summaries {
         text += &(SUMMARY_COLUMNS.map(|c| (c.2)(s)).join(",") + "\n");
     }
-    write_atomic(path, text.as_bytes())
+    text
 }
 
-/// Prints the summary as an aligned table on stdout.
+/// Prints the summary as an aligned table on stdout, undefined metrics as [`UNDEFINED`].
 pub fn print_summary(summaries: &[RunSummary]) {
     let headers = SUMMARY_COLUMNS.map(|c| c.0.to_string());
     let rows: Vec<[String; 14]> = summaries
         .iter()
-        .map(|s| SUMMARY_COLUMNS.map(|c| (c.2)(s)))
+        .map(|s| {
+            SUMMARY_COLUMNS.map(|c| match (c.2)(s) {
+                cell if cell.is_empty() => UNDEFINED.to_string(),
+                cell => cell,
+            })
+        })
         .collect();
     print_table(&headers, &rows);
 }
@@ -153,7 +189,7 @@ pub fn describe_recording(path: &Path, steps: usize) -> String {
 }
 
 /// A byte count in B, KiB, MiB or GiB with three significant digits.
-fn human_bytes(bytes: f64) -> String {
+pub fn human_bytes(bytes: f64) -> String {
     const UNITS: [&str; 4] = ["B", "KiB", "MiB", "GiB"];
     let mut value = bytes;
     let mut unit = 0;
@@ -172,7 +208,31 @@ fn human_bytes(bytes: f64) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::human_bytes;
+    use super::{human_bytes, metric, write_atomic};
+
+    #[test]
+    fn undefined_metrics_are_empty_fields() {
+        assert_eq!(metric(f64::NAN, 2), "");
+        assert_eq!(metric(1.23456, 2), "1.23");
+        assert_eq!(metric(0.0, 4), "0.0000");
+    }
+
+    #[test]
+    fn an_atomic_write_that_fails_leaves_no_temporary_file() {
+        let dir = tempfile::tempdir().unwrap();
+        // The rename onto a non-empty directory fails after the temporary file is written.
+        let target = dir.path().join("out.g2o");
+        std::fs::create_dir(&target).unwrap();
+        std::fs::write(target.join("inside"), "").unwrap();
+        assert!(write_atomic(&target, b"data").is_err());
+        let names: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names, ["out.g2o"]);
+        write_atomic(&dir.path().join("ok.txt"), b"data").unwrap();
+        assert_eq!(std::fs::read(dir.path().join("ok.txt")).unwrap(), b"data");
+    }
 
     #[test]
     fn byte_counts_read_with_three_digits() {

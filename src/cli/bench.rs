@@ -4,7 +4,8 @@
 use super::ExperimentArgs;
 use crate::bench as b;
 use crate::error::{Error, Result};
-use crate::output::{create_dir, write_atomic};
+use crate::output::interrupt::{self, Temporary};
+use crate::output::{check_free, create_dir, write_atomic};
 use clap::Args;
 use std::path::PathBuf;
 
@@ -25,6 +26,9 @@ pub struct BenchArgs {
     /// Write every step's time (seconds) as CSV here.
     #[arg(long)]
     csv: Option<PathBuf>,
+    /// Overwrite an existing `--csv`.
+    #[arg(long)]
+    force: bool,
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
@@ -34,6 +38,9 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         return Err(Error::Usage(
             "--windows: a window holds at least 2 poses".into(),
         ));
+    }
+    if let Some(path) = &args.csv {
+        check_free(std::slice::from_ref(path), args.force)?;
     }
     let t = std::time::Instant::now();
     let (sim, _) = crate::runner::load_source(&mut e, true)?;
@@ -75,9 +82,11 @@ pub fn bench(args: BenchArgs) -> Result<()> {
     }
     if let Some(repeat) = args.recording {
         let dir = std::env::temp_dir().join(format!("swslam-bench-{}", std::process::id()));
+        let _temporary = interrupt::register("", vec![Temporary::Tree(dir.clone())]);
         create_dir(&dir)?;
-        let (without, with, size) = b::recording_overhead(&e, &v, &sim, repeat, &dir)?;
-        let _ = std::fs::remove_dir(&dir);
+        let overhead = b::recording_overhead(&e, &v, &sim, repeat, &dir);
+        let _ = std::fs::remove_dir_all(&dir);
+        let (without, with, size) = overhead?;
         println!(
             "recording overhead ({} W={}, median of {} runs each): {:.3} s without, {:.3} s with a .rrd ({:.2} MiB, {:.1} KiB/step): ratio {:.3}",
             v.name,

@@ -5,8 +5,8 @@ use super::{ExperimentArgs, OutputArgs};
 use crate::error::{Error, Result};
 use crate::export::{write_g2o, write_tum};
 use crate::graph::Graph;
-use crate::output::{check_free, create_dir, write_atomic};
-use crate::runner::{frontend_estimates, run_variant, Observer};
+use crate::output::{check_free, OutputSet};
+use crate::runner::{frontend_estimates, try_run_variant, Observer};
 use clap::Args;
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -34,11 +34,11 @@ pub fn export(args: ExportArgs) -> Result<()> {
     let mut e = args.experiment.load()?;
     let dir = args.output.dir(&e);
     let force = args.output.force;
-    let mut written = Vec::new();
-    match args.format {
+    // The files to write and their bytes, all computed before anything is written.
+    let files: Vec<(String, Vec<u8>)> = match args.format {
         ExportFormat::G2o => {
-            let path = dir.join(format!("{}.g2o", e.name));
-            check_free(std::slice::from_ref(&path), force)?;
+            let name = format!("{}.g2o", e.name);
+            check_free(&[dir.join(&name)], force)?;
             let (source, _) = crate::runner::load_source(&mut e, true)?;
             let graph = Graph::of_steps(&e.config, &source.steps, &frontend_estimates(&e, &source));
             let mut bytes = Vec::new();
@@ -48,13 +48,11 @@ pub fn export(args: ExportArgs) -> Result<()> {
                     e.path.display()
                 )),
                 _ => Error::Write {
-                    path: path.clone(),
+                    path: dir.join(&name),
                     source,
                 },
             })?;
-            create_dir(&dir)?;
-            write_atomic(&path, &bytes)?;
-            written.push(path);
+            vec![(name, bytes)]
         }
         ExportFormat::Tum => {
             let name = args
@@ -62,15 +60,16 @@ pub fn export(args: ExportArgs) -> Result<()> {
                 .as_deref()
                 .ok_or_else(|| Error::Usage("--format tum needs --variant NAME".into()))?;
             let v = e.variant(name)?;
-            let paths = [
-                dir.join(format!("{name}.online.tum")),
-                dir.join(format!("{name}.final.tum")),
-                dir.join("truth.tum"),
+            let names = [
+                format!("{name}.online.tum"),
+                format!("{name}.final.tum"),
+                "truth.tum".to_string(),
             ];
-            check_free(&paths, force)?;
+            let existing: Vec<_> = names.iter().map(|n| dir.join(n)).collect();
+            check_free(&existing, force)?;
             let (sim, _) = crate::runner::load_source(&mut e, true)?;
             let mut collect = Collect::default();
-            run_variant(&e, &v, &sim, &mut collect);
+            try_run_variant(&e, &v, &sim, &mut collect)?;
             let time_of = |k: usize| sim.steps.get(k).map_or(0.0, |s| s.time);
             let final_traj: Vec<_> = collect
                 .final_trajectory
@@ -82,19 +81,27 @@ pub fn export(args: ExportArgs) -> Result<()> {
                 .iter()
                 .filter_map(|s| s.truth.map(|t| (s.time, t)))
                 .collect();
-            create_dir(&dir)?;
-            for (path, poses) in paths.iter().zip([&collect.online, &final_traj, &truth]) {
+            let mut files = Vec::new();
+            for (name, poses) in names
+                .into_iter()
+                .zip([&collect.online, &final_traj, &truth])
+            {
                 let mut bytes = Vec::new();
                 write_tum(&mut bytes, poses).map_err(|source| Error::Write {
-                    path: path.clone(),
+                    path: dir.join(&name),
                     source,
                 })?;
-                write_atomic(path, &bytes)?;
-                written.push(path.clone());
+                files.push((name, bytes));
             }
+            files
         }
+    };
+    let names: Vec<String> = files.iter().map(|(n, _)| n.clone()).collect();
+    let out = OutputSet::create(&dir, &names, force)?;
+    for (name, bytes) in &files {
+        out.write(name, bytes)?;
     }
-    for p in written {
+    for p in out.publish()? {
         eprintln!("wrote {}", p.display());
     }
     Ok(())

@@ -1,6 +1,7 @@
 //! The command line: one module per subcommand over the library. Flags are parsed by clap
 //! into plain arguments, and an experiment's command-line overrides (`--seed`, `--steps`)
-//! are applied and re-validated in one place, [`ExperimentArgs::load`].
+//! are applied and re-validated in one place, [`ExperimentArgs::load`], which also refuses
+//! a run that cannot fit in memory.
 
 mod bench;
 mod export;
@@ -9,7 +10,7 @@ mod run;
 mod solve;
 
 use crate::config::Experiment;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use clap::{Args, Parser, Subcommand};
 use std::num::NonZeroUsize;
 use std::path::PathBuf;
@@ -58,7 +59,8 @@ pub struct ExperimentArgs {
 }
 
 impl ExperimentArgs {
-    /// Loads the experiment with the overrides applied, validated again.
+    /// Loads the experiment with the overrides applied, validated again, and refused if
+    /// one run of it cannot fit in memory.
     pub fn load(&self) -> Result<Experiment> {
         let mut e = Experiment::load(&self.experiment)?;
         if let Some(seed) = self.seed {
@@ -68,8 +70,67 @@ impl ExperimentArgs {
             e.config.motion.steps = steps;
         }
         e.validate()?;
+        self.check_memory(&e, 1)?;
         Ok(e)
     }
+
+    /// Refuses `parallel` runs of `e` at once when their memory estimate
+    /// ([`Experiment::memory_estimate`]) exceeds the memory available, before anything is
+    /// allocated for them.
+    pub fn check_memory(&self, e: &Experiment, parallel: usize) -> Result<()> {
+        let (Some(estimate), Some(available)) = (e.memory_estimate(), available_memory()) else {
+            return Ok(());
+        };
+        let needed = estimate.total() * parallel as f64;
+        if needed <= available as f64 {
+            return Ok(());
+        }
+        let runs = if parallel > 1 {
+            format!(", {parallel} runs at once")
+        } else {
+            String::new()
+        };
+        let detail = format!(
+            "a run of {} steps needs about {} of memory ({}/step: the steps with their ~{:.0} observations, the trajectory, the metrics{runs}), more than the {} available; use fewer steps",
+            estimate.steps,
+            crate::output::human_bytes(needed),
+            crate::output::human_bytes(estimate.bytes_per_step),
+            estimate.observations_per_step,
+            crate::output::human_bytes(available as f64),
+        );
+        Err(match self.steps {
+            Some(steps) => Error::Usage(format!("--steps {steps}: {detail}")),
+            None => Error::Invalid {
+                path: e.path.clone(),
+                key: "motion.steps".into(),
+                reason: detail,
+            },
+        })
+    }
+}
+
+/// Bytes this process can still allocate: available memory and free swap, within the
+/// limit of its control group (cgroup v2) if it has one. `None` where the system does not
+/// say (no `/proc/meminfo`).
+fn available_memory() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let field = |name: &str| -> Option<u64> {
+        let line = meminfo.lines().find(|l| l.starts_with(name))?;
+        let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kib * 1024)
+    };
+    let mut available = field("MemAvailable:")? + field("SwapFree:").unwrap_or(0);
+    let cgroup = |file: &str| -> Option<u64> {
+        std::fs::read_to_string(format!("/sys/fs/cgroup/{file}"))
+            .ok()?
+            .trim()
+            .parse()
+            .ok()
+    };
+    if let (Some(max), Some(current)) = (cgroup("memory.max"), cgroup("memory.current")) {
+        available = available.min(max.saturating_sub(current));
+    }
+    Some(available)
 }
 
 /// Where outputs go.
@@ -126,8 +187,11 @@ fn at_least_one(s: &str) -> std::result::Result<NonZeroUsize, String> {
     NonZeroUsize::new(n).ok_or_else(|| "must be at least 1".into())
 }
 
-/// Runs the command line; the caller maps errors to exit codes.
+/// Runs the command line; the caller maps errors to exit codes. SIGINT and SIGTERM end it
+/// with nothing half-written left behind (see [`crate::output::interrupt`]).
 pub fn main_with(cli: Cli) -> Result<()> {
+    crate::output::interrupt::install()
+        .map_err(|e| Error::Threads(format!("cannot handle signals: {e}")))?;
     match cli.command {
         Command::Run(args) => run::run(args),
         Command::Ablate(args) => run::ablate(args),

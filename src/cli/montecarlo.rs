@@ -4,7 +4,7 @@
 use super::{at_least_one, ExperimentArgs, OutputArgs, RunFlags};
 use crate::error::{Error, Result};
 use crate::montecarlo as mc;
-use crate::output::{check_free, create_dir, describe_recording, print_table, write_atomic};
+use crate::output::{check_free, describe_recording, metric, print_table, OutputSet, UNDEFINED};
 use crate::record::{self, OpenOptions, Recording};
 use clap::Args;
 use std::num::NonZeroUsize;
@@ -38,15 +38,12 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
         |j| j.get(),
     );
     let variants = e.variants()?;
+    args.experiment.check_memory(&e, jobs.min(runs))?;
     let dir = args.output.dir(&e);
-    let csv = dir.join("montecarlo.csv");
-    let summary_csv = dir.join("montecarlo_summary.csv");
-    let rrd = dir.join("montecarlo.rrd");
-    check_free(
-        &[csv.clone(), summary_csv.clone(), rrd.clone()],
-        args.output.force,
-    )?;
-    create_dir(&dir)?;
+    let names = [CSV, SUMMARY_CSV, RRD].map(String::from);
+    let existing: Vec<_> = names.iter().map(|n| dir.join(n)).collect();
+    check_free(&existing, args.output.force)?;
+    let out = OutputSet::create(&dir, &names, args.output.force)?;
     let bar = super::progress(
         args.flags.quiet,
         runs as u64,
@@ -54,32 +51,36 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
     );
     let all = mc::run(&e, &variants, e.config.seed, runs, jobs, &|| bar.inc(1))?;
     bar.finish_and_clear();
+    for r in all.iter().flatten() {
+        check_finite(&r.summary, r.seed)?;
+    }
 
-    write_atomic(&csv, mc::runs_csv(&all).as_bytes())?;
+    out.write(CSV, mc::runs_csv(&all).as_bytes())?;
     let summaries: Vec<mc::VariantSummary> = all.iter().map(|r| mc::summarize(r)).collect();
-    write_atomic(&summary_csv, mc::summary_csv(&summaries).as_bytes())?;
+    out.write(SUMMARY_CSV, mc::summary_csv(&summaries).as_bytes())?;
 
-    let names: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
-    let rec = Recording::create(
-        &rrd,
+    let labels: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
+    let rec = Recording::create_at(
+        &out.staged(RRD),
+        &out.destination(RRD),
         OpenOptions {
             recording_id: format!(
                 "swslam-{}-montecarlo-seed{}-runs{runs}",
                 e.name, e.config.seed
             ),
             connect: None,
-            blueprint: record::montecarlo_blueprint(&names),
+            blueprint: record::montecarlo_blueprint(&labels),
         },
     )?;
     let err = |m: rerun::RecordingStreamError| Error::Record {
-        path: rrd.clone(),
+        path: out.destination(RRD),
         message: m.to_string(),
     };
     record::log_properties(
         &rec.stream,
         &e.name,
         &e.resolved_toml(),
-        &names,
+        &labels,
         e.config.seed,
         NonZeroUsize::MIN,
     )
@@ -87,7 +88,7 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
     for (i, records) in all.iter().enumerate() {
         record::log_montecarlo(
             &rec.stream,
-            &names[i],
+            &labels[i],
             record::variant_color(i),
             &mc::step_stats(records),
             runs,
@@ -95,10 +96,13 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
         .map_err(err)?;
     }
     rec.finish()?;
-    for p in [&csv, &summary_csv] {
-        eprintln!("wrote {}", p.display());
+    for p in out.publish()? {
+        if p.extension().is_some_and(|x| x == "rrd") {
+            eprintln!("wrote {}", describe_recording(&p, e.config.motion.steps));
+        } else {
+            eprintln!("wrote {}", p.display());
+        }
     }
-    eprintln!("wrote {}", describe_recording(&rrd, e.config.motion.steps));
     println!(
         "{runs} runs, {jobs} jobs, seeds {}..{}",
         e.config.seed,
@@ -108,10 +112,52 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
     Ok(())
 }
 
-/// The per-variant table: mean ± std over runs, ANEES with bounds.
+const CSV: &str = "montecarlo.csv";
+const SUMMARY_CSV: &str = "montecarlo_summary.csv";
+const RRD: &str = "montecarlo.rrd";
+
+/// A run's summary metrics must be finite where they are defined (the run functions of the
+/// library do not stop at a non-finite state, as [`crate::runner::try_run_variant`] does).
+fn check_finite(s: &crate::metrics::RunSummary, seed: u64) -> Result<()> {
+    for (what, value) in [
+        ("the online position RMSE", s.online_position_rmse),
+        ("the online heading RMSE", s.online_heading_rmse),
+        ("the final trajectory RMSE", s.final_position_rmse),
+        ("the relative pose error", s.rpe_position_rmse),
+        ("the mean pose NEES", s.mean_pose_nees),
+        ("the mean landmark NEES", s.mean_landmark_nees),
+        ("the final cost", s.final_cost),
+    ] {
+        if value.is_infinite() {
+            return Err(Error::NonFinite {
+                variant: format!("{} (seed {seed})", s.variant),
+                step: s.steps.saturating_sub(1),
+                what: what.into(),
+                value,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The per-variant table: mean ± std over runs, ANEES with bounds; undefined values as
+/// [`UNDEFINED`].
 fn print_summary_table(summaries: &[mc::VariantSummary]) {
-    let pm = |s: &mc::Spread, digits: usize| format!("{:.digits$} ± {:.digits$}", s.mean, s.std);
+    let cell = |v: f64, digits: usize| match metric(v, digits) {
+        c if c.is_empty() => UNDEFINED.to_string(),
+        c => c,
+    };
+    let pm = |s: &mc::Spread, digits: usize| {
+        if s.mean.is_nan() {
+            UNDEFINED.to_string()
+        } else {
+            format!("{} ± {}", cell(s.mean, digits), cell(s.std, digits))
+        }
+    };
     let consistency = |c: &mc::Consistency| {
+        if c.anees.is_nan() {
+            return UNDEFINED.to_string();
+        }
         format!(
             "{:.2} [{:.2}, {:.2}] {} ({:.0} % of steps)",
             c.anees,

@@ -5,12 +5,11 @@ use super::{ExperimentArgs, OutputArgs, RecordArgs, RunFlags};
 use crate::config::{Experiment, Mode, Variant};
 use crate::error::{Error, Result};
 use crate::metrics::RunSummary;
-use crate::output::{self, check_free, create_dir, describe_recording, print_summary};
+use crate::output::{check_free, describe_recording, print_summary, summary_csv, OutputSet};
 use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
-use crate::runner::{run_variant, Observer};
+use crate::runner::{try_run_variant, Observer};
 use clap::Args;
 use indicatif::ProgressBar;
-use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -44,6 +43,9 @@ pub struct AblateArgs {
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
+    if let Some(url) = &args.connect {
+        record::parse_connect_url(url)?;
+    }
     let e = args.experiment.load()?;
     let variants = match &args.variant {
         Some(name) => vec![e.variant(name).map_err(|_| {
@@ -97,38 +99,56 @@ struct Job<'a> {
 
 impl Job<'_> {
     /// Runs `variants`, writing `<variant>.rrd` each, plus `compare.rrd` and `summary.csv`
-    /// when comparing; with `--no-record`, only `summary.csv`.
+    /// when comparing; with `--no-record`, only `summary.csv`. The outputs are published
+    /// together once all are written (an [`OutputSet`]), or not at all.
     fn execute(&self, variants: &[Variant]) -> Result<Vec<RunSummary>> {
         let every = self.record.record_every;
         let recording = !self.record.no_record;
         let compare = self.compare;
         let dir = self.output.dir(self.experiment);
-        let file = |v: &Variant| dir.join(format!("{}.rrd", v.name));
-        let compare_path = dir.join("compare.rrd");
-        let csv_path = dir.join("summary.csv");
-        let mut outputs: Vec<PathBuf> = Vec::new();
+        let file = |v: &Variant| format!("{}.rrd", v.name);
+        let mut names: Vec<String> = Vec::new();
         if recording {
-            outputs.extend(variants.iter().map(file));
+            names.extend(variants.iter().map(file));
             if compare {
-                outputs.push(compare_path.clone());
+                names.push(COMPARE.into());
             }
         }
         if compare {
-            outputs.push(csv_path.clone());
+            names.push(SUMMARY.into());
         }
-        check_free(&outputs, self.output.force)?;
-        if !outputs.is_empty() {
-            create_dir(&dir)?;
-        }
+        // Before any work; checked again under the directory's lock.
+        let existing: Vec<_> = names.iter().map(|n| dir.join(n)).collect();
+        check_free(&existing, self.output.force)?;
 
         let mut e = self.experiment.clone();
         let (sim, notes) = crate::runner::load_source(&mut e, true)?;
         let e = &e;
+        let out = if names.is_empty() {
+            None
+        } else {
+            Some(OutputSet::create(&dir, &names, self.output.force)?)
+        };
+        let connect = match (self.connect, &out) {
+            (Some(url), Some(_)) => record::reachable_viewer(url)?,
+            _ => None,
+        };
         let config_toml = e.resolved_toml();
-        let names: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
+        let labels: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
         let seed = e.config.seed;
         let id = |what: &str| format!("swslam-{}-{what}-seed{seed}", e.name);
         let cadence = Cadence::new(every, sim.steps.len());
+        let open = |out: &OutputSet, name: &str, opts: OpenOptions<'_>| {
+            Recording::create_at(&out.staged(name), &out.destination(name), opts)
+        };
+        let properties = |r: &Recording, name: &str, shown: &[String]| {
+            record::log_properties(&r.stream, &e.name, &config_toml, shown, seed, every).map_err(
+                |err| Error::Record {
+                    path: dir.join(name),
+                    message: err.to_string(),
+                },
+            )
+        };
 
         let steps = sim.steps.len() as u64;
         let bar = super::progress(
@@ -137,60 +157,46 @@ impl Job<'_> {
             "{prefix:>16} [{bar:30}] {pos}/{len} steps {elapsed}",
         );
 
-        let comparison = if compare && recording {
-            let r = Recording::create(
-                &compare_path,
-                OpenOptions {
-                    recording_id: id("compare"),
-                    connect: None,
-                    blueprint: record::comparison_blueprint(&names),
-                },
-            )?;
-            record::log_properties(&r.stream, &e.name, &config_toml, &names, seed, every).map_err(
-                |err| Error::Record {
-                    path: compare_path.clone(),
-                    message: err.to_string(),
-                },
-            )?;
-            Some(r)
-        } else {
-            None
+        let comparison = match &out {
+            Some(out) if compare && recording => {
+                let r = open(
+                    out,
+                    COMPARE,
+                    OpenOptions {
+                        recording_id: id("compare"),
+                        connect: None,
+                        blueprint: record::comparison_blueprint(&labels),
+                    },
+                )?;
+                properties(&r, COMPARE, &labels)?;
+                Some(r)
+            }
+            _ => None,
         };
 
         let mut summaries = Vec::new();
-        // Written files, with the number of steps of those that are recordings.
-        let mut finished: Vec<(PathBuf, Option<usize>)> = Vec::new();
         for (i, v) in variants.iter().enumerate() {
             bar.set_prefix(v.name.clone());
-            if !recording {
+            let (Some(out), true) = (&out, recording) else {
                 let mut observer = Progress {
                     recorder: None,
+                    recordings: Vec::new(),
                     bar: &bar,
                 };
-                summaries.push(run_variant(e, v, &sim, &mut observer));
+                summaries.push(try_run_variant(e, v, &sim, &mut observer)?);
                 continue;
-            }
-            let path = file(v);
-            let rec = Recording::create(
-                &path,
+            };
+            let name = file(v);
+            let rec = open(
+                out,
+                &name,
                 OpenOptions {
                     recording_id: id(&v.name),
-                    connect: self.connect,
+                    connect: connect.as_deref(),
                     blueprint: record::variant_blueprint(),
                 },
             )?;
-            record::log_properties(
-                &rec.stream,
-                &e.name,
-                &config_toml,
-                std::slice::from_ref(&v.name),
-                seed,
-                every,
-            )
-            .map_err(|err| Error::Record {
-                path: path.clone(),
-                message: err.to_string(),
-            })?;
+            properties(&rec, &name, std::slice::from_ref(&v.name))?;
             let mut targets = vec![Target {
                 stream: rec.stream.clone(),
                 prefix: String::new(),
@@ -208,40 +214,51 @@ impl Job<'_> {
             recorder.log_notes(&notes);
             let mut observer = Progress {
                 recorder: Some(&mut recorder),
+                recordings: std::iter::once(&rec).chain(&comparison).collect(),
                 bar: &bar,
             };
-            let summary = run_variant(e, v, &sim, &mut observer);
+            let summary = try_run_variant(e, v, &sim, &mut observer)?;
             if let Some(err) = recorder.errors.first() {
                 return Err(Error::Record {
-                    path,
+                    path: out.destination(&name),
                     message: err.clone(),
                 });
             }
             drop(recorder);
-            finished.push((rec.finish()?, Some(sim.steps.len())));
+            rec.finish()?;
             summaries.push(summary);
         }
         bar.finish_and_clear();
         if let Some(c) = comparison {
-            finished.push((c.finish()?, Some(sim.steps.len())));
+            c.finish()?;
         }
+        let Some(out) = out else {
+            return Ok(summaries);
+        };
         if compare {
-            output::write_summary_csv(&csv_path, &summaries)?;
-            finished.push((csv_path, None));
+            out.write(SUMMARY, summary_csv(&summaries).as_bytes())?;
         }
-        for (p, steps) in finished {
-            match steps {
-                Some(steps) => eprintln!("wrote {}", describe_recording(&p, steps)),
-                None => eprintln!("wrote {}", p.display()),
+        for p in out.publish()? {
+            if p.extension().is_some_and(|x| x == "rrd") {
+                eprintln!("wrote {}", describe_recording(&p, sim.steps.len()));
+            } else {
+                eprintln!("wrote {}", p.display());
             }
         }
         Ok(summaries)
     }
 }
 
-/// Passes each step to the recorder, if any, and advances the progress bar.
+/// The side-by-side recording of `ablate`.
+const COMPARE: &str = "compare.rrd";
+/// The summary table of `ablate`.
+const SUMMARY: &str = "summary.csv";
+
+/// Passes each step to the recorder, if any, and advances the progress bar; stops the run
+/// when one of its recordings cannot be written.
 struct Progress<'a> {
     recorder: Option<&'a mut Recorder>,
+    recordings: Vec<&'a Recording>,
     bar: &'a ProgressBar,
 }
 
@@ -261,5 +278,9 @@ impl Observer for Progress<'_> {
         if let Some(r) = self.recorder.as_mut() {
             r.on_finish(estimator, summary);
         }
+    }
+
+    fn check(&mut self) -> Result<()> {
+        self.recordings.iter().try_for_each(|r| r.check())
     }
 }

@@ -7,10 +7,11 @@ use crate::config::{Experiment, LmConfig};
 use crate::error::{Error, Result};
 use crate::export::{load_g2o, write_g2o};
 use crate::geometry::Pose2;
-use crate::output::write_atomic;
+use crate::output::{check_free, write_atomic};
+use crate::text::TextError;
 use clap::Args;
 use std::num::NonZeroUsize;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Debug, Args)]
 pub struct SolveArgs {
@@ -19,9 +20,12 @@ pub struct SolveArgs {
     /// LM iteration limit.
     #[arg(long, default_value = "100", value_parser = at_least_one)]
     max_iterations: NonZeroUsize,
-    /// Write the solution as g2o here.
+    /// Write the solution as g2o here (not over the input).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Overwrite an existing `--out`.
+    #[arg(long)]
+    force: bool,
     /// Grow the graph this many poses at a time, each prefix solved from the last
     /// (default: one LM over the whole graph from its initial values).
     #[arg(long, value_parser = at_least_one)]
@@ -30,6 +34,15 @@ pub struct SolveArgs {
 
 pub fn solve(args: SolveArgs) -> Result<()> {
     let file = &args.file;
+    if let Some(out) = &args.out {
+        if same_file(file, out) {
+            return Err(Error::Usage(format!(
+                "--out {}: that is the input file; write the solution to another path",
+                out.display()
+            )));
+        }
+        check_free(std::slice::from_ref(out), args.force)?;
+    }
     let graph = if file.extension().is_some_and(|x| x == "toml") {
         // An experiment: the graph of its source with the odometry initial guess.
         let mut e = Experiment::load(file)?;
@@ -39,6 +52,13 @@ pub fn solve(args: SolveArgs) -> Result<()> {
     } else {
         load_g2o(file)?
     };
+    if graph.poses.is_empty() {
+        return Err(TextError::invalid(
+            file,
+            "holds no poses (VERTEX_SE2): there is nothing to solve",
+        )
+        .into());
+    }
     let lm = LmConfig {
         max_iterations: args.max_iterations.get(),
         ..LmConfig::default()
@@ -61,6 +81,13 @@ pub fn solve(args: SolveArgs) -> Result<()> {
         "initial chi2 {:.6}  final chi2 {:.6}  iterations {}  time {:.3} s  ({:?})",
         r.chi2_before, r.chi2_after, r.iterations, sol.seconds, r.stop
     );
+    if r.stop.is_failure() {
+        // Nothing is written for a failed solve.
+        return Err(Error::Solve {
+            what: file.display().to_string(),
+            reason: format!("{:?}", r.stop),
+        });
+    }
     if let Some(path) = &args.out {
         let mut solved = graph.clone();
         for (id, p) in solved.poses.iter_mut() {
@@ -77,11 +104,14 @@ pub fn solve(args: SolveArgs) -> Result<()> {
         write_atomic(path, &bytes)?;
         eprintln!("wrote {}", path.display());
     }
-    if r.stop.is_failure() {
-        return Err(Error::Solve {
-            what: file.display().to_string(),
-            reason: format!("{:?}", r.stop),
-        });
-    }
     Ok(())
+}
+
+/// True when `a` and `b` name the same existing file (through any path or link).
+fn same_file(a: &Path, b: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt as _;
+    match (std::fs::metadata(a), std::fs::metadata(b)) {
+        (Ok(x), Ok(y)) => x.dev() == y.dev() && x.ino() == y.ino(),
+        _ => false,
+    }
 }

@@ -1,10 +1,79 @@
 //! Validation of an experiment: values that parse but make no sense (negative noise, a
 //! window shorter than 2, NaN) are errors that name the key and the reason.
+//!
+//! Magnitudes are bounded too, so that what the estimator computes from them stays finite:
+//! every standard deviation lies in [`Config::SIGMA_RANGE`] and every position, length and
+//! per-step motion within [`Config::MAX_COORDINATE`]. With those bounds a whitened residual
+//! is at most `2·10⁷ / 10⁻⁹ = 2·10¹⁶` and its square `4·10³²`, far from the `1.8·10³⁰⁸` of
+//! `f64`, while a noise of `10⁻³⁰⁰` made χ² infinite and a control of `10³⁰⁸` the trajectory.
+//! [`Experiment::memory_estimate`] says what a run holds in memory, for the command line to
+//! refuse one that cannot fit.
 
-use super::{Experiment, LmConfig, Mode, SensorModel, TrajectoryKind, WorldKind};
+use super::{Config, Experiment, LmConfig, Mode, SensorModel, TrajectoryKind, WorldKind};
 use crate::error::Result;
+use std::ops::RangeInclusive;
+
+impl Config {
+    /// The range of every standard deviation (metres, radians, m/s, rad/s): below it the
+    /// information `1/σ²` of an ordinary residual overflows χ², above it a measurement
+    /// carries no information worth the name.
+    pub const SIGMA_RANGE: RangeInclusive<f64> = 1e-9..=1e6;
+    /// The largest coordinate of a position (metres, 10 000 km): the resolution of `f64`
+    /// there (2·10⁻⁹ m) is that of the smallest noise allowed. Datasets are held to it as
+    /// well.
+    pub const MAX_COORDINATE: f64 = 1e7;
+}
+
+/// What a run holds in memory that grows with its steps, to refuse one that cannot fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MemoryEstimate {
+    pub steps: usize,
+    /// Expected observations per step (landmarks in the sensor's ring, seen and detected).
+    pub observations_per_step: f64,
+    pub bytes_per_step: f64,
+}
+
+impl MemoryEstimate {
+    /// Bytes for all steps.
+    pub fn total(&self) -> f64 {
+        self.steps as f64 * self.bytes_per_step
+    }
+}
 
 impl Experiment {
+    /// The memory of a simulated run's largest structures, steps × their per-step cost: the
+    /// source's steps (each a [`crate::step::Step`] with its observations), the true poses
+    /// and motions the simulator composes them from, and per variant the front-end's
+    /// trajectory and the per-step times of the metrics. Observations per step assume the
+    /// robot among the landmarks: the world's density over the sensor's ring, its field of
+    /// view and detection rate. `None` for a dataset, whose size is that of its files.
+    pub fn memory_estimate(&self) -> Option<MemoryEstimate> {
+        use std::mem::size_of;
+        let c = &self.config;
+        if c.dataset.is_some() {
+            return None;
+        }
+        let landmarks = self.landmark_count();
+        let area = self.world_area();
+        let s = &c.sensor;
+        let ring = std::f64::consts::PI * (s.range * s.range - s.min_range * s.min_range);
+        let density = if area > 0.0 { landmarks / area } else { 0.0 };
+        let seen = (density * ring).min(landmarks)
+            * (s.fov / std::f64::consts::TAU).min(1.0)
+            * (1.0 - s.p_miss);
+        let per_variant = size_of::<(usize, crate::geometry::Pose2)>() + size_of::<f64>();
+        let variants = c.variants.run.len();
+        let fixed = size_of::<crate::step::Step>()
+            + size_of::<crate::geometry::Pose2>()
+            + size_of::<nalgebra::Vector3<f64>>()
+            + variants * per_variant;
+        Some(MemoryEstimate {
+            steps: c.motion.steps,
+            observations_per_step: seen,
+            bytes_per_step: fixed as f64 + seen * size_of::<crate::step::Observation>() as f64,
+        })
+    }
+
     /// Re-validates after command-line overrides.
     pub fn validate(&self) -> Result<()> {
         let c = &self.config;
@@ -28,6 +97,34 @@ impl Experiment {
                 None => Ok(()),
             }
         };
+        // A standard deviation, after the check that it is positive.
+        let sigma = |key: &str, v: f64| -> Result<()> {
+            if Config::SIGMA_RANGE.contains(&v) {
+                Ok(())
+            } else {
+                Err(self.invalid(
+                    key,
+                    format!(
+                        "{v:e} is outside [{:e}, {:e}], where the estimator's numbers stay finite",
+                        Config::SIGMA_RANGE.start(),
+                        Config::SIGMA_RANGE.end()
+                    ),
+                ))
+            }
+        };
+        // Positions, lengths and per-step motions, after the check that they are finite.
+        let coordinate = |key: &str, vs: &[f64]| -> Result<()> {
+            match vs.iter().find(|v| v.abs() > Config::MAX_COORDINATE) {
+                Some(v) => Err(self.invalid(
+                    key,
+                    format!(
+                        "{v:e} m is beyond ±{:e} m, where the estimator's numbers stay finite",
+                        Config::MAX_COORDINATE
+                    ),
+                )),
+                None => Ok(()),
+            }
+        };
 
         if let Some(d) = &c.dataset {
             if !(1..=5).contains(&d.robot) {
@@ -37,7 +134,9 @@ impl Experiment {
                 ));
             }
             positive("dataset.sigma_v", d.sigma_v)?;
+            sigma("dataset.sigma_v", d.sigma_v)?;
             positive("dataset.sigma_omega", d.sigma_omega)?;
+            sigma("dataset.sigma_omega", d.sigma_omega)?;
             if d.max_steps == Some(0) {
                 return Err(self.invalid("dataset.max_steps", "must be at least 1"));
             }
@@ -58,6 +157,7 @@ impl Experiment {
             for (key, r) in [("world.x_range", w.x_range), ("world.y_range", w.y_range)] {
                 let r = r.unwrap_or_default();
                 finite(key, &r)?;
+                coordinate(key, &r)?;
                 if r[0] > r[1] {
                     return Err(
                         self.invalid(key, format!("min {} is greater than max {}", r[0], r[1]))
@@ -65,28 +165,22 @@ impl Experiment {
                 }
             }
         }
-        let area = match (w.x_range, w.y_range) {
-            (Some(x), Some(y)) => (x[1] - x[0]) * (y[1] - y[0]),
-            _ => 0.0,
-        };
-        let count = match w.kind {
-            _ if !simulated => 0.0,
+        match w.kind {
+            _ if !simulated => {}
             WorldKind::Grid => {
                 need("world.spacing", w.spacing.map(|_| ()))?;
-                let spacing = w.spacing.unwrap_or_default();
-                positive("world.spacing", spacing)?;
-                let (x, y) = (w.x_range.unwrap_or_default(), w.y_range.unwrap_or_default());
-                ((x[1] - x[0]) / spacing + 1.0) * ((y[1] - y[0]) / spacing + 1.0)
+                positive("world.spacing", w.spacing.unwrap_or_default())?;
             }
             WorldKind::Random => {
                 need("world.density", w.density.map(|_| ()))?;
                 positive("world.density", w.density.unwrap_or_default())?;
-                area * w.density.unwrap_or_default()
             }
-            WorldKind::Csv => {
-                need("world.file", w.file.as_ref().map(|_| ()))?;
-                w.loaded.len() as f64
-            }
+            WorldKind::Csv => need("world.file", w.file.as_ref().map(|_| ()))?,
+        }
+        let count = if simulated {
+            self.landmark_count()
+        } else {
+            0.0
         };
         if count > 1e7 {
             return Err(self.invalid(
@@ -96,13 +190,19 @@ impl Experiment {
         }
         let m = &c.motion;
         finite("motion.initial_pose", &m.initial_pose)?;
+        coordinate("motion.initial_pose", &m.initial_pose[..2])?;
         finite("motion.control", &m.control)?;
+        coordinate("motion.control", &m.control[..2])?;
         if m.steps == 0 {
             return Err(self.invalid("motion.steps", "must be at least 1"));
         }
         positive("motion.dt", m.dt)?;
         for (k, v) in m.noise_sigma.iter().enumerate() {
-            non_negative(&format!("motion.noise_sigma[{k}]"), *v)?;
+            let key = format!("motion.noise_sigma[{k}]");
+            non_negative(&key, *v)?;
+            if *v > 0.0 {
+                sigma(&key, *v)?;
+            }
         }
         if m.trajectory == TrajectoryKind::Waypoints {
             if m.waypoints.is_empty() {
@@ -116,6 +216,7 @@ impl Experiment {
         }
         for (i, wp) in m.waypoints.iter().enumerate() {
             finite(&format!("motion.waypoints[{i}]"), wp)?;
+            coordinate(&format!("motion.waypoints[{i}]"), wp)?;
         }
         if m.trajectory == TrajectoryKind::FigureEight && m.control[2] == 0.0 {
             return Err(self.invalid("motion.control[2]", "a figure eight needs a non-zero turn"));
@@ -123,6 +224,7 @@ impl Experiment {
         if c.odometry.enabled {
             for (k, v) in c.odometry.sigma.iter().enumerate() {
                 positive(&format!("odometry.sigma[{k}]"), *v)?;
+                sigma(&format!("odometry.sigma[{k}]"), *v)?;
             }
         }
         if c.metrics.rpe_delta == 0 {
@@ -131,6 +233,7 @@ impl Experiment {
 
         let s = &c.sensor;
         positive("sensor.range", s.range)?;
+        coordinate("sensor.range", &[s.range])?;
         non_negative("sensor.min_range", s.min_range)?;
         if s.min_range >= s.range {
             return Err(self.invalid(
@@ -142,10 +245,15 @@ impl Experiment {
             ));
         }
         match s.model {
-            SensorModel::Xy => positive("sensor.noise_sigma", s.noise_sigma)?,
+            SensorModel::Xy => {
+                positive("sensor.noise_sigma", s.noise_sigma)?;
+                sigma("sensor.noise_sigma", s.noise_sigma)?;
+            }
             SensorModel::RangeBearing => {
                 positive("sensor.range_sigma", s.range_sigma)?;
+                sigma("sensor.range_sigma", s.range_sigma)?;
                 positive("sensor.bearing_sigma", s.bearing_sigma)?;
+                sigma("sensor.bearing_sigma", s.bearing_sigma)?;
             }
         }
         positive("sensor.fov", s.fov)?;
@@ -160,6 +268,15 @@ impl Experiment {
         if f.min_tracked == 0 {
             return Err(self.invalid("frontend.min_tracked", "must be at least 1"));
         }
+        if f.min_tracked > f.tracked {
+            return Err(self.invalid(
+                "frontend.min_tracked",
+                format!(
+                    "{} is more than frontend.tracked = {}: the front-end tracks with at most `tracked` landmarks, so every step would be a tracking loss",
+                    f.min_tracked, f.tracked
+                ),
+            ));
+        }
         self.validate_lm("frontend.lm", &f.lm)?;
 
         let b = &c.backend;
@@ -168,6 +285,7 @@ impl Experiment {
         }
         for (k, v) in b.gauge_sigma.iter().enumerate() {
             positive(&format!("backend.gauge_sigma[{k}]"), *v)?;
+            sigma(&format!("backend.gauge_sigma[{k}]"), *v)?;
         }
         self.validate_lm("backend.lm", &b.lm)?;
 
@@ -207,6 +325,45 @@ impl Experiment {
         }
         self.variants()?;
         Ok(())
+    }
+
+    /// The number of landmarks of a simulated world (its fields validated).
+    fn landmark_count(&self) -> f64 {
+        let w = &self.config.world;
+        let (x, y) = (w.x_range.unwrap_or_default(), w.y_range.unwrap_or_default());
+        match w.kind {
+            WorldKind::Grid => {
+                let spacing = w.spacing.unwrap_or(1.0);
+                ((x[1] - x[0]) / spacing + 1.0) * ((y[1] - y[0]) / spacing + 1.0)
+            }
+            WorldKind::Random => self.world_area() * w.density.unwrap_or_default(),
+            WorldKind::Csv => w.loaded.len() as f64,
+        }
+    }
+
+    /// The area the landmarks of a simulated world spread over: its ranges, or the bounding
+    /// box of a CSV world's landmarks.
+    fn world_area(&self) -> f64 {
+        let w = &self.config.world;
+        match (w.kind, w.x_range, w.y_range) {
+            (WorldKind::Csv, _, _) => {
+                let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+                for (_, p) in &w.loaded {
+                    for k in 0..2 {
+                        lo[k] = lo[k].min(p[k]);
+                        hi[k] = hi[k].max(p[k]);
+                    }
+                }
+                let area = (hi[0] - lo[0]) * (hi[1] - lo[1]);
+                if area.is_finite() {
+                    area
+                } else {
+                    0.0
+                }
+            }
+            (_, Some(x), Some(y)) => (x[1] - x[0]) * (y[1] - y[0]),
+            _ => 0.0,
+        }
     }
 
     fn validate_lm(&self, section: &str, lm: &LmConfig) -> Result<()> {

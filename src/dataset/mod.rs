@@ -16,6 +16,28 @@ pub mod mrclam;
 pub mod source;
 pub mod victoria;
 
+/// Checks that `value`, in column `column` of `line` of `path`, is a magnitude the
+/// estimator can hold: a position, length or speed (`unit`) within
+/// [`crate::config::Config::MAX_COORDINATE`].
+pub(crate) fn check_magnitude(
+    path: &std::path::Path,
+    line: usize,
+    column: &str,
+    value: f64,
+    unit: &str,
+) -> Result<(), TextError> {
+    let max = crate::config::Config::MAX_COORDINATE;
+    if value.abs() <= max {
+        Ok(())
+    } else {
+        Err(TextError::malformed(
+            path,
+            line,
+            format!("column `{column}`: {value:e} {unit} is beyond ±{max:e} {unit}, more than the estimator can hold"),
+        ))
+    }
+}
+
 /// Environment variable naming the folder that holds `victoria_park/` and `mrclam6/`.
 pub const DATA_DIR_VAR: &str = "SWSLAM_DATA_DIR";
 

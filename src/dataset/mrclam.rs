@@ -25,7 +25,7 @@ use std::path::Path;
 
 use nalgebra::{Matrix2, Matrix3, Matrix3x2, Vector3};
 
-use super::DatasetError;
+use super::{check_magnitude, DatasetError};
 use crate::text::{self, read as read_text, Separator, TextError};
 
 /// Subject numbers of the robots; the landmarks are the other subjects (6–20).
@@ -171,6 +171,13 @@ impl Mrclam {
             }
             table.push(Barcode { subject, barcode });
         }
+        if table.is_empty() {
+            return Err(TextError::invalid(
+                path,
+                "holds no barcodes (expected `subject barcode` rows)",
+            )
+            .into());
+        }
 
         let (path, text) = landmarks;
         let names = ["subject", "x", "y", "x_std", "y_std"];
@@ -211,6 +218,8 @@ impl Mrclam {
                     ));
                 }
             }
+            check_magnitude(path, line, "x", row[1], "m")?;
+            check_magnitude(path, line, "y", row[2], "m")?;
             truth.push(LandmarkTruth {
                 subject,
                 x: row[1],
@@ -218,6 +227,13 @@ impl Mrclam {
                 x_std: row[3],
                 y_std: row[4],
             });
+        }
+        if truth.is_empty() {
+            return Err(TextError::invalid(
+                path,
+                "holds no landmarks (expected `subject x y x_std y_std` rows): there is no map to observe",
+            )
+            .into());
         }
         Ok(Self {
             barcodes: table,
@@ -234,25 +250,44 @@ impl Mrclam {
         measurements: (&Path, &str),
     ) -> Result<RobotData, DatasetError> {
         let (path, text) = groundtruth;
-        let groundtruth = parse_timed(path, text, &["time", "x", "y", "theta"])?
-            .into_iter()
-            .map(|(_, r)| TimedPose {
+        let mut poses = Vec::new();
+        for (line, r) in parse_timed(path, text, &["time", "x", "y", "theta"])? {
+            check_magnitude(path, line, "x", r[1], "m")?;
+            check_magnitude(path, line, "y", r[2], "m")?;
+            poses.push(TimedPose {
                 t: r[0],
                 x: r[1],
                 y: r[2],
                 theta: r[3],
-            })
-            .collect();
+            });
+        }
+        if poses.is_empty() {
+            return Err(TextError::invalid(
+                path,
+                "holds no poses (expected `time x y theta` rows): there is no ground truth",
+            )
+            .into());
+        }
+        let groundtruth = poses;
 
         let (path, text) = odometry;
-        let odometry = parse_timed(path, text, &["time", "v", "omega"])?
-            .into_iter()
-            .map(|(_, r)| VelocityCommand {
+        let mut commands = Vec::new();
+        for (line, r) in parse_timed(path, text, &["time", "v", "omega"])? {
+            check_magnitude(path, line, "v", r[1], "m/s")?;
+            commands.push(VelocityCommand {
                 t: r[0],
                 v: r[1],
                 omega: r[2],
-            })
-            .collect();
+            });
+        }
+        if commands.is_empty() {
+            return Err(TextError::invalid(
+                path,
+                "holds no velocity commands (expected `time v omega` rows)",
+            )
+            .into());
+        }
+        let odometry = commands;
 
         let subject_of: HashMap<u32, u32> = self
             .barcodes
@@ -265,6 +300,7 @@ impl Mrclam {
         let mut kept = Vec::new();
         for (line, r) in parse_timed(path, text, &["time", "barcode", "range", "bearing"])? {
             let barcode = integer(path, line, "barcode", r[1])?;
+            check_magnitude(path, line, "range", r[2], "m")?;
             if r[2] < 0.0 {
                 return Err(malformed(
                     path,
@@ -708,6 +744,56 @@ mod tests {
     }
 
     #[test]
+    fn tables_without_rows_and_magnitudes_beyond_the_estimator_are_errors() {
+        fn whole_file<T: std::fmt::Debug>(
+            result: Result<T, DatasetError>,
+            file: &str,
+            needle: &str,
+        ) {
+            match result {
+                Err(DatasetError::Text(e @ TextError::Invalid { .. })) => {
+                    let msg = e.to_string();
+                    assert!(msg.starts_with(&format!("{file}: holds no")), "{msg}");
+                    assert!(msg.contains(needle), "{msg}");
+                }
+                other => panic!("expected a whole-file error of {file}, got {other:?}"),
+            }
+        }
+        let head = "# a\n# b\n# c\n# d\n";
+        whole_file(
+            Mrclam::parse((p("B"), head), (p("L"), LANDMARKS_TXT)),
+            "B",
+            "barcodes",
+        );
+        whole_file(
+            Mrclam::parse((p("B"), BARCODES_TXT), (p("L"), head)),
+            "L",
+            "landmarks",
+        );
+        whole_file(robot(head, ODO_TXT, MEAS_TXT), "G.dat", "poses");
+        whole_file(robot(GT_TXT, head, MEAS_TXT), "O.dat", "velocity commands");
+
+        let odo = format!("{head}1248444187.156 0.086 -0.398\n1248444188.0 1e300 0.0\n");
+        assert_line_error(
+            robot(GT_TXT, &odo, MEAS_TXT),
+            "O.dat",
+            6,
+            "column `v`: 1e300 m/s is beyond",
+        );
+        let gt = format!("{head}1248444175.103 -2e7 0 0\n");
+        assert_line_error(robot(&gt, ODO_TXT, MEAS_TXT), "G.dat", 5, "column `x`");
+        let meas = format!("{head}1248444189.599 63 1e8 0.1\n");
+        assert_line_error(robot(GT_TXT, ODO_TXT, &meas), "M.dat", 5, "column `range`");
+        let lm = format!("{head}6 0 1e300 0 0\n");
+        assert_line_error(
+            Mrclam::parse((p("B"), BARCODES_TXT), (p("L"), &lm)),
+            "L",
+            5,
+            "column `y`",
+        );
+    }
+
+    #[test]
     fn robot_number_out_of_range_is_an_error() {
         for bad in [0, 6] {
             let err = shared().load_robot(p("/nonexistent"), bad).unwrap_err();
@@ -723,7 +809,8 @@ mod tests {
         crate::dataset::mutate(rng, text, b"0123456789.-+eE \t\r\n#naif")
     }
 
-    /// Malformed inputs must give line errors inside the text, never a panic.
+    /// Malformed inputs must give line errors inside the text (or say that a table holds
+    /// no rows), never a panic.
     fn check<T>(result: Result<T, DatasetError>, text: &str) {
         match result {
             Ok(_) => {}
@@ -733,6 +820,8 @@ mod tests {
                     "{line}: {message}"
                 )
             }
+            Err(DatasetError::Text(TextError::Invalid { message, .. }))
+                if message.starts_with("holds no") => {}
             Err(other) => panic!("unexpected {other}"),
         }
     }

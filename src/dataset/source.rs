@@ -60,6 +60,34 @@ pub fn load(config: &Config, d: &DatasetConfig, reference: bool) -> Result<Loade
     Ok(loaded)
 }
 
+/// The dead-reckoned poses of `steps` from `initial` must stay within
+/// [`Config::MAX_COORDINATE`]: each odometry line is bounded, but a long drive of large ones
+/// would otherwise overflow what the estimator composes from them.
+fn check_odometry(
+    path: &std::path::Path,
+    steps: &[Step],
+    initial: Pose2,
+) -> Result<(), DatasetError> {
+    let max = Config::MAX_COORDINATE;
+    let mut pose = initial;
+    for s in steps {
+        if let Some(u) = &s.odometry {
+            pose = pose.compose(u);
+        }
+        if !(pose.x.abs() <= max && pose.y.abs() <= max) {
+            return Err(TextError::invalid(
+                path,
+                format!(
+                    "the odometry, composed from the first pose, reaches ({:e}, {:e}) m at step {}, beyond ±{max:e} m, more than the estimator can hold",
+                    pose.x, pose.y, s.index
+                ),
+            )
+            .into());
+        }
+    }
+    Ok(())
+}
+
 /// Victoria Park: steps along the odometry chain, with the batch solution as the reference.
 pub fn victoria(
     config: &Config,
@@ -96,10 +124,18 @@ pub fn victoria(
             });
         }
     }
+    if vp.observations.is_empty() {
+        return Err(TextError::invalid(
+            path,
+            "holds no LANDMARK records: there is no map to observe",
+        )
+        .into());
+    }
     if let Some(n) = config.dataset.as_ref().and_then(|d| d.max_steps) {
         // Before the reference solve, which then covers these steps only.
         steps.truncate(n);
     }
+    check_odometry(path, &steps, Pose2::new(0.0, 0.0, 0.0))?;
     let mut source = Source {
         landmarks: Vec::new(),
         steps,
@@ -212,6 +248,19 @@ pub fn mrclam(
             _ => groups.push((meas.t, vec![o])),
         }
     }
+    let measurements = dir.join(format!("Robot{robot}_Measurement.dat"));
+    if groups.is_empty() {
+        return Err(TextError::invalid(
+            &measurements,
+            format!(
+                "holds no detections of the landmarks of {} ({} of other robots and {} with unknown barcodes dropped): there are no steps",
+                dir.join("Landmark_Groundtruth.dat").display(),
+                data.dropped.other_robots,
+                data.dropped.unknown_barcodes
+            ),
+        )
+        .into());
+    }
     let start = groups
         .iter()
         .position(|(t, _)| interpolate(&data.groundtruth, *t).is_some())
@@ -263,6 +312,11 @@ pub fn mrclam(
             position: Vector2::new(l.x, l.y),
         })
         .collect();
+    check_odometry(
+        &dir.join(format!("Robot{robot}_Odometry.dat")),
+        &steps,
+        initial,
+    )?;
     let without_truth = steps.iter().filter(|s| s.truth.is_none()).count();
     Ok(Loaded {
         source: Source { landmarks, steps },

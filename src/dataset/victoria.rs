@@ -16,7 +16,7 @@
 use std::collections::HashSet;
 use std::path::Path;
 
-use super::DatasetError;
+use super::{check_magnitude, DatasetError};
 use crate::text::{self, Line, Separator, TextError};
 
 /// Field names of an `ODOMETRY` record after the keyword, used in error messages.
@@ -74,10 +74,13 @@ impl VictoriaPark {
                     let [xx, xy, xt, yy, yt, tt] = v.numbers::<6>(5, &ODOMETRY_FIELDS)?;
                     let covariance = [[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]];
                     check_positive_definite(&v, kind, &covariance)?;
+                    let delta = v.numbers::<3>(2, &ODOMETRY_FIELDS)?;
+                    check_magnitude(path, v.number, "dx", delta[0], "m")?;
+                    check_magnitude(path, v.number, "dy", delta[1], "m")?;
                     data.odometry.push(VictoriaOdometry {
                         from: v.id(0, "i")?,
                         to: v.id(1, "j")?,
-                        delta: v.numbers::<3>(2, &ODOMETRY_FIELDS)?,
+                        delta,
                         covariance,
                     });
                 }
@@ -86,10 +89,13 @@ impl VictoriaPark {
                     let [xx, xy, yy] = v.numbers::<3>(4, &LANDMARK_FIELDS)?;
                     let covariance = [[xx, xy], [xy, yy]];
                     check_positive_definite(&v, kind, &covariance)?;
+                    let xy = v.numbers::<2>(2, &LANDMARK_FIELDS)?;
+                    check_magnitude(path, v.number, "x", xy[0], "m")?;
+                    check_magnitude(path, v.number, "y", xy[1], "m")?;
                     data.observations.push(VictoriaObservation {
                         pose: v.id(0, "i")?,
                         landmark: v.id(1, "l")?,
-                        xy: v.numbers::<2>(2, &LANDMARK_FIELDS)?,
+                        xy,
                         covariance,
                     });
                 }
@@ -212,6 +218,20 @@ mod tests {
     /// Asserts that `text` fails on `line` with a message containing `needle`.
     fn assert_fails(text: &str, line: usize, needle: &str) {
         crate::dataset::assert_line_error(parse(text), "vp.txt", line, needle);
+    }
+
+    #[test]
+    fn magnitudes_beyond_the_estimator_name_the_line() {
+        assert_fails(
+            &format!("{ODO}\nODOMETRY 1 3 1e300 0 0 1 0 0 1 0 1\n"),
+            2,
+            "column `dx`: 1e300 m is beyond ±1e7 m",
+        );
+        assert_fails(
+            &format!("{LM}\nLANDMARK 1 2 0 -3e7 0.4 0 0.4\n"),
+            2,
+            "column `y`",
+        );
     }
 
     #[test]

@@ -21,8 +21,8 @@
 //! Long runs stay viewable with a [`Cadence`] (`--record-every K`): the per-step map and
 //! metric entities are logged on every K-th step only, while trajectories keep every pose.
 //!
-//! The parts: [`stream`] opens a recording (a file written through a temporary name, and
-//! optionally a live viewer), [`blueprint`] lays out what a user sees first, [`columns`]
+//! The parts: [`stream`] opens a recording (a file written by [`rrd_file`], and optionally
+//! a live viewer, [`viewer`]), [`blueprint`] lays out what a user sees first, [`columns`]
 //! encodes rows of components as Arrow columns, [`block`] says what one step logs, and
 //! [`recorder`] turns a run's snapshots into blocks; [`montecarlo`] plots a Monte Carlo
 //! evaluation.
@@ -32,12 +32,17 @@ mod blueprint;
 mod columns;
 mod montecarlo;
 mod recorder;
+mod rrd_file;
 mod stream;
+mod viewer;
 
 pub use blueprint::{comparison_blueprint, montecarlo_blueprint, variant_blueprint};
 pub use montecarlo::log_montecarlo;
 pub use recorder::{Cadence, Recorder, Target};
-pub use stream::{log_properties, OpenOptions, Recording, DEFAULT_CONNECT_URL};
+pub use stream::{
+    log_properties, parse_connect_url, reachable_viewer, OpenOptions, Recording,
+    DEFAULT_CONNECT_URL,
+};
 
 use rerun::Color;
 

@@ -1,13 +1,15 @@
-//! Opening a recording: a file sink writing to a temporary file renamed into place when the
-//! recording is complete, optionally a live viewer, a batcher whose chunk boundaries do not
-//! depend on timing, and the recording's properties.
+//! Opening a recording: a file written by our own sink ([`super::rrd_file`]), optionally a
+//! live viewer that can only cost itself ([`super::viewer`]), a batcher whose chunk
+//! boundaries do not depend on timing, and the recording's properties.
 
+use super::rrd_file::{Health, RrdWriter, WriteFailure};
+use super::viewer::{self, LiveEnd};
 use crate::error::{Error, Result};
 use rerun::blueprint::Blueprint;
 use rerun::external::arrow::array::ArrayRef;
 use rerun::external::re_uri::ProxyUri;
 use rerun::log::ChunkBatcherConfig;
-use rerun::sink::{FileSink, GrpcSink, LogSink};
+use rerun::sink::LogSink;
 use rerun::{AnyValues, RecordingStream, RecordingStreamBuilder};
 use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
@@ -23,55 +25,86 @@ fn rec_err(path: &Path, e: impl std::fmt::Display) -> Error {
     }
 }
 
-/// True when something accepts TCP connections at the viewer's address. The gRPC sink
-/// would otherwise queue forever and stall the file sink beside it.
-fn viewer_reachable(uri: &ProxyUri) -> bool {
-    use std::net::ToSocketAddrs as _;
-    format!("{}:{}", uri.origin.host, uri.origin.port)
-        .to_socket_addrs()
-        .into_iter()
-        .flatten()
-        .any(|a| {
-            std::net::TcpStream::connect_timeout(&a, std::time::Duration::from_millis(300)).is_ok()
-        })
+/// A write failure of the file `path` as an error naming it.
+fn write_err(path: &Path, e: WriteFailure) -> Error {
+    match e {
+        WriteFailure::Io(source) => Error::Write {
+            path: path.to_path_buf(),
+            source,
+        },
+        WriteFailure::Encode(message) => rec_err(path, message),
+    }
 }
 
-/// A recording being written to a temporary file, renamed into place by [`Recording::finish`].
+/// Parses a `--connect` URL.
+pub fn parse_connect_url(url: &str) -> Result<ProxyUri> {
+    url.parse()
+        .map_err(|e| Error::Usage(format!("--connect {url}: not a Rerun proxy URL ({e})")))
+}
+
+/// Checks that a viewer answers at `url` (bounded waits, see [`viewer::probe`]); `None`
+/// with a warning when none does, so that the run writes its file only.
+pub fn reachable_viewer(url: &str) -> Result<Option<String>> {
+    let uri = parse_connect_url(url)?;
+    match viewer::probe(&uri) {
+        Ok(()) => Ok(Some(url.to_string())),
+        Err(why) => {
+            eprintln!(
+                "warning: no Rerun viewer answers at {url} ({why}); writing the recording files only (start a viewer with `rerun`)"
+            );
+            Ok(None)
+        }
+    }
+}
+
+/// A recording being written; complete once [`Recording::finish`] returns.
 pub struct Recording {
     pub stream: RecordingStream,
-    tmp: PathBuf,
-    path: PathBuf,
+    writer: Option<RrdWriter>,
+    health: Health,
+    live: Option<LiveEnd>,
+    /// Where the bytes go.
+    file: PathBuf,
+    /// The name the file is known by: its final path, named in errors.
+    shown: PathBuf,
+    /// Renamed to this by `finish` (recordings opened with [`Recording::create`]).
+    rename_to: Option<PathBuf>,
+    finished: bool,
 }
 
 /// Options for opening a recording.
 pub struct OpenOptions<'a> {
     pub recording_id: String,
+    /// A viewer to stream to as well (checked by [`reachable_viewer`] first).
     pub connect: Option<&'a str>,
     pub blueprint: Blueprint,
 }
 
 impl Recording {
-    /// Opens `path` for writing (through a temporary file beside it).
+    /// Opens `path` for writing through a hidden temporary file beside it, renamed into
+    /// place by [`Recording::finish`].
     pub fn create(path: &Path, opts: OpenOptions<'_>) -> Result<Self> {
         let file_name = path
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "recording.rrd".into());
         let tmp = path.with_file_name(format!(".{file_name}.partial-{}", std::process::id()));
-        let mut sinks: Vec<Box<dyn LogSink>> =
-            vec![Box::new(FileSink::new(&tmp).map_err(|e| rec_err(path, e))?)];
+        let mut r = Self::create_at(&tmp, path, opts)?;
+        r.rename_to = Some(path.to_path_buf());
+        Ok(r)
+    }
+
+    /// Opens a recording written at `file` and known as `shown` (the final path of a staged
+    /// output, published by its [`crate::output::OutputSet`]).
+    pub fn create_at(file: &Path, shown: &Path, opts: OpenOptions<'_>) -> Result<Self> {
+        let writer = RrdWriter::create(file).map_err(|e| write_err(shown, e))?;
+        let mut sinks: Vec<Box<dyn LogSink>> = vec![Box::new(writer.sink())];
+        let mut live = None;
         if let Some(url) = opts.connect {
-            let uri: ProxyUri = url.parse().map_err(|e| {
-                Error::Usage(format!("--connect {url}: not a Rerun proxy URL ({e})"))
-            })?;
-            if viewer_reachable(&uri) {
-                sinks.push(Box::new(GrpcSink::new(uri)));
-            } else {
-                eprintln!(
-                    "warning: no Rerun viewer listens at {url}; writing {} only (start one with `rerun`)",
-                    path.display()
-                );
-            }
+            let (sink, end) =
+                viewer::connect(parse_connect_url(url)?, url).map_err(|e| rec_err(shown, e))?;
+            sinks.push(Box::new(sink));
+            live = Some(end);
         }
         // No flush by time or size: when those thresholds trip depends on thread timing,
         // which would make chunk boundaries, and so `rrd compare`, differ between runs. The
@@ -90,28 +123,58 @@ impl Recording {
             .batcher_config(batcher)
             .with_blueprint(opts.blueprint)
             .set_sinks(sinks)
-            .map_err(|e| rec_err(path, e))?;
+            .map_err(|e| rec_err(shown, e))?;
         stream.set_log_time_enabled(false);
         Ok(Self {
             stream,
-            tmp,
-            path: path.to_path_buf(),
+            health: writer.health(),
+            writer: Some(writer),
+            live,
+            file: file.to_path_buf(),
+            shown: shown.to_path_buf(),
+            rename_to: None,
+            finished: false,
         })
     }
 
-    /// Flushes, closes and renames the file into place. Every clone of the stream must have
-    /// been dropped before.
+    /// The file's first write error, if writing it failed already: a run stops there
+    /// rather than compute steps that cannot be recorded.
+    pub fn check(&self) -> Result<()> {
+        match self.health.failure() {
+            Some(e) => Err(write_err(&self.shown, e)),
+            None => Ok(()),
+        }
+    }
+
+    /// Flushes, ends and checks the file (footer written, synced, every byte on disk) and
+    /// renames it into place if it was opened with [`Recording::create`]; gives a live
+    /// viewer a bounded time to take the rest. Every clone of the stream must have been
+    /// dropped before. Returns the path the recording is known by.
     pub fn finish(mut self) -> Result<PathBuf> {
         let stream = std::mem::replace(&mut self.stream, RecordingStream::disabled());
-        stream
-            .flush_blocking()
-            .map_err(|e| rec_err(&self.path, e))?;
+        let flushed = stream.flush_blocking();
+        // A flush fails when the file's writer did: report that, with its cause.
+        self.check()?;
+        flushed.map_err(|e| rec_err(&self.shown, e))?;
+        // Dropping the last handle joins the stream's threads: every message has reached
+        // the writer, and the live sink is gone.
         drop(stream);
-        std::fs::rename(&self.tmp, &self.path).map_err(|source| Error::Write {
-            path: self.path.clone(),
-            source,
-        })?;
-        Ok(self.path.clone())
+        if let Some(live) = self.live.take() {
+            live.finish();
+        }
+        let writer = self
+            .writer
+            .take()
+            .ok_or_else(|| rec_err(&self.shown, "finished twice"))?;
+        writer.finish().map_err(|e| write_err(&self.shown, e))?;
+        if let Some(to) = self.rename_to.take() {
+            std::fs::rename(&self.file, &to).map_err(|source| Error::Write {
+                path: to.clone(),
+                source,
+            })?;
+        }
+        self.finished = true;
+        Ok(self.shown.clone())
     }
 }
 
@@ -120,8 +183,9 @@ impl Drop for Recording {
     fn drop(&mut self) {
         let stream = std::mem::replace(&mut self.stream, RecordingStream::disabled());
         drop(stream);
-        if self.tmp.exists() {
-            let _ = std::fs::remove_file(&self.tmp);
+        drop(self.writer.take());
+        if !self.finished {
+            let _ = std::fs::remove_file(&self.file);
         }
     }
 }
