@@ -1,15 +1,15 @@
-//! Bad input: a clear message, exit code 2, and nothing left behind.
+//! Bad input: a clear message, exit code 2, and nothing left behind. Every run has a time
+//! limit.
+
+mod common;
 
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 
 const SEED: &str = include_str!("../experiments/seed.toml");
 
 fn swslam(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_swslam"))
-        .args(args)
-        .output()
-        .unwrap()
+    common::swslam(args, common::LIMIT)
 }
 
 /// Writes `text` as an experiment, runs `ablate` on it, returns (stderr, exit code) and
@@ -63,6 +63,24 @@ fn invalid_values_name_the_key() {
         ("window = 20", "window = 1", "backend.window"),
         ("steps = 100", "steps = 0", "motion.steps"),
         ("range = 3.0", "range = nan", "sensor.range"),
+        // Magnitudes whose χ² or trajectory would overflow.
+        (
+            "noise_sigma = 0.05",
+            "noise_sigma = 1e-300",
+            "sensor.noise_sigma",
+        ),
+        (
+            "noise_sigma = 0.05",
+            "noise_sigma = 1e300",
+            "sensor.noise_sigma",
+        ),
+        (
+            "control = [0.6, 0.1, 0.1]",
+            "control = [1e308, 0.1, 0.1]",
+            "motion.control",
+        ),
+        // Every step would be a tracking loss.
+        ("min_tracked = 2", "min_tracked = 6", "frontend.min_tracked"),
     ] {
         let (err, code) = ablate_rejects(&SEED.replacen(from, to, 1));
         assert_eq!(code, 2, "{to}");
@@ -117,10 +135,8 @@ fn existing_output_needs_force() {
         a.into_iter().map(String::from).collect::<Vec<_>>()
     };
     let run = |force| {
-        Command::new(env!("CARGO_BIN_EXE_swslam"))
-            .args(args(force))
-            .output()
-            .unwrap()
+        let a = args(force);
+        swslam(&a.iter().map(String::as_str).collect::<Vec<_>>())
     };
     assert!(run(false).status.success());
     let file = out.join("frontend_only.rrd");
@@ -166,6 +182,19 @@ fn ablate_writes_every_variant_compare_and_summary() {
         assert!(Path::new(&out.join(f)).exists(), "{f}");
     }
     let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    // Undefined metrics are empty fields: the front-end has no landmark covariance, so no
+    // landmark NEES.
+    assert!(!csv.contains("NaN"), "{csv}");
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let column = header
+        .iter()
+        .position(|h| *h == "mean_landmark_nees")
+        .unwrap();
+    let frontend = csv
+        .lines()
+        .find(|l| l.starts_with("frontend_only,"))
+        .unwrap();
+    assert_eq!(frontend.split(',').nth(column), Some(""), "{frontend}");
     let mut lines = csv.lines();
     assert!(lines
         .next()
@@ -377,4 +406,321 @@ fn bad_recording_options_are_usage_errors() {
         assert!(err.contains(message), "{args:?}: {err}");
         assert!(!Path::new(out).exists(), "{args:?} left {out} behind");
     }
+}
+
+/// Runs `args` and checks that it failed as bad input (exit code 2) with one line
+/// containing every one of `needles`, leaving `out` uncreated; returns the line.
+fn refused(args: &[&str], out: &Path, needles: &[&str]) -> String {
+    let o = swslam(args);
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+    assert_eq!(err.lines().count(), 1, "one line: {err}");
+    for n in needles {
+        assert!(err.contains(n), "expected `{n}` in: {err}");
+    }
+    assert!(!out.exists(), "{args:?} left {} behind", out.display());
+    err
+}
+
+#[test]
+fn steps_that_cannot_fit_in_memory_are_refused_up_front() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let o = out.to_str().unwrap();
+    let err = refused(
+        &[
+            "run",
+            "experiments/seed.toml",
+            "--steps",
+            "100000000000",
+            "--quiet",
+            "--out",
+            o,
+        ],
+        &out,
+        &[
+            "--steps 100000000000: a run of 100000000000 steps needs about",
+            "GiB of memory",
+            "available; use fewer steps",
+        ],
+    );
+    assert!(err.contains("/step"), "{err}");
+    // The same from the experiment file names its key.
+    let exp = dir.path().join("huge.toml");
+    std::fs::write(
+        &exp,
+        SEED.replacen("steps = 100", "steps = 100000000000", 1),
+    )
+    .unwrap();
+    refused(
+        &["ablate", exp.to_str().unwrap(), "--quiet", "--out", o],
+        &out,
+        &["invalid value for `motion.steps`"],
+    );
+}
+
+#[test]
+fn a_bad_connect_url_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    refused(
+        &[
+            "run",
+            "experiments/seed.toml",
+            "--steps",
+            "5",
+            "--quiet",
+            "--connect",
+            "http://bad url",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &out,
+        &["--connect http://bad url: not a Rerun proxy URL"],
+    );
+}
+
+/// Writes an experiment on a dataset in `data` (a folder with `victoria_park/` or
+/// `mrclam6/`), from the repository's experiment `base`.
+fn dataset_experiment(dir: &Path, base: &str, kind: &str, data: &Path) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(format!("experiments/{base}")).unwrap();
+    let line = format!("kind = \"{kind}\"");
+    let text = text.replacen(&line, &format!("{line}\ndir = \"{}\"", data.display()), 1);
+    let exp = dir.join(base);
+    std::fs::write(&exp, text).unwrap();
+    exp
+}
+
+/// A small Victoria Park file: `odometry` lines (dx per step) between observed landmarks.
+fn victoria_park(data: &Path, dx: &[&str]) {
+    let mut text = String::new();
+    let mut id = 0;
+    for d in dx {
+        text += &format!("LANDMARK {id} {} 5.0 1.0 0.4 0 0.4\n", id + 1);
+        text += &format!(
+            "ODOMETRY {id} {} {d} 0 0 0.0001 0 0 4e-06 0 4e-06\n",
+            id + 2
+        );
+        id += 2;
+    }
+    std::fs::create_dir_all(data.join("victoria_park")).unwrap();
+    std::fs::write(data.join("victoria_park/victoria_park.txt"), text).unwrap();
+}
+
+#[test]
+fn a_dataset_error_writes_nothing_and_names_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let exp = dataset_experiment(dir.path(), "victoria_park.toml", "victoria_park", &data);
+    let out = dir.path().join("out");
+    let o = out.to_str().unwrap();
+    let file = data.join("victoria_park/victoria_park.txt");
+    let file = file.display().to_string();
+    victoria_park(&data, &[]);
+    let err = refused(
+        &["run", exp.to_str().unwrap(), "--quiet", "--out", o],
+        &out,
+        &[&format!("error: {file}: no ODOMETRY records")],
+    );
+    assert!(!err.contains(":0:"), "{err}");
+    // A line beyond what the estimator can hold, and lines that compose beyond it.
+    victoria_park(&data, &["1.0", "1e300"]);
+    refused(
+        &["run", exp.to_str().unwrap(), "--quiet", "--out", o],
+        &out,
+        &[&format!("{file}:4: column `dx`: 1e300 m is beyond")],
+    );
+    victoria_park(&data, &["9e6", "9e6", "9e6"]);
+    refused(
+        &["run", exp.to_str().unwrap(), "--quiet", "--out", o],
+        &out,
+        &[&format!(
+            "{file}: the odometry, composed from the first pose, reaches (1.8e7"
+        )],
+    );
+}
+
+/// A small MRCLAM folder for robot 1: two landmarks, ground truth, commands and
+/// detections; `edit(file, text)` changes a table before it is written.
+fn mrclam(data: &Path, edit: impl Fn(&str, String) -> String) {
+    let head = "# 1\n# 2\n# 3\n# 4\n";
+    let dir = data.join("mrclam6");
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut tables = vec![
+        ("Barcodes.dat", "1 5\n6 63\n7 81\n".to_string()),
+        (
+            "Landmark_Groundtruth.dat",
+            "6 1.0 0.0 0.001 0.001\n7 0.0 1.0 0.001 0.001\n".to_string(),
+        ),
+        ("Robot1_Groundtruth.dat", String::new()),
+        ("Robot1_Odometry.dat", String::new()),
+        ("Robot1_Measurement.dat", String::new()),
+    ];
+    for k in 0..40 {
+        let t = 100.0 + 0.5 * k as f64;
+        tables[2].1 += &format!("{t} {} 0 0\n", 0.05 * k as f64);
+        tables[3].1 += &format!("{t} 0.1 0\n");
+        let x = 0.05 * k as f64;
+        tables[4].1 += &format!("{t} 63 {} 0\n", (1.0 - x).abs());
+        tables[4].1 += &format!("{t} 81 {} {}\n", (1.0 + x * x).sqrt(), (1.0f64).atan2(-x));
+    }
+    for (name, body) in tables {
+        std::fs::write(dir.join(name), edit(name, format!("{head}{body}"))).unwrap();
+    }
+}
+
+#[test]
+fn empty_and_overflowing_mrclam_tables_are_refused_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let exp = dataset_experiment(dir.path(), "mrclam.toml", "mrclam", &data);
+    let exp = exp.to_str().unwrap();
+    let out = dir.path().join("out");
+    let o = out.to_str().unwrap();
+    let file = |name: &str| data.join("mrclam6").join(name).display().to_string();
+    // The small dataset itself runs.
+    mrclam(&data, |_, text| text);
+    let ok = swslam(&[
+        "run",
+        exp,
+        "--variant",
+        "window_prior",
+        "--no-record",
+        "--quiet",
+        "--out",
+        o,
+    ]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+
+    let only_header = |empty: &'static str| {
+        move |name: &str, text: String| {
+            if name == empty {
+                "# only\n# the\n# header\n# lines\n".to_string()
+            } else {
+                text
+            }
+        }
+    };
+    mrclam(&data, only_header("Landmark_Groundtruth.dat"));
+    let err = refused(
+        &["ablate", exp, "--quiet", "--out", o],
+        &out,
+        &[&format!(
+            "error: {}: holds no landmarks",
+            file("Landmark_Groundtruth.dat")
+        )],
+    );
+    assert!(!err.contains(":0:"), "{err}");
+    mrclam(&data, only_header("Robot1_Measurement.dat"));
+    refused(
+        &["ablate", exp, "--quiet", "--out", o],
+        &out,
+        &[&format!(
+            "error: {}: holds no detections",
+            file("Robot1_Measurement.dat")
+        )],
+    );
+    mrclam(&data, |name, text| {
+        if name == "Robot1_Odometry.dat" {
+            text.replacen("0.1 0\n", "1e300 0\n", 1)
+        } else {
+            text
+        }
+    });
+    refused(
+        &["ablate", exp, "--quiet", "--out", o],
+        &out,
+        &[&format!(
+            "{}:5: column `v`: 1e300 m/s is beyond",
+            file("Robot1_Odometry.dat")
+        )],
+    );
+}
+
+#[test]
+fn solve_writes_only_a_new_file_and_refuses_an_empty_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let exported = dir.path().join("g2o");
+    let o = swslam(&[
+        "export",
+        "experiments/seed.toml",
+        "--format",
+        "g2o",
+        "--steps",
+        "20",
+        "--out",
+        exported.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let g2o = exported.join("seed.g2o");
+    let input = std::fs::read(&g2o).unwrap();
+    let g = g2o.to_str().unwrap();
+    let code = |args: &[&str]| {
+        let o = swslam(args);
+        (
+            o.status.code(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    // Not over its own input, whichever way the path is spelled, even with --force.
+    let same = exported.join(".").join("seed.g2o");
+    let (c, err) = code(&["solve", g, "--out", same.to_str().unwrap(), "--force"]);
+    assert_eq!(c, Some(2), "{err}");
+    assert!(err.contains("that is the input file"), "{err}");
+    assert_eq!(std::fs::read(&g2o).unwrap(), input);
+    // Not over an existing file without --force.
+    let solved = dir.path().join("solved.g2o");
+    std::fs::write(&solved, "mine").unwrap();
+    let (c, err) = code(&["solve", g, "--out", solved.to_str().unwrap()]);
+    assert_eq!(c, Some(2), "{err}");
+    assert!(err.contains("pass --force"), "{err}");
+    assert_eq!(std::fs::read_to_string(&solved).unwrap(), "mine");
+    let (c, err) = code(&["solve", g, "--out", solved.to_str().unwrap(), "--force"]);
+    assert_eq!(c, Some(0), "{err}");
+    assert!(std::fs::read_to_string(&solved)
+        .unwrap()
+        .starts_with("VERTEX_SE2"));
+    // A failed solve writes nothing and says so (a pose at 1e300 m: an infinite cost).
+    let far = dir.path().join("far.g2o");
+    std::fs::write(
+        &far,
+        "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1e300 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 0\n",
+    )
+    .unwrap();
+    let failed = dir.path().join("failed.g2o");
+    let (c, err) = code(&[
+        "solve",
+        far.to_str().unwrap(),
+        "--out",
+        failed.to_str().unwrap(),
+    ]);
+    assert_eq!(c, Some(1), "{err}");
+    assert!(
+        err.starts_with(&format!("error: {}: the solve failed", far.display())),
+        "{err}"
+    );
+    assert!(!failed.exists());
+    // An empty file is not a problem solved.
+    let empty = dir.path().join("empty.g2o");
+    std::fs::write(&empty, "# nothing\n").unwrap();
+    let (c, err) = code(&["solve", empty.to_str().unwrap()]);
+    assert_eq!(c, Some(2), "{err}");
+    assert!(err.contains("empty.g2o: holds no poses"), "{err}");
+    // Nor does bench overwrite its CSV.
+    let csv = dir.path().join("times.csv");
+    std::fs::write(&csv, "mine").unwrap();
+    let (c, err) = code(&[
+        "bench",
+        "experiments/seed.toml",
+        "--steps",
+        "5",
+        "--csv",
+        csv.to_str().unwrap(),
+    ]);
+    assert_eq!(c, Some(2), "{err}");
+    assert_eq!(std::fs::read_to_string(&csv).unwrap(), "mine");
 }

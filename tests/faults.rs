@@ -6,143 +6,17 @@
 //! The full-disk tests mount a small tmpfs (which needs root, as in CI) and skip with a
 //! message where that is impossible.
 
+mod common;
+
+use common::{names, snapshot, spawn, stderr, swslam, wait_until, Running, LIMIT};
 use std::collections::BTreeMap;
 use std::io::{Read as _, Write as _};
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::process::{Command, Output, Stdio};
+use std::time::Duration;
 
 const SEED: &str = "experiments/seed.toml";
-
-/// A running `swslam` whose output is read as it comes, so that it never blocks on a full
-/// pipe. Killed when dropped.
-struct Running {
-    child: Child,
-    stdout: Option<JoinHandle<Vec<u8>>>,
-    stderr: Option<JoinHandle<Vec<u8>>>,
-    args: String,
-}
-
-fn spawn(args: &[&str]) -> Running {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_swslam"))
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    fn drain(mut r: impl std::io::Read + Send + 'static) -> JoinHandle<Vec<u8>> {
-        std::thread::spawn(move || {
-            let mut v = Vec::new();
-            let _ = r.read_to_end(&mut v);
-            v
-        })
-    }
-    Running {
-        stdout: child.stdout.take().map(drain),
-        stderr: child.stderr.take().map(drain),
-        child,
-        args: args.join(" "),
-    }
-}
-
-impl Running {
-    fn pid(&self) -> u32 {
-        self.child.id()
-    }
-
-    fn signal(&self, signal: i32) {
-        // SAFETY: kill(2) on the child's PID, which is ours until we wait for it.
-        assert_eq!(unsafe { libc::kill(self.child.id() as i32, signal) }, 0);
-    }
-
-    /// Waits for the child at most `limit`; one still running then is killed, and the test
-    /// fails: it hangs.
-    fn wait(mut self, limit: Duration) -> Output {
-        let start = Instant::now();
-        loop {
-            if let Some(status) = self.child.try_wait().unwrap() {
-                return Output {
-                    status,
-                    stdout: self
-                        .stdout
-                        .take()
-                        .map_or_else(Vec::new, |h| h.join().unwrap()),
-                    stderr: self
-                        .stderr
-                        .take()
-                        .map_or_else(Vec::new, |h| h.join().unwrap()),
-                };
-            }
-            if start.elapsed() > limit {
-                let _ = self.child.kill();
-                let _ = self.child.wait();
-                let err = self
-                    .stderr
-                    .take()
-                    .map_or_else(Vec::new, |h| h.join().unwrap());
-                panic!(
-                    "`swslam {}` still ran after {limit:?}: it hangs. stderr:\n{}",
-                    self.args,
-                    String::from_utf8_lossy(&err)
-                );
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// Runs `swslam args` with a time limit.
-fn swslam(args: &[&str], limit: Duration) -> Output {
-    spawn(args).wait(limit)
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-/// Waits until `done` holds, at most `limit`.
-fn wait_until(limit: Duration, what: &str, mut done: impl FnMut() -> bool) {
-    let start = Instant::now();
-    while !done() {
-        assert!(start.elapsed() < limit, "waited {limit:?} for {what}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-/// Every entry under `dir` (hidden ones too) with its bytes (empty for directories).
-fn snapshot(dir: &Path) -> BTreeMap<String, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return out;
-    };
-    for e in entries {
-        let e = e.unwrap();
-        let name = e.file_name().to_string_lossy().into_owned();
-        if e.path().is_dir() {
-            for (inner, bytes) in snapshot(&e.path()) {
-                out.insert(format!("{name}/{inner}"), bytes);
-            }
-            out.insert(format!("{name}/"), Vec::new());
-        } else {
-            out.insert(name, std::fs::read(e.path()).unwrap());
-        }
-    }
-    out
-}
-
-fn names(dir: &Path) -> Vec<String> {
-    snapshot(dir).into_keys().collect()
-}
 
 /// The staging directory of the run with PID `pid` in `dir`.
 fn staging(dir: &Path, pid: u32) -> PathBuf {
@@ -207,8 +81,6 @@ impl Drop for Tmpfs {
         let _ = Command::new("umount").arg(self.dir.path()).status();
     }
 }
-
-const LIMIT: Duration = Duration::from_secs(180);
 
 /// Asserts that a run failed on the full disk with one line naming a file of `out`, and
 /// left nothing in the filesystem but the `filler`.

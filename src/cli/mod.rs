@@ -81,23 +81,14 @@ impl ExperimentArgs {
         let (Some(estimate), Some(available)) = (e.memory_estimate(), available_memory()) else {
             return Ok(());
         };
-        let needed = estimate.total() * parallel as f64;
-        if needed <= available as f64 {
-            return Ok(());
-        }
-        let runs = if parallel > 1 {
-            format!(", {parallel} runs at once")
-        } else {
-            String::new()
+        let per_run = Footprint {
+            steps: estimate.steps,
+            observations_per_step: estimate.observations_per_step,
+            bytes_per_step: estimate.bytes_per_step,
         };
-        let detail = format!(
-            "a run of {} steps needs about {} of memory ({}/step: the steps with their ~{:.0} observations, the trajectory, the metrics{runs}), more than the {} available; use fewer steps",
-            estimate.steps,
-            crate::output::human_bytes(needed),
-            crate::output::human_bytes(estimate.bytes_per_step),
-            estimate.observations_per_step,
-            crate::output::human_bytes(available as f64),
-        );
+        let Some(detail) = memory_refusal(&per_run, parallel, available) else {
+            return Ok(());
+        };
         Err(match self.steps {
             Some(steps) => Error::Usage(format!("--steps {steps}: {detail}")),
             None => Error::Invalid {
@@ -107,6 +98,34 @@ impl ExperimentArgs {
             },
         })
     }
+}
+
+/// What one run holds in memory, from [`Experiment::memory_estimate`].
+struct Footprint {
+    steps: usize,
+    observations_per_step: f64,
+    bytes_per_step: f64,
+}
+
+/// Why `parallel` runs of the `estimate` do not fit in `available` bytes, if they do not.
+fn memory_refusal(estimate: &Footprint, parallel: usize, available: u64) -> Option<String> {
+    let needed = estimate.steps as f64 * estimate.bytes_per_step * parallel as f64;
+    if needed <= available as f64 {
+        return None;
+    }
+    let runs = if parallel > 1 {
+        format!(", {parallel} runs at once")
+    } else {
+        String::new()
+    };
+    Some(format!(
+        "a run of {} steps needs about {} of memory ({}/step: the steps with their ~{:.0} observations, the trajectory, the metrics{runs}), more than the {} available; use fewer steps",
+        estimate.steps,
+        crate::output::human_bytes(needed),
+        crate::output::human_bytes(estimate.bytes_per_step),
+        estimate.observations_per_step,
+        crate::output::human_bytes(available as f64),
+    ))
 }
 
 /// Bytes this process can still allocate: available memory and free swap, within the
@@ -215,4 +234,48 @@ fn progress(quiet: bool, len: u64, template: &str) -> indicatif::ProgressBar {
             .progress_chars("=> "),
     );
     bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn runs_that_do_not_fit_are_refused_with_the_estimate() {
+        let e = Footprint {
+            steps: 1000,
+            observations_per_step: 28.0,
+            bytes_per_step: 1024.0,
+        };
+        assert_eq!(memory_refusal(&e, 1, 1024 * 1000), None);
+        let one = memory_refusal(&e, 1, 1024 * 999).unwrap();
+        assert_eq!(
+            one,
+            "a run of 1000 steps needs about 1000 KiB of memory (1.00 KiB/step: the steps with their ~28 observations, the trajectory, the metrics), more than the 999 KiB available; use fewer steps"
+        );
+        // Parallel runs each hold their own.
+        assert_eq!(memory_refusal(&e, 4, 1024 * 4000), None);
+        let four = memory_refusal(&e, 4, 1024 * 3999).unwrap();
+        assert!(
+            four.contains("3.91 MiB of memory") && four.contains("4 runs at once"),
+            "{four}"
+        );
+    }
+
+    #[test]
+    fn the_memory_estimate_counts_the_steps_and_their_observations() {
+        let mut e = crate::config::Experiment::from_str(
+            std::path::Path::new("seed.toml"),
+            crate::config::SEED_TOML,
+        )
+        .unwrap();
+        let m = e.memory_estimate().unwrap();
+        // 441 landmarks over 20 m x 20 m, a sensor ring of radius 3 m.
+        let ring = std::f64::consts::PI * (9.0 - 0.01);
+        assert!((m.observations_per_step - 441.0 / 400.0 * ring).abs() < 1e-9);
+        assert!(m.bytes_per_step > 24.0 * m.observations_per_step);
+        e.config.motion.steps *= 10;
+        assert_eq!(e.memory_estimate().unwrap().total(), 10.0 * m.total());
+        assert!(available_memory().is_some_and(|b| b > 0));
+    }
 }
