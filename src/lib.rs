@@ -130,7 +130,7 @@ pub use montecarlo::{
     run as monte_carlo, runs_csv, step_stats, summarize, summary_csv, Consistency, RunRecord,
     Spread, StepStats, VariantSummary,
 };
-pub use runner::{frontend_estimates, load_source, run_variant, Observer};
+pub use runner::{frontend_estimates, load_source, run_variant, try_run_variant, Observer};
 pub use sim::simulate;
 pub use solver::{FactorKind, SolveReport, Stop};
 pub use stats::anees_bounds;

@@ -27,9 +27,14 @@ fn staging(dir: &Path, pid: u32) -> PathBuf {
 fn decoded_messages(path: &Path) -> usize {
     use rerun::external::re_log_encoding::DecoderApp;
     let reader = std::io::BufReader::new(std::fs::File::open(path).unwrap());
-    DecoderApp::decode_lazy(reader)
-        .map(|m| m.unwrap_or_else(|e| panic!("{}: {e}", path.display())))
-        .count()
+    let mut n = 0;
+    for m in DecoderApp::decode_lazy(reader) {
+        if let Err(e) = m {
+            panic!("{}: {e}", path.display());
+        }
+        n += 1;
+    }
+    n
 }
 
 /// A tmpfs of a given size mounted on a temporary directory, unmounted on drop.

@@ -53,9 +53,13 @@ enum Command {
     Finish(SyncSender<Result<u64, WriteFailure>>),
 }
 
+/// A failure as it can be shared: the kind of an I/O error (none for an encoding error)
+/// and the message.
+type SharedFailure = (Option<std::io::ErrorKind>, String);
+
 /// The first failure of a writer, shared with whoever wants to stop early.
 #[derive(Debug, Clone, Default)]
-pub struct Health(Arc<Mutex<Option<(Option<std::io::ErrorKind>, String)>>>);
+pub struct Health(Arc<Mutex<Option<SharedFailure>>>);
 
 impl Health {
     /// The first write error, if any.
