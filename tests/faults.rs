@@ -18,9 +18,20 @@ use std::time::Duration;
 
 const SEED: &str = "experiments/seed.toml";
 
-/// The staging directory of the run with PID `pid` in `dir`.
-fn staging(dir: &Path, pid: u32) -> PathBuf {
-    dir.join(format!(".swslam-{pid}"))
+/// A file under `dir` (at any depth) whose name contains `needle` and that is not one of
+/// `published`: a file a run is writing, however it names it while it does.
+fn being_written(dir: &Path, needle: &str, published: &[PathBuf]) -> Option<PathBuf> {
+    for e in std::fs::read_dir(dir).ok()?.flatten() {
+        let path = e.path();
+        if path.is_dir() {
+            if let Some(found) = being_written(&path, needle, published) {
+                return Some(found);
+            }
+        } else if e.file_name().to_string_lossy().contains(needle) && !published.contains(&path) {
+            return Some(path);
+        }
+    }
+    None
 }
 
 /// Messages in a recording; panics if it does not decode to the end.
@@ -265,9 +276,9 @@ fn ablate_over_an_earlier_run(dir: &Path) -> (BTreeMap<String, Vec<u8>>, Running
     let child = spawn(&[
         "ablate", SEED, "--steps", "3000", "--force", "--quiet", "--out", out,
     ]);
-    let second = staging(dir, child.pid()).join("full_batch.rrd");
+    let published = [dir.join("full_batch.rrd")];
     wait_until(LIMIT, "the run to reach its second variant", || {
-        second.exists()
+        being_written(dir, "full_batch.rrd", &published).is_some()
     });
     (before, child)
 }
@@ -347,8 +358,9 @@ fn a_second_run_into_the_same_directory_is_refused_naming_the_first() {
     let dir = tmp.path().join("out");
     let out = dir.to_str().unwrap();
     let first = spawn(&["ablate", SEED, "--steps", "3000", "--quiet", "--out", out]);
-    let staged = staging(&dir, first.pid());
-    wait_until(LIMIT, "the first run to start writing", || staged.exists());
+    wait_until(LIMIT, "the first run to start writing", || {
+        being_written(&dir, "frontend_only.rrd", &[]).is_some()
+    });
     let second = swslam(
         &[
             "run",
@@ -530,9 +542,10 @@ fn a_real_viewer_killed_mid_run_costs_only_the_live_stream() {
         dir.to_str().unwrap(),
     ]);
     // Killed once the run is well under way.
-    let staged = staging(&dir, child.pid()).join("window_prior.rrd");
     wait_until(LIMIT, "the run to write 2 MB", || {
-        std::fs::metadata(&staged).is_ok_and(|m| m.len() > 2 << 20)
+        being_written(&dir, "window_prior.rrd", &[])
+            .and_then(|f| std::fs::metadata(f).ok())
+            .is_some_and(|m| m.len() > 2 << 20)
     });
     server.kill().unwrap();
     server.wait().unwrap();

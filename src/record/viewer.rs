@@ -44,7 +44,14 @@ const SETTINGS: u8 = 0x4;
 /// Checks, with bounded waits, that a Rerun gRPC server answers at `uri`; the error says
 /// what was found instead.
 pub fn probe(uri: &ProxyUri) -> Result<(), String> {
-    let host = uri.origin.host.to_string();
+    // An IPv6 host is written in brackets, which name resolution does not take.
+    let host = uri
+        .origin
+        .host
+        .to_string()
+        .trim_start_matches('[')
+        .trim_end_matches(']')
+        .to_string();
     let port = uri.origin.port;
     let tls = uri.origin.scheme == Scheme::RerunHttps;
     let (tx, rx) = bounded(1);
