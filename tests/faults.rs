@@ -410,9 +410,9 @@ fn hanging_viewer(settings: bool) -> String {
     format!("rerun+http://127.0.0.1:{port}/proxy")
 }
 
-/// Runs `window_prior` over 30 steps of the reference with `--connect url`; returns the
-/// output and the recording.
-fn run_connected(url: &str, dir: &Path) -> (Output, PathBuf) {
+/// Runs `window_prior` over `steps` steps of the reference with `--connect url`; returns
+/// the output and the recording.
+fn run_connected(url: &str, dir: &Path, steps: &str) -> (Output, PathBuf) {
     let o = swslam(
         &[
             "run",
@@ -420,7 +420,7 @@ fn run_connected(url: &str, dir: &Path) -> (Output, PathBuf) {
             "--variant",
             "window_prior",
             "--steps",
-            "30",
+            steps,
             "--quiet",
             "--connect",
             url,
@@ -436,7 +436,7 @@ fn run_connected(url: &str, dir: &Path) -> (Output, PathBuf) {
 fn a_viewer_that_accepts_but_never_answers_costs_only_the_live_stream() {
     let tmp = tempfile::tempdir().unwrap();
     let url = hanging_viewer(false);
-    let (o, rrd) = run_connected(&url, &tmp.path().join("out"));
+    let (o, rrd) = run_connected(&url, &tmp.path().join("out"), "30");
     let err = stderr(&o);
     assert!(o.status.success(), "{err}");
     assert!(
@@ -451,13 +451,16 @@ fn a_viewer_that_accepts_but_never_answers_costs_only_the_live_stream() {
 fn a_viewer_that_stops_reading_costs_only_the_live_stream() {
     let tmp = tempfile::tempdir().unwrap();
     let url = hanging_viewer(true);
-    let (o, rrd) = run_connected(&url, &tmp.path().join("out"));
+    // Enough steps (over a thousand messages) to fill every queue towards the viewer (ours
+    // of 256 and the SDK's of 100) behind the 64 KiB its HTTP/2 flow control lets through.
+    let (o, rrd) = run_connected(&url, &tmp.path().join("out"), "3000");
     let err = stderr(&o);
     assert!(o.status.success(), "{err}");
-    assert!(
-        err.contains(&format!("warning: the live stream to {url} stopped"))
-            && err.contains("the recording file is still written in full"),
-        "{err}"
+    assert_eq!(
+        err.lines().next().unwrap_or_default(),
+        format!(
+            "warning: the live stream to {url} stopped (the viewer took no data for 5 s); the recording file is still written in full"
+        )
     );
     assert!(decoded_messages(&rrd) > 10);
 }
@@ -483,7 +486,7 @@ fn a_viewer_that_goes_away_mid_run_costs_only_the_live_stream() {
     });
     let tmp = tempfile::tempdir().unwrap();
     let url = format!("rerun+http://127.0.0.1:{port}/proxy");
-    let (o, rrd) = run_connected(&url, &tmp.path().join("out"));
+    let (o, rrd) = run_connected(&url, &tmp.path().join("out"), "30");
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(decoded_messages(&rrd) > 10);
 }
