@@ -487,7 +487,12 @@ fn a_viewer_that_goes_away_mid_run_costs_only_the_live_stream() {
     let tmp = tempfile::tempdir().unwrap();
     let url = format!("rerun+http://127.0.0.1:{port}/proxy");
     let (o, rrd) = run_connected(&url, &tmp.path().join("out"), "30");
-    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.starts_with(&format!("warning: the live stream to {url} stopped")),
+        "{err}"
+    );
     assert!(decoded_messages(&rrd) > 10);
 }
 
