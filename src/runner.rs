@@ -111,28 +111,34 @@ pub fn try_run_variant(
         }
         observer.check()
     })?;
-    let last = sim.steps.len().saturating_sub(1);
+    check_summary(&summary, &variant.name)?;
+    Ok(summary)
+}
+
+/// [`Error::NonFinite`] for the first summary metric that overflowed (is infinite; NaN is
+/// an undefined metric, with nothing to average); `run` names the run in the error.
+pub(crate) fn check_summary(summary: &RunSummary, run: &str) -> Result<()> {
+    let s = summary;
     for (what, value) in [
-        ("the online position RMSE", summary.online_position_rmse),
-        ("the online heading RMSE", summary.online_heading_rmse),
-        ("the final trajectory RMSE", summary.final_position_rmse),
-        ("the relative pose error", summary.rpe_position_rmse),
-        ("the mean pose NEES", summary.mean_pose_nees),
-        ("the mean landmark NEES", summary.mean_landmark_nees),
-        ("the final cost", summary.final_cost),
-        ("the aligned map RMSE", summary.aligned_map_rmse),
+        ("the online position RMSE", s.online_position_rmse),
+        ("the online heading RMSE", s.online_heading_rmse),
+        ("the final trajectory RMSE", s.final_position_rmse),
+        ("the relative pose error", s.rpe_position_rmse),
+        ("the mean pose NEES", s.mean_pose_nees),
+        ("the mean landmark NEES", s.mean_landmark_nees),
+        ("the final cost", s.final_cost),
+        ("the aligned map RMSE", s.aligned_map_rmse),
     ] {
-        // NaN is an undefined metric (nothing to average), infinity an overflow.
         if value.is_infinite() {
             return Err(Error::NonFinite {
-                variant: variant.name.clone(),
-                step: last,
+                variant: run.to_string(),
+                step: s.steps.saturating_sub(1),
                 what: what.into(),
                 value,
             });
         }
     }
-    Ok(summary)
+    Ok(())
 }
 
 /// The first part of a snapshot that is not finite, with its value.

@@ -124,45 +124,26 @@ fn a_full_disk_fails_the_run_cleanly_and_leaves_nothing_behind() {
     ) else {
         return;
     };
-    let out = fs.path().join("a");
-    let o = swslam(
-        &["ablate", SEED, "--quiet", "--out", out.to_str().unwrap()],
-        LIMIT,
-    );
-    assert_failed_on_full_disk(&o, &fs, &out);
-
-    fs.leave_free(64 * 1024);
-    let out = fs.path().join("m");
-    let o = swslam(
-        &[
-            "montecarlo",
-            SEED,
-            "--runs",
-            "4",
-            "--quiet",
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        LIMIT,
-    );
-    assert_failed_on_full_disk(&o, &fs, &out);
-
-    std::fs::remove_file(fs.path().join("filler")).unwrap();
-    fs.leave_free(250 * 1024);
-    let out = fs.path().join("f");
-    let o = swslam(
-        &[
-            "run",
-            SEED,
-            "--variant",
-            "frontend_only",
-            "--quiet",
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        LIMIT,
-    );
-    assert_failed_on_full_disk(&o, &fs, &out);
+    // The three cases: with the whole 2 MB free, with 64 KiB and with 250 KiB.
+    for (free, name, args) in [
+        (None, "a", &["ablate", SEED][..]),
+        (Some(64), "m", &["montecarlo", SEED, "--runs", "4"][..]),
+        (
+            Some(250),
+            "f",
+            &["run", SEED, "--variant", "frontend_only"][..],
+        ),
+    ] {
+        let _ = std::fs::remove_file(fs.path().join("filler"));
+        if let Some(kib) = free {
+            fs.leave_free(kib * 1024);
+        }
+        let out = fs.path().join(name);
+        let mut args = args.to_vec();
+        args.extend(["--quiet", "--out", out.to_str().unwrap()]);
+        let o = swslam(&args, LIMIT);
+        assert_failed_on_full_disk(&o, &fs, &out);
+    }
 }
 
 #[test]

@@ -51,8 +51,11 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
     );
     let all = mc::run(&e, &variants, e.config.seed, runs, jobs, &|| bar.inc(1))?;
     bar.finish_and_clear();
+    // The library's Monte Carlo runs do not stop at a non-finite state as a single run
+    // does; an overflow shows in the summaries.
     for r in all.iter().flatten() {
-        check_finite(&r.summary, r.seed)?;
+        let run = format!("{} (seed {})", r.summary.variant, r.seed);
+        crate::runner::check_summary(&r.summary, &run)?;
     }
 
     out.write(CSV, mc::runs_csv(&all).as_bytes())?;
@@ -115,30 +118,6 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
 const CSV: &str = "montecarlo.csv";
 const SUMMARY_CSV: &str = "montecarlo_summary.csv";
 const RRD: &str = "montecarlo.rrd";
-
-/// A run's summary metrics must be finite where they are defined (the run functions of the
-/// library do not stop at a non-finite state, as [`crate::runner::try_run_variant`] does).
-fn check_finite(s: &crate::metrics::RunSummary, seed: u64) -> Result<()> {
-    for (what, value) in [
-        ("the online position RMSE", s.online_position_rmse),
-        ("the online heading RMSE", s.online_heading_rmse),
-        ("the final trajectory RMSE", s.final_position_rmse),
-        ("the relative pose error", s.rpe_position_rmse),
-        ("the mean pose NEES", s.mean_pose_nees),
-        ("the mean landmark NEES", s.mean_landmark_nees),
-        ("the final cost", s.final_cost),
-    ] {
-        if value.is_infinite() {
-            return Err(Error::NonFinite {
-                variant: format!("{} (seed {seed})", s.variant),
-                step: s.steps.saturating_sub(1),
-                what: what.into(),
-                value,
-            });
-        }
-    }
-    Ok(())
-}
 
 /// The per-variant table: mean ± std over runs, ANEES with bounds; undefined values as
 /// [`UNDEFINED`].
