@@ -505,7 +505,13 @@ fn a_real_viewer_killed_mid_run_costs_only_the_live_stream() {
         .unwrap()
         .port();
     let mut server = Command::new(&rerun)
-        .args(["--serve-grpc", "--port", &port.to_string()])
+        .args([
+            "--serve-grpc",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            &port.to_string(),
+        ])
         .env("RERUN_ANALYTICS", "0")
         .stdout(Stdio::null())
         .stderr(Stdio::null())
