@@ -1,6 +1,7 @@
 //! The command line: one module per subcommand over the library. Flags are parsed by clap
 //! into plain arguments, and an experiment's command-line overrides (`--seed`, `--steps`)
-//! are applied and re-validated in one place, [`ExperimentArgs::load`].
+//! are applied and re-validated in one place, [`ExperimentArgs::load`], which also refuses
+//! a run that cannot fit in memory.
 
 mod bench;
 mod export;
@@ -9,7 +10,7 @@ mod run;
 mod solve;
 
 use crate::config::Experiment;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use clap::{Args, Parser, Subcommand};
 use std::num::NonZeroUsize;
 use std::path::PathBuf;
@@ -58,7 +59,8 @@ pub struct ExperimentArgs {
 }
 
 impl ExperimentArgs {
-    /// Loads the experiment with the overrides applied, validated again.
+    /// Loads the experiment with the overrides applied, validated again, and refused if
+    /// one run of it cannot fit in memory.
     pub fn load(&self) -> Result<Experiment> {
         let mut e = Experiment::load(&self.experiment)?;
         if let Some(seed) = self.seed {
@@ -68,8 +70,86 @@ impl ExperimentArgs {
             e.config.motion.steps = steps;
         }
         e.validate()?;
+        self.check_memory(&e, 1)?;
         Ok(e)
     }
+
+    /// Refuses `parallel` runs of `e` at once when their memory estimate
+    /// ([`Experiment::memory_estimate`]) exceeds the memory available, before anything is
+    /// allocated for them.
+    pub fn check_memory(&self, e: &Experiment, parallel: usize) -> Result<()> {
+        let (Some(estimate), Some(available)) = (e.memory_estimate(), available_memory()) else {
+            return Ok(());
+        };
+        let per_run = Footprint {
+            steps: estimate.steps,
+            observations_per_step: estimate.observations_per_step,
+            bytes_per_step: estimate.bytes_per_step,
+        };
+        let Some(detail) = memory_refusal(&per_run, parallel, available) else {
+            return Ok(());
+        };
+        Err(match self.steps {
+            Some(steps) => Error::Usage(format!("--steps {steps}: {detail}")),
+            None => Error::Invalid {
+                path: e.path.clone(),
+                key: "motion.steps".into(),
+                reason: detail,
+            },
+        })
+    }
+}
+
+/// What one run holds in memory, from [`Experiment::memory_estimate`].
+struct Footprint {
+    steps: usize,
+    observations_per_step: f64,
+    bytes_per_step: f64,
+}
+
+/// Why `parallel` runs of the `estimate` do not fit in `available` bytes, if they do not.
+fn memory_refusal(estimate: &Footprint, parallel: usize, available: u64) -> Option<String> {
+    let needed = estimate.steps as f64 * estimate.bytes_per_step * parallel as f64;
+    if needed <= available as f64 {
+        return None;
+    }
+    let runs = if parallel > 1 {
+        format!(", {parallel} runs at once")
+    } else {
+        String::new()
+    };
+    Some(format!(
+        "a run of {} steps needs about {} of memory ({}/step: the steps with their ~{:.0} observations, the trajectory, the metrics{runs}), more than the {} available; use fewer steps",
+        estimate.steps,
+        crate::output::human_bytes(needed),
+        crate::output::human_bytes(estimate.bytes_per_step),
+        estimate.observations_per_step,
+        crate::output::human_bytes(available as f64),
+    ))
+}
+
+/// Bytes this process can still allocate: available memory and free swap, within the
+/// limit of its control group (cgroup v2) if it has one. `None` where the system does not
+/// say (no `/proc/meminfo`).
+fn available_memory() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let field = |name: &str| -> Option<u64> {
+        let line = meminfo.lines().find(|l| l.starts_with(name))?;
+        let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kib * 1024)
+    };
+    let mut available = field("MemAvailable:")? + field("SwapFree:").unwrap_or(0);
+    let cgroup = |file: &str| -> Option<u64> {
+        std::fs::read_to_string(format!("/sys/fs/cgroup/{file}"))
+            .ok()?
+            .trim()
+            .parse()
+            .ok()
+    };
+    if let (Some(max), Some(current)) = (cgroup("memory.max"), cgroup("memory.current")) {
+        available = available.min(max.saturating_sub(current));
+    }
+    Some(available)
 }
 
 /// Where outputs go.
@@ -126,8 +206,11 @@ fn at_least_one(s: &str) -> std::result::Result<NonZeroUsize, String> {
     NonZeroUsize::new(n).ok_or_else(|| "must be at least 1".into())
 }
 
-/// Runs the command line; the caller maps errors to exit codes.
+/// Runs the command line; the caller maps errors to exit codes. SIGINT and SIGTERM end it
+/// with nothing half-written left behind (see [`crate::output::interrupt`]).
 pub fn main_with(cli: Cli) -> Result<()> {
+    crate::output::interrupt::install()
+        .map_err(|e| Error::Threads(format!("cannot handle signals: {e}")))?;
     match cli.command {
         Command::Run(args) => run::run(args),
         Command::Ablate(args) => run::ablate(args),
@@ -151,4 +234,48 @@ fn progress(quiet: bool, len: u64, template: &str) -> indicatif::ProgressBar {
             .progress_chars("=> "),
     );
     bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn runs_that_do_not_fit_are_refused_with_the_estimate() {
+        let e = Footprint {
+            steps: 1000,
+            observations_per_step: 28.0,
+            bytes_per_step: 1024.0,
+        };
+        assert_eq!(memory_refusal(&e, 1, 1024 * 1000), None);
+        let one = memory_refusal(&e, 1, 1024 * 999).unwrap();
+        assert_eq!(
+            one,
+            "a run of 1000 steps needs about 1000 KiB of memory (1.00 KiB/step: the steps with their ~28 observations, the trajectory, the metrics), more than the 999 KiB available; use fewer steps"
+        );
+        // Parallel runs each hold their own.
+        assert_eq!(memory_refusal(&e, 4, 1024 * 4000), None);
+        let four = memory_refusal(&e, 4, 1024 * 3999).unwrap();
+        assert!(
+            four.contains("3.91 MiB of memory") && four.contains("4 runs at once"),
+            "{four}"
+        );
+    }
+
+    #[test]
+    fn the_memory_estimate_counts_the_steps_and_their_observations() {
+        let mut e = crate::config::Experiment::from_str(
+            std::path::Path::new("seed.toml"),
+            crate::config::SEED_TOML,
+        )
+        .unwrap();
+        let m = e.memory_estimate().unwrap();
+        // 441 landmarks over 20 m x 20 m, a sensor ring of radius 3 m.
+        let ring = std::f64::consts::PI * (9.0 - 0.01);
+        assert!((m.observations_per_step - 441.0 / 400.0 * ring).abs() < 1e-9);
+        assert!(m.bytes_per_step > 24.0 * m.observations_per_step);
+        e.config.motion.steps *= 10;
+        assert_eq!(e.memory_estimate().unwrap().total(), 10.0 * m.total());
+        assert!(available_memory().is_some_and(|b| b > 0));
+    }
 }
