@@ -26,7 +26,12 @@ impl Experiment {
 
     /// Parses and validates experiment text; `path` is used for messages and the name.
     pub fn from_str(path: &Path, text: &str) -> Result<Self> {
-        let config: Config = toml::from_str(text).map_err(|e| {
+        Self::from_config(path, Self::parse_config(path, text)?)
+    }
+
+    /// Parses experiment text against the schema; errors carry their line and column.
+    pub(super) fn parse_config(path: &Path, text: &str) -> Result<Config> {
+        toml::from_str(text).map_err(|e| {
             let (line, column) = e
                 .span()
                 .map(|s| line_column(text, s.start))
@@ -37,7 +42,11 @@ impl Experiment {
                 column,
                 message: e.message().trim().to_string(),
             }
-        })?;
+        })
+    }
+
+    /// A parsed configuration completed (its CSV world loaded) and validated.
+    pub(super) fn from_config(path: &Path, config: Config) -> Result<Self> {
         let name = path
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())

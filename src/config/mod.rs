@@ -1,15 +1,17 @@
 //! Experiment files: the TOML schema and its defaults ([`Config`]), loading
-//! ([`Experiment`]) and validation.
+//! ([`Experiment`]), command-line overrides of any key (`--set KEY=VALUE`) and validation.
 //!
 //! Every number of an experiment lives here, never in code. Unknown keys are errors; so are
 //! values that parse but make no sense (negative noise, a window shorter than 2, NaN), and
 //! each error names the key and the reason.
 
 mod experiment;
+mod overrides;
 mod validate;
 
 pub use crate::geometry::SensorModel;
 pub use experiment::Experiment;
+pub use overrides::{describe_sets, display_value, parse_value, split_values, Set};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
