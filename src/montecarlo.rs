@@ -125,7 +125,8 @@ pub fn run(
         .collect())
 }
 
-fn spread(values: impl Iterator<Item = f64>) -> Spread {
+/// Mean and standard deviation of the finite values, in the order given.
+pub fn spread(values: impl Iterator<Item = f64>) -> Spread {
     let mut m = MeanStd::default();
     values.filter(|v| v.is_finite()).for_each(|v| m.push(v));
     Spread {
@@ -136,9 +137,24 @@ fn spread(values: impl Iterator<Item = f64>) -> Spread {
 
 /// Per-step statistics over the runs of one variant.
 pub fn step_stats(records: &[RunRecord]) -> StepStats {
-    let steps = records
-        .iter()
-        .map(|r| r.position_error.len())
+    step_stats_of(records.iter().map(|r| {
+        (
+            &r.position_error[..],
+            &r.pose_nees[..],
+            &r.landmark_nees[..],
+        )
+    }))
+}
+
+/// Per-step statistics over runs given as their per-step position error, pose NEES and
+/// landmark NEES, taken in the order given.
+pub fn step_stats_of<'a>(
+    runs: impl IntoIterator<Item = (&'a [f64], &'a [Option<f64>], &'a [Option<f64>])> + Clone,
+) -> StepStats {
+    let steps = runs
+        .clone()
+        .into_iter()
+        .map(|r| r.0.len())
         .max()
         .unwrap_or(0);
     let mut s = StepStats {
@@ -146,24 +162,36 @@ pub fn step_stats(records: &[RunRecord]) -> StepStats {
         pose_nees: vec![MeanStd::default(); steps],
         landmark_nees: vec![MeanStd::default(); steps],
     };
-    for r in records {
-        for (k, v) in r.position_error.iter().enumerate() {
+    for (position_error, pose_nees, landmark_nees) in runs {
+        for (k, v) in position_error.iter().enumerate() {
             if v.is_finite() {
                 s.position_error[k].push(*v);
             }
         }
-        for (k, v) in r.pose_nees.iter().enumerate() {
-            if let Some(v) = v {
-                s.pose_nees[k].push(*v);
+        for (k, v) in pose_nees.iter().enumerate() {
+            if let (Some(v), Some(m)) = (v, s.pose_nees.get_mut(k)) {
+                m.push(*v);
             }
         }
-        for (k, v) in r.landmark_nees.iter().enumerate() {
-            if let Some(v) = v {
-                s.landmark_nees[k].push(*v);
+        for (k, v) in landmark_nees.iter().enumerate() {
+            if let (Some(v), Some(m)) = (v, s.landmark_nees.get_mut(k)) {
+                m.push(*v);
             }
         }
     }
     s
+}
+
+impl StepStats {
+    /// Pose (3 dof) and landmark consistency of `runs` runs.
+    pub fn consistency(&self, runs: usize) -> (Consistency, Consistency) {
+        (
+            consistency(&self.pose_nees, 3, runs),
+            // Landmark NEES is already a mean over the window's landmarks; its bounds are
+            // those of one 2-dof error per run (conservative: wider than for many landmarks).
+            consistency(&self.landmark_nees, 2, runs),
+        )
+    }
 }
 
 fn consistency(per_step: &[MeanStd], dof: usize, runs: usize) -> Consistency {
@@ -197,8 +225,8 @@ fn consistency(per_step: &[MeanStd], dof: usize, runs: usize) -> Consistency {
 
 /// Aggregates one variant's runs.
 pub fn summarize(records: &[RunRecord]) -> VariantSummary {
-    let stats = step_stats(records);
     let runs = records.len();
+    let (pose, landmarks) = step_stats(records).consistency(runs);
     let by = |f: fn(&RunSummary) -> f64| spread(records.iter().map(|r| f(&r.summary)));
     VariantSummary {
         variant: records
@@ -211,10 +239,83 @@ pub fn summarize(records: &[RunRecord]) -> VariantSummary {
         final_position_rmse: by(|s| s.final_position_rmse),
         rpe_position_rmse: by(|s| s.rpe_position_rmse),
         mean_step_ms: by(|s| s.mean_step_ms),
-        pose: consistency(&stats.pose_nees, 3, runs),
-        // Landmark NEES is already a mean over the window's landmarks; its bounds are those
-        // of one 2-dof error per run (conservative: wider than for many landmarks).
-        landmarks: consistency(&stats.landmark_nees, 2, runs),
+        pose,
+        landmarks,
+    }
+}
+
+/// Fields of [`RunSummary`] that say which run it was rather than how it went.
+const IDENTITY_FIELDS: [&str; 2] = ["variant", "steps"];
+
+/// Every per-run metric of a summary by name, in alphabetical order: each numeric field of
+/// [`RunSummary`] except its identity (`variant`, `steps`). This is the one list of
+/// metrics: a field added to the summary appears here, and so in every output built on it
+/// (a sweep's shard CSVs and `sweep.csv`), without further code.
+pub fn run_metrics(summary: &RunSummary) -> Vec<(String, f64)> {
+    let Ok(toml::Value::Table(fields)) = toml::Value::try_from(summary) else {
+        return Vec::new();
+    };
+    fields
+        .into_iter()
+        .filter(|(name, _)| !IDENTITY_FIELDS.contains(&name.as_str()))
+        .filter_map(|(name, v)| match v {
+            toml::Value::Float(x) => Some((name, x)),
+            toml::Value::Integer(i) => Some((name, i as f64)),
+            _ => None,
+        })
+        .collect()
+}
+
+/// True for a metric that is a wall-clock time (its name ends in `_ms`): it depends on the
+/// machine and its load, so outputs meant to be reproducible leave it out.
+pub fn is_timing(metric: &str) -> bool {
+    metric.ends_with("_ms")
+}
+
+/// The aggregate of one variant's runs over every reproducible metric of [`run_metrics`]
+/// (timings left out): the mean ± std of each, and the pose and landmark ANEES with their
+/// bounds. For the same runs in the same order it equals [`summarize`] bit for bit.
+#[derive(Debug, Clone)]
+pub struct Aggregate {
+    pub runs: usize,
+    pub metrics: Vec<(String, Spread)>,
+    pub pose: Consistency,
+    pub landmarks: Consistency,
+}
+
+/// One run's values as [`aggregate`] takes them.
+#[derive(Debug, Clone, Copy)]
+pub struct RunValues<'a> {
+    /// The values of the metrics named in [`aggregate`]'s `names`, in that order.
+    pub metrics: &'a [f64],
+    pub position_error: &'a [f64],
+    pub pose_nees: &'a [Option<f64>],
+    pub landmark_nees: &'a [Option<f64>],
+}
+
+/// Aggregates runs (in the order given) whose metrics are named `names`.
+pub fn aggregate(names: &[String], runs: &[RunValues<'_>]) -> Aggregate {
+    let (pose, landmarks) = step_stats_of(
+        runs.iter()
+            .map(|r| (r.position_error, r.pose_nees, r.landmark_nees)),
+    )
+    .consistency(runs.len());
+    let metrics = names
+        .iter()
+        .enumerate()
+        .filter(|(_, name)| !is_timing(name))
+        .map(|(k, name)| {
+            let values = runs
+                .iter()
+                .map(|r| r.metrics.get(k).copied().unwrap_or(f64::NAN));
+            (name.clone(), spread(values))
+        })
+        .collect();
+    Aggregate {
+        runs: runs.len(),
+        metrics,
+        pose,
+        landmarks,
     }
 }
 
@@ -298,5 +399,93 @@ mod tests {
         assert_eq!(s.runs, 4);
         assert!(s.pose.lower < 3.0 && s.pose.upper > 3.0);
         assert!(s.online_position_rmse.mean > 0.0 && s.online_position_rmse.std > 0.0);
+    }
+
+    #[test]
+    fn run_metrics_are_every_numeric_summary_field_but_identity() {
+        let mut e = Experiment::from_str(Path::new("seed.toml"), crate::config::SEED_TOML).unwrap();
+        e.config.motion.steps = 15;
+        let variants = e.variants().unwrap();
+        let all = run(&e, &variants, 0, 1, 1, &|| {}).unwrap();
+        let s = &all[3][0].summary;
+        let metrics = run_metrics(s);
+        let names: Vec<&str> = metrics.iter().map(|m| m.0.as_str()).collect();
+        for (name, value) in [
+            ("online_position_rmse", s.online_position_rmse),
+            ("final_position_rmse", s.final_position_rmse),
+            ("mean_pose_nees", s.mean_pose_nees),
+            ("aligned_map_rmse", s.aligned_map_rmse),
+            ("tracking_losses", s.tracking_losses as f64),
+            ("mean_step_ms", s.mean_step_ms),
+        ] {
+            let found = metrics.iter().find(|m| m.0 == name);
+            assert_eq!(
+                found.map(|m| m.1.to_bits()),
+                Some(value.to_bits()),
+                "{name}"
+            );
+        }
+        assert!(
+            !names.contains(&"variant") && !names.contains(&"steps"),
+            "{names:?}"
+        );
+        let mut sorted = names.clone();
+        sorted.sort();
+        assert_eq!(names, sorted);
+        assert!(is_timing("mean_step_ms") && is_timing("max_step_ms"));
+        assert!(!is_timing("mean_iterations"));
+    }
+
+    #[test]
+    fn aggregate_equals_summarize_bit_for_bit() {
+        let mut e = Experiment::from_str(Path::new("seed.toml"), crate::config::SEED_TOML).unwrap();
+        e.config.motion.steps = 25;
+        let variants = e.variants().unwrap();
+        let all = run(&e, &variants, 11, 5, 2, &|| {}).unwrap();
+        for records in &all {
+            let metrics: Vec<Vec<(String, f64)>> =
+                records.iter().map(|r| run_metrics(&r.summary)).collect();
+            let names: Vec<String> = metrics[0].iter().map(|m| m.0.clone()).collect();
+            let values: Vec<Vec<f64>> = metrics
+                .iter()
+                .map(|m| m.iter().map(|v| v.1).collect())
+                .collect();
+            let runs: Vec<RunValues> = records
+                .iter()
+                .zip(&values)
+                .map(|(r, v)| RunValues {
+                    metrics: v,
+                    position_error: &r.position_error,
+                    pose_nees: &r.pose_nees,
+                    landmark_nees: &r.landmark_nees,
+                })
+                .collect();
+            let a = aggregate(&names, &runs);
+            let s = summarize(records);
+            let bits = |x: &Spread| (x.mean.to_bits(), x.std.to_bits());
+            let get = |n: &str| a.metrics.iter().find(|m| m.0 == n).map(|m| bits(&m.1));
+            assert_eq!(
+                get("online_position_rmse"),
+                Some(bits(&s.online_position_rmse))
+            );
+            assert_eq!(
+                get("online_heading_rmse"),
+                Some(bits(&s.online_heading_rmse))
+            );
+            assert_eq!(
+                get("final_position_rmse"),
+                Some(bits(&s.final_position_rmse))
+            );
+            assert_eq!(get("rpe_position_rmse"), Some(bits(&s.rpe_position_rmse)));
+            assert_eq!(get("mean_step_ms"), None, "timings are not aggregated");
+            assert_eq!(a.runs, s.runs);
+            for (x, y) in [(a.pose, s.pose), (a.landmarks, s.landmarks)] {
+                assert_eq!(
+                    [x.anees, x.lower, x.upper, x.steps_inside].map(|v| v.to_bits()),
+                    [y.anees, y.lower, y.upper, y.steps_inside].map(|v| v.to_bits())
+                );
+                assert_eq!(x.inside, y.inside);
+            }
+        }
     }
 }
