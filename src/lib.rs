@@ -103,6 +103,8 @@ mod sim;
 mod solver;
 mod stats;
 mod step;
+#[cfg(feature = "record")]
+mod sweep;
 mod text;
 
 pub use backend::batch::{
@@ -110,7 +112,7 @@ pub use backend::batch::{
 };
 #[cfg(feature = "record")]
 pub use cli::{main_with, Cli};
-pub use config::{Config, Experiment, LmConfig, Mode, Variant};
+pub use config::{parse_value, split_values, Config, Experiment, LmConfig, Mode, Set, Variant};
 pub use dataset::mrclam::{integrate_odometry, Mrclam, ROBOTS as MRCLAM_ROBOTS};
 pub use dataset::source::odometry_graph;
 pub use dataset::victoria::VictoriaPark;
@@ -127,12 +129,18 @@ pub use graph::{
 };
 pub use metrics::{RunSummary, StepMetrics};
 pub use montecarlo::{
-    run as monte_carlo, runs_csv, step_stats, summarize, summary_csv, Consistency, RunRecord,
-    Spread, StepStats, VariantSummary,
+    aggregate, is_timing, run as monte_carlo, run_metrics, runs_csv, step_stats, step_stats_of,
+    summarize, summary_csv, Aggregate, Consistency, RunRecord, RunValues, Spread, StepStats,
+    VariantSummary,
 };
 pub use runner::{frontend_estimates, load_source, run_variant, Observer};
 pub use sim::simulate;
 pub use solver::{FactorKind, SolveReport, Stop};
 pub use stats::anees_bounds;
 pub use step::{Landmark, Observation, Source, Step};
+#[cfg(feature = "record")]
+pub use sweep::{
+    merge as merge_sweep, run_local as run_sweep_locally, run_shard, sweep_csv, write_plan, Axis,
+    Fixed, Merged, Outcome, Plan, PlanRequest, Progress, Row as SweepRow,
+};
 pub use text::TextError;

@@ -4,9 +4,12 @@
 
 mod bench;
 mod export;
+mod merge;
 mod montecarlo;
 mod run;
+mod shard;
 mod solve;
+mod sweep;
 
 use crate::config::Experiment;
 use crate::error::Result;
@@ -42,6 +45,13 @@ pub enum Command {
     /// Time a variant per step with no recording: median, p99, the first and last tenth of
     /// the run, memory growth; optionally across window sizes and with a recording.
     Bench(bench::BenchArgs),
+    /// Plan a grid of settings × seeds as shards (`DIR/sweep.toml`) and run them here
+    /// (`--local`) or write them for GNU parallel or a Slurm array job (`--emit`).
+    Sweep(Box<sweep::SweepArgs>),
+    /// Run one shard of a planned sweep into `DIR/shards/ID/` (skipped when complete).
+    Shard(shard::ShardArgs),
+    /// Aggregate a sweep's complete shards into `sweep.csv` and `sweep.rrd`.
+    Merge(merge::MergeArgs),
 }
 
 /// The experiment and its command-line overrides.
@@ -135,6 +145,9 @@ pub fn main_with(cli: Cli) -> Result<()> {
         Command::Export(args) => export::export(args),
         Command::Solve(args) => solve::solve(args),
         Command::Bench(args) => bench::bench(args),
+        Command::Sweep(args) => sweep::sweep(*args),
+        Command::Shard(args) => shard::shard(args),
+        Command::Merge(args) => merge::merge(args),
     }
 }
 

@@ -1,8 +1,10 @@
 //! Blueprints: the layout a recording opens with.
 
+use super::sweep::{path, plots, SweptKey, XAxis, HEADLINE};
+use rerun::blueprint::components::PanelState;
 use rerun::blueprint::{
-    Blueprint, ContainerLike, Grid, Horizontal, Spatial2DView, TextLogView, TimePanel,
-    TimeSeriesView, Vertical,
+    Blueprint, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView, Tabs, TextLogView,
+    TimePanel, TimeSeriesView, Vertical,
 };
 
 /// Blueprint of a single-variant recording: the map, the curves and the log.
@@ -90,4 +92,56 @@ pub fn montecarlo_blueprint(variants: &[String]) -> Blueprint {
         .with_auto_views(false)
         .with_auto_layout(false)
         .with_time_panel(TimePanel::new().with_timeline("step"))
+}
+
+/// Blueprint of `sweep.rrd`: for each swept key, a tab with the headline plots against it
+/// (online and final position RMSE, pose and landmark ANEES) and a tab with the other
+/// metrics. A key's plots fill when its timeline is the one selected (the first key's is,
+/// at first); the selection panel starts collapsed to leave the plots the room.
+pub fn sweep_blueprint(keys: &[SweptKey<'_>], metrics: &[String]) -> Blueprint {
+    let plots = plots(metrics.iter().cloned());
+    let (headline, others): (Vec<&String>, Vec<&String>) =
+        plots.iter().partition(|p| HEADLINE.contains(&p.as_str()));
+    let mut tabs: Vec<ContainerLike> = Vec::new();
+    for k in keys {
+        let axis = XAxis::of(k.key, k.values);
+        let views = |names: &[&String]| -> Vec<ContainerLike> {
+            names
+                .iter()
+                .map(|m| {
+                    TimeSeriesView::new(format!("{m} vs {}", axis.timeline))
+                        .with_origin(path(&[k.key, m]))
+                        .into()
+                })
+                .collect()
+        };
+        tabs.push(
+            Grid::new(views(&headline))
+                .with_grid_columns(2)
+                .with_name(format!("vs {}", axis.timeline))
+                .into(),
+        );
+        if !others.is_empty() {
+            tabs.push(
+                Grid::new(views(&others))
+                    .with_grid_columns(3)
+                    .with_name(format!("vs {}: other metrics", axis.timeline))
+                    .into(),
+            );
+        }
+    }
+    let first = keys
+        .first()
+        .map(|k| XAxis::of(k.key, k.values).timeline)
+        .unwrap_or_default();
+    // Collapsed: the bar that picks the timeline (the key plotted against) stays.
+    Blueprint::new(Tabs::new(tabs))
+        .with_auto_views(false)
+        .with_auto_layout(false)
+        .with_selection_panel(SelectionPanel::from_state(PanelState::Collapsed))
+        .with_time_panel(
+            TimePanel::new()
+                .with_timeline(first)
+                .with_state(PanelState::Collapsed),
+        )
 }

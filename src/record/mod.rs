@@ -25,7 +25,7 @@
 //! optionally a live viewer), [`blueprint`] lays out what a user sees first, [`columns`]
 //! encodes rows of components as Arrow columns, [`block`] says what one step logs, and
 //! [`recorder`] turns a run's snapshots into blocks; [`montecarlo`] plots a Monte Carlo
-//! evaluation.
+//! evaluation and [`sweep`] a merged sweep against its swept keys.
 
 mod block;
 mod blueprint;
@@ -33,11 +33,15 @@ mod columns;
 mod montecarlo;
 mod recorder;
 mod stream;
+mod sweep;
 
-pub use blueprint::{comparison_blueprint, montecarlo_blueprint, variant_blueprint};
+pub use blueprint::{
+    comparison_blueprint, montecarlo_blueprint, sweep_blueprint, variant_blueprint,
+};
 pub use montecarlo::log_montecarlo;
 pub use recorder::{Cadence, Recorder, Target};
 pub use stream::{log_properties, OpenOptions, Recording, DEFAULT_CONNECT_URL};
+pub use sweep::{log_sweep, SweepRow, SweptKey};
 
 use rerun::Color;
 

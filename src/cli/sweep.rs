@@ -1,0 +1,205 @@
+//! `swslam sweep`: plans a grid × seeds sweep as shards in `DIR/sweep.toml`, then runs them
+//! here (`--local`) or writes them for GNU parallel or Slurm (`--emit`).
+
+use super::{at_least_one, ExperimentArgs};
+use crate::error::{Error, Result};
+use crate::sweep::{self, Axis, Fixed, Plan, PlanRequest, Slurm};
+use clap::{Args, ValueEnum};
+use std::num::NonZeroUsize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Backend {
+    /// `DIR/jobs.txt`, one `swslam shard DIR ID` a line, for GNU parallel.
+    Parallel,
+    /// `DIR/sweep.sbatch`, a Slurm array job with one task per shard.
+    Slurm,
+}
+
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    #[command(flatten)]
+    experiment: ExperimentArgs,
+    /// A swept key and its values, `KEY=V1,V2,…` (any key of the experiment file, e.g.
+    /// `backend.window=5,10,20`, `motion.noise_sigma[2]=0.01,0.02`). Repeat for a grid;
+    /// the first key varies slowest.
+    #[arg(long = "set", value_name = "KEY=V1,V2,…", required = true)]
+    set: Vec<String>,
+    /// Runs per grid point (seeds `seed .. seed + runs`).
+    #[arg(long, default_value = "50", value_parser = at_least_one)]
+    runs: NonZeroUsize,
+    /// Seeds per shard (the unit a scheduler runs).
+    #[arg(long, value_name = "R", default_value = "25", value_parser = at_least_one)]
+    shard_runs: NonZeroUsize,
+    /// The sweep directory: plan, shards, merged results.
+    #[arg(long)]
+    out: PathBuf,
+    /// Replace a different sweep planned in the same directory.
+    #[arg(long)]
+    force: bool,
+    /// Run every shard here (complete shards are skipped).
+    #[arg(long, conflicts_with = "emit")]
+    local: bool,
+    /// Write the shards as work for a scheduler.
+    #[arg(long, value_enum)]
+    emit: Option<Backend>,
+    /// With --local: shards run at once (default: the number of cores).
+    #[arg(long, requires = "local", value_parser = at_least_one)]
+    jobs: Option<NonZeroUsize>,
+    /// With --local: no progress bar.
+    #[arg(long)]
+    quiet: bool,
+    /// The swslam executable the emitted jobs run (default: this one).
+    #[arg(long, value_name = "PATH")]
+    swslam: Option<PathBuf>,
+    /// Slurm: the partition.
+    #[arg(long)]
+    partition: Option<String>,
+    /// Slurm: the time limit per task (e.g. 30, 2:00:00).
+    #[arg(long)]
+    time: Option<String>,
+    /// Slurm: memory per task (e.g. 2G).
+    #[arg(long)]
+    mem: Option<String>,
+    /// Slurm: at most this many tasks running at once.
+    #[arg(long, value_name = "K", value_parser = at_least_one)]
+    max_running: Option<NonZeroUsize>,
+    /// Slurm: cores per task; a shard runs its seeds on that many threads.
+    #[arg(long, value_name = "C", default_value = "1", value_parser = at_least_one)]
+    cpus_per_task: NonZeroUsize,
+}
+
+impl SweepArgs {
+    fn slurm(&self) -> Result<Slurm> {
+        let given = self.partition.is_some()
+            || self.time.is_some()
+            || self.mem.is_some()
+            || self.max_running.is_some()
+            || self.cpus_per_task.get() != 1;
+        if given && self.emit != Some(Backend::Slurm) {
+            return Err(Error::Usage(
+                "--partition, --time, --mem, --max-running and --cpus-per-task go with --emit slurm"
+                    .into(),
+            ));
+        }
+        let slurm = Slurm {
+            partition: self.partition.clone(),
+            time: self.time.clone(),
+            mem: self.mem.clone(),
+            max_running: self.max_running.map(NonZeroUsize::get),
+            cpus_per_task: self.cpus_per_task.get(),
+        };
+        slurm.validate()?;
+        Ok(slurm)
+    }
+}
+
+pub fn sweep(args: SweepArgs) -> Result<()> {
+    let axes = args
+        .set
+        .iter()
+        .map(|s| Axis::parse(s))
+        .collect::<Result<Vec<_>>>()?;
+    let slurm = args.slurm()?;
+    if args.swslam.is_some() && args.emit.is_none() {
+        return Err(Error::Usage("--swslam goes with --emit".into()));
+    }
+    let fixed = args
+        .experiment
+        .steps
+        .map(|n| Fixed {
+            key: "motion.steps".into(),
+            value: toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX)),
+        })
+        .into_iter()
+        .collect();
+    let plan = Plan::build(PlanRequest {
+        experiment: &args.experiment.experiment,
+        base_seed: args.experiment.seed,
+        runs: args.runs.get(),
+        runs_per_shard: args.shard_runs.get(),
+        fixed,
+        axes,
+    })?;
+    crate::output::create_dir(&args.out)?;
+    let dir = std::fs::canonicalize(&args.out).map_err(|source| Error::Read {
+        path: args.out.clone(),
+        source,
+    })?;
+    sweep::write_plan(&dir, &plan, args.force)?;
+    let show = shown(&dir);
+    eprintln!(
+        "sweep {}: {} points × {} runs in {} shards of up to {} seeds; plan {}",
+        plan.name,
+        plan.points.len(),
+        plan.runs,
+        plan.shards.len(),
+        plan.runs_per_shard,
+        dir.join(sweep::PLAN_FILE).display()
+    );
+    let exe = match &args.swslam {
+        Some(p) => p.clone(),
+        None => std::env::current_exe().map_err(|e| {
+            Error::Usage(format!(
+                "cannot tell where this swslam is ({e}); pass --swslam PATH"
+            ))
+        })?,
+    };
+    match (args.local, args.emit) {
+        (true, _) => {
+            let jobs = args.jobs.map_or_else(
+                || std::thread::available_parallelism().map_or(1, |n| n.get()),
+                |j| j.get(),
+            );
+            let bar = super::progress(
+                args.quiet,
+                plan.shards.len() as u64,
+                "sweep [{bar:30}] {pos}/{len} shards {elapsed}",
+            );
+            let done = sweep::run_local(&dir, &plan, jobs, &|| bar.inc(1))?;
+            bar.finish_and_clear();
+            eprintln!(
+                "{} shards ran, {} were complete already; merge with: swslam merge {show}",
+                done.ran, done.skipped
+            );
+        }
+        (false, Some(Backend::Parallel)) => {
+            let path = dir.join(sweep::JOBS_FILE);
+            crate::output::write_atomic(&path, sweep::jobs_txt(&exe, &dir, &plan).as_bytes())?;
+            eprintln!("wrote {}", path.display());
+            eprintln!("run:   parallel --joblog {show}/joblog --resume -a {show}/jobs.txt");
+            eprintln!("merge: swslam merge {show}");
+        }
+        (false, Some(Backend::Slurm)) => {
+            let path = dir.join(sweep::SBATCH_FILE);
+            crate::output::create_dir(&dir.join("slurm"))?;
+            let script = sweep::sbatch(&exe, &dir, &plan, &slurm)?;
+            crate::output::write_atomic(&path, script.as_bytes())?;
+            eprintln!("wrote {}", path.display());
+            if plan.shards.len() > sweep::SLURM_DEFAULT_MAX_ARRAY_SIZE {
+                eprintln!(
+                    "warning: {} array tasks; Slurm's default MaxArraySize allows {} (raise --shard-runs, or ask for a larger MaxArraySize)",
+                    plan.shards.len(),
+                    sweep::SLURM_DEFAULT_MAX_ARRAY_SIZE
+                );
+            }
+            eprintln!("run:   sbatch {show}/{}", sweep::SBATCH_FILE);
+            eprintln!("merge: swslam merge {show}");
+        }
+        (false, None) => {
+            eprintln!(
+                "run each shard with: swslam shard {show} ID   (ID 0 to {})",
+                plan.shards.len() - 1
+            );
+            eprintln!(
+                "or plan again with --local or --emit parallel|slurm; then: swslam merge {show}"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// A path for a command line a person copies.
+fn shown(path: &Path) -> String {
+    sweep::shell_quote(&path.to_string_lossy())
+}
