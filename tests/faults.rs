@@ -162,7 +162,12 @@ fn a_full_disk_never_publishes_a_truncated_recording_over_an_earlier_run() {
     );
     assert!(earlier.status.success(), "{}", stderr(&earlier));
     let before = snapshot(&out);
-    assert_eq!(before.len(), 4, "{:?}", before.keys());
+    assert_eq!(
+        before.len(),
+        5,
+        "one recording per variant: {:?}",
+        before.keys()
+    );
     // Room for the first recordings, not for all.
     fs.leave_free(348 * 1024);
     let o = swslam(&["run", SEED, "--force", "--quiet", "--out", dir], LIMIT);

@@ -44,6 +44,9 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// The variants of experiments/seed.toml's run list.
+const VARIANTS: usize = 5;
+
 const GRID: [&str; 4] = [
     "--set",
     "backend.window=5,10",
@@ -156,12 +159,12 @@ fn backends_shard_orders_and_splits_merge_to_the_same_bits() {
     );
     assert_eq!(a, b, "the merged results differ");
     let rows = rows(&a);
-    assert_eq!(rows.len(), 4 * 4, "4 points × 4 variants");
+    assert_eq!(rows.len(), 4 * VARIANTS, "4 points × {VARIANTS} variants");
     assert!(rows.iter().all(|r| r["runs"] == "5"));
     // The first key varies slowest; the values are in their columns.
     let points: Vec<(&str, &str)> = rows
         .iter()
-        .step_by(4)
+        .step_by(VARIANTS)
         .map(|r| {
             (
                 r["backend.window"].as_str(),
@@ -263,8 +266,8 @@ fn a_grid_point_equals_montecarlo_on_its_configuration() {
         ] {
             let got = m[mine].as_str();
             let expected = &r[theirs];
-            if expected == "NaN" {
-                assert_eq!(got, "NaN", "{} {mine}", r["variant"]);
+            if expected.is_empty() {
+                assert_eq!(got, "", "{} {mine}: undefined in both", r["variant"]);
             } else {
                 assert_eq!(&fixed(got, digits), expected, "{} {mine}", r["variant"]);
             }
@@ -309,13 +312,16 @@ fn merge_names_missing_shards_and_partial_merges_what_is_there() {
         .collect();
     assert_eq!(
         runs,
-        [("0", "5"); 4]
+        [("0", "5"); VARIANTS]
             .into_iter()
-            .chain([("1", "3"); 4])
+            .chain([("1", "3"); VARIANTS])
             .collect::<Vec<_>>()
     );
     // The bounds are those of the runs merged.
-    assert_ne!(merged[0]["pose_anees_upper"], merged[4]["pose_anees_upper"]);
+    assert_ne!(
+        merged[0]["pose_anees_upper"],
+        merged[VARIANTS]["pose_anees_upper"]
+    );
 }
 
 #[test]

@@ -11,10 +11,10 @@ mod validate;
 
 pub use crate::geometry::SensorModel;
 pub use experiment::Experiment;
-pub use overrides::{parse_value, split_values, Set};
 /// For the sweep's labels and tables.
 #[cfg(feature = "record")]
 pub use overrides::{describe_sets, display_value};
+pub use overrides::{parse_value, split_values, Set};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;

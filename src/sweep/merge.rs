@@ -141,11 +141,21 @@ fn csv_field(s: &str) -> String {
     }
 }
 
+/// A number in shortest round-trip form, or an empty field when it is undefined (NaN).
+fn number(x: f64) -> String {
+    if x.is_nan() {
+        String::new()
+    } else {
+        format!("{x:?}")
+    }
+}
+
 /// `sweep.csv`: a row per grid point and variant. Columns: `point`, one per swept key (its
 /// value), `variant`, `runs`, `<metric>_mean` and `<metric>_std` for every metric, then for
 /// `pose` and `landmark`: `_anees`, `_anees_lower`, `_anees_upper` (the 95 % bounds for
 /// that many runs), `_anees_inside` and `_anees_steps_inside` (the share of steps whose
-/// ANEES is inside). Numbers are in shortest round-trip form; NaN where undefined.
+/// ANEES is inside). Numbers are in shortest round-trip form; an undefined one (no finite
+/// value, a NEES without covariances) is an empty field, read as missing by CSV readers.
 pub fn sweep_csv(plan: &Plan, merged: &Merged) -> String {
     let metric_names: Vec<&str> = merged
         .rows
@@ -174,15 +184,19 @@ pub fn sweep_csv(plan: &Plan, merged: &Merged) -> String {
         );
         cells.extend([csv_field(&row.variant), row.stats.runs.to_string()]);
         for (_, s) in &row.stats.metrics {
-            cells.extend([format!("{:?}", s.mean), format!("{:?}", s.std)]);
+            cells.extend([number(s.mean), number(s.std)]);
         }
         for c in [&row.stats.pose, &row.stats.landmarks] {
             cells.extend([
-                format!("{:?}", c.anees),
-                format!("{:?}", c.lower),
-                format!("{:?}", c.upper),
-                c.inside.to_string(),
-                format!("{:?}", c.steps_inside),
+                number(c.anees),
+                number(c.lower),
+                number(c.upper),
+                if c.anees.is_nan() {
+                    String::new()
+                } else {
+                    c.inside.to_string()
+                },
+                number(c.steps_inside),
             ]);
         }
         out += &(cells.join(",") + "\n");
