@@ -24,7 +24,10 @@ fn kernels(c: &mut Criterion) {
     eprintln!("window: {poses} poses, {landmarks} landmarks, {factors} factors");
     let ne = k.normal_equations();
     let reduced = Kernels::schur(&ne, 1e-6).expect("a reduced system");
-    c.bench_function("linearise", |b| b.iter(|| black_box(k.linearize())));
+    c.bench_function("compile", |b| b.iter(|| black_box(k.compile())));
+    let mut lin = k.linearizer();
+    c.bench_function("linearise", |b| b.iter(|| black_box(lin.run())));
+    c.bench_function("chi2", |b| b.iter(|| black_box(lin.chi2())));
     c.bench_function("schur", |b| b.iter(|| black_box(Kernels::schur(&ne, 1e-6))));
     c.bench_function("factorise", |b| {
         b.iter(|| black_box(Kernels::factorize(&reduced)))

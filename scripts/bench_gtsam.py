@@ -173,6 +173,19 @@ def fixed_lag(problem, smoother):
     return times, estimate
 
 
+def with_fallback(problem, make, factorizations):
+    """Per-step times with the first factorisation that GTSAM does not reject as
+    indeterminate, and its name."""
+    for name in factorizations:
+        try:
+            times, _ = fixed_lag(problem, make(name))
+            return times, name
+        except RuntimeError as e:
+            if name == factorizations[-1] or "Indeterminate" not in str(e):
+                raise
+    raise AssertionError("unreachable")
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("g2o")
@@ -189,33 +202,27 @@ def main():
     out = {"file": args.g2o, "poses": len(problem.steps), "lag": args.lag}
     for method in args.methods.split(","):
         if method == "ifls":
-            # Cholesky (ISAM2's default) first; Victoria Park has steps whose fixed-lag
-            # system is too poorly conditioned for it (IndeterminateLinearSystem near a
-            # pose), and then QR is what a GTSAM user switches to.
-            for factorization in ["CHOLESKY", "QR"]:
+            # ISAM2's default Cholesky first; Victoria Park has steps whose fixed-lag system
+            # is too poorly conditioned for it (IndeterminateLinearSystem near a pose), and
+            # then QR is what a GTSAM user switches to.
+            def ifls(factorization):
                 params = gtsam.ISAM2Params()
                 params.setFactorization(factorization)
-                try:
-                    smoother = gtsam.IncrementalFixedLagSmoother(lag, params)
-                    times, _ = fixed_lag(problem, smoother)
-                    break
-                except RuntimeError as e:
-                    if factorization == "QR" or "Indeterminate" not in str(e):
-                        raise
-            out[method] = {"step_seconds": times, "factorization": factorization}
+                return gtsam.IncrementalFixedLagSmoother(lag, params)
+
+            times, used = with_fallback(problem, ifls, ["CHOLESKY", "QR"])
         elif method == "bfls":
             # The same fallback: its LM's multifrontal Cholesky, then QR.
-            for solver in ["MULTIFRONTAL_CHOLESKY", "MULTIFRONTAL_QR"]:
+            def bfls(solver):
                 params = gtsam.LevenbergMarquardtParams()
                 params.setLinearSolverType(solver)
-                try:
-                    smoother = gtsam.BatchFixedLagSmoother(lag, params)
-                    times, _ = fixed_lag(problem, smoother)
-                    break
-                except RuntimeError as e:
-                    if solver == "MULTIFRONTAL_QR" or "Indeterminate" not in str(e):
-                        raise
-            out[method] = {"step_seconds": times, "factorization": solver}
+                return gtsam.BatchFixedLagSmoother(lag, params)
+
+            times, used = with_fallback(
+                problem, bfls, ["MULTIFRONTAL_CHOLESKY", "MULTIFRONTAL_QR"]
+            )
+        if method in ("ifls", "bfls"):
+            out[method] = {"step_seconds": times, "factorization": used}
         elif method == "lm":
             graph, initial = problem.dead_reckoning()
             params = gtsam.LevenbergMarquardtParams()

@@ -38,7 +38,7 @@ def swslam_steps(exe, experiment, variant, tmp):
     run([exe, "bench", experiment, "--variant", variant, "--csv", csv, "--force"])
     with open(csv) as f:
         next(f)
-        return [float(line.rsplit(",", 1)[1]) for line in f if line.strip()]
+        return [float(line.split(",")[3]) for line in f if line.strip()]
 
 
 def swslam_solve(exe, args):
@@ -68,6 +68,7 @@ def main():
         )
 
     solves = {"swslam": [], "swslam_grown": [], "gtsam": []}
+    used = {}  # (row, side) -> the factorisation GTSAM ran with
     with tempfile.TemporaryDirectory() as tmp:
         graphs = {}
         for name, experiment in [("seed", SEED), ("vp", VP)]:
@@ -80,13 +81,15 @@ def main():
             add("seed window", "swslam", swslam_steps(exe, SEED, "window_prior", tmp))
             add("seed front-end", "swslam", swslam_steps(exe, SEED, "frontend_only", tmp))
             g = gtsam(graphs["seed"], "ifls,bfls")
-            add("seed window", "ifls", g["ifls"]["step_seconds"])
-            add("seed window", "bfls", g["bfls"]["step_seconds"])
+            for side in ("ifls", "bfls"):
+                add("seed window", side, g[side]["step_seconds"])
+                used[("seed window", side)] = g[side]["factorization"]
             add("vp window", "swslam", swslam_steps(exe, VP, "window_prior", tmp))
             add("vp map window", "swslam", swslam_steps(exe, VP, "window_map", tmp))
             g = gtsam(graphs["vp"], "ifls,bfls,lm")
-            add("vp window", "ifls", g["ifls"]["step_seconds"])
-            add("vp window", "bfls", g["bfls"]["step_seconds"])
+            for side in ("ifls", "bfls"):
+                add("vp window", side, g[side]["step_seconds"])
+                used[("vp window", side)] = g[side]["factorization"]
             solves["gtsam"].append(g["lm"])
             solves["swslam"].append(swslam_solve(exe, [VP]))
             solves["swslam_grown"].append(swslam_solve(exe, [VP, "--chunk", "500"]))
@@ -114,7 +117,11 @@ def main():
     for label, row, side, peer, peer_side in rows:
         s, s99 = fig(row, side)
         g, g99 = fig(row, peer_side)
-        print(f"| {label} | window_prior {s:.0f} ({s99:.0f}) | {peer} {g:.0f} ({g99:.0f}) | {g / s:.2f} |")
+        f = used[(row, peer_side)].lower().replace("multifrontal_", "")
+        print(
+            f"| {label} | window_prior {s:.0f} ({s99:.0f}) "
+            f"| {peer}, {f} {g:.0f} ({g99:.0f}) | {g / s:.2f} |"
+        )
     s, s99 = fig("seed front-end", "swslam")
     print(f"| seed.toml, front-end alone | frontend_only {s:.1f} ({s99:.1f}) | — | — |")
     s, s99 = fig("vp map window", "swslam")

@@ -28,6 +28,8 @@ use std::time::Instant;
 #[derive(Debug, Clone)]
 pub struct StepTimes {
     pub seconds: Vec<f64>,
+    /// LM iterations of each step: the back-end's, or the front-end's without a back-end.
+    pub iterations: Vec<usize>,
     /// Resident memory added during the run (bytes), sampled at each tenth of the run.
     pub rss_growth: Vec<i64>,
 }
@@ -45,12 +47,15 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
     let mut estimator = Estimator::new(&e.config, variant);
     let n = sim.steps.len();
     let mut seconds = Vec::with_capacity(n);
+    let mut iterations = Vec::with_capacity(n);
     let before = resident_bytes().unwrap_or(0);
     let mut rss_growth = Vec::new();
     for (k, step) in sim.steps.iter().enumerate() {
         let t = Instant::now();
         let snapshot = estimator.step_with(step, Detail::Latest);
         seconds.push(t.elapsed().as_secs_f64());
+        let report = snapshot.backend.as_ref().or(snapshot.frontend.as_ref());
+        iterations.push(report.map_or(0, |r| r.iterations));
         std::hint::black_box(&snapshot);
         if n >= 10 && (k + 1) % (n / 10) == 0 && rss_growth.len() < 10 {
             rss_growth.push(resident_bytes().unwrap_or(0) - before);
@@ -58,7 +63,22 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
     }
     StepTimes {
         seconds,
+        iterations,
         rss_growth,
+    }
+}
+
+impl StepTimes {
+    /// Mean LM iterations per step over the first and the last tenth of the run: whether a
+    /// growing step time comes from more iterations or from dearer ones.
+    pub fn iterations_first_last(&self) -> (f64, f64) {
+        let n = self.iterations.len();
+        let tenth = (n / 10).max(1).min(n.max(1));
+        let mean = |v: &[usize]| v.iter().sum::<usize>() as f64 / v.len().max(1) as f64;
+        (
+            mean(&self.iterations[..tenth.min(n)]),
+            mean(&self.iterations[n - tenth.min(n)..]),
+        )
     }
 }
 
@@ -185,10 +205,11 @@ fn us(s: f64) -> String {
     format!("{:.1}", s * 1e6)
 }
 
-/// Prints one row of per-step statistics.
-pub fn print_row(label: &str, s: &TimeStats, rss: Option<i64>) {
+/// Prints one row of per-step statistics, with the mean LM iterations of the first and last
+/// tenth.
+pub fn print_row(label: &str, s: &TimeStats, iterations: (f64, f64), rss: Option<i64>) {
     println!(
-        "{label:<28} {:>8} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7.2} {:>10}",
+        "{label:<28} {:>8} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7.2} {:>13} {:>10}",
         s.steps,
         us(s.median),
         us(s.p99),
@@ -196,6 +217,7 @@ pub fn print_row(label: &str, s: &TimeStats, rss: Option<i64>) {
         us(s.first_tenth_median),
         us(s.last_tenth_median),
         s.growth(),
+        format!("{:.2}/{:.2}", iterations.0, iterations.1),
         rss.map_or("-".into(), |b| format!(
             "{:.1}",
             b as f64 / (1024.0 * 1024.0)
@@ -205,7 +227,7 @@ pub fn print_row(label: &str, s: &TimeStats, rss: Option<i64>) {
 
 pub fn print_header() {
     println!(
-        "{:<28} {:>8} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7} {:>10}",
+        "{:<28} {:>8} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7} {:>13} {:>10}",
         "run",
         "steps",
         "median us",
@@ -214,6 +236,7 @@ pub fn print_header() {
         "first10% us",
         "last10% us",
         "last/1st",
+        "LM it 1st/last",
         "+RSS MiB"
     );
 }
@@ -222,6 +245,22 @@ pub fn print_header() {
 mod tests {
     use super::*;
     use crate::sim::simulate;
+
+    #[test]
+    fn iterations_are_averaged_over_the_first_and_last_tenth() {
+        let t = StepTimes {
+            seconds: vec![0.0; 20],
+            iterations: (1..=20).collect(),
+            rss_growth: Vec::new(),
+        };
+        assert_eq!(t.iterations_first_last(), (1.5, 19.5));
+        let short = StepTimes {
+            seconds: vec![0.0; 3],
+            iterations: vec![4, 5, 6],
+            rss_growth: Vec::new(),
+        };
+        assert_eq!(short.iterations_first_last(), (4.0, 6.0));
+    }
 
     #[test]
     fn quantiles_are_nearest_rank() {

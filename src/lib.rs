@@ -137,7 +137,7 @@ pub use runner::{frontend_estimates, load_source, run_variant, try_run_variant, 
 pub use sim::simulate;
 pub use solver::{FactorKind, SolveReport, Stop};
 #[doc(hidden)]
-pub use solver::{Kernels, NormalEquations};
+pub use solver::{Kernels, Linearizer, NormalEquations};
 pub use stats::anees_bounds;
 pub use step::{Landmark, Observation, Source, Step};
 #[cfg(feature = "record")]

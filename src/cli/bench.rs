@@ -66,15 +66,16 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         b::print_row(
             &format!("{} W={}", vw.name, vw.window),
             &stats,
+            times.iterations_first_last(),
             times.rss_growth.last().copied(),
         );
         rows.push((vw, times));
     }
     if let Some(path) = &args.csv {
-        let mut out = String::from("variant,window,step,seconds\n");
+        let mut out = String::from("variant,window,step,seconds,iterations\n");
         for (vw, times) in &rows {
-            for (k, s) in times.seconds.iter().enumerate() {
-                out.push_str(&format!("{},{},{k},{s:.9}\n", vw.name, vw.window));
+            for (k, (s, i)) in times.seconds.iter().zip(&times.iterations).enumerate() {
+                out.push_str(&format!("{},{},{k},{s:.9},{i}\n", vw.name, vw.window));
             }
         }
         write_atomic(path, out.as_bytes())?;

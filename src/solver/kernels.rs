@@ -6,6 +6,7 @@ use super::factors::{Factor, Key, LinearizationPoints, States};
 use super::linearize::{normal_equations_fej, Ordering};
 use super::marginalize::marginalize_fej;
 use super::normal_equations::NormalEquations;
+use super::problem::{Problem, Values};
 use nalgebra::DMatrix;
 use std::collections::BTreeSet;
 
@@ -59,9 +60,24 @@ impl Kernels {
         normal_equations_fej(&self.states, &refs, &ordering, &self.points)
     }
 
-    /// Linearise: every factor's residual and Jacobians into `H` and `g`; returns `‖g‖`.
-    pub fn linearize(&self) -> f64 {
-        self.normal_equations().gradient().norm()
+    /// Compile the problem as each step's LM does once: slots, factor offsets, ordering.
+    pub fn compile(&self) -> usize {
+        let refs = self.refs();
+        let (problem, _) = Problem::new(&self.states, &refs, &self.fixed, &self.points);
+        problem.new_normal_equations().gradient().len()
+    }
+
+    /// The compiled problem with its values and normal equations, for timing the
+    /// linearisation each LM iteration runs ([`Linearizer::run`]).
+    pub fn linearizer(&self) -> Linearizer<'_> {
+        let refs = self.refs();
+        let (problem, values) = Problem::new(&self.states, &refs, &self.fixed, &self.points);
+        let ne = problem.new_normal_equations();
+        Linearizer {
+            problem,
+            values,
+            ne,
+        }
     }
 
     /// The Schur complement of the landmarks: the reduced system of `ne` at damping `mu`.
@@ -96,5 +112,26 @@ impl Kernels {
         let ordering = Ordering::new(&refs, &self.fixed);
         let o = *ordering.offsets.get(&self.latest)?;
         ne.covariance_blocks(&[(o, 3)])?.pop()
+    }
+}
+
+/// A compiled problem ready to linearise, as inside the LM loop.
+pub struct Linearizer<'a> {
+    problem: Problem<'a>,
+    values: Values,
+    ne: NormalEquations,
+}
+
+impl Linearizer<'_> {
+    /// Linearise: every factor's residual and Jacobians into `H` and `g` (in place, as an LM
+    /// iteration does); returns `‖g‖`.
+    pub fn run(&mut self) -> f64 {
+        self.problem.normal_equations(&self.values, &mut self.ne);
+        self.ne.gradient().norm()
+    }
+
+    /// The χ² at the values, as LM evaluates each trial step.
+    pub fn chi2(&self) -> f64 {
+        self.problem.chi2(&self.values)
     }
 }
