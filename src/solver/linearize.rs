@@ -26,24 +26,72 @@ pub struct Ordering {
     pub structured: bool,
 }
 
+/// The pose ids and the landmark ids that `factors` touch, each sorted and without repeats.
+pub(crate) fn touched_ids(factors: &[&Factor]) -> (Vec<usize>, Vec<usize>) {
+    let mut poses: Vec<usize> = Vec::with_capacity(factors.len());
+    let mut landmarks: Vec<usize> = Vec::with_capacity(factors.len());
+    for f in factors {
+        match f {
+            // The common case, without the allocation of `keys()`.
+            Factor::Observation(o) => {
+                poses.push(o.pose);
+                landmarks.push(o.landmark);
+            }
+            _ => {
+                for k in f.keys() {
+                    match k {
+                        Key::Pose(p) => poses.push(p),
+                        Key::Landmark(l) => landmarks.push(l),
+                    }
+                }
+            }
+        }
+    }
+    sort_unique(&mut poses);
+    sort_unique(&mut landmarks);
+    (poses, landmarks)
+}
+
+/// Sorts `ids` and removes repeats. A window's ids are few distinct values repeated many
+/// times (each pose in every observation it makes) within a narrow range: there marking
+/// them in a table over the range is linear, where a sort is not.
+fn sort_unique(ids: &mut Vec<usize>) {
+    let (Some(&lo), Some(&hi)) = (ids.iter().min(), ids.iter().max()) else {
+        return;
+    };
+    let span = hi - lo + 1;
+    if span > 4 * ids.len() + 64 {
+        ids.sort_unstable();
+        ids.dedup();
+        return;
+    }
+    let mut seen = vec![false; span];
+    for &id in ids.iter() {
+        seen[id - lo] = true;
+    }
+    ids.clear();
+    ids.extend(
+        seen.iter()
+            .enumerate()
+            .filter(|(_, &s)| s)
+            .map(|(i, _)| lo + i),
+    );
+}
+
 impl Ordering {
     /// Free keys touched by `factors`: poses, landmarks that a non-observation factor (a
     /// prior) touches, other landmarks, each in key order.
     pub fn new(factors: &[&Factor], fixed: &BTreeSet<Key>) -> Self {
-        let mut keys: Vec<Key> = Vec::with_capacity(2 * factors.len());
-        for f in factors {
-            match f {
-                // The common case, without the allocation of `keys()`.
-                Factor::Observation(o) => {
-                    keys.push(Key::Pose(o.pose));
-                    keys.push(Key::Landmark(o.landmark));
-                }
-                _ => keys.extend(f.keys()),
-            }
+        let (poses, landmarks) = touched_ids(factors);
+        // Key order: every pose, then every landmark, each by id.
+        let mut keys: Vec<Key> = poses
+            .into_iter()
+            .map(Key::Pose)
+            .chain(landmarks.into_iter().map(Key::Landmark))
+            .collect();
+        if !fixed.is_empty() {
+            keys.retain(|k| !fixed.contains(k));
         }
-        keys.sort_unstable();
-        keys.dedup();
-        keys.retain(|k| !fixed.contains(k));
         let coupled: BTreeSet<Key> = factors
             .iter()
             .filter(|f| !matches!(f, Factor::Observation(_) | Factor::Odometry(_)))
@@ -130,6 +178,24 @@ mod tests {
     use crate::solver::factors::{isotropic_sqrt_info2, ObservationFactor};
     use approx::assert_relative_eq;
     use nalgebra::{Matrix3, Vector2};
+
+    #[test]
+    fn sort_unique_equals_sort_and_dedup_on_narrow_and_wide_ranges() {
+        for ids in [
+            vec![7, 3, 3, 9, 7, 4, 3],
+            vec![1_000_000, 2, 2, 500, 1_000_000],
+            vec![5],
+            vec![],
+            (0..300).rev().chain(100..200).collect(),
+        ] {
+            let mut expected = ids.clone();
+            expected.sort_unstable();
+            expected.dedup();
+            let mut got = ids;
+            sort_unique(&mut got);
+            assert_eq!(got, expected);
+        }
+    }
 
     #[test]
     fn fast_paths_build_the_same_system_as_the_generic_linearisation() {

@@ -15,7 +15,7 @@ use super::factors::{
     Factor, FactorKind, Key, LinearPrior, LinearizationPoints, ObservationFactor, OdometryFactor,
     PosePriorFactor, States,
 };
-use super::linearize::Ordering;
+use super::linearize::{touched_ids, Ordering};
 use super::normal_equations::NormalEquations;
 use crate::geometry::{Heading, Pose2};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
@@ -114,28 +114,7 @@ impl<'a> Problem<'a> {
         points: &LinearizationPoints,
     ) -> (Self, Values) {
         // Slots: the keys the factors touch, sorted; found by binary search.
-        let mut pose_keys: Vec<usize> = Vec::with_capacity(factors.len());
-        let mut landmark_keys: Vec<usize> = Vec::with_capacity(factors.len());
-        for f in factors {
-            match f {
-                Factor::Observation(o) => {
-                    pose_keys.push(o.pose);
-                    landmark_keys.push(o.landmark);
-                }
-                _ => {
-                    for k in f.keys() {
-                        match k {
-                            Key::Pose(p) => pose_keys.push(p),
-                            Key::Landmark(l) => landmark_keys.push(l),
-                        }
-                    }
-                }
-            }
-        }
-        for keys in [&mut pose_keys, &mut landmark_keys] {
-            keys.sort_unstable();
-            keys.dedup();
-        }
+        let (pose_keys, landmark_keys) = touched_ids(factors);
         let pose_slot = |id: usize| pose_keys.partition_point(|&k| k < id);
         let landmark_slot = |id: usize| landmark_keys.partition_point(|&k| k < id);
         let values = Values::new(
