@@ -202,7 +202,11 @@ pub fn relative_pose_rmse(
 ) -> (f64, f64) {
     let by_step: HashMap<usize, Pose2> = trajectory.iter().copied().collect();
     let (mut t2, mut h2, mut n) = (0.0, 0.0, 0usize);
-    for (&k, a) in &by_step {
+    // Summed in step order, so that the result is the same bit for bit in every process
+    // (a hash map's order is not).
+    let mut steps: Vec<(&usize, &Pose2)> = by_step.iter().collect();
+    steps.sort_unstable_by_key(|(k, _)| **k);
+    for (&k, a) in steps {
         let (Some(b), Some(ta), Some(tb)) = (
             by_step.get(&(k + delta)),
             truth.get(k),

@@ -8,12 +8,15 @@
 
 pub mod interrupt;
 mod lock;
+mod provenance;
 mod staging;
 
+pub use provenance::{RunInfo, RUN_JSON};
 pub use staging::OutputSet;
 
 use crate::error::{Error, Result};
-use crate::metrics::RunSummary;
+use crate::metrics::{RunSummary, StepMetrics};
+use crate::stats::anees_bounds;
 use interrupt::Temporary;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -74,88 +77,281 @@ pub(crate) use crate::montecarlo::csv_metric as metric;
 /// How the printed tables show an undefined metric.
 pub const UNDEFINED: &str = "—";
 
-/// A column of the summary: table header, CSV name, formatter.
-type Column = (&'static str, &'static str, fn(&RunSummary) -> String);
+/// A number with `digits` decimals for a printed table: [`UNDEFINED`] when it is NaN, and
+/// never `-0.00` (a value that rounds to zero prints as zero, whatever its sign).
+pub fn rounded(value: f64, digits: usize) -> String {
+    match metric(value, digits) {
+        c if c.is_empty() => UNDEFINED.to_string(),
+        c if c.starts_with('-') && c[1..].chars().all(|ch| ch == '0' || ch == '.') => {
+            c[1..].to_string()
+        }
+        c => c,
+    }
+}
 
-/// The summary's columns, shared by the printed table and `summary.csv`.
-pub const SUMMARY_COLUMNS: [Column; 15] = [
-    ("variant", "variant", |s| s.variant.clone()),
-    ("online pos RMSE [m]", "online_position_rmse_m", |s| {
-        metric(s.online_position_rmse, 4)
+/// A number in shortest round-trip form (it reads back bit for bit), or an empty field
+/// when it is undefined (NaN). `-0.0` is written as `0.0`.
+pub fn exact(value: f64) -> String {
+    if value.is_nan() {
+        String::new()
+    } else {
+        format!("{:?}", value + 0.0)
+    }
+}
+
+/// Counts, over a run, the steps that have a pose NEES and a landmark NEES: the `K` of a
+/// single run's ANEES bounds. Fed the same step metrics as the run's summary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NeesSteps {
+    pub pose: usize,
+    pub landmarks: usize,
+}
+
+impl NeesSteps {
+    pub fn push(&mut self, m: &StepMetrics) {
+        self.pose += usize::from(m.pose_nees.is_some());
+        self.landmarks += usize::from(m.landmark_nees.is_some());
+    }
+}
+
+/// One run's average NEES against its 95 % bounds: the mean of the `steps` per-step NEES
+/// values of a `d`-dimensional error, inside `[χ²_{dK}(0.025)/K, χ²_{dK}(0.975)/K]` for a
+/// consistent estimator whose per-step errors were independent ([`anees_bounds`] with
+/// `K` in place of the number of runs). Every field is undefined (NaN, `None`, 0 steps)
+/// when the run has no mean NEES (none at all, or only the first pose's, see
+/// [`crate::runner`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RunAnees {
+    pub anees: f64,
+    pub steps: usize,
+    pub lower: f64,
+    pub upper: f64,
+    pub inside: Option<bool>,
+}
+
+impl RunAnees {
+    /// The ANEES `mean` over `steps` steps of a `dof`-dimensional error.
+    pub fn new(mean: f64, steps: usize, dof: usize) -> Self {
+        if steps == 0 || !mean.is_finite() {
+            return Self {
+                anees: f64::NAN,
+                steps: 0,
+                lower: f64::NAN,
+                upper: f64::NAN,
+                inside: None,
+            };
+        }
+        let (lower, upper) = anees_bounds(dof, steps, 0.95);
+        Self {
+            anees: mean,
+            steps,
+            lower,
+            upper,
+            inside: Some((lower..=upper).contains(&mean)),
+        }
+    }
+}
+
+/// A variant's row of `summary.csv` and of the printed table: its run summary and the
+/// consistency of its pose (3 dof) and landmark (2 dof) NEES.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SummaryRow {
+    pub summary: RunSummary,
+    pub pose: RunAnees,
+    pub landmarks: RunAnees,
+}
+
+impl SummaryRow {
+    pub fn new(summary: RunSummary, steps: NeesSteps) -> Self {
+        Self {
+            pose: RunAnees::new(summary.mean_pose_nees, steps.pose, 3),
+            landmarks: RunAnees::new(summary.mean_landmark_nees, steps.landmarks, 2),
+            summary,
+        }
+    }
+}
+
+/// A cell of the summary: a measured number (printed with so many decimals, written in
+/// full), a count, a flag or text.
+enum Cell {
+    Number(f64, usize),
+    Count(usize),
+    Flag(Option<bool>),
+    Text(String),
+}
+
+impl Cell {
+    /// The CSV field: numbers in shortest round-trip form, undefined ones empty.
+    fn csv(&self) -> String {
+        match self {
+            Cell::Number(v, _) => exact(*v),
+            Cell::Count(n) => n.to_string(),
+            Cell::Flag(f) => f.map(|b| b.to_string()).unwrap_or_default(),
+            Cell::Text(t) => t.clone(),
+        }
+    }
+}
+
+/// A column of the summary: table header (`None`: CSV only), CSV name, whether it is a
+/// wall-clock timing (left out under `--no-timing`), the cell.
+type Column = (
+    Option<&'static str>,
+    &'static str,
+    bool,
+    fn(&SummaryRow) -> Cell,
+);
+
+/// The summary's columns, shared by the printed table and `summary.csv` (whose column
+/// dictionary is in the README, "Metrics"): those of earlier versions first, in their
+/// order, then the ones added since.
+const SUMMARY_COLUMNS: [Column; 24] = [
+    (Some("variant"), "variant", false, |r| {
+        Cell::Text(r.summary.variant.clone())
     }),
-    ("online hdg RMSE [rad]", "online_heading_rmse_rad", |s| {
-        metric(s.online_heading_rmse, 4)
+    (
+        Some("online pos RMSE [m]"),
+        "online_position_rmse_m",
+        false,
+        |r| Cell::Number(r.summary.online_position_rmse, 4),
+    ),
+    (
+        Some("online hdg RMSE [rad]"),
+        "online_heading_rmse_rad",
+        false,
+        |r| Cell::Number(r.summary.online_heading_rmse, 4),
+    ),
+    (
+        Some("final traj RMSE [m]"),
+        "final_trajectory_rmse_m",
+        false,
+        |r| Cell::Number(r.summary.final_position_rmse, 4),
+    ),
+    (Some("RPE pos [m]"), "rpe_position_rmse_m", false, |r| {
+        Cell::Number(r.summary.rpe_position_rmse, 4)
     }),
-    ("final traj RMSE [m]", "final_trajectory_rmse_m", |s| {
-        metric(s.final_position_rmse, 4)
+    (Some("RPE hdg [rad]"), "rpe_heading_rmse_rad", false, |r| {
+        Cell::Number(r.summary.rpe_heading_rmse, 4)
     }),
-    ("RPE pos [m]", "rpe_position_rmse_m", |s| {
-        metric(s.rpe_position_rmse, 4)
+    (Some("pose NEES"), "mean_pose_nees", false, |r| {
+        Cell::Number(r.summary.mean_pose_nees, 2)
     }),
-    ("RPE hdg [rad]", "rpe_heading_rmse_rad", |s| {
-        metric(s.rpe_heading_rmse, 4)
+    (Some("landmark NEES"), "mean_landmark_nees", false, |r| {
+        Cell::Number(r.summary.mean_landmark_nees, 2)
     }),
-    ("pose NEES", "mean_pose_nees", |s| {
-        metric(s.mean_pose_nees, 2)
+    (Some("mean step [ms]"), "mean_step_ms", true, |r| {
+        Cell::Number(r.summary.mean_step_ms, 3)
     }),
-    ("landmark NEES", "mean_landmark_nees", |s| {
-        metric(s.mean_landmark_nees, 2)
+    (Some("max step [ms]"), "max_step_ms", true, |r| {
+        Cell::Number(r.summary.max_step_ms, 3)
     }),
-    ("mean step [ms]", "mean_step_ms", |s| {
-        metric(s.mean_step_ms, 3)
+    (Some("LM iters"), "mean_iterations", false, |r| {
+        Cell::Number(r.summary.mean_iterations, 2)
     }),
-    ("max step [ms]", "max_step_ms", |s| metric(s.max_step_ms, 3)),
-    ("LM iters", "mean_iterations", |s| {
-        metric(s.mean_iterations, 2)
+    (Some("final χ²"), "final_cost", false, |r| {
+        Cell::Number(r.summary.final_cost, 2)
     }),
-    ("final cost", "final_cost", |s| metric(s.final_cost, 2)),
-    ("aligned map RMSE [m]", "aligned_map_rmse_m", |s| {
-        metric(s.aligned_map_rmse, 4)
+    (
+        Some("aligned map RMSE [m]"),
+        "aligned_map_rmse_m",
+        false,
+        |r| Cell::Number(r.summary.aligned_map_rmse, 4),
+    ),
+    (Some("losses"), "tracking_losses", false, |r| {
+        Cell::Count(r.summary.tracking_losses)
     }),
-    ("losses", "tracking_losses", |s| {
-        s.tracking_losses.to_string()
+    (Some("loop closures"), "loop_closures", false, |r| {
+        Cell::Count(r.summary.loop_closures)
     }),
-    ("loop closures", "loop_closures", |s| {
-        s.loop_closures.to_string()
+    (None, "steps", false, |r| Cell::Count(r.summary.steps)),
+    (None, "pose_nees_steps", false, |r| {
+        Cell::Count(r.pose.steps)
+    }),
+    (None, "pose_anees_lower", false, |r| {
+        Cell::Number(r.pose.lower, 2)
+    }),
+    (None, "pose_anees_upper", false, |r| {
+        Cell::Number(r.pose.upper, 2)
+    }),
+    (Some("pose 95 %"), "pose_anees_inside", false, |r| {
+        Cell::Flag(r.pose.inside)
+    }),
+    (None, "landmark_nees_steps", false, |r| {
+        Cell::Count(r.landmarks.steps)
+    }),
+    (None, "landmark_anees_lower", false, |r| {
+        Cell::Number(r.landmarks.lower, 2)
+    }),
+    (None, "landmark_anees_upper", false, |r| {
+        Cell::Number(r.landmarks.upper, 2)
+    }),
+    (Some("landmark 95 %"), "landmark_anees_inside", false, |r| {
+        Cell::Flag(r.landmarks.inside)
     }),
 ];
 
-/// The summary as CSV; undefined metrics are empty fields.
-pub fn summary_csv(summaries: &[RunSummary]) -> String {
-    let mut text = SUMMARY_COLUMNS.map(|c| c.1).join(",") + "\n";
-    for s in summaries {
-        text += &(SUMMARY_COLUMNS.map(|c| (c.2)(s)).join(",") + "\n");
+/// The columns written, in order: every one, or every one but the timings.
+fn columns(timing: bool) -> impl Iterator<Item = &'static Column> {
+    SUMMARY_COLUMNS.iter().filter(move |c| timing || !c.2)
+}
+
+/// `summary.csv`: a row per variant, numbers at full precision, undefined metrics as empty
+/// fields; without `timing` (`--no-timing`) the wall-clock columns are left out.
+pub fn summary_csv(rows: &[SummaryRow], timing: bool) -> String {
+    let mut text = columns(timing).map(|c| c.1).collect::<Vec<_>>().join(",") + "\n";
+    for r in rows {
+        text += &(columns(timing)
+            .map(|c| (c.3)(r).csv())
+            .collect::<Vec<_>>()
+            .join(",")
+            + "\n");
     }
     text
 }
 
-/// Prints the summary as an aligned table on stdout, undefined metrics as [`UNDEFINED`].
-pub fn print_summary(summaries: &[RunSummary]) {
-    let headers = SUMMARY_COLUMNS.map(|c| c.0.to_string());
-    let rows: Vec<[String; 15]> = summaries
+/// Prints the summary as an aligned table on stdout, numbers rounded, undefined metrics as
+/// [`UNDEFINED`]; without `timing`, no timing columns.
+pub fn print_summary(rows: &[SummaryRow], timing: bool) {
+    let shown: Vec<&Column> = columns(timing).filter(|c| c.0.is_some()).collect();
+    let headers: Vec<String> = shown.iter().filter_map(|c| c.0).map(String::from).collect();
+    let cells: Vec<Vec<String>> = rows
         .iter()
-        .map(|s| {
-            SUMMARY_COLUMNS.map(|c| match (c.2)(s) {
-                cell if cell.is_empty() => UNDEFINED.to_string(),
-                cell => cell,
-            })
+        .map(|r| {
+            shown
+                .iter()
+                .map(|c| match (c.3)(r) {
+                    Cell::Number(v, digits) => rounded(v, digits),
+                    Cell::Count(n) => n.to_string(),
+                    Cell::Flag(None) => UNDEFINED.to_string(),
+                    Cell::Flag(Some(inside)) => {
+                        if inside { "inside" } else { "outside" }.to_string()
+                    }
+                    Cell::Text(t) => t,
+                })
+                .collect()
         })
         .collect();
-    print_table(&headers, &rows);
+    print_rows(&headers, &cells);
 }
 
 /// Prints rows under headers, the first column left-aligned and the others right-aligned.
 pub fn print_table<const N: usize>(headers: &[String; N], rows: &[[String; N]]) {
-    let widths: Vec<usize> = (0..N)
+    let rows: Vec<Vec<String>> = rows.iter().map(|r| r.to_vec()).collect();
+    print_rows(headers, &rows);
+}
+
+/// [`print_table`] for rows of any width (each as wide as `headers`).
+fn print_rows(headers: &[String], rows: &[Vec<String>]) {
+    let n = headers.len();
+    let widths: Vec<usize> = (0..n)
         .map(|c| {
             rows.iter()
-                .map(|r| r[c].chars().count())
+                .map(|r| r.get(c).map_or(0, |s| s.chars().count()))
                 .chain([headers[c].chars().count()])
                 .max()
                 .unwrap_or(0)
         })
         .collect();
-    let line = |cells: &[String; N]| {
+    let line = |cells: &[String]| {
         cells
             .iter()
             .zip(&widths)

@@ -182,9 +182,12 @@ fn drive<E>(
     let mut estimator = Estimator::new(&experiment.config, variant);
     let mut acc = Accumulator::default();
     let truth_map: LandmarkTruth = sim.landmarks.iter().map(|l| (l.id, l.position)).collect();
+    // Whether a pose NEES stood on more than the gauge prior of the known first pose.
+    let mut estimated_nees = false;
     for step in &sim.steps {
         let snapshot = estimator.step(step);
         let m = StepMetrics::of(&snapshot, &truth_map);
+        estimated_nees |= snapshot.step > 0 && m.pose_nees.is_some();
         acc.push(&snapshot, &m);
         observer.on_step(&snapshot, &m);
         check(&snapshot, observer)?;
@@ -202,8 +205,30 @@ fn drive<E>(
         .filter_map(|(id, l)| truth_map.get(id).map(|t| (*l, *t)))
         .collect();
     summary.aligned_map_rmse = crate::dataset::source::aligned_rmse(&pairs);
+    if !estimated_nees {
+        // The first pose is known and held by the gauge prior: its error is zero by
+        // construction, so a NEES from it alone says nothing about the estimator.
+        summary.mean_pose_nees = f64::NAN;
+    }
     observer.on_finish(&estimator, &summary);
     Ok(summary)
+}
+
+/// Share of steps lost to tracking above which a run's numbers describe the prediction
+/// (dead reckoning, or the initial pose held still), not the estimator.
+pub const MOST_STEPS_LOST: f64 = 0.5;
+
+/// A one-line warning when `summary`'s run lost tracking on most of its steps (more than
+/// [`MOST_STEPS_LOST`]): the robot saw too few landmarks to track with, and its errors and
+/// NEES are not those of a working estimator.
+pub fn tracking_warning(summary: &RunSummary) -> Option<String> {
+    let (lost, steps) = (summary.tracking_losses, summary.steps);
+    (steps > 0 && lost as f64 > MOST_STEPS_LOST * steps as f64).then(|| {
+        format!(
+            "{} lost tracking on {lost} of {steps} steps: the robot saw fewer than `frontend.min_tracked` known landmarks there, so its estimate is the prediction (check the world against the trajectory and `sensor.range`)",
+            summary.variant
+        )
+    })
 }
 
 #[cfg(test)]

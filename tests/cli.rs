@@ -109,7 +109,13 @@ fn unknown_variant_is_an_input_error() {
         out.to_str().unwrap(),
     ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--variant magic"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--variant magic"));
+    // Every built-in variant is offered, then the experiment's own.
+    for m in swslam::Mode::ALL {
+        assert!(err.contains(m.name()), "{} missing: {err}", m.name());
+    }
+    assert!(err.contains("window_no_prior_anchored"), "{err}");
     assert!(!out.exists());
 }
 
@@ -150,11 +156,12 @@ fn existing_output_needs_force() {
     );
     assert!(run(true).status.success());
     // No temporary files are left beside the outputs.
-    let names: Vec<_> = std::fs::read_dir(&out)
+    let mut names: Vec<_> = std::fs::read_dir(&out)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(names, ["frontend_only.rrd"]);
+    names.sort();
+    assert_eq!(names, ["frontend_only.rrd", "run.json", "summary.csv"]);
 }
 
 #[test]
@@ -212,15 +219,14 @@ fn ablate_writes_every_variant_compare_and_summary() {
     assert!(table.contains("window_prior") && table.contains("online pos RMSE"));
 }
 
-/// The rows of a `summary.csv` without its wall-clock columns, which differ between any
-/// two runs.
+/// The rows of a `summary.csv` without its wall-clock columns (if any), which differ
+/// between any two runs.
 fn summary_without_timing(csv: &str) -> Vec<Vec<String>> {
     let mut lines = csv.lines().map(|l| l.split(',').collect::<Vec<_>>());
     let header = lines.next().unwrap();
     let keep: Vec<usize> = (0..header.len())
         .filter(|&i| !header[i].ends_with("_step_ms"))
         .collect();
-    assert_eq!(keep.len(), header.len() - 2, "{header:?}");
     std::iter::once(header)
         .chain(lines)
         .map(|cells| keep.iter().map(|&i| cells[i].to_string()).collect())
@@ -314,6 +320,13 @@ fn record_every_thins_the_recordings_but_not_the_summary() {
     };
     assert_eq!(summary(&full).len(), 6);
     assert_eq!(summary(&thin), summary(&full));
+    // Under --no-timing the summary has no timing columns at all.
+    let header = std::fs::read_to_string(full.join("summary.csv")).unwrap();
+    let header = header.lines().next().unwrap();
+    assert!(
+        header.contains("mean_iterations") && !header.contains("_ms"),
+        "{header}"
+    );
 }
 
 #[test]
@@ -342,7 +355,7 @@ fn no_record_writes_the_summary_and_no_recording() {
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
         .collect();
     names.sort();
-    assert_eq!(names, ["summary.csv", "window_prior.rrd"]);
+    assert_eq!(names, ["run.json", "summary.csv", "window_prior.rrd"]);
     assert_eq!(
         std::fs::read_to_string(out.join("window_prior.rrd")).unwrap(),
         "earlier"
@@ -357,8 +370,8 @@ fn no_record_writes_the_summary_and_no_recording() {
     assert_eq!(again.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&again.stderr).contains("summary.csv"));
 
-    // `run --no-record` writes nothing at all, not even the output directory.
-    let nothing = dir.path().join("nothing");
+    // `run --no-record` writes the summary and its sidecar too, and no recording.
+    let summary_only = dir.path().join("summary-only");
     let o = swslam(&[
         "run",
         "experiments/seed.toml",
@@ -369,11 +382,187 @@ fn no_record_writes_the_summary_and_no_recording() {
         "--quiet",
         "--no-record",
         "--out",
-        nothing.to_str().unwrap(),
+        summary_only.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stdout).contains("frontend_only"));
-    assert!(!nothing.exists());
+    let mut names: Vec<_> = std::fs::read_dir(&summary_only)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["run.json", "summary.csv"]);
+}
+
+/// The value of `column` in the row of `variant` of a `summary.csv`.
+fn summary_cell(csv: &str, variant: &str, column: &str) -> String {
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let i = header
+        .iter()
+        .position(|h| *h == column)
+        .unwrap_or_else(|| panic!("no column {column} in {header:?}"));
+    let row = csv
+        .lines()
+        .find(|l| l.starts_with(&format!("{variant},")))
+        .unwrap_or_else(|| panic!("no row {variant}: {csv}"));
+    row.split(',').nth(i).unwrap().to_string()
+}
+
+#[test]
+fn the_summary_is_written_at_full_precision_with_its_anees_verdict_and_a_sidecar() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let o = swslam(&[
+        "run",
+        "experiments/seed.toml",
+        "--variant",
+        "window_prior",
+        "--steps",
+        "30",
+        "--seed",
+        "3",
+        "--quiet",
+        "--no-record",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    // Shortest round-trip numbers: more digits than the printed table's four.
+    let rmse = summary_cell(&csv, "window_prior", "online_position_rmse_m");
+    assert!(rmse.len() > 8, "{rmse}");
+    let rmse: f64 = rmse.parse().unwrap();
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains(&format!("{rmse:.4}")), "{table}");
+    // The single run's ANEES: the mean of K per-step NEES, bounds χ²_{3K}(0.025)/K and
+    // χ²_{3K}(0.975)/K, and whether the mean lies between them.
+    let k: usize = summary_cell(&csv, "window_prior", "pose_nees_steps")
+        .parse()
+        .unwrap();
+    assert_eq!(k, 30);
+    let (lower, upper) = swslam::anees_bounds(3, k, 0.95);
+    let cell = |c: &str| summary_cell(&csv, "window_prior", c);
+    assert_eq!(cell("pose_anees_lower").parse::<f64>().unwrap(), lower);
+    assert_eq!(cell("pose_anees_upper").parse::<f64>().unwrap(), upper);
+    let nees: f64 = cell("mean_pose_nees").parse().unwrap();
+    assert_eq!(
+        cell("pose_anees_inside"),
+        (lower <= nees && nees <= upper).to_string()
+    );
+    let lk: usize = cell("landmark_nees_steps").parse().unwrap();
+    assert!(lk > 0);
+    assert_eq!(
+        cell("landmark_anees_upper").parse::<f64>().unwrap(),
+        swslam::anees_bounds(2, lk, 0.95).1
+    );
+    // run.json: the build, the seed, the command line and the configuration.
+    let json = std::fs::read_to_string(out.join("run.json")).unwrap();
+    for needle in [
+        "\"version\": \"",
+        "\"commit\": \"",
+        "\"seed\": 3,",
+        "\"command\": \"run\"",
+        "\"--steps\",",
+        "steps = 30",
+        "\"summary.csv\"",
+    ] {
+        assert!(json.contains(needle), "{needle} not in {json}");
+    }
+}
+
+#[test]
+fn a_world_the_robot_never_sees_warns_and_reports_no_nees() {
+    let dir = tempfile::tempdir().unwrap();
+    let exp = dir.path().join("unseen.toml");
+    // The grid 100 m away from the circle.
+    let text = SEED
+        .replacen("x_range = [0.0, 20.0]", "x_range = [100.0, 120.0]", 1)
+        .replacen("y_range = [0.0, 20.0]", "y_range = [100.0, 120.0]", 1);
+    std::fs::write(&exp, text).unwrap();
+    let out = dir.path().join("out");
+    let o = swslam(&[
+        "ablate",
+        exp.to_str().unwrap(),
+        "--steps",
+        "40",
+        "--quiet",
+        "--no-record",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    for v in ["frontend_only", "full_batch", "window_prior", "window_map"] {
+        assert!(
+            err.contains(&format!("warning: {v} lost tracking on 39 of 40 steps")),
+            "{err}"
+        );
+    }
+    let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    for v in [
+        "full_batch",
+        "window_no_prior",
+        "window_prior",
+        "window_map",
+    ] {
+        // Only the known first pose had a covariance: no NEES, no verdict.
+        assert_eq!(summary_cell(&csv, v, "mean_pose_nees"), "", "{csv}");
+        assert_eq!(summary_cell(&csv, v, "pose_anees_inside"), "", "{csv}");
+        assert!(
+            !summary_cell(&csv, v, "final_cost").starts_with('-'),
+            "{csv}"
+        );
+    }
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(!table.contains("-0.00"), "{table}");
+}
+
+#[test]
+fn a_seeing_robot_gets_no_tracking_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let o = swslam(&[
+        "run",
+        "experiments/seed.toml",
+        "--variant",
+        "window_prior",
+        "--steps",
+        "20",
+        "--quiet",
+        "--no-record",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && !err.contains("warning"), "{err}");
+}
+
+#[test]
+fn a_key_the_sensor_model_ignores_is_refused() {
+    let rb = SEED.replacen(
+        "[sensor]\n",
+        "[sensor]\nmodel = \"range_bearing\"\nrange_sigma = 0.1\nbearing_sigma = 0.05\n",
+        1,
+    );
+    let (err, code) = ablate_rejects(&rb);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("`sensor.noise_sigma`: is ignored")
+            && err.contains("range_bearing")
+            && err.contains("range_sigma and sensor.bearing_sigma"),
+        "{err}"
+    );
+    let xy = SEED.replacen("[sensor]\n", "[sensor]\nrange_sigma = 0.1\n", 1);
+    let (err, code) = ablate_rejects(&xy);
+    assert_eq!(code, 2);
+    assert!(err.contains("`sensor.range_sigma`: is ignored"), "{err}");
+    let random = SEED.replacen("kind = \"grid\"", "kind = \"random\"\ndensity = 0.5", 1);
+    let (err, code) = ablate_rejects(&random);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("`world.spacing`: is ignored: world.kind = \"random\" does not use it"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -579,8 +768,9 @@ fn empty_and_overflowing_mrclam_tables_are_refused_naming_the_file() {
     let out = dir.path().join("out");
     let o = out.to_str().unwrap();
     let file = |name: &str| data.join("mrclam6").join(name).display().to_string();
-    // The small dataset itself runs.
+    // The small dataset itself runs (into its own directory: it writes its summary).
     mrclam(&data, |_, text| text);
+    let ran = dir.path().join("ran");
     let ok = swslam(&[
         "run",
         exp,
@@ -589,7 +779,7 @@ fn empty_and_overflowing_mrclam_tables_are_refused_naming_the_file() {
         "--no-record",
         "--quiet",
         "--out",
-        o,
+        ran.to_str().unwrap(),
     ]);
     assert!(
         ok.status.success(),

@@ -247,6 +247,10 @@ impl MapPrior {
             .collect();
         let (c, ja, jb) = self.stack(states, rows, &a_keys, b_keys);
         let m = c.len();
+        if m == 0 {
+            // Nothing measured (a pose that saw nothing, without odometry): nothing to absorb.
+            return;
+        }
         let nb = jb.ncols();
         // H_BB⁻¹ and the projection onto the left null space of J_B.
         let hbb_inv = if nb > 0 {

@@ -11,7 +11,9 @@ use clap::Args;
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 pub enum ExportFormat {
-    /// `t x y z qx qy qz qw` per pose, for evo (`evo_ape tum truth.tum v.final.tum`).
+    /// `t x y z qx qy qz qw` per pose, for evo (`evo_ape tum truth.tum v.final.tum`); a
+    /// dataset without ground truth (Victoria Park) writes its batch reference as
+    /// `reference.tum` instead of `truth.tum`.
     Tum,
     /// The full measurement graph with front-end initial values.
     G2o,
@@ -63,7 +65,7 @@ pub fn export(args: ExportArgs) -> Result<()> {
             let names = [
                 format!("{name}.online.tum"),
                 format!("{name}.final.tum"),
-                "truth.tum".to_string(),
+                reference_name(&e).to_string(),
             ];
             let existing: Vec<_> = names.iter().map(|n| dir.join(n)).collect();
             check_free(&existing, force)?;
@@ -105,6 +107,16 @@ pub fn export(args: ExportArgs) -> Result<()> {
         eprintln!("wrote {}", p.display());
     }
     Ok(())
+}
+
+/// The file of the poses the errors are measured against: `truth.tum` where there is a
+/// ground truth (simulation, MRCLAM's Vicon), `reference.tum` for Victoria Park, whose
+/// "truth" is the batch solution of its own measurements.
+fn reference_name(e: &crate::config::Experiment) -> &'static str {
+    match e.config.dataset.as_ref().map(|d| d.kind) {
+        Some(crate::config::DatasetKind::VictoriaPark) => "reference.tum",
+        _ => "truth.tum",
+    }
 }
 
 /// The online estimates with their times, and the final trajectory.

@@ -1,10 +1,12 @@
 //! `swslam montecarlo`: every variant over many seeds, in parallel; per-run and per-variant
-//! CSVs and the ANEES curves against their bounds in `montecarlo.rrd`.
+//! CSVs, the ANEES curves against their bounds in `montecarlo.rrd`, and `run.json`.
 
 use super::{at_least_one, ExperimentArgs, OutputArgs, RunFlags};
 use crate::error::{Error, Result};
 use crate::montecarlo as mc;
-use crate::output::{check_free, describe_recording, metric, print_table, OutputSet, UNDEFINED};
+use crate::output::{
+    check_free, describe_recording, print_table, rounded, OutputSet, RunInfo, RUN_JSON, UNDEFINED,
+};
 use crate::record::{self, OpenOptions, Recording};
 use clap::Args;
 use std::num::NonZeroUsize;
@@ -40,7 +42,7 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
     let variants = e.variants()?;
     args.experiment.check_memory(&e, jobs.min(runs))?;
     let dir = args.output.dir(&e);
-    let names = [CSV, SUMMARY_CSV, RRD].map(String::from);
+    let names = [CSV, SUMMARY_CSV, RRD, RUN_JSON].map(String::from);
     let existing: Vec<_> = names.iter().map(|n| dir.join(n)).collect();
     check_free(&existing, args.output.force)?;
     let out = OutputSet::create(&dir, &names, args.output.force)?;
@@ -56,6 +58,22 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
     for r in all.iter().flatten() {
         let run = format!("{} (seed {})", r.summary.variant, r.seed);
         crate::runner::check_summary(&r.summary, &run)?;
+    }
+    for records in &all {
+        let lost = records
+            .iter()
+            .filter(|r| crate::runner::tracking_warning(&r.summary).is_some())
+            .count();
+        if let (Some(first), true) = (records.first(), lost > 0) {
+            eprintln!(
+                "warning: {} lost tracking on most steps in {lost} of {runs} runs (e.g. {}), whose numbers describe the prediction, not the estimator",
+                first.summary.variant,
+                records
+                    .iter()
+                    .find_map(|r| crate::runner::tracking_warning(&r.summary).map(|w| format!("seed {}: {w}", r.seed)))
+                    .unwrap_or_default()
+            );
+        }
     }
 
     out.write(CSV, mc::runs_csv(&all).as_bytes())?;
@@ -99,6 +117,11 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
         .map_err(err)?;
     }
     rec.finish()?;
+    let mut info = RunInfo::new("montecarlo", &e, &labels);
+    info.runs = Some(runs);
+    info.no_timing = args.flags.no_timing;
+    info.outputs = names.to_vec();
+    out.write(RUN_JSON, info.to_json().as_bytes())?;
     for p in out.publish()? {
         if p.extension().is_some_and(|x| x == "rrd") {
             eprintln!("wrote {}", describe_recording(&p, e.config.motion.steps));
@@ -122,10 +145,7 @@ const RRD: &str = "montecarlo.rrd";
 /// The per-variant table: mean ± std over runs, ANEES with bounds; undefined values as
 /// [`UNDEFINED`].
 fn print_summary_table(summaries: &[mc::VariantSummary]) {
-    let cell = |v: f64, digits: usize| match metric(v, digits) {
-        c if c.is_empty() => UNDEFINED.to_string(),
-        c => c,
-    };
+    let cell = rounded;
     let pm = |s: &mc::Spread, digits: usize| {
         if s.mean.is_nan() {
             UNDEFINED.to_string()

@@ -1,11 +1,14 @@
-//! `swslam run` and `swslam ablate`: variants over one source, each written as a recording;
-//! `ablate` adds the side-by-side `compare.rrd` and `summary.csv`.
+//! `swslam run` and `swslam ablate`: variants over one source, each written as a recording,
+//! with `summary.csv` and `run.json`; `ablate` adds the side-by-side `compare.rrd`.
 
 use super::{ExperimentArgs, OutputArgs, RecordArgs, RunFlags};
 use crate::config::{Experiment, Mode, Variant};
 use crate::error::{Error, Result};
 use crate::metrics::RunSummary;
-use crate::output::{check_free, describe_recording, print_summary, summary_csv, OutputSet};
+use crate::output::{
+    check_free, describe_recording, print_summary, summary_csv, NeesSteps, OutputSet, RunInfo,
+    SummaryRow, RUN_JSON,
+};
 use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
 use crate::runner::{try_run_variant, Observer};
 use clap::Args;
@@ -49,12 +52,9 @@ pub fn run(args: RunArgs) -> Result<()> {
     let e = args.experiment.load()?;
     let variants = match &args.variant {
         Some(name) => vec![e.variant(name).map_err(|_| {
-            // Every built-in mode, then the experiment's own definitions.
-            let mut known: Vec<String> = Mode::ALL.iter().map(|m| m.name().to_string()).collect();
-            known.extend(e.config.variants.define.keys().cloned());
             Error::Usage(format!(
                 "--variant {name}: no such variant; known: {}",
-                known.join(", ")
+                known_variants(&e).join(", ")
             ))
         })?],
         None => e.variants()?,
@@ -67,7 +67,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         compare: false,
         connect: args.connect.as_deref(),
     };
-    print_summary(&job.execute(&variants)?);
+    print_summary(&job.execute(&variants)?, !args.flags.no_timing);
     Ok(())
 }
 
@@ -82,8 +82,23 @@ pub fn ablate(args: AblateArgs) -> Result<()> {
         compare: true,
         connect: None,
     };
-    print_summary(&job.execute(&variants)?);
+    print_summary(&job.execute(&variants)?, !args.flags.no_timing);
     Ok(())
+}
+
+/// Every variant name `--variant` accepts: the built-in modes ([`Mode::ALL`]), then the
+/// experiment's own definitions.
+fn known_variants(e: &Experiment) -> Vec<String> {
+    let mut known: Vec<String> = Mode::ALL.iter().map(|m| m.name().to_string()).collect();
+    known.extend(e.config.variants.define.keys().cloned());
+    known
+}
+
+/// Warns on stderr when a run lost tracking on most of its steps.
+pub(super) fn warn_tracking(summary: &RunSummary) {
+    if let Some(w) = crate::runner::tracking_warning(summary) {
+        eprintln!("warning: {w}");
+    }
 }
 
 /// What `run` and `ablate` share.
@@ -92,16 +107,16 @@ struct Job<'a> {
     output: &'a OutputArgs,
     flags: &'a RunFlags,
     record: &'a RecordArgs,
-    /// Also `compare.rrd` and `summary.csv`.
+    /// Also `compare.rrd` (`ablate`).
     compare: bool,
     connect: Option<&'a str>,
 }
 
 impl Job<'_> {
-    /// Runs `variants`, writing `<variant>.rrd` each, plus `compare.rrd` and `summary.csv`
-    /// when comparing; with `--no-record`, only `summary.csv`. The outputs are published
-    /// together once all are written (an [`OutputSet`]), or not at all.
-    fn execute(&self, variants: &[Variant]) -> Result<Vec<RunSummary>> {
+    /// Runs `variants`, writing `<variant>.rrd` each (and `compare.rrd` when comparing),
+    /// `summary.csv` and `run.json`; with `--no-record`, only the last two. The outputs are
+    /// published together once all are written (an [`OutputSet`]), or not at all.
+    fn execute(&self, variants: &[Variant]) -> Result<Vec<SummaryRow>> {
         let every = self.record.record_every;
         let recording = !self.record.no_record;
         let compare = self.compare;
@@ -114,9 +129,8 @@ impl Job<'_> {
                 names.push(COMPARE.into());
             }
         }
-        if compare {
-            names.push(SUMMARY.into());
-        }
+        names.push(SUMMARY.into());
+        names.push(RUN_JSON.into());
         // Before any work; checked again under the directory's lock.
         let existing: Vec<_> = names.iter().map(|n| dir.join(n)).collect();
         check_free(&existing, self.output.force)?;
@@ -124,14 +138,10 @@ impl Job<'_> {
         let mut e = self.experiment.clone();
         let (sim, notes) = crate::runner::load_source(&mut e, true)?;
         let e = &e;
-        let out = if names.is_empty() {
-            None
-        } else {
-            Some(OutputSet::create(&dir, &names, self.output.force)?)
-        };
-        let connect = match (self.connect, &out) {
-            (Some(url), Some(_)) => record::reachable_viewer(url)?,
-            _ => None,
+        let out = OutputSet::create(&dir, &names, self.output.force)?;
+        let connect = match self.connect {
+            Some(url) => record::reachable_viewer(url)?,
+            None => None,
         };
         let config_toml = e.resolved_toml();
         let labels: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
@@ -157,38 +167,39 @@ impl Job<'_> {
             "{prefix:>16} [{bar:30}] {pos}/{len} steps {elapsed}",
         );
 
-        let comparison = match &out {
-            Some(out) if compare && recording => {
-                let r = open(
-                    out,
-                    COMPARE,
-                    OpenOptions {
-                        recording_id: id("compare"),
-                        connect: None,
-                        blueprint: record::comparison_blueprint(&labels),
-                    },
-                )?;
-                properties(&r, COMPARE, &labels)?;
-                Some(r)
-            }
-            _ => None,
+        let comparison = if compare && recording {
+            let r = open(
+                &out,
+                COMPARE,
+                OpenOptions {
+                    recording_id: id("compare"),
+                    connect: None,
+                    blueprint: record::comparison_blueprint(&labels),
+                },
+            )?;
+            properties(&r, COMPARE, &labels)?;
+            Some(r)
+        } else {
+            None
         };
 
         let mut summaries = Vec::new();
         for (i, v) in variants.iter().enumerate() {
             bar.set_prefix(v.name.clone());
-            let (Some(out), true) = (&out, recording) else {
+            if !recording {
                 let mut observer = Progress {
                     recorder: None,
                     recordings: Vec::new(),
                     bar: &bar,
+                    nees: NeesSteps::default(),
                 };
-                summaries.push(try_run_variant(e, v, &sim, &mut observer)?);
+                let summary = try_run_variant(e, v, &sim, &mut observer)?;
+                summaries.push(SummaryRow::new(summary, observer.nees));
                 continue;
-            };
+            }
             let name = file(v);
             let rec = open(
-                out,
+                &out,
                 &name,
                 OpenOptions {
                     recording_id: id(&v.name),
@@ -216,8 +227,10 @@ impl Job<'_> {
                 recorder: Some(&mut recorder),
                 recordings: std::iter::once(&rec).chain(&comparison).collect(),
                 bar: &bar,
+                nees: NeesSteps::default(),
             };
             let summary = try_run_variant(e, v, &sim, &mut observer)?;
+            let nees = observer.nees;
             if let Some(err) = recorder.errors.first() {
                 return Err(Error::Record {
                     path: out.destination(&name),
@@ -226,18 +239,21 @@ impl Job<'_> {
             }
             drop(recorder);
             rec.finish()?;
-            summaries.push(summary);
+            summaries.push(SummaryRow::new(summary, nees));
         }
         bar.finish_and_clear();
         if let Some(c) = comparison {
             c.finish()?;
         }
-        let Some(out) = out else {
-            return Ok(summaries);
-        };
-        if compare {
-            out.write(SUMMARY, summary_csv(&summaries).as_bytes())?;
+        for r in &summaries {
+            warn_tracking(&r.summary);
         }
+        let timing = !self.flags.no_timing;
+        out.write(SUMMARY, summary_csv(&summaries, timing).as_bytes())?;
+        let mut info = RunInfo::new(if compare { "ablate" } else { "run" }, e, &labels);
+        info.no_timing = !timing;
+        info.outputs = names.clone();
+        out.write(RUN_JSON, info.to_json().as_bytes())?;
         for p in out.publish()? {
             if p.extension().is_some_and(|x| x == "rrd") {
                 eprintln!("wrote {}", describe_recording(&p, sim.steps.len()));
@@ -251,7 +267,7 @@ impl Job<'_> {
 
 /// The side-by-side recording of `ablate`.
 const COMPARE: &str = "compare.rrd";
-/// The summary table of `ablate`.
+/// The summary table of `run` and `ablate`.
 const SUMMARY: &str = "summary.csv";
 
 /// Passes each step to the recorder, if any, and advances the progress bar; stops the run
@@ -260,6 +276,8 @@ struct Progress<'a> {
     recorder: Option<&'a mut Recorder>,
     recordings: Vec<&'a Recording>,
     bar: &'a ProgressBar,
+    /// The steps with a NEES, for the summary's ANEES bounds.
+    nees: NeesSteps,
 }
 
 impl Observer for Progress<'_> {
@@ -271,6 +289,7 @@ impl Observer for Progress<'_> {
         if let Some(r) = self.recorder.as_mut() {
             r.on_step(snapshot, metrics);
         }
+        self.nees.push(metrics);
         self.bar.inc(1);
     }
 

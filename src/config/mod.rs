@@ -7,6 +7,8 @@
 
 mod experiment;
 mod overrides;
+#[cfg(test)]
+mod reference;
 mod validate;
 
 pub use crate::geometry::SensorModel;

@@ -76,6 +76,7 @@ impl Experiment {
 
     /// Re-validates after command-line overrides.
     pub fn validate(&self) -> Result<()> {
+        self.check_ignored()?;
         let c = &self.config;
         let positive = |key: &str, v: f64| -> Result<()> {
             if v.is_finite() && v > 0.0 {
@@ -339,6 +340,78 @@ impl Experiment {
             }
         }
         self.variants()?;
+        Ok(())
+    }
+
+    /// Refuses a key that the rest of the configuration makes meaningless, naming it and
+    /// why: a value that would be silently ignored is a mistake in the file (the noise of
+    /// the other sensor model, the spacing of a random world). A key counts as given when
+    /// it differs from its default (an `Option` that is set, a number that is not 0).
+    fn check_ignored(&self) -> Result<()> {
+        let c = &self.config;
+        let ignored =
+            |key: &str, why: &str| Err(self.invalid(key, format!("is ignored: {why}; remove it")));
+        let s = &c.sensor;
+        match s.model {
+            SensorModel::Xy if s.range_sigma != 0.0 || s.bearing_sigma != 0.0 => {
+                let key = if s.range_sigma != 0.0 {
+                    "sensor.range_sigma"
+                } else {
+                    "sensor.bearing_sigma"
+                };
+                return ignored(
+                    key,
+                    "sensor.model = \"xy\" (the default) uses sensor.noise_sigma; set sensor.model = \"range_bearing\" to use it",
+                );
+            }
+            SensorModel::RangeBearing if s.noise_sigma != 0.0 => {
+                return ignored(
+                    "sensor.noise_sigma",
+                    "sensor.model = \"range_bearing\" uses sensor.range_sigma and sensor.bearing_sigma",
+                );
+            }
+            _ => {}
+        }
+        let w = &c.world;
+        let world_keys = [
+            ("world.x_range", w.x_range.is_some()),
+            ("world.y_range", w.y_range.is_some()),
+            ("world.spacing", w.spacing.is_some()),
+            ("world.density", w.density.is_some()),
+            ("world.seed", w.seed.is_some()),
+            ("world.file", w.file.is_some()),
+        ];
+        if c.dataset.is_some() {
+            if let Some((key, _)) = world_keys.iter().find(|(_, given)| *given) {
+                return ignored(
+                    key,
+                    "a dataset experiment takes its landmarks from the data",
+                );
+            }
+        } else {
+            let kind = format!("{:?}", w.kind).to_lowercase();
+            let used_by = |key: &str| match key {
+                "world.x_range" | "world.y_range" => w.kind != WorldKind::Csv,
+                "world.spacing" => w.kind == WorldKind::Grid,
+                "world.density" | "world.seed" => w.kind == WorldKind::Random,
+                _ => w.kind == WorldKind::Csv,
+            };
+            if let Some((key, _)) = world_keys.iter().find(|(k, given)| *given && !used_by(k)) {
+                return ignored(key, &format!("world.kind = \"{kind}\" does not use it"));
+            }
+            if !c.motion.waypoints.is_empty() && c.motion.trajectory != TrajectoryKind::Waypoints {
+                return ignored(
+                    "motion.waypoints",
+                    "only trajectory = \"waypoints\" steers through waypoints",
+                );
+            }
+        }
+        if !c.odometry.enabled && c.odometry.sigma != [0.0; 3] {
+            return ignored(
+                "odometry.sigma",
+                "odometry.enabled is false, so there is no odometry to weigh",
+            );
+        }
         Ok(())
     }
 

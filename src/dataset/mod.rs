@@ -62,15 +62,27 @@ pub enum DatasetError {
     },
 }
 
-/// The dataset directory: `SWSLAM_DATA_DIR` if it is set and non-empty, otherwise
-/// `../shared/datasets` (relative paths are resolved against the current directory when
-/// the files are opened). The directory is not checked; see [`require_data_dir`].
+/// The dataset directory: `SWSLAM_DATA_DIR` if it is set and non-empty; otherwise
+/// `../shared/datasets` relative to the current directory if that is a directory (the
+/// layout of a checkout next to `shared/`, run from the checkout); otherwise the same path
+/// relative to the checkout the binary was built from ([`BUILT_DATA_DIR`]), so that a run
+/// from any other directory finds the same data; otherwise the first (for the message).
+/// The result is not checked; see [`require_data_dir`].
 pub fn data_dir() -> PathBuf {
     match std::env::var_os(DATA_DIR_VAR) {
         Some(dir) if !dir.is_empty() => PathBuf::from(dir),
-        _ => PathBuf::from(DEFAULT_DATA_DIR),
+        _ => [
+            PathBuf::from(DEFAULT_DATA_DIR),
+            PathBuf::from(BUILT_DATA_DIR),
+        ]
+        .into_iter()
+        .find(|d| d.is_dir())
+        .unwrap_or_else(|| PathBuf::from(DEFAULT_DATA_DIR)),
     }
 }
+
+/// `../shared/datasets` next to the checkout this crate was built from.
+pub const BUILT_DATA_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../shared/datasets");
 
 /// [`data_dir`], or [`DatasetError::MissingDir`] if it is not an existing directory, so
 /// that callers can tell "no data here" apart from a broken file.

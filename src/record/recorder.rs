@@ -321,7 +321,8 @@ impl Recorder {
         }
     }
 
-    /// Logs the run's summary as `metrics/summary/*` scalars at the last step.
+    /// Logs the run's summary as `metrics/summary/*` scalars at the last step, and a
+    /// warning in `log` when it lost tracking on most steps.
     pub fn log_summary(&mut self, s: &RunSummary) {
         let values = [
             ("online_position_rmse", s.online_position_rmse),
@@ -332,10 +333,17 @@ impl Recorder {
             ("mean_pose_nees", s.mean_pose_nees),
             ("mean_landmark_nees", s.mean_landmark_nees),
         ];
+        let warning = crate::runner::tracking_warning(s);
         self.at_last_step();
         self.each(|rec, p| {
             for (name, v) in values.iter().filter(|(_, v)| v.is_finite()) {
                 rec.log(format!("{p}metrics/summary/{name}"), &Scalars::single(*v))?;
+            }
+            if let Some(w) = &warning {
+                rec.log(
+                    format!("{p}log"),
+                    &TextLog::new(w.as_str()).with_level(TextLogLevel::WARN),
+                )?;
             }
             Ok(())
         });
