@@ -214,18 +214,19 @@ fn drive<E>(
     Ok(summary)
 }
 
-/// Share of steps lost to tracking above which a run's numbers describe the prediction
-/// (dead reckoning, or the initial pose held still), not the estimator.
+/// Share of steps lost to tracking above which a run warns: on those steps the front-end
+/// kept its prediction (dead reckoning, or the last pose held still).
 pub const MOST_STEPS_LOST: f64 = 0.5;
 
 /// A one-line warning when `summary`'s run lost tracking on most of its steps (more than
-/// [`MOST_STEPS_LOST`]): the robot saw too few landmarks to track with, and its errors and
-/// NEES are not those of a working estimator.
+/// [`MOST_STEPS_LOST`]): the robot saw too few landmarks to track with. Expected on sparse
+/// real data (MRCLAM, Victoria Park), where odometry carries the front-end; in a simulated
+/// world usually a mistake (a world the trajectory never comes near).
 pub fn tracking_warning(summary: &RunSummary) -> Option<String> {
     let (lost, steps) = (summary.tracking_losses, summary.steps);
     (steps > 0 && lost as f64 > MOST_STEPS_LOST * steps as f64).then(|| {
         format!(
-            "{} lost tracking on {lost} of {steps} steps: the robot saw fewer than `frontend.min_tracked` known landmarks there, so its estimate is the prediction (check the world against the trajectory and `sensor.range`)",
+            "{} lost tracking on {lost} of {steps} steps: the robot saw fewer than `frontend.min_tracked` known landmarks there and the front-end kept its prediction (if that is not expected, check the world against the trajectory and `sensor.range`)",
             summary.variant
         )
     })

@@ -915,3 +915,110 @@ fn solve_writes_only_a_new_file_and_refuses_an_empty_one() {
     assert_eq!(c, Some(2), "{err}");
     assert_eq!(std::fs::read_to_string(&csv).unwrap(), "mine");
 }
+
+/// The flags of each `swslam SUBCOMMAND` line in the README's code blocks (continuation
+/// lines included), and whether the block is a synopsis (a plain ``` block) rather than an
+/// example (```sh).
+fn readme_commands() -> Vec<(String, Vec<String>, bool)> {
+    let readme = include_str!("../README.md");
+    let flag = |word: &str| -> Option<String> {
+        let f = word.trim_matches(|c: char| !(c.is_ascii_alphanumeric() || c == '-'));
+        (f.starts_with("--") && f.len() > 2).then(|| f.to_string())
+    };
+    let mut out: Vec<(String, Vec<String>, bool)> = Vec::new();
+    let (mut in_block, mut synopsis) = (false, false);
+    // Whether the previous line belongs to a command, and whether it ended in `\`.
+    let (mut in_command, mut backslash) = (false, false);
+    for line in readme.lines() {
+        if let Some(lang) = line.strip_prefix("```") {
+            in_block = !in_block;
+            synopsis = lang.is_empty();
+            in_command = false;
+            continue;
+        }
+        if !in_block {
+            continue;
+        }
+        let code = line.split(" # ").next().unwrap_or("");
+        let words: Vec<&str> = code.split_whitespace().collect();
+        let flags = words.iter().filter_map(|w| flag(w));
+        if words.first() == Some(&"swslam") && words.len() > 1 {
+            out.push((words[1].to_string(), flags.collect(), synopsis));
+        } else if in_command && (backslash || (synopsis && line.starts_with(' '))) {
+            if let Some(last) = out.last_mut() {
+                last.1.extend(flags);
+            }
+        } else {
+            in_command = false;
+            continue;
+        }
+        in_command = true;
+        backslash = code.trim_end().ends_with('\\');
+    }
+    out
+}
+
+/// The flags `swslam SUBCOMMAND --help` lists (but `--help`).
+fn help_flags(sub: &str) -> Vec<String> {
+    let o = swslam(&[sub, "--help"]);
+    assert!(o.status.success(), "{sub} --help");
+    String::from_utf8_lossy(&o.stdout)
+        .lines()
+        .filter_map(|l| {
+            let l = l.trim_start();
+            let l = l.strip_prefix("-h, ").unwrap_or(l);
+            let l = if l.len() > 4 && l.as_bytes()[0] == b'-' && l.as_bytes()[1] != b'-' {
+                &l[4..]
+            } else {
+                l
+            };
+            let f: String = l
+                .chars()
+                .take_while(|c| c.is_ascii_alphanumeric() || *c == '-')
+                .collect();
+            (f.starts_with("--") && f != "--help").then_some(f)
+        })
+        .collect()
+}
+
+#[test]
+fn the_readme_synopses_list_exactly_the_flags_of_help() {
+    let commands = readme_commands();
+    let subs: std::collections::BTreeSet<&str> =
+        commands.iter().map(|(s, _, _)| s.as_str()).collect();
+    for sub in [
+        "run",
+        "ablate",
+        "montecarlo",
+        "export",
+        "solve",
+        "bench",
+        "sweep",
+        "shard",
+        "merge",
+    ] {
+        assert!(subs.contains(sub), "no synopsis of {sub}");
+    }
+    for sub in subs {
+        let help = help_flags(sub);
+        assert!(!help.is_empty() || sub == "merge", "{sub}: {help:?}");
+        let mut in_synopsis = std::collections::BTreeSet::new();
+        for (_, flags, synopsis) in commands.iter().filter(|(s, _, _)| s == sub) {
+            for f in flags {
+                assert!(
+                    help.contains(f),
+                    "the README gives `swslam {sub} {f}`, which `swslam {sub} --help` does not list"
+                );
+                if *synopsis {
+                    in_synopsis.insert(f.clone());
+                }
+            }
+        }
+        for f in &help {
+            assert!(
+                in_synopsis.contains(f),
+                "`swslam {sub} --help` lists {f}, which the README's synopsis leaves out"
+            );
+        }
+    }
+}

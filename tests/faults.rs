@@ -164,8 +164,8 @@ fn a_full_disk_never_publishes_a_truncated_recording_over_an_earlier_run() {
     let before = snapshot(&out);
     assert_eq!(
         before.len(),
-        5,
-        "one recording per variant: {:?}",
+        7,
+        "one recording per variant, summary.csv and run.json: {:?}",
         before.keys()
     );
     // Room for the first recordings, not for all.

@@ -66,11 +66,12 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
             .count();
         if let (Some(first), true) = (records.first(), lost > 0) {
             eprintln!(
-                "warning: {} lost tracking on most steps in {lost} of {runs} runs (e.g. {}), whose numbers describe the prediction, not the estimator",
+                "warning: {} lost tracking on most steps in {lost} of {runs} runs (e.g. {})",
                 first.summary.variant,
                 records
                     .iter()
-                    .find_map(|r| crate::runner::tracking_warning(&r.summary).map(|w| format!("seed {}: {w}", r.seed)))
+                    .find_map(|r| crate::runner::tracking_warning(&r.summary)
+                        .map(|w| format!("seed {}: {w}", r.seed)))
                     .unwrap_or_default()
             );
         }
@@ -90,7 +91,13 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
                 e.name, e.config.seed
             ),
             connect: None,
-            blueprint: record::montecarlo_blueprint(&labels),
+            blueprint: record::montecarlo_blueprint_with(
+                &labels,
+                &summaries
+                    .iter()
+                    .map(|s| !s.landmarks.anees.is_nan())
+                    .collect::<Vec<_>>(),
+            ),
         },
     )?;
     let err = |m: rerun::RecordingStreamError| Error::Record {

@@ -3,16 +3,24 @@
 use super::sweep::{path, plots, SweptKey, XAxis, HEADLINE};
 use rerun::blueprint::components::PanelState;
 use rerun::blueprint::{
-    Blueprint, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView, Tabs, TextLogView,
-    TimePanel, TimeSeriesView, Vertical,
+    Blueprint, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView, Tabs,
+    TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
+
+/// The entity of the resolved configuration, a markdown document (see
+/// [`super::log_properties`]).
+pub const CONFIG_ENTITY: &str = "/config";
 
 /// Blueprint of a single-variant recording: the map, the curves and the log.
 pub fn variant_blueprint() -> Blueprint {
     let map = Spatial2DView::new("map")
         .with_origin("/")
         .with_contents(["+ /world/**"]);
-    let errors = TimeSeriesView::new("error").with_origin("/metrics/error");
+    // Metres and radians on axes of their own.
+    let position =
+        TimeSeriesView::new("position error [m]").with_contents(["+ /metrics/error/position"]);
+    let heading =
+        TimeSeriesView::new("heading error [rad]").with_contents(["+ /metrics/error/heading"]);
     let residual = TimeSeriesView::new("whitened residual norm")
         .with_contents(["+ /metrics/residual/before", "+ /metrics/residual/after"]);
     let chi2 = TimeSeriesView::new("χ² by factor").with_contents([
@@ -21,13 +29,20 @@ pub fn variant_blueprint() -> Blueprint {
         "+ /metrics/cost",
     ]);
     let time = TimeSeriesView::new("time [ms]").with_origin("/metrics/time");
-    let log = TextLogView::new("log").with_origin("/log");
+    let log: ContainerLike = Tabs::new([
+        TextLogView::new("log").with_origin("/log").into(),
+        TextDocumentView::new("configuration")
+            .with_origin(CONFIG_ENTITY)
+            .into(),
+    ])
+    .into();
     let side: ContainerLike = Vertical::new([
-        errors.into(),
+        position.into(),
+        heading.into(),
         residual.into(),
         chi2.into(),
         time.into(),
-        log.into(),
+        log,
     ])
     .into();
     Blueprint::new(Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]))
@@ -63,8 +78,12 @@ pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
     let curves: ContainerLike = Horizontal::new([
         overlay("position error [m]", "metrics/error/position"),
         overlay("heading error [rad]", "metrics/error/heading"),
-        overlay("residual after solve", "metrics/residual/after"),
+        // Not the residual norms: each variant's is of its own problem (the batch's whole
+        // graph, a window's few poses), so overlaying them compares nothing.
         overlay("step time [ms]", "metrics/time/step_ms"),
+        TextDocumentView::new("configuration")
+            .with_origin(CONFIG_ENTITY)
+            .into(),
     ])
     .into();
     Blueprint::new(Vertical::new([maps, curves]).with_row_shares(vec![3.0, 1.2]))
@@ -76,16 +95,31 @@ pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
 /// Blueprint of `montecarlo.rrd`: per variant, side by side, the mean ± std position error
 /// and the pose and landmark ANEES against their 95 % bounds.
 pub fn montecarlo_blueprint(variants: &[String]) -> Blueprint {
+    let all = vec![true; variants.len()];
+    montecarlo_blueprint_with(variants, &all)
+}
+
+/// [`montecarlo_blueprint`], with a landmark ANEES panel only for the variants whose
+/// `landmarks` flag is set (the front-end alone has no landmark covariance, so its panel
+/// would stay empty).
+pub fn montecarlo_blueprint_with(variants: &[String], landmarks: &[bool]) -> Blueprint {
     let columns: Vec<ContainerLike> = variants
         .iter()
-        .map(|v| {
+        .enumerate()
+        .map(|(i, v)| {
             let err = TimeSeriesView::new(format!("{v}: position error [m]"))
                 .with_origin(format!("/{v}/position_error"));
             let pose = TimeSeriesView::new(format!("{v}: pose ANEES"))
                 .with_origin(format!("/{v}/anees/pose"));
-            let lms = TimeSeriesView::new(format!("{v}: landmark ANEES"))
-                .with_origin(format!("/{v}/anees/landmarks"));
-            Vertical::new([err.into(), pose.into(), lms.into()]).into()
+            let mut views: Vec<ContainerLike> = vec![err.into(), pose.into()];
+            if landmarks.get(i).copied().unwrap_or(true) {
+                views.push(
+                    TimeSeriesView::new(format!("{v}: landmark ANEES"))
+                        .with_origin(format!("/{v}/anees/landmarks"))
+                        .into(),
+                );
+            }
+            Vertical::new(views).into()
         })
         .collect();
     Blueprint::new(Horizontal::new(columns))

@@ -38,7 +38,8 @@ mod sweep;
 mod viewer;
 
 pub use blueprint::{
-    comparison_blueprint, montecarlo_blueprint, sweep_blueprint, variant_blueprint,
+    comparison_blueprint, montecarlo_blueprint, montecarlo_blueprint_with, sweep_blueprint,
+    variant_blueprint,
 };
 pub use montecarlo::log_montecarlo;
 pub use recorder::{Cadence, Recorder, Target};

@@ -191,7 +191,9 @@ impl Drop for Recording {
 }
 
 /// Stores the experiment's resolved configuration, variant, seed and `record_every` (the
-/// cadence of per-step entities, see [`Cadence`]) as properties.
+/// cadence of per-step entities, see [`Cadence`]) as properties, and the configuration
+/// once more as a static markdown document at [`super::blueprint::CONFIG_ENTITY`], which a
+/// text view shows with its line breaks (a property shows it as one line).
 pub fn log_properties(
     rec: &RecordingStream,
     experiment: &str,
@@ -214,5 +216,17 @@ pub fn log_properties(
             .with_component::<rerun::components::Text>("config", [config_toml])
             .with_component_from_data("seed", u64_array(seed))
             .with_component_from_data("record_every", u64_array(record_every.get() as u64)),
+    )?;
+    let markdown = format!(
+        "# {experiment}\n\nVariants: {} · seed {seed} · record every {} step(s) · swslam {} (commit {})\n\n```toml\n{}\n```\n",
+        variants.join(", "),
+        record_every.get(),
+        env!("CARGO_PKG_VERSION"),
+        env!("SWSLAM_GIT_COMMIT"),
+        config_toml.trim_end(),
+    );
+    rec.log_static(
+        super::blueprint::CONFIG_ENTITY.trim_start_matches('/'),
+        &rerun::TextDocument::from_markdown(markdown),
     )
 }
