@@ -133,7 +133,10 @@ pub use montecarlo::{
     summarize, summary_csv, Aggregate, Consistency, RunRecord, RunValues, Spread, StepStats,
     VariantSummary,
 };
-pub use runner::{frontend_estimates, load_source, run_variant, try_run_variant, Observer};
+pub use runner::{
+    frontend_estimates, load_source, run_variant, tracking_warning, try_run_variant, Observer,
+    MOST_STEPS_LOST,
+};
 pub use sim::simulate;
 pub use solver::{FactorKind, SolveReport, Stop};
 #[doc(hidden)]
