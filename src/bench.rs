@@ -123,7 +123,7 @@ fn timed_run(e: &Experiment, variant: &Variant, sim: &Source, path: Option<&Path
                 OpenOptions {
                     recording_id: format!("swslam-bench-{}", variant.name),
                     connect: None,
-                    blueprint: record::variant_blueprint(),
+                    blueprint: record::variant_blueprint(false),
                 },
             )?;
             let steps = sim.steps.len();

@@ -64,6 +64,9 @@ pub enum Error {
     /// Another process is writing the output directory (it holds its lock).
     #[error("{dir} is being written by {holder}; wait for it to finish or choose another --out")]
     Busy { dir: PathBuf, holder: String },
+    /// An experiment whose noise cannot be fitted (no ground truth, too few residuals).
+    #[error(transparent)]
+    Calibrate(#[from] crate::calibrate::CalibrateError),
     /// A run whose state or metrics left the finite numbers: the experiment's magnitudes
     /// overflow `f64` (its validated values combine into more than it can hold).
     #[error("{variant}, step {step}: {what} is not finite ({value}); the experiment's magnitudes overflow f64 (check its noise, motion and dataset values)")]
@@ -90,6 +93,7 @@ impl Error {
                 | Error::OutputExists { .. }
                 | Error::Busy { .. }
                 | Error::NonFinite { .. }
+                | Error::Calibrate(_)
         )
     }
 

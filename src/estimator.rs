@@ -4,7 +4,7 @@
 //! [`Estimator::step`] consumes a [`Step`] and returns a [`Snapshot`]: a plain description of
 //! the estimate that the recorder and the metrics read.
 
-use crate::backend::{Backend, BackendSettings, Horizon, Removal, Retire, Scope};
+use crate::backend::{Backend, BackendSettings, Horizon, Observability, Removal, Retire, Scope};
 use crate::config::{self, Config, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings};
 use crate::geometry::Pose2;
@@ -105,6 +105,9 @@ pub struct Snapshot {
     pub backend: Option<SolveReport>,
     pub events: Vec<Event>,
     pub timing: Timing,
+    /// Information of the window's system along the unobservable directions after this
+    /// step's marginalisation (only with `metrics.observability`, for windows with a prior).
+    pub observability: Option<Observability>,
 }
 
 fn to_retire(r: config::Retire) -> Retire {
@@ -170,6 +173,7 @@ impl Estimator {
                 odometry_sigma: config.odometry.enabled.then_some(config.odometry.sigma),
                 lm: config.backend.lm.clone(),
                 loop_gap: variant.window,
+                observability: config.metrics.observability,
             })
         });
         let m = &config.motion;
@@ -263,6 +267,7 @@ impl Estimator {
             backend: None,
             events,
             timing,
+            observability: None,
         };
 
         let Some(backend) = self.backend.as_mut() else {
@@ -317,6 +322,7 @@ impl Estimator {
         let removal = backend.shrink();
         self.frontend.set_map(backend.landmark_map());
         snapshot.timing.backend_ms = ms(t);
+        snapshot.observability = backend.observability();
         if let Some(r) = removal {
             let prior = r.prior_dim > 0;
             snapshot.events.push(if prior {

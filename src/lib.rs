@@ -82,6 +82,7 @@
 mod backend;
 #[cfg(feature = "record")]
 mod bench;
+mod calibrate;
 #[cfg(feature = "record")]
 mod cli;
 mod config;
@@ -110,6 +111,8 @@ mod text;
 pub use backend::batch::{
     graph_chi2, solve_graph, solve_graph_incremental, BatchSolution, SolveError,
 };
+pub use backend::Observability;
+pub use calibrate::{calibrate, CalibrateError, Calibration, Fit};
 #[cfg(feature = "record")]
 pub use cli::{main_with, Cli};
 pub use config::{parse_value, split_values, Config, Experiment, LmConfig, Mode, Set, Variant};

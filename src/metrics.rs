@@ -5,6 +5,8 @@
 //! - Relative pose error over `Δ` steps: `(x̂ₖ⁻¹ x̂ₖ₊Δ) ⊟ (xₖ⁻¹ xₖ₊Δ)` on the final trajectory.
 //! - NEES of the latest pose, `eᵀ Σ⁻¹ e` with `e = p̂ ⊟ p` (heading wrapped), 3 dof, and of
 //!   each window landmark, 2 dof (averaged over the window's landmarks at each step).
+//! - Heading NEES of the latest pose, `e_θ² / Σ_θθ` (1 dof): the direction a linearisation
+//!   at the wrong point makes overconfident first, judged on its own.
 
 use crate::estimator::Snapshot;
 use crate::geometry::Pose2;
@@ -18,6 +20,8 @@ pub struct StepMetrics {
     pub position_error: Option<f64>,
     pub heading_error: Option<f64>,
     pub pose_nees: Option<f64>,
+    /// `e_θ² / Σ_θθ` of the latest pose (1 dof).
+    pub heading_nees: Option<f64>,
     /// Mean NEES of the window landmarks that have a covariance and a known truth.
     pub landmark_nees: Option<f64>,
 }
@@ -55,10 +59,15 @@ impl StepMetrics {
             .and_then(|c| c.try_inverse())
             .map(|info| (e.transpose() * info * e)[0])
             .filter(|v| v.is_finite());
+        let heading_nees = snapshot
+            .covariance
+            .map(|c| e.z * e.z / c[(2, 2)])
+            .filter(|v| v.is_finite());
         Self {
             position_error: Some(e.xy().norm()),
             heading_error: Some(e.z.abs()),
             pose_nees,
+            heading_nees,
             landmark_nees,
         }
     }
@@ -263,7 +272,7 @@ mod tests {
         let truth = Pose2::new(1.0, 2.0, 3.1);
         let landmarks: LandmarkTruth = [(4, Vector2::new(5.0, -1.0))].into_iter().collect();
         let n = 20000;
-        let (mut pose_sum, mut lm_sum) = (0.0, 0.0);
+        let (mut pose_sum, mut lm_sum, mut heading_sum) = (0.0, 0.0, 0.0);
         for _ in 0..n {
             let mut draw = || -> f64 { StandardNormal.sample(&mut rng) };
             let e3 = l3 * Vector3::new(draw(), draw(), draw());
@@ -291,9 +300,11 @@ mod tests {
                 backend: None,
                 events: Vec::new(),
                 timing: Timing::default(),
+                observability: None,
             };
             let m = StepMetrics::of(&snapshot, &landmarks);
             pose_sum += m.pose_nees.unwrap();
+            heading_sum += m.heading_nees.unwrap();
             lm_sum += m.landmark_nees.unwrap();
         }
         // Standard errors: sqrt(2·3/n) ≈ 0.017 and sqrt(2·2/n) ≈ 0.014.
@@ -301,6 +312,12 @@ mod tests {
             (pose_sum / n as f64 - 3.0).abs() < 0.06,
             "{}",
             pose_sum / n as f64
+        );
+        // The heading alone is a 1-dof χ²: standard error sqrt(2/n) ≈ 0.01.
+        assert!(
+            (heading_sum / n as f64 - 1.0).abs() < 0.04,
+            "{}",
+            heading_sum / n as f64
         );
         assert!(
             (lm_sum / n as f64 - 2.0).abs() < 0.05,

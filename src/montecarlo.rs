@@ -25,6 +25,8 @@ pub struct RunRecord {
     pub position_error: Vec<f64>,
     pub pose_nees: Vec<Option<f64>>,
     pub landmark_nees: Vec<Option<f64>>,
+    /// Heading NEES of the latest pose per step (1 dof).
+    pub heading_nees: Vec<Option<f64>>,
 }
 
 /// Per-step statistics of one variant over the runs.
@@ -33,6 +35,8 @@ pub struct StepStats {
     pub position_error: Vec<MeanStd>,
     pub pose_nees: Vec<MeanStd>,
     pub landmark_nees: Vec<MeanStd>,
+    /// Heading NEES per step (empty when the runs did not keep it: a sweep's shards).
+    pub heading_nees: Vec<MeanStd>,
 }
 
 /// A statistic over runs.
@@ -65,6 +69,8 @@ pub struct VariantSummary {
     pub mean_step_ms: Spread,
     pub pose: Consistency,
     pub landmarks: Consistency,
+    /// Heading ANEES (1 dof) with its bounds.
+    pub heading: Consistency,
 }
 
 /// Runs `variants` over seeds `base_seed + 0 .. base_seed + runs` on `jobs` threads.
@@ -96,6 +102,7 @@ pub fn run(
                         let mut position_error = Vec::new();
                         let mut pose_nees = Vec::new();
                         let mut landmark_nees = Vec::new();
+                        let mut heading_nees = Vec::new();
                         let summary = run_variant(
                             &e,
                             v,
@@ -104,6 +111,7 @@ pub fn run(
                                 position_error.push(m.position_error.unwrap_or(f64::NAN));
                                 pose_nees.push(m.pose_nees);
                                 landmark_nees.push(m.landmark_nees);
+                                heading_nees.push(m.heading_nees);
                             },
                         );
                         RunRecord {
@@ -112,6 +120,7 @@ pub fn run(
                             position_error,
                             pose_nees,
                             landmark_nees,
+                            heading_nees,
                         }
                     })
                     .collect();
@@ -137,13 +146,22 @@ pub fn spread(values: impl Iterator<Item = f64>) -> Spread {
 
 /// Per-step statistics over the runs of one variant.
 pub fn step_stats(records: &[RunRecord]) -> StepStats {
-    step_stats_of(records.iter().map(|r| {
+    let mut stats = step_stats_of(records.iter().map(|r| {
         (
             &r.position_error[..],
             &r.pose_nees[..],
             &r.landmark_nees[..],
         )
-    }))
+    }));
+    stats.heading_nees = vec![MeanStd::default(); stats.position_error.len()];
+    for r in records {
+        for (v, m) in r.heading_nees.iter().zip(stats.heading_nees.iter_mut()) {
+            if let Some(v) = v {
+                m.push(*v);
+            }
+        }
+    }
+    stats
 }
 
 /// Per-step statistics over runs given as their per-step position error, pose NEES and
@@ -161,6 +179,7 @@ pub fn step_stats_of<'a>(
         position_error: vec![MeanStd::default(); steps],
         pose_nees: vec![MeanStd::default(); steps],
         landmark_nees: vec![MeanStd::default(); steps],
+        heading_nees: Vec::new(),
     };
     for (position_error, pose_nees, landmark_nees) in runs {
         for (k, v) in position_error.iter().enumerate() {
@@ -191,6 +210,11 @@ impl StepStats {
             // those of one 2-dof error per run (conservative: wider than for many landmarks).
             consistency(&self.landmark_nees, 2, runs),
         )
+    }
+
+    /// Heading consistency (1 dof) of `runs` runs.
+    pub fn heading_consistency(&self, runs: usize) -> Consistency {
+        consistency(&self.heading_nees, 1, runs)
     }
 }
 
@@ -226,7 +250,8 @@ fn consistency(per_step: &[MeanStd], dof: usize, runs: usize) -> Consistency {
 /// Aggregates one variant's runs.
 pub fn summarize(records: &[RunRecord]) -> VariantSummary {
     let runs = records.len();
-    let (pose, landmarks) = step_stats(records).consistency(runs);
+    let stats = step_stats(records);
+    let (pose, landmarks) = stats.consistency(runs);
     let by = |f: fn(&RunSummary) -> f64| spread(records.iter().map(|r| f(&r.summary)));
     VariantSummary {
         variant: records
@@ -241,6 +266,7 @@ pub fn summarize(records: &[RunRecord]) -> VariantSummary {
         mean_step_ms: by(|s| s.mean_step_ms),
         pose,
         landmarks,
+        heading: stats.heading_consistency(runs),
     }
 }
 
@@ -359,8 +385,9 @@ pub fn runs_csv(all: &[Vec<RunRecord>]) -> String {
     out
 }
 
-/// `montecarlo_summary.csv`: one row per variant, the mean ± std over runs and the ANEES
-/// with its bounds and verdict; undefined values (and the verdict on an undefined ANEES)
+/// `montecarlo_summary.csv`: one row per variant, the mean ± std over runs and the pose,
+/// landmark and heading ANEES with their bounds and verdicts (heading last: its columns
+/// were appended); undefined values (and the verdict on an undefined ANEES)
 /// are empty fields.
 pub fn summary_csv(summaries: &[VariantSummary]) -> String {
     let verdict = |c: &Consistency| {
@@ -370,10 +397,10 @@ pub fn summary_csv(summaries: &[VariantSummary]) -> String {
             c.inside.to_string()
         }
     };
-    let mut text = String::from("variant,runs,online_position_rmse_mean,online_position_rmse_std,online_heading_rmse_mean,online_heading_rmse_std,final_trajectory_rmse_mean,final_trajectory_rmse_std,rpe_position_rmse_mean,rpe_position_rmse_std,pose_anees,pose_anees_lower,pose_anees_upper,pose_anees_inside,landmark_anees,landmark_anees_lower,landmark_anees_upper,landmark_anees_inside\n");
+    let mut text = String::from("variant,runs,online_position_rmse_mean,online_position_rmse_std,online_heading_rmse_mean,online_heading_rmse_std,final_trajectory_rmse_mean,final_trajectory_rmse_std,rpe_position_rmse_mean,rpe_position_rmse_std,pose_anees,pose_anees_lower,pose_anees_upper,pose_anees_inside,landmark_anees,landmark_anees_lower,landmark_anees_upper,landmark_anees_inside,heading_anees,heading_anees_lower,heading_anees_upper,heading_anees_inside\n");
     for s in summaries {
         text += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             s.variant,
             s.runs,
             csv_metric(s.online_position_rmse.mean, 6),
@@ -391,7 +418,11 @@ pub fn summary_csv(summaries: &[VariantSummary]) -> String {
             csv_metric(s.landmarks.anees, 4),
             csv_metric(s.landmarks.lower, 4),
             csv_metric(s.landmarks.upper, 4),
-            verdict(&s.landmarks)
+            verdict(&s.landmarks),
+            csv_metric(s.heading.anees, 4),
+            csv_metric(s.heading.lower, 4),
+            csv_metric(s.heading.upper, 4),
+            verdict(&s.heading)
         );
     }
     text

@@ -179,7 +179,6 @@ fn gamma_pq(a: f64, x: f64) -> (f64, f64) {
     }
 }
 
-#[cfg(test)]
 /// Regularised lower incomplete gamma `P(a, x) = γ(a, x) / Γ(a) = (1/Γ(a)) ∫₀ˣ tᵃ⁻¹ e⁻ᵗ dt`
 /// for a > 0, x >= 0 (series for x < a+1, continued fraction otherwise), accurate to ~1e-12.
 ///

@@ -168,3 +168,72 @@ fn the_window_that_keeps_its_map_closes_the_loop() {
     assert!(unbounded > 60, "the budget binds: {unbounded} without it");
     assert!(bounded.online_position_rmse.is_finite());
 }
+
+/// Per step of a run of `mode` on the FEJ-regime experiment (the first `steps` steps): the
+/// information along the global rotation and translation (fractions of `λ_max`), and the
+/// online estimates.
+fn observability(e: &Experiment, mode: Mode) -> (Vec<f64>, Vec<f64>, Vec<Pose2>) {
+    let sim = simulate(&e.config);
+    let (mut rotation, mut translation, mut estimates) = (Vec::new(), Vec::new(), Vec::new());
+    run_variant(
+        e,
+        &variant(mode, e.config.backend.window),
+        &sim,
+        &mut |s: &Snapshot, _: &StepMetrics| {
+            if let Some(o) = s.observability {
+                rotation.push(o.rotation);
+                translation.push(o.translation());
+            }
+            estimates.push(s.estimate);
+        },
+    );
+    (rotation, translation, estimates)
+}
+
+fn consistency_experiment(steps: usize) -> Experiment {
+    let mut e = Experiment::load(Path::new("experiments/consistency.toml")).unwrap();
+    e.config.motion.steps = steps;
+    e
+}
+
+#[test]
+fn fej_keeps_the_global_rotation_unobservable_and_without_fej_it_is_observed() {
+    let e = consistency_experiment(120);
+    assert!(e.config.metrics.observability);
+    for (fej, nofej) in [
+        (Mode::WindowPrior, Mode::WindowPriorNofej),
+        (Mode::WindowMap, Mode::WindowMapNofej),
+    ] {
+        let (rot_fej, tr_fej, _) = observability(&e, fej);
+        let (rot_nofej, tr_nofej, _) = observability(&e, nofej);
+        assert_eq!((rot_fej.len(), rot_nofej.len()), (120, 120), "{fej:?}");
+        let max = |v: &[f64]| v.iter().cloned().fold(0.0, f64::max);
+        // FEJ: every Jacobian of a state at one point, so the rigid motions stay in the
+        // nullspace at every step.
+        assert!(max(&rot_fej) < 1e-9, "{fej:?}: {}", max(&rot_fej));
+        assert!(max(&tr_fej) < 1e-9, "{fej:?}: {}", max(&tr_fej));
+        // Without FEJ the system gains information along the rotation once priors have
+        // been made (after the first windows), and keeps it; translation stays
+        // unobservable (its generator does not depend on the linearisation point).
+        let window = e.config.backend.window;
+        let late = &rot_nofej[2 * window..];
+        let mean = late.iter().sum::<f64>() / late.len() as f64;
+        assert!(mean > 1e-8, "{nofej:?}: {mean}");
+        assert!(late.iter().all(|&r| r > 1e-10), "{nofej:?}: {late:?}");
+        assert!(max(&tr_nofej) < 1e-9, "{nofej:?}: {}", max(&tr_nofej));
+    }
+}
+
+#[test]
+fn the_observability_diagnostic_runs_only_when_asked_and_changes_no_estimate() {
+    let mut e = consistency_experiment(40);
+    let (rot_on, _, on) = observability(&e, Mode::WindowPrior);
+    e.config.metrics.observability = false;
+    let (rot_off, _, off) = observability(&e, Mode::WindowPrior);
+    assert_eq!(rot_on.len(), 40);
+    assert!(rot_off.is_empty(), "off: no diagnostic");
+    assert_eq!(on, off, "the diagnostic does not touch the estimate");
+    // Variants without a marginalisation prior have nothing to measure.
+    e.config.metrics.observability = true;
+    assert!(observability(&e, Mode::FullBatch).0.is_empty());
+}

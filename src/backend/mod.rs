@@ -3,6 +3,8 @@
 
 pub mod batch;
 mod map_prior;
+mod observability;
 mod window;
 
+pub use observability::Observability;
 pub use window::{Backend, BackendSettings, Horizon, Removal, Retire, Scope};

@@ -18,6 +18,7 @@
 //! pose and the whole map); a window without a map is the other end.
 
 use super::map_prior::MapPrior;
+use super::observability::{observability, Observability};
 use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
 use crate::solver::{
@@ -80,6 +81,10 @@ pub struct BackendSettings {
     pub lm: LmConfig,
     /// A state observed again after more than this many steps unseen is a loop closure.
     pub loop_gap: usize,
+    /// Keep what [`Backend::observability`] needs: a copy of the marginalisation prior
+    /// made without the gauge (one more marginalisation per step). Off by default, so
+    /// that runs that do not ask for the diagnostic cost what they did.
+    pub observability: bool,
 }
 
 /// A landmark state observed again after more than [`BackendSettings::loop_gap`] steps.
@@ -141,6 +146,10 @@ pub struct Backend {
     map_prior: MapPrior,
     /// Last step each landmark state was observed.
     last_seen: BTreeMap<usize, usize>,
+    /// With [`BackendSettings::observability`]: the prior as it would be without the gauge
+    /// (in information form, for the map-keeping window too), made by the same
+    /// marginalisations at the same linearisation points as the real one.
+    gauge_free_prior: Option<Factor>,
 }
 
 impl Backend {
@@ -158,6 +167,7 @@ impl Backend {
             retired: Vec::new(),
             map_prior: MapPrior::default(),
             last_seen: BTreeMap::new(),
+            gauge_free_prior: None,
         }
     }
 
@@ -407,13 +417,32 @@ impl Backend {
 
         let mut prior_dim = 0;
         if prior {
-            let mut touching: Vec<&Factor> =
-                self.observations.iter().filter(|f| touches(f)).collect();
-            touching.extend(self.gauge.iter().filter(|f| touches(f)));
-            touching.extend(self.prior.iter());
-            let new_prior = marginalize_fej(&self.states, &touching, &remove, &self.fej_points());
-            prior_dim = new_prior.as_ref().map_or(0, |p| p.dim());
-            self.prior = new_prior.map(|p| Factor::Linear(p.with_information()));
+            // The real prior, and for the observability diagnostic the same marginalisation
+            // without the gauge: one expression, so that both are made the same way.
+            let marginalise = |with_gauge: bool| {
+                let mut touching: Vec<&Factor> =
+                    self.observations.iter().filter(|f| touches(f)).collect();
+                if with_gauge {
+                    touching.extend(self.gauge.iter().filter(|f| touches(f)));
+                    touching.extend(self.prior.iter());
+                } else {
+                    touching.extend(self.gauge_free_prior.iter());
+                }
+                marginalize_fej(&self.states, &touching, &remove, &self.fej_points())
+                    .map(|p| Factor::Linear(p.with_information()))
+            };
+            let gauge_free = self
+                .settings
+                .observability
+                .then(|| marginalise(false))
+                .flatten();
+            let new_prior = marginalise(true);
+            prior_dim = match &new_prior {
+                Some(Factor::Linear(p)) => p.dim(),
+                _ => 0,
+            };
+            self.prior = new_prior;
+            self.gauge_free_prior = gauge_free;
         }
         self.observations.retain(|f| !touches(f));
         if self.gauge.as_ref().is_some_and(touches) {
@@ -486,6 +515,20 @@ impl Backend {
             .chain(self.gauge.iter())
             .filter(|f| f.touches(key))
             .collect();
+        if self.settings.observability {
+            // The same marginalisation without the gauge, in information form, at the
+            // points the map prior linearises at.
+            let mut free: Vec<&Factor> = touching
+                .iter()
+                .copied()
+                .filter(|f| !matches!(f, Factor::PosePrior(_)))
+                .collect();
+            free.extend(self.gauge_free_prior.iter());
+            let remove: BTreeSet<Key> = [key].into_iter().collect();
+            self.gauge_free_prior =
+                marginalize_fej(&self.states, &free, &remove, &self.fej_points())
+                    .map(|p| Factor::Linear(p.with_information()));
+        }
         self.map_prior.absorb(&self.states, &touching, key, fej);
         self.observations.retain(|f| !f.touches(key));
         if self.gauge.as_ref().is_some_and(|g| g.touches(key)) {
@@ -513,8 +556,14 @@ impl Backend {
                 .collect();
             unseen.sort_unstable();
             let gone: Vec<usize> = unseen.into_iter().take(excess).map(|(_, s)| s).collect();
-            self.map_prior
-                .remove(&gone.iter().map(|&s| Key::Landmark(s)).collect());
+            let gone_keys: BTreeSet<Key> = gone.iter().map(|&s| Key::Landmark(s)).collect();
+            if let Some(free) = self.gauge_free_prior.take() {
+                let points = self.fej_points();
+                self.gauge_free_prior =
+                    marginalize_fej(&self.states, &[&free], &gone_keys, &points)
+                        .map(|p| Factor::Linear(p.with_information()));
+            }
+            self.map_prior.remove(&gone_keys);
             for s in gone {
                 self.states.landmarks.remove(&s);
                 self.last_seen.remove(&s);
@@ -530,6 +579,26 @@ impl Backend {
             landmarks: ids,
             prior_dim: self.map_prior.dim(),
         })
+    }
+
+    /// Information of the window's linearised system along the unobservable rigid motions
+    /// ([`super::observability`]): its factors without the gauge, the prior as made without
+    /// the gauge, Jacobians where the solver takes them. `None` unless
+    /// [`BackendSettings::observability`] is on and the window marginalises into a prior.
+    pub fn observability(&self) -> Option<Observability> {
+        let marginalising = matches!(
+            self.settings.horizon,
+            Horizon::Window { prior: true, .. } | Horizon::MapWindow { .. }
+        );
+        if !(self.settings.observability && marginalising) {
+            return None;
+        }
+        let factors: Vec<&Factor> = self
+            .observations
+            .iter()
+            .chain(self.gauge_free_prior.iter())
+            .collect();
+        observability(&self.states, &factors, &self.fej_points())
     }
 
     /// Marginal covariances from the information matrix of the current problem (prior
@@ -649,6 +718,7 @@ mod tests {
                 ..LmConfig::default()
             },
             loop_gap: size,
+            observability: false,
         })
     }
 

@@ -4,6 +4,7 @@
 //! a run that cannot fit in memory.
 
 mod bench;
+mod calibrate;
 mod export;
 mod merge;
 mod montecarlo;
@@ -53,6 +54,9 @@ pub enum Command {
     Shard(shard::ShardArgs),
     /// Aggregate a sweep's complete shards into `sweep.csv` and `sweep.rrd`.
     Merge(merge::MergeArgs),
+    /// Fit the experiment's noise parameters to the residuals at the true states (a
+    /// simulation, or MRCLAM's Vicon and surveyed landmarks); prints the TOML to paste.
+    Calibrate(calibrate::CalibrateArgs),
 }
 
 /// The experiment and its command-line overrides.
@@ -231,6 +235,7 @@ pub fn main_with(cli: Cli) -> Result<()> {
         Command::Sweep(args) => sweep::sweep(*args),
         Command::Shard(args) => shard::shard(args),
         Command::Merge(args) => merge::merge(args),
+        Command::Calibrate(args) => calibrate::calibrate(args),
     }
 }
 

@@ -193,7 +193,7 @@ impl Job<'_> {
                 OpenOptions {
                     recording_id: id(&v.name),
                     connect: connect.as_deref(),
-                    blueprint: record::variant_blueprint(),
+                    blueprint: record::variant_blueprint(e.config.metrics.observability),
                 },
             )?;
             properties(&rec, &name, std::slice::from_ref(&v.name))?;

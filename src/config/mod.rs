@@ -98,11 +98,20 @@ fn default_sigma_omega() -> f64 {
 pub struct MetricsConfig {
     /// Step delta of the relative pose error.
     pub rpe_delta: usize,
+    /// Measure, at every step of a window with a prior, the information of its system along
+    /// the unobservable global translation and rotation (`metrics/observability/*` in the
+    /// recordings). Costs one more marginalisation and an eigenvalue problem per step, so it
+    /// is off unless asked for.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub observability: bool,
 }
 
 impl Default for MetricsConfig {
     fn default() -> Self {
-        Self { rpe_delta: 10 }
+        Self {
+            rpe_delta: 10,
+            observability: false,
+        }
     }
 }
 

@@ -182,6 +182,10 @@ impl Block {
         if let Some(n) = m.landmark_nees {
             scalar("nees/landmarks", n);
         }
+        if let Some(o) = &s.observability {
+            scalar("observability/translation", o.translation());
+            scalar("observability/rotation", o.rotation);
+        }
         if let Some(r) = s.backend.as_ref().or(s.frontend.as_ref()) {
             scalar("residual/before", r.chi2_before.sqrt());
             scalar("residual/after", r.chi2_after.sqrt());

@@ -7,8 +7,9 @@ use rerun::blueprint::{
     TimePanel, TimeSeriesView, Vertical,
 };
 
-/// Blueprint of a single-variant recording: the map, the curves and the log.
-pub fn variant_blueprint() -> Blueprint {
+/// Blueprint of a single-variant recording: the map, the curves and the log; with
+/// `observability`, a plot of the information along the unobservable directions too.
+pub fn variant_blueprint(observability: bool) -> Blueprint {
     let map = Spatial2DView::new("map")
         .with_origin("/")
         .with_contents(["+ /world/**"]);
@@ -22,14 +23,16 @@ pub fn variant_blueprint() -> Blueprint {
     ]);
     let time = TimeSeriesView::new("time [ms]").with_origin("/metrics/time");
     let log = TextLogView::new("log").with_origin("/log");
-    let side: ContainerLike = Vertical::new([
-        errors.into(),
-        residual.into(),
-        chi2.into(),
-        time.into(),
-        log.into(),
-    ])
-    .into();
+    let mut views: Vec<ContainerLike> = vec![errors.into(), residual.into(), chi2.into()];
+    if observability {
+        views.push(
+            TimeSeriesView::new("information along unobservable directions / λ_max")
+                .with_origin("/metrics/observability")
+                .into(),
+        );
+    }
+    views.extend([time.into(), log.into()]);
+    let side: ContainerLike = Vertical::new(views).into();
     Blueprint::new(Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]))
         .with_auto_views(false)
         .with_auto_layout(false)
@@ -85,7 +88,9 @@ pub fn montecarlo_blueprint(variants: &[String]) -> Blueprint {
                 .with_origin(format!("/{v}/anees/pose"));
             let lms = TimeSeriesView::new(format!("{v}: landmark ANEES"))
                 .with_origin(format!("/{v}/anees/landmarks"));
-            Vertical::new([err.into(), pose.into(), lms.into()]).into()
+            let heading = TimeSeriesView::new(format!("{v}: heading ANEES"))
+                .with_origin(format!("/{v}/anees/heading"));
+            Vertical::new([err.into(), pose.into(), heading.into(), lms.into()]).into()
         })
         .collect();
     Blueprint::new(Horizontal::new(columns))

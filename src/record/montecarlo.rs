@@ -1,5 +1,6 @@
-//! `montecarlo.rrd`: per variant, the mean ± std position error and the pose and landmark
-//! ANEES against their 95 % bounds, over the steps.
+//! `montecarlo.rrd`: per variant, the mean ± std position error and the pose, landmark and
+//! heading ANEES against their 95 % bounds, over the steps. The heading ANEES (1 dof,
+//! bounds `χ²_N(0.025)/N`, `χ²_N(0.975)/N`) is logged when the runs kept it.
 
 use rerun::{Color, RecordingStream, Scalars, SeriesLines};
 
@@ -29,7 +30,13 @@ pub fn log_montecarlo(
     style(p("position_error/mean"), "mean", color, 2.0)?;
     style(p("position_error/mean_plus_std"), "mean + std", faded, 1.0)?;
     style(p("position_error/mean_minus_std"), "mean − std", faded, 1.0)?;
-    for kind in ["pose", "landmarks"] {
+    let heading = !stats.heading_nees.is_empty();
+    let kinds: &[&str] = if heading {
+        &["pose", "landmarks", "heading"]
+    } else {
+        &["pose", "landmarks"]
+    };
+    for kind in kinds {
         style(p(&format!("anees/{kind}/anees")), "ANEES", color, 2.0)?;
         style(
             p(&format!("anees/{kind}/upper_bound")),
@@ -46,6 +53,7 @@ pub fn log_montecarlo(
     }
     let (pl, pu) = crate::stats::anees_bounds(3, runs, crate::montecarlo::CONFIDENCE);
     let (ll, lu) = crate::stats::anees_bounds(2, runs, crate::montecarlo::CONFIDENCE);
+    let (hl, hu) = crate::stats::anees_bounds(1, runs, crate::montecarlo::CONFIDENCE);
     for (k, e) in stats.position_error.iter().enumerate() {
         rec.set_time_sequence("step", k as i64);
         if e.count() > 0 {
@@ -59,10 +67,14 @@ pub fn log_montecarlo(
                 &Scalars::single(e.mean() - e.std()),
             )?;
         }
-        for (kind, m, lo, hi) in [
+        let mut series = vec![
             ("pose", &stats.pose_nees[k], pl, pu),
             ("landmarks", &stats.landmark_nees[k], ll, lu),
-        ] {
+        ];
+        if let Some(h) = stats.heading_nees.get(k) {
+            series.push(("heading", h, hl, hu));
+        }
+        for (kind, m, lo, hi) in series {
             if m.count() == runs && runs > 0 {
                 rec.log(
                     p(&format!("anees/{kind}/anees")),
