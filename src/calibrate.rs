@@ -237,7 +237,7 @@ pub fn calibrate(
         let odo = odometry_residuals(source);
         match &config.dataset {
             Some(d) if d.kind == DatasetKind::Mrclam => {
-                fits.extend(fit_mrclam_odometry(source, &odo, d, robust, reload)?);
+                fits.extend(fit_mrclam_odometry(&odo, d, robust, reload)?);
             }
             _ => {
                 const KEYS: [(&str, &str); 3] = [
@@ -267,9 +267,11 @@ fn covariances(source: &Source) -> HashMap<usize, Matrix3<f64>> {
         .collect()
 }
 
+/// One odometry step: its residual `e` and its covariance's parts `(A, B, F)`.
+type OdometryPart = (Vector3<f64>, Matrix3<f64>, Matrix3<f64>, Matrix3<f64>);
+
 /// `(σ_v, σ_ω)` of MRCLAM's odometry by maximum likelihood over `Σₖ = σ_v² Aₖ + σ_ω² Bₖ + F`.
 fn fit_mrclam_odometry(
-    source: &Source,
     odo: &[(usize, Vector3<f64>)],
     d: &crate::config::DatasetConfig,
     robust: bool,
@@ -279,8 +281,7 @@ fn fit_mrclam_odometry(
     let s11 = covariances(&reload(1.0, 1.0)?);
     let s21 = covariances(&reload(2.0, 1.0)?);
     let s12 = covariances(&reload(1.0, 2.0)?);
-    let _ = source;
-    let mut parts: Vec<(Vector3<f64>, Matrix3<f64>, Matrix3<f64>, Matrix3<f64>)> = Vec::new();
+    let mut parts: Vec<OdometryPart> = Vec::new();
     for (k, e) in odo {
         let (Some(a11), Some(a21), Some(a12)) = (s11.get(k), s21.get(k), s12.get(k)) else {
             continue;
@@ -302,7 +303,7 @@ fn fit_mrclam_odometry(
     let gate = chi2_quantile(GATE, 3.0);
     let kappa = truncation(3.0, gate);
     // The log-likelihood (up to a constant) over the parts kept, as a function of ln σ.
-    let loglik = |p: &[(Vector3<f64>, Matrix3<f64>, Matrix3<f64>, Matrix3<f64>)], x: [f64; 2]| {
+    let loglik = |p: &[OdometryPart], x: [f64; 2]| {
         let (v2, w2) = ((2.0 * x[0]).exp(), (2.0 * x[1]).exp());
         let mut sum = 0.0;
         for (e, a, b, f) in p {

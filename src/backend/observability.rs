@@ -88,7 +88,7 @@ pub fn observability(
     let h = normal_equations_fej(states, factors, &ordering, points).to_dense();
     let h = 0.5 * (&h + h.transpose());
     let lambda_max = SymmetricEigen::new(h).eigenvalues.max();
-    if !(lambda_max > 0.0) {
+    if lambda_max.is_nan() || lambda_max <= 0.0 {
         return None;
     }
     // ‖n‖² over every state of the system, each generator at the solver's Jacobian point.
