@@ -11,8 +11,9 @@ use rerun::blueprint::{
 /// [`super::log_properties`]).
 pub const CONFIG_ENTITY: &str = "/config";
 
-/// Blueprint of a single-variant recording: the map, the curves and the log.
-pub fn variant_blueprint() -> Blueprint {
+/// Blueprint of a single-variant recording: the map, the curves and the log; with
+/// `observability`, a plot of the information along the unobservable directions too.
+pub fn variant_blueprint(observability: bool) -> Blueprint {
     let map = Spatial2DView::new("map")
         .with_origin("/")
         .with_contents(["+ /world/**"]);
@@ -36,15 +37,21 @@ pub fn variant_blueprint() -> Blueprint {
             .into(),
     ])
     .into();
-    let side: ContainerLike = Vertical::new([
+    let mut views: Vec<ContainerLike> = vec![
         position.into(),
         heading.into(),
         residual.into(),
         chi2.into(),
-        time.into(),
-        log,
-    ])
-    .into();
+    ];
+    if observability {
+        views.push(
+            TimeSeriesView::new("information along unobservable directions / λ_max")
+                .with_origin("/metrics/observability")
+                .into(),
+        );
+    }
+    views.extend([time.into(), log]);
+    let side: ContainerLike = Vertical::new(views).into();
     Blueprint::new(Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]))
         .with_auto_views(false)
         .with_auto_layout(false)
@@ -111,7 +118,9 @@ pub fn montecarlo_blueprint_with(variants: &[String], landmarks: &[bool]) -> Blu
                 .with_origin(format!("/{v}/position_error"));
             let pose = TimeSeriesView::new(format!("{v}: pose ANEES"))
                 .with_origin(format!("/{v}/anees/pose"));
-            let mut views: Vec<ContainerLike> = vec![err.into(), pose.into()];
+            let heading = TimeSeriesView::new(format!("{v}: heading ANEES"))
+                .with_origin(format!("/{v}/anees/heading"));
+            let mut views: Vec<ContainerLike> = vec![err.into(), pose.into(), heading.into()];
             if landmarks.get(i).copied().unwrap_or(true) {
                 views.push(
                     TimeSeriesView::new(format!("{v}: landmark ANEES"))
