@@ -81,7 +81,10 @@ fn populated() -> Config {
             sigma_v: 1.0,
             sigma_omega: 1.0,
         }),
-        metrics: MetricsConfig { rpe_delta: 1 },
+        metrics: MetricsConfig {
+            rpe_delta: 1,
+            observability: true,
+        },
         output: OutputConfig {
             dir: Some("runs".into()),
         },
