@@ -1022,3 +1022,57 @@ fn the_readme_synopses_list_exactly_the_flags_of_help() {
         }
     }
 }
+
+#[test]
+fn set_overrides_a_key_for_one_run_and_is_validated_like_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "run",
+            "experiments/seed.toml",
+            "--variant",
+            "window_prior",
+            "--steps",
+            "30",
+            "--no-record",
+            "--no-timing",
+            "--quiet",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        (swslam(&args), out)
+    };
+    let (o, plain) = run("plain", &[]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let (o, w5) = run("w5", &["--set", "backend.window=5"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let read = |d: &Path| std::fs::read_to_string(d.join("summary.csv")).unwrap();
+    // A window of 5 poses solves a different problem from the file's 20.
+    assert_ne!(
+        summary_cell(&read(&plain), "window_prior", "online_position_rmse_m"),
+        summary_cell(&read(&w5), "window_prior", "online_position_rmse_m")
+    );
+    // The same value as the file's gives the file's result, bit for bit.
+    let (o, w20) = run("w20", &["--set", "backend.window=20"]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert_eq!(read(&plain), read(&w20));
+    let json = std::fs::read_to_string(w5.join("run.json")).unwrap();
+    assert!(json.contains("backend.window=5"), "{json}");
+
+    for (set, needle) in [
+        ("backend.windoww=5", "backend.windoww"),
+        ("backend.window=1", "backend.window"),
+        ("backend.window", "expected KEY=VALUE"),
+    ] {
+        let (o, out) = run("bad", &["--set", set]);
+        assert_eq!(o.status.code(), Some(2), "{set}: {}", common::stderr(&o));
+        assert!(
+            common::stderr(&o).contains(needle),
+            "{set}: {}",
+            common::stderr(&o)
+        );
+        assert!(!out.exists(), "{set} left {} behind", out.display());
+    }
+}

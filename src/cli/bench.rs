@@ -1,7 +1,7 @@
 //! `swslam bench`: per-step wall time of a variant, across window sizes, and the cost of
 //! writing a recording.
 
-use super::ExperimentArgs;
+use super::{ExperimentArgs, SetArgs};
 use crate::bench as b;
 use crate::error::{Error, Result};
 use crate::output::interrupt::{self, Temporary};
@@ -13,6 +13,8 @@ use std::path::PathBuf;
 pub struct BenchArgs {
     #[command(flatten)]
     experiment: ExperimentArgs,
+    #[command(flatten)]
+    set: SetArgs,
     /// Variant to time.
     #[arg(long, default_value = "window_prior")]
     variant: String,
@@ -32,7 +34,7 @@ pub struct BenchArgs {
 }
 
 pub fn bench(args: BenchArgs) -> Result<()> {
-    let mut e = args.experiment.load()?;
+    let mut e = args.experiment.load_with(&args.set)?;
     let v = e.variant(&args.variant)?;
     if args.windows.iter().any(|&w| w < 2) {
         return Err(Error::Usage(

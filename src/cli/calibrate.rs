@@ -1,55 +1,24 @@
 //! `swslam calibrate`: the experiment's noise parameters fitted to the residuals at the
 //! true states ([`crate::calibrate`]), printed as TOML to paste into the experiment.
 
-use super::ExperimentArgs;
-use crate::config::{parse_value, Experiment, Set};
+use super::{ExperimentArgs, SetArgs};
 use crate::error::{Error, Result};
 
 #[derive(Debug, clap::Args)]
 pub struct CalibrateArgs {
     #[command(flatten)]
     experiment: ExperimentArgs,
-    /// Override a key of the experiment, `KEY=VALUE` (e.g. `dataset.robot=3`); repeat for
-    /// several.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    set: Vec<String>,
+    #[command(flatten)]
+    set: SetArgs,
     /// Fit each σ on the residuals inside the 99.9 % χ² gate of the previous fit, corrected
     /// for the truncation: real data's gross outliers then do not inflate it.
     #[arg(long)]
     robust: bool,
 }
 
-/// `KEY=VALUE` as an override.
-fn parse_set(text: &str) -> Result<Set> {
-    match text.split_once('=') {
-        Some((key, value)) if !key.trim().is_empty() => {
-            Ok((key.trim().to_string(), parse_value(value)))
-        }
-        _ => Err(Error::Usage(format!(
-            "--set {text}: expected KEY=VALUE, e.g. --set dataset.robot=3"
-        ))),
-    }
-}
-
 pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     let path = &args.experiment.experiment;
-    let text = std::fs::read_to_string(path).map_err(|source| Error::Read {
-        path: path.clone(),
-        source,
-    })?;
-    let sets = args
-        .set
-        .iter()
-        .map(|s| parse_set(s))
-        .collect::<Result<Vec<_>>>()?;
-    let mut e = Experiment::with_overrides(path, &text, &sets)?;
-    if let Some(seed) = args.experiment.seed {
-        e.config.seed = seed;
-    }
-    if let Some(steps) = args.experiment.steps {
-        e.config.motion.steps = steps;
-    }
-    e.validate()?;
+    let mut e = args.experiment.load_with(&args.set)?;
     let (source, _) = crate::runner::load_source(&mut e, false)?;
     let config = e.config.clone();
     let mut reload = |sigma_v: f64, sigma_omega: f64| -> Result<crate::step::Source> {
@@ -70,8 +39,8 @@ pub fn calibrate(args: CalibrateArgs) -> Result<()> {
     println!(
         "# swslam calibrate {}{}{}: maximum-likelihood noise at the true states ({what}, {} steps{})",
         path.display(),
-        if sets.is_empty() { "" } else { " --set " },
-        args.set.join(" --set "),
+        if args.set.set.is_empty() { "" } else { " --set " },
+        args.set.set.join(" --set "),
         source.steps.len(),
         if args.robust {
             "; robust: residuals outside the 99.9 % gate left out"

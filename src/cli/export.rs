@@ -1,7 +1,7 @@
 //! `swslam export`: a run's trajectories as TUM files (for evo), or its whole measurement
 //! graph as g2o with the front-end's estimates as initial values.
 
-use super::{ExperimentArgs, OutputArgs};
+use super::{ExperimentArgs, OutputArgs, SetArgs};
 use crate::error::{Error, Result};
 use crate::export::{write_g2o, write_tum};
 use crate::graph::Graph;
@@ -24,6 +24,8 @@ pub struct ExportArgs {
     #[command(flatten)]
     experiment: ExperimentArgs,
     #[command(flatten)]
+    set: SetArgs,
+    #[command(flatten)]
     output: OutputArgs,
     /// Variant whose estimates to write (TUM).
     #[arg(long)]
@@ -33,7 +35,7 @@ pub struct ExportArgs {
 }
 
 pub fn export(args: ExportArgs) -> Result<()> {
-    let mut e = args.experiment.load()?;
+    let mut e = args.experiment.load_with(&args.set)?;
     let dir = args.output.dir(&e);
     let force = args.output.force;
     // The files to write and their bytes, all computed before anything is written.

@@ -1,6 +1,6 @@
 //! The command line: one module per subcommand over the library. Flags are parsed by clap
 //! into plain arguments, and an experiment's command-line overrides (`--seed`, `--steps`)
-//! are applied and re-validated in one place, [`ExperimentArgs::load`], which also refuses
+//! are applied and re-validated in one place, [`ExperimentArgs::load_with`], which also refuses
 //! a run that cannot fit in memory.
 
 mod bench;
@@ -72,11 +72,48 @@ pub struct ExperimentArgs {
     pub steps: Option<usize>,
 }
 
+/// `--set KEY=VALUE` overrides of single keys (a sweep has its own `--set`, of lists).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct SetArgs {
+    /// Override a key of the experiment file, `KEY=VALUE` (e.g. `dataset.robot=3`,
+    /// `backend.window=10`, `variants.define.w5.window=5`); repeat for several. The value is
+    /// TOML and the result is validated like the file.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+impl SetArgs {
+    /// The overrides, each `KEY=VALUE` split and its value parsed as TOML.
+    pub fn parse(&self) -> Result<Vec<crate::config::Set>> {
+        self.set
+            .iter()
+            .map(|text| match text.split_once('=') {
+                Some((key, value)) if !key.trim().is_empty() => {
+                    Ok((key.trim().to_string(), crate::config::parse_value(value)))
+                }
+                _ => Err(Error::Usage(format!(
+                    "--set {text}: expected KEY=VALUE, e.g. --set dataset.robot=3"
+                ))),
+            })
+            .collect()
+    }
+}
+
 impl ExperimentArgs {
-    /// Loads the experiment with the overrides applied, validated again, and refused if
-    /// one run of it cannot fit in memory.
-    pub fn load(&self) -> Result<Experiment> {
-        let mut e = Experiment::load(&self.experiment)?;
+    /// Loads the experiment with the overrides applied (`--set` written into the file's
+    /// TOML first, then `--seed` and `--steps`), validated again, and refused if one run of
+    /// it cannot fit in memory.
+    pub fn load_with(&self, set: &SetArgs) -> Result<Experiment> {
+        let sets = set.parse()?;
+        let mut e = if sets.is_empty() {
+            Experiment::load(&self.experiment)?
+        } else {
+            let text = std::fs::read_to_string(&self.experiment).map_err(|source| Error::Read {
+                path: self.experiment.clone(),
+                source,
+            })?;
+            Experiment::with_overrides(&self.experiment, &text, &sets)?
+        };
         if let Some(seed) = self.seed {
             e.config.seed = seed;
         }

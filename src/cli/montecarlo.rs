@@ -1,7 +1,7 @@
 //! `swslam montecarlo`: every variant over many seeds, in parallel; per-run and per-variant
 //! CSVs, the ANEES curves against their bounds in `montecarlo.rrd`, and `run.json`.
 
-use super::{at_least_one, ExperimentArgs, OutputArgs, RunFlags};
+use super::{at_least_one, ExperimentArgs, OutputArgs, RunFlags, SetArgs};
 use crate::error::{Error, Result};
 use crate::montecarlo as mc;
 use crate::output::{
@@ -16,6 +16,8 @@ pub struct MontecarloArgs {
     #[command(flatten)]
     experiment: ExperimentArgs,
     #[command(flatten)]
+    set: SetArgs,
+    #[command(flatten)]
     output: OutputArgs,
     #[command(flatten)]
     flags: RunFlags,
@@ -28,7 +30,7 @@ pub struct MontecarloArgs {
 }
 
 pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
-    let e = args.experiment.load()?;
+    let e = args.experiment.load_with(&args.set)?;
     if e.config.dataset.is_some() {
         return Err(Error::Usage(
             "montecarlo draws new noise per seed; a dataset experiment has one draw (use run or ablate)".into(),

@@ -1,7 +1,7 @@
 //! `swslam run` and `swslam ablate`: variants over one source, each written as a recording,
 //! with `summary.csv` and `run.json`; `ablate` adds the side-by-side `compare.rrd`.
 
-use super::{ExperimentArgs, OutputArgs, RecordArgs, RunFlags};
+use super::{ExperimentArgs, OutputArgs, RecordArgs, RunFlags, SetArgs};
 use crate::config::{Experiment, Mode, Variant};
 use crate::error::{Error, Result};
 use crate::metrics::RunSummary;
@@ -18,6 +18,8 @@ use indicatif::ProgressBar;
 pub struct RunArgs {
     #[command(flatten)]
     experiment: ExperimentArgs,
+    #[command(flatten)]
+    set: SetArgs,
     #[command(flatten)]
     output: OutputArgs,
     #[command(flatten)]
@@ -38,6 +40,8 @@ pub struct AblateArgs {
     #[command(flatten)]
     experiment: ExperimentArgs,
     #[command(flatten)]
+    set: SetArgs,
+    #[command(flatten)]
     output: OutputArgs,
     #[command(flatten)]
     flags: RunFlags,
@@ -49,7 +53,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     if let Some(url) = &args.connect {
         record::parse_connect_url(url)?;
     }
-    let e = args.experiment.load()?;
+    let e = args.experiment.load_with(&args.set)?;
     let variants = match &args.variant {
         Some(name) => vec![e.variant(name).map_err(|_| {
             Error::Usage(format!(
@@ -72,7 +76,7 @@ pub fn run(args: RunArgs) -> Result<()> {
 }
 
 pub fn ablate(args: AblateArgs) -> Result<()> {
-    let e = args.experiment.load()?;
+    let e = args.experiment.load_with(&args.set)?;
     let variants = e.variants()?;
     let job = Job {
         experiment: &e,
