@@ -311,6 +311,36 @@ pub fn summary_csv(rows: &[SummaryRow], timing: bool) -> String {
 /// Prints the summary as an aligned table on stdout, numbers rounded, undefined metrics as
 /// [`UNDEFINED`]; without `timing`, no timing columns.
 pub fn print_summary(rows: &[SummaryRow], timing: bool) {
+    let (headers, cells) = summary_cells(rows, timing);
+    print_rows(&headers, &cells);
+}
+
+/// The printed summary as a markdown table (the recordings' `summary` document).
+pub fn summary_markdown(rows: &[SummaryRow], timing: bool) -> String {
+    let (mut headers, mut cells) = summary_cells(rows, timing);
+    if let [one] = cells.as_slice() {
+        // One variant: a metric per line reads better than one wide row.
+        cells = headers
+            .iter()
+            .zip(one)
+            .map(|(h, v)| vec![h.clone(), v.clone()])
+            .collect();
+        headers = vec!["metric".into(), "value".into()];
+    }
+    let line = |cells: &[String]| format!("| {} |\n", cells.join(" | "));
+    let mut text = line(&headers);
+    let rule: Vec<String> = (0..headers.len())
+        .map(|i| if i == 0 { ":--" } else { "--:" }.to_string())
+        .collect();
+    text += &line(&rule);
+    for r in &cells {
+        text += &line(r);
+    }
+    text
+}
+
+/// The printed summary's headers and cells, numbers rounded.
+fn summary_cells(rows: &[SummaryRow], timing: bool) -> (Vec<String>, Vec<Vec<String>>) {
     let shown: Vec<&Column> = columns(timing).filter(|c| c.0.is_some()).collect();
     let headers: Vec<String> = shown.iter().filter_map(|c| c.0).map(String::from).collect();
     let cells: Vec<Vec<String>> = rows
@@ -330,7 +360,7 @@ pub fn print_summary(rows: &[SummaryRow], timing: bool) {
                 .collect()
         })
         .collect();
-    print_rows(&headers, &cells);
+    (headers, cells)
 }
 
 /// Prints rows under headers, the first column left-aligned and the others right-aligned.

@@ -72,7 +72,6 @@ pub fn merge(args: MergeArgs) -> Result<()> {
         .map(|r| SweepRow {
             values: &plan.points[r.point].values,
             variant: &r.variant,
-            variant_index: variants.iter().position(|v| v == &r.variant).unwrap_or(0),
             stats: &r.stats,
         })
         .collect();

@@ -117,7 +117,7 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
         record::log_montecarlo(
             &rec.stream,
             &labels[i],
-            record::variant_color(i),
+            record::variant_color(&labels[i]),
             &mc::step_stats(records),
             runs,
         )

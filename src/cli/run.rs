@@ -6,8 +6,8 @@ use crate::config::{Experiment, Mode, Variant};
 use crate::error::{Error, Result};
 use crate::metrics::RunSummary;
 use crate::output::{
-    check_free, describe_recording, print_summary, summary_csv, NeesSteps, OutputSet, RunInfo,
-    SummaryRow, RUN_JSON,
+    check_free, describe_recording, print_summary, summary_csv, summary_markdown, NeesSteps,
+    OutputSet, RunInfo, SummaryRow, RUN_JSON,
 };
 use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
 use crate::runner::{try_run_variant, Observer};
@@ -184,7 +184,7 @@ impl Job<'_> {
         };
 
         let mut summaries = Vec::new();
-        for (i, v) in variants.iter().enumerate() {
+        for v in variants {
             bar.set_prefix(v.name.clone());
             if !recording {
                 let mut observer = Progress {
@@ -217,10 +217,11 @@ impl Job<'_> {
                 targets.push(Target {
                     stream: c.stream.clone(),
                     prefix: format!("{}/", v.name),
-                    series: Some((v.name.clone(), record::variant_color(i))),
+                    series: Some((v.name.clone(), record::variant_color(&v.name))),
                 });
             }
-            let mut recorder = Recorder::new(targets, !self.flags.no_timing, cadence);
+            let mut recorder = Recorder::new(targets, !self.flags.no_timing, cadence)
+                .with_estimate_color(record::variant_color(&v.name));
             recorder.log_static(&sim.landmarks);
             recorder.log_notes(&notes);
             let mut observer = Progress {
@@ -238,11 +239,22 @@ impl Job<'_> {
                 });
             }
             drop(recorder);
+            let row = SummaryRow::new(summary, nees);
+            let table = summary_markdown(std::slice::from_ref(&row), !self.flags.no_timing);
+            record::log_summary_table(&rec.stream, &table).map_err(|err| Error::Record {
+                path: out.destination(&name),
+                message: err.to_string(),
+            })?;
             rec.finish()?;
-            summaries.push(SummaryRow::new(summary, nees));
+            summaries.push(row);
         }
         bar.finish_and_clear();
         if let Some(c) = comparison {
+            let table = summary_markdown(&summaries, !self.flags.no_timing);
+            record::log_summary_table(&c.stream, &table).map_err(|err| Error::Record {
+                path: out.destination(COMPARE),
+                message: err.to_string(),
+            })?;
             c.finish()?;
         }
         for r in &summaries {

@@ -5,7 +5,7 @@
 use super::columns::{
     covariances, row_major, xy, Arrows, BlockChunk, Entity, Lines, Points, Series, Strips, Time,
 };
-use super::{COVARIANCE, ESTIMATE, MAP, MAP_COVARIANCE, OBSERVATION, TRACKED, TRUTH, WINDOW};
+use super::{COVARIANCE, MAP, MAP_COVARIANCE, OBSERVATION, TRACKED, TRUTH, WINDOW};
 use crate::estimator::{Event, Snapshot};
 use crate::metrics::StepMetrics;
 use nalgebra::{Matrix2, SymmetricEigen};
@@ -79,17 +79,18 @@ pub(super) struct Block {
 
 impl Block {
     /// The map entities of one step (trajectories are added by [`Recorder::log_step`]).
-    /// Sizes (radii, arrow lengths) are in metres times `scale`, the scene's size.
-    pub(super) fn world(&mut self, t: Time, s: &Snapshot, scale: f64) {
+    /// Sizes (radii, arrow lengths) are in metres times `scale`, the scene's size; the
+    /// estimate is drawn in `estimate`.
+    pub(super) fn world(&mut self, t: Time, s: &Snapshot, scale: f64, estimate: [u8; 4]) {
         let r = |radius: f32| radius * scale as f32;
         if let Some(truth) = &s.truth {
             self.truth_pose
                 .row(t)
-                .poses(std::iter::once(truth), 0.6 * scale, TRUTH, r(0.04));
+                .poses(std::iter::once(truth), 0.6 * scale, TRUTH, r(0.025));
         }
         let est = &s.estimate;
         let row = self.estimate_pose.row(t);
-        row.poses(std::iter::once(est), 0.6 * scale, ESTIMATE, r(0.05));
+        row.poses(std::iter::once(est), 0.6 * scale, estimate, r(0.06));
         row.pose.push([est.x, est.y, est.theta]);
         // Empty when there is none.
         row.covariance.push(s.covariance.iter().flat_map(row_major));
@@ -108,7 +109,7 @@ impl Block {
                 ellipse_points(&e.pose.translation(), &c)
             }),
             COVARIANCE,
-            r(0.012),
+            r(0.02),
         );
 
         let wl = &s.window_landmarks;
@@ -126,7 +127,7 @@ impl Block {
             wl.iter()
                 .filter_map(|l| ellipse_points(&l.position, l.covariance.as_ref()?)),
             COVARIANCE,
-            r(0.01),
+            r(0.016),
         );
 
         if let Some(map) = &s.map_landmarks {
@@ -139,16 +140,17 @@ impl Block {
                 map.iter()
                     .filter_map(|l| ellipse_points(&l.position, l.covariance.as_ref()?)),
                 MAP_COVARIANCE,
-                r(0.008),
+                r(0.012),
             );
         }
 
+        // IDs on hover only: shown, the labels covered the robot.
         let row = self.tracked.row(t);
         row.labelled(
             s.tracked.iter().map(|(id, l)| (*id, l)),
             TRACKED,
-            r(0.14),
-            true,
+            r(0.1),
+            false,
         );
         row.draw_order.one(25.0f32);
 

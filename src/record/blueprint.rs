@@ -3,17 +3,41 @@
 use super::sweep::{path, plots, SweptKey, XAxis, HEADLINE};
 use rerun::blueprint::components::PanelState;
 use rerun::blueprint::{
-    Blueprint, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView, Tabs,
-    TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
+    Blueprint, BlueprintPanel, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView,
+    Tabs, TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 
 /// The entity of the resolved configuration, a markdown document (see
 /// [`super::log_properties`]).
 pub const CONFIG_ENTITY: &str = "/config";
 
+/// The entity of the run's summary table, a markdown document (see
+/// [`super::log_summary_table`]).
+pub const SUMMARY_ENTITY: &str = "/summary";
+
+/// The summary and the configuration, as tabs.
+fn documents() -> [ContainerLike; 2] {
+    [
+        TextDocumentView::new("summary")
+            .with_origin(SUMMARY_ENTITY)
+            .into(),
+        TextDocumentView::new("configuration")
+            .with_origin(CONFIG_ENTITY)
+            .into(),
+    ]
+}
+
+/// The side panels start collapsed, leaving the views the room (the viewer's buttons open
+/// them).
+fn collapsed(blueprint: Blueprint) -> Blueprint {
+    blueprint
+        .with_blueprint_panel(BlueprintPanel::from_state(PanelState::Collapsed))
+        .with_selection_panel(SelectionPanel::from_state(PanelState::Collapsed))
+}
+
 /// Blueprint of a single-variant recording: the map, the curves and the log.
 pub fn variant_blueprint() -> Blueprint {
-    let map = Spatial2DView::new("map")
+    let map = Spatial2DView::new("map: truth grey (thin), estimate coloured, window orange")
         .with_origin("/")
         .with_contents(["+ /world/**"]);
     // Metres and radians on axes of their own.
@@ -29,11 +53,11 @@ pub fn variant_blueprint() -> Blueprint {
         "+ /metrics/cost",
     ]);
     let time = TimeSeriesView::new("time [ms]").with_origin("/metrics/time");
+    let [summary, configuration] = documents();
     let log: ContainerLike = Tabs::new([
         TextLogView::new("log").with_origin("/log").into(),
-        TextDocumentView::new("configuration")
-            .with_origin(CONFIG_ENTITY)
-            .into(),
+        summary,
+        configuration,
     ])
     .into();
     let side: ContainerLike = Vertical::new([
@@ -45,10 +69,12 @@ pub fn variant_blueprint() -> Blueprint {
         log,
     ])
     .into();
-    Blueprint::new(Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]))
-        .with_auto_views(false)
-        .with_auto_layout(false)
-        .with_time_panel(TimePanel::new().with_timeline("step"))
+    collapsed(Blueprint::new(
+        Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]),
+    ))
+    .with_auto_views(false)
+    .with_auto_layout(false)
+    .with_time_panel(TimePanel::new().with_timeline("step"))
 }
 
 /// Blueprint of a comparison: the variants' maps side by side above overlaid curves.
@@ -56,7 +82,7 @@ pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
     let maps: Vec<ContainerLike> = variants
         .iter()
         .map(|v| {
-            Spatial2DView::new(v.as_str())
+            Spatial2DView::new(format!("{v}: truth grey, estimate in the variant's colour"))
                 .with_origin(format!("/{v}"))
                 .with_contents(["+ $origin/world/**"])
                 .into()
@@ -81,15 +107,15 @@ pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
         // Not the residual norms: each variant's is of its own problem (the batch's whole
         // graph, a window's few poses), so overlaying them compares nothing.
         overlay("step time [ms]", "metrics/time/step_ms"),
-        TextDocumentView::new("configuration")
-            .with_origin(CONFIG_ENTITY)
-            .into(),
+        Tabs::new(documents()).into(),
     ])
     .into();
-    Blueprint::new(Vertical::new([maps, curves]).with_row_shares(vec![3.0, 1.2]))
-        .with_auto_views(false)
-        .with_auto_layout(false)
-        .with_time_panel(TimePanel::new().with_timeline("step"))
+    collapsed(Blueprint::new(
+        Vertical::new([maps, curves]).with_row_shares(vec![3.0, 1.2]),
+    ))
+    .with_auto_views(false)
+    .with_auto_layout(false)
+    .with_time_panel(TimePanel::new().with_timeline("step"))
 }
 
 /// Blueprint of `montecarlo.rrd`: per variant, side by side, the mean ± std position error

@@ -42,7 +42,7 @@ pub use blueprint::{
     variant_blueprint,
 };
 pub use montecarlo::log_montecarlo;
-pub use recorder::{Cadence, Recorder, Target};
+pub use recorder::{log_summary_table, Cadence, Recorder, Target};
 pub use stream::{
     log_properties, parse_connect_url, reachable_viewer, OpenOptions, Recording,
     DEFAULT_CONNECT_URL,
@@ -51,29 +51,70 @@ pub use sweep::{log_sweep, SweepRow, SweptKey};
 
 use rerun::Color;
 
-/// Colours by role.
-pub(crate) const TRUTH: [u8; 4] = [90, 90, 90, 255];
+/// Colours by role. Truth is light grey and drawn thin, the estimate in its variant's
+/// colour and thicker, so the two tell apart on the viewer's dark background.
+pub(crate) const TRUTH: [u8; 4] = [190, 190, 190, 255];
 pub(crate) const ESTIMATE: [u8; 4] = [30, 120, 230, 255];
 pub(crate) const WINDOW: [u8; 4] = [240, 140, 20, 255];
-pub(crate) const TRACKED: [u8; 4] = [220, 40, 60, 255];
+pub(crate) const TRACKED: [u8; 4] = [220, 40, 60, 200];
 pub(crate) const OBSERVATION: [u8; 4] = [40, 170, 90, 150];
-pub(crate) const COVARIANCE: [u8; 4] = [200, 60, 200, 220];
+pub(crate) const COVARIANCE: [u8; 4] = [230, 90, 230, 255];
 /// A map-keeping window's landmarks outside the window, and their ellipses.
 pub(crate) const MAP: [u8; 4] = [120, 80, 200, 255];
-pub(crate) const MAP_COVARIANCE: [u8; 4] = [120, 80, 200, 150];
+pub(crate) const MAP_COVARIANCE: [u8; 4] = [150, 110, 230, 200];
 
-/// A colour per variant in comparisons.
-pub fn variant_color(index: usize) -> Color {
-    const PALETTE: [(u8, u8, u8); 8] = [
-        (214, 39, 40),
-        (31, 119, 180),
-        (255, 127, 14),
-        (44, 160, 44),
-        (148, 103, 189),
-        (140, 86, 75),
-        (227, 119, 194),
-        (23, 190, 207),
+/// The variants' palette: red, blue, orange, green, purple, brown, pink, cyan.
+const PALETTE: [(u8, u8, u8); 8] = [
+    (214, 39, 40),
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (23, 190, 207),
+];
+
+/// A variant's colour, the same in every view and every recording: fixed for the built-in
+/// variants' names (`frontend_only` red, `full_batch` blue, `window_no_prior` orange,
+/// `window_prior` green, `window_map` purple, `window_prior_nofej` brown,
+/// `window_map_nofej` pink); any other name picks a palette entry by a hash of the name,
+/// so it keeps its colour whatever the list it is in.
+pub fn variant_color(name: &str) -> Color {
+    const BUILTIN: [&str; 7] = [
+        "frontend_only",
+        "full_batch",
+        "window_no_prior",
+        "window_prior",
+        "window_map",
+        "window_prior_nofej",
+        "window_map_nofej",
     ];
-    let (r, g, b) = PALETTE[index % PALETTE.len()];
+    let index = BUILTIN.iter().position(|b| *b == name).unwrap_or_else(|| {
+        // FNV-1a: stable across runs and platforms.
+        let hash = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+        });
+        (hash % PALETTE.len() as u64) as usize
+    });
+    let (r, g, b) = PALETTE[index];
     Color::from_rgb(r, g, b)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::variant_color;
+
+    #[test]
+    fn a_variant_has_its_colour_by_name_not_by_place() {
+        assert_eq!(
+            variant_color("frontend_only"),
+            rerun::Color::from_rgb(214, 39, 40)
+        );
+        assert_eq!(
+            variant_color("window_map"),
+            rerun::Color::from_rgb(148, 103, 189)
+        );
+        assert_eq!(variant_color("mine"), variant_color("mine"));
+    }
 }

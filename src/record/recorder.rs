@@ -124,6 +124,8 @@ pub struct Recorder {
     cadence: Cadence,
     truth_path: Path2,
     estimate_path: Path2,
+    /// The estimate's colour: its variant's in every recording of an experiment.
+    estimate: [u8; 4],
     /// The per-step entities of the steps since the last block was sent.
     block: Block,
     /// Size of the scene: markers and lines are drawn this many times their size in a
@@ -144,11 +146,19 @@ impl Recorder {
             cadence,
             truth_path: Path2::default(),
             estimate_path: Path2::default(),
+            estimate: ESTIMATE,
             block: Block::default(),
             scale: 1.0,
             last: None,
             errors: Vec::new(),
         }
+    }
+
+    /// Draws the estimate (pose, trajectory) in `color` instead of the default blue: the
+    /// variant's colour, as its curves have in comparisons.
+    pub fn with_estimate_color(mut self, color: Color) -> Self {
+        self.estimate = color.to_array();
+        self
     }
 
     fn each(&mut self, f: impl Fn(&RecordingStream, &str) -> rerun::RecordingStreamResult<()>) {
@@ -246,11 +256,13 @@ impl Recorder {
         let chunk_ends = (step + 1).is_multiple_of(TRAJECTORY_CHUNK);
         let scale = self.scale as f32;
         let trajectories = &mut self.block.trajectories;
-        for (name, color, path, point) in [
-            ("truth", TRUTH, &mut self.truth_path, s.truth),
+        // Truth thin and grey, the estimate coloured and thicker.
+        for (name, color, width, path, point) in [
+            ("truth", TRUTH, 0.012, &mut self.truth_path, s.truth),
             (
                 "estimate",
-                ESTIMATE,
+                self.estimate,
+                0.03,
                 &mut self.estimate_path,
                 Some(s.estimate),
             ),
@@ -259,7 +271,7 @@ impl Recorder {
                 trajectories.entry((name, chunk)).or_default().row(t).row(
                     [points],
                     color,
-                    0.02 * scale,
+                    width * scale,
                 );
             };
             if let Some(finished) = point.and_then(|p| path.push(step, xy(&p.translation()))) {
@@ -270,7 +282,7 @@ impl Recorder {
             }
         }
         if full {
-            self.block.world(t, s, self.scale);
+            self.block.world(t, s, self.scale, self.estimate);
             self.block.metrics(t, s, m, self.timing);
         }
         self.block.events(t, s);
@@ -368,6 +380,18 @@ impl Recorder {
             )
         });
     }
+}
+
+/// Logs a run's summary table (markdown) as the static document at
+/// [`super::blueprint::SUMMARY_ENTITY`], shown in a tab beside the configuration.
+pub fn log_summary_table(
+    rec: &RecordingStream,
+    markdown: &str,
+) -> rerun::RecordingStreamResult<()> {
+    rec.log_static(
+        super::blueprint::SUMMARY_ENTITY.trim_start_matches('/'),
+        &rerun::TextDocument::from_markdown(format!("# Summary\n\n{markdown}")),
+    )
 }
 
 impl Drop for Recorder {

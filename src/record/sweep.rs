@@ -26,13 +26,12 @@ pub struct SweptKey<'a> {
     pub values: &'a [Value],
 }
 
-/// One merged row: a grid point (one value per swept key), a variant (its index picks the
+/// One merged row: a grid point (one value per swept key), a variant (its name picks the
 /// colour) and its aggregate.
 #[derive(Debug, Clone, Copy)]
 pub struct SweepRow<'a> {
     pub values: &'a [Value],
     pub variant: &'a str,
-    pub variant_index: usize,
     pub stats: &'a Aggregate,
 }
 
@@ -190,7 +189,7 @@ pub fn log_sweep(
             values.push(("landmark_anees".into(), "anees", row.stats.landmarks.anees));
             for (plot, tail, _) in &values {
                 if styled.insert(leaf(plot, tail)) {
-                    let color = super::variant_color(row.variant_index);
+                    let color = super::variant_color(row.variant);
                     rec.log_static(
                         leaf(plot, tail),
                         &SeriesLines::new()

@@ -159,7 +159,7 @@ fn write_recording(
         record::log_montecarlo(
             &rec.stream,
             &names[i],
-            record::variant_color(i),
+            record::variant_color(&names[i]),
             &mc::step_stats(records),
             records.len(),
         )
