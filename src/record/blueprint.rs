@@ -27,12 +27,17 @@ fn documents() -> [ContainerLike; 2] {
     ]
 }
 
-/// The side panels start collapsed, leaving the views the room (the viewer's buttons open
-/// them).
+/// The side panels start collapsed and the time panel shows only its bar (play, scrub the
+/// `step` timeline), leaving the views the room; the viewer's buttons open them.
 fn collapsed(blueprint: Blueprint) -> Blueprint {
     blueprint
         .with_blueprint_panel(BlueprintPanel::from_state(PanelState::Collapsed))
         .with_selection_panel(SelectionPanel::from_state(PanelState::Collapsed))
+        .with_time_panel(
+            TimePanel::new()
+                .with_timeline("step")
+                .with_state(PanelState::Collapsed),
+        )
 }
 
 /// Blueprint of a single-variant recording: the map, the curves and the log.
@@ -74,17 +79,19 @@ pub fn variant_blueprint() -> Blueprint {
     ))
     .with_auto_views(false)
     .with_auto_layout(false)
-    .with_time_panel(TimePanel::new().with_timeline("step"))
 }
 
 /// Blueprint of a comparison: the variants' maps side by side above overlaid curves.
 pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
-    let maps: Vec<ContainerLike> = variants
+    let mut maps: Vec<ContainerLike> = variants
         .iter()
         .map(|v| {
             Spatial2DView::new(format!("{v}: truth grey, estimate in the variant's colour"))
                 .with_origin(format!("/{v}"))
-                .with_contents(["+ $origin/world/**"])
+                // Not the true landmarks: the view then zooms on what the variant
+                // estimated (its window, its ellipses) instead of the whole world. Each
+                // variant's own recording shows them.
+                .with_contents(["+ $origin/world/**", "- $origin/world/truth/landmarks"])
                 .into()
         })
         .collect();
@@ -98,24 +105,31 @@ pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
     } else {
         variants.len().div_ceil(2)
     };
+    // The summary and configuration fill the grid's free cell if it has one, else sit
+    // beside the curves.
+    let documents_in_grid = !variants.len().is_multiple_of(columns.max(1));
+    if documents_in_grid {
+        maps.push(Tabs::new(documents()).into());
+    }
     let maps: ContainerLike = Grid::new(maps)
         .with_grid_columns(columns.max(1) as u32)
         .into();
-    let curves: ContainerLike = Horizontal::new([
+    let mut curves: Vec<ContainerLike> = vec![
         overlay("position error [m]", "metrics/error/position"),
         overlay("heading error [rad]", "metrics/error/heading"),
         // Not the residual norms: each variant's is of its own problem (the batch's whole
         // graph, a window's few poses), so overlaying them compares nothing.
         overlay("step time [ms]", "metrics/time/step_ms"),
-        Tabs::new(documents()).into(),
-    ])
-    .into();
+    ];
+    if !documents_in_grid {
+        curves.push(Tabs::new(documents()).into());
+    }
+    let curves: ContainerLike = Horizontal::new(curves).into();
     collapsed(Blueprint::new(
         Vertical::new([maps, curves]).with_row_shares(vec![3.0, 1.2]),
     ))
     .with_auto_views(false)
     .with_auto_layout(false)
-    .with_time_panel(TimePanel::new().with_timeline("step"))
 }
 
 /// Blueprint of `montecarlo.rrd`: per variant, side by side, the mean ± std position error
@@ -148,10 +162,9 @@ pub fn montecarlo_blueprint_with(variants: &[String], landmarks: &[bool]) -> Blu
             Vertical::new(views).into()
         })
         .collect();
-    Blueprint::new(Horizontal::new(columns))
+    collapsed(Blueprint::new(Horizontal::new(columns)))
         .with_auto_views(false)
         .with_auto_layout(false)
-        .with_time_panel(TimePanel::new().with_timeline("step"))
 }
 
 /// Blueprint of `sweep.rrd`: for each swept key, a tab with the headline plots against it

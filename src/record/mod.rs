@@ -52,8 +52,8 @@ pub use sweep::{log_sweep, SweepRow, SweptKey};
 use rerun::Color;
 
 /// Colours by role. Truth is light grey and drawn thin, the estimate in its variant's
-/// colour and thicker, so the two tell apart on the viewer's dark background.
-pub(crate) const TRUTH: [u8; 4] = [190, 190, 190, 255];
+/// colour and thicker, so the two tell apart on the viewer's dark and light themes alike.
+pub(crate) const TRUTH: [u8; 4] = [130, 130, 130, 255];
 pub(crate) const ESTIMATE: [u8; 4] = [30, 120, 230, 255];
 pub(crate) const WINDOW: [u8; 4] = [240, 140, 20, 255];
 pub(crate) const TRACKED: [u8; 4] = [220, 40, 60, 200];

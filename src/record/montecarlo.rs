@@ -29,23 +29,25 @@ pub fn log_montecarlo(
     style(p("position_error/mean"), "mean", color, 2.0)?;
     style(p("position_error/mean_plus_std"), "mean + std", faded, 1.0)?;
     style(p("position_error/mean_minus_std"), "mean − std", faded, 1.0)?;
-    for kind in ["pose", "landmarks"] {
+    let (pl, pu) = crate::stats::anees_bounds(3, runs, crate::montecarlo::CONFIDENCE);
+    let (ll, lu) = crate::stats::anees_bounds(2, runs, crate::montecarlo::CONFIDENCE);
+    // The bounds' values in their names: each panel has its own y-range, so a bound line
+    // near the axis of a panel that goes up to 80 still says where it is.
+    for (kind, lo, hi) in [("pose", pl, pu), ("landmarks", ll, lu)] {
         style(p(&format!("anees/{kind}/anees")), "ANEES", color, 2.0)?;
         style(
             p(&format!("anees/{kind}/upper_bound")),
-            "95 % upper bound",
+            &format!("95 % upper bound {hi:.2}"),
             bound,
             1.0,
         )?;
         style(
             p(&format!("anees/{kind}/lower_bound")),
-            "95 % lower bound",
+            &format!("95 % lower bound {lo:.2}"),
             bound,
             1.0,
         )?;
     }
-    let (pl, pu) = crate::stats::anees_bounds(3, runs, crate::montecarlo::CONFIDENCE);
-    let (ll, lu) = crate::stats::anees_bounds(2, runs, crate::montecarlo::CONFIDENCE);
     for (k, e) in stats.position_error.iter().enumerate() {
         rec.set_time_sequence("step", k as i64);
         if e.count() > 0 {

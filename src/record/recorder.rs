@@ -177,6 +177,7 @@ impl Recorder {
             .with_colors([TRUTH])
             .with_labels(landmarks.iter().map(|l| l.id.to_string()))
             .with_show_labels(false);
+        let estimate = Color::from(self.estimate);
         let series: Vec<(usize, Option<(String, Color)>)> = self
             .targets
             .iter()
@@ -196,6 +197,12 @@ impl Recorder {
                 Some((variant, color)) => SeriesLines::new()
                     .with_names([variant.as_str()])
                     .with_colors([*color]),
+                // A variant's own recording: its errors in its colour.
+                None if name.ends_with("error [m]") || name.ends_with("error [rad]") => {
+                    SeriesLines::new()
+                        .with_names([name])
+                        .with_colors([estimate])
+                }
                 None => SeriesLines::new().with_names([name]),
             };
             let mut result = Ok(());
@@ -258,7 +265,7 @@ impl Recorder {
         let trajectories = &mut self.block.trajectories;
         // Truth thin and grey, the estimate coloured and thicker.
         for (name, color, width, path, point) in [
-            ("truth", TRUTH, 0.012, &mut self.truth_path, s.truth),
+            ("truth", TRUTH, 0.018, &mut self.truth_path, s.truth),
             (
                 "estimate",
                 self.estimate,
@@ -368,9 +375,11 @@ impl Recorder {
             .map(|(_, p)| xy(&p.translation()))
             .collect();
         let steps: Vec<u32> = trajectory.iter().map(|(k, _)| *k as u32).collect();
+        // The estimate's colour, faded: the path as the estimator ended up with it.
+        let [r, g, b, _] = self.estimate;
         let strip = LineStrips2D::new([pts])
-            .with_colors([Color::from_rgb(0, 190, 190)])
-            .with_radii([0.025 * self.scale as f32]);
+            .with_colors([Color::from_unmultiplied_rgba(r, g, b, 110)])
+            .with_radii([0.02 * self.scale as f32]);
         let extra = AnyValues::default().with_component_from_data("steps", u32_array(steps));
         self.at_last_step();
         self.each(|rec, p| {
