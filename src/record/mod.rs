@@ -2,12 +2,12 @@
 //!
 //! Entities live under an optional prefix (`/<variant>` in a comparison recording):
 //! `world/truth/*`, `world/estimate/*`, `world/window/*`, `world/frontend/tracked`,
-//! `world/observations`, `metrics/*` and `log`. Values are true world coordinates; a static
+//! `world/observations`, `metrics/*`, `log` and the `summary` document. Values are true world coordinates; a static
 //! transform on `world` mirrors y so that maps display with y pointing up.
 //!
 //! Recordings are reproducible: a fixed recording id, no wall-clock timeline, and chunk
-//! boundaries that do not depend on wall time. Only `metrics/time/*` differs between two
-//! runs, and `--no-timing` leaves it out.
+//! boundaries that do not depend on wall time. Only `metrics/time/*` and the timing columns
+//! of the `summary` document differ between two runs, and `--no-timing` leaves them out.
 //!
 //! Logging costs little beside the estimator: the recorder gathers each per-step entity's
 //! rows as columns over a block of steps and sends one chunk per entity and block, so
