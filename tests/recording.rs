@@ -139,6 +139,10 @@ fn recording_holds_every_entity_of_the_contract() {
     assert_eq!(d.entities["/log"].rows, STEPS - 20);
     // Properties: the resolved config, variant and seed.
     assert!(d.entities.contains_key("/__properties/swslam"));
+    // The configuration and the summary table, as static documents.
+    for doc in ["/config", "/summary"] {
+        assert!(d.entities[doc].static_chunks > 0, "{doc}");
+    }
 
     // The latest pose's covariance is a readable 3×3, symmetric and positive.
     use rerun::external::arrow::array::{Array as _, AsArray as _};

@@ -141,7 +141,8 @@ pub fn montecarlo_blueprint(variants: &[String]) -> Blueprint {
 
 /// [`montecarlo_blueprint`], with a landmark ANEES panel only for the variants whose
 /// `landmarks` flag is set (the front-end alone has no landmark covariance, so its panel
-/// would stay empty).
+/// would stay empty). Each panel fits its own y-range (the Rust SDK sets no time series
+/// view's axis range), which the curves' legend says; the bound lines' gives their values.
 pub fn montecarlo_blueprint_with(variants: &[String], landmarks: &[bool]) -> Blueprint {
     let columns: Vec<ContainerLike> = variants
         .iter()

@@ -26,7 +26,8 @@ pub fn log_montecarlo(
         )
     };
     let p = |s: &str| format!("{variant}/{s}");
-    style(p("position_error/mean"), "mean", color, 2.0)?;
+    // Each panel fits its own y-range: the legend says so.
+    style(p("position_error/mean"), "mean (own y-scale)", color, 2.0)?;
     style(p("position_error/mean_plus_std"), "mean + std", faded, 1.0)?;
     style(p("position_error/mean_minus_std"), "mean − std", faded, 1.0)?;
     let (pl, pu) = crate::stats::anees_bounds(3, runs, crate::montecarlo::CONFIDENCE);
@@ -34,7 +35,12 @@ pub fn log_montecarlo(
     // The bounds' values in their names: each panel has its own y-range, so a bound line
     // near the axis of a panel that goes up to 80 still says where it is.
     for (kind, lo, hi) in [("pose", pl, pu), ("landmarks", ll, lu)] {
-        style(p(&format!("anees/{kind}/anees")), "ANEES", color, 2.0)?;
+        style(
+            p(&format!("anees/{kind}/anees")),
+            "ANEES (own y-scale)",
+            color,
+            2.0,
+        )?;
         style(
             p(&format!("anees/{kind}/upper_bound")),
             &format!("95 % upper bound {hi:.2}"),
