@@ -3,18 +3,47 @@
 use super::sweep::{path, plots, SweptKey, XAxis, HEADLINE};
 use rerun::blueprint::components::PanelState;
 use rerun::blueprint::{
-    Blueprint, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView, Tabs,
-    TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
+    Blueprint, BlueprintPanel, ContainerLike, Grid, Horizontal, SelectionPanel, Spatial2DView,
+    Tabs, TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 
 /// The entity of the resolved configuration, a markdown document (see
 /// [`super::log_properties`]).
 pub const CONFIG_ENTITY: &str = "/config";
 
+/// The entity of the run's summary table, a markdown document (see
+/// [`super::log_summary_table`]).
+pub const SUMMARY_ENTITY: &str = "/summary";
+
+/// The summary and the configuration, as tabs.
+fn documents() -> [ContainerLike; 2] {
+    [
+        TextDocumentView::new("summary")
+            .with_origin(SUMMARY_ENTITY)
+            .into(),
+        TextDocumentView::new("configuration")
+            .with_origin(CONFIG_ENTITY)
+            .into(),
+    ]
+}
+
+/// The side panels start collapsed and the time panel shows only its bar (play, scrub the
+/// `step` timeline), leaving the views the room; the viewer's buttons open them.
+fn collapsed(blueprint: Blueprint) -> Blueprint {
+    blueprint
+        .with_blueprint_panel(BlueprintPanel::from_state(PanelState::Collapsed))
+        .with_selection_panel(SelectionPanel::from_state(PanelState::Collapsed))
+        .with_time_panel(
+            TimePanel::new()
+                .with_timeline("step")
+                .with_state(PanelState::Collapsed),
+        )
+}
+
 /// Blueprint of a single-variant recording: the map, the curves and the log; with
 /// `observability`, a plot of the information along the unobservable directions too.
 pub fn variant_blueprint(observability: bool) -> Blueprint {
-    let map = Spatial2DView::new("map")
+    let map = Spatial2DView::new("map: truth grey (thin), estimate coloured, window orange")
         .with_origin("/")
         .with_contents(["+ /world/**"]);
     // Metres and radians on axes of their own.
@@ -30,11 +59,11 @@ pub fn variant_blueprint(observability: bool) -> Blueprint {
         "+ /metrics/cost",
     ]);
     let time = TimeSeriesView::new("time [ms]").with_origin("/metrics/time");
+    let [summary, configuration] = documents();
     let log: ContainerLike = Tabs::new([
         TextLogView::new("log").with_origin("/log").into(),
-        TextDocumentView::new("configuration")
-            .with_origin(CONFIG_ENTITY)
-            .into(),
+        summary,
+        configuration,
     ])
     .into();
     let mut views: Vec<ContainerLike> = vec![
@@ -52,20 +81,24 @@ pub fn variant_blueprint(observability: bool) -> Blueprint {
     }
     views.extend([time.into(), log]);
     let side: ContainerLike = Vertical::new(views).into();
-    Blueprint::new(Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]))
-        .with_auto_views(false)
-        .with_auto_layout(false)
-        .with_time_panel(TimePanel::new().with_timeline("step"))
+    collapsed(Blueprint::new(
+        Horizontal::new([map.into(), side]).with_column_shares(vec![3.0, 2.0]),
+    ))
+    .with_auto_views(false)
+    .with_auto_layout(false)
 }
 
 /// Blueprint of a comparison: the variants' maps side by side above overlaid curves.
 pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
-    let maps: Vec<ContainerLike> = variants
+    let mut maps: Vec<ContainerLike> = variants
         .iter()
         .map(|v| {
-            Spatial2DView::new(v.as_str())
+            Spatial2DView::new(format!("{v}: truth grey, estimate in the variant's colour"))
                 .with_origin(format!("/{v}"))
-                .with_contents(["+ $origin/world/**"])
+                // Not the true landmarks: the view then zooms on what the variant
+                // estimated (its window, its ellipses) instead of the whole world. Each
+                // variant's own recording shows them.
+                .with_contents(["+ $origin/world/**", "- $origin/world/truth/landmarks"])
                 .into()
         })
         .collect();
@@ -79,24 +112,31 @@ pub fn comparison_blueprint(variants: &[String]) -> Blueprint {
     } else {
         variants.len().div_ceil(2)
     };
+    // The summary and configuration fill the grid's free cell if it has one, else sit
+    // beside the curves.
+    let documents_in_grid = !variants.len().is_multiple_of(columns.max(1));
+    if documents_in_grid {
+        maps.push(Tabs::new(documents()).into());
+    }
     let maps: ContainerLike = Grid::new(maps)
         .with_grid_columns(columns.max(1) as u32)
         .into();
-    let curves: ContainerLike = Horizontal::new([
+    let mut curves: Vec<ContainerLike> = vec![
         overlay("position error [m]", "metrics/error/position"),
         overlay("heading error [rad]", "metrics/error/heading"),
         // Not the residual norms: each variant's is of its own problem (the batch's whole
         // graph, a window's few poses), so overlaying them compares nothing.
         overlay("step time [ms]", "metrics/time/step_ms"),
-        TextDocumentView::new("configuration")
-            .with_origin(CONFIG_ENTITY)
-            .into(),
-    ])
-    .into();
-    Blueprint::new(Vertical::new([maps, curves]).with_row_shares(vec![3.0, 1.2]))
-        .with_auto_views(false)
-        .with_auto_layout(false)
-        .with_time_panel(TimePanel::new().with_timeline("step"))
+    ];
+    if !documents_in_grid {
+        curves.push(Tabs::new(documents()).into());
+    }
+    let curves: ContainerLike = Horizontal::new(curves).into();
+    collapsed(Blueprint::new(
+        Vertical::new([maps, curves]).with_row_shares(vec![3.0, 1.2]),
+    ))
+    .with_auto_views(false)
+    .with_auto_layout(false)
 }
 
 /// Blueprint of `montecarlo.rrd`: per variant, side by side, the mean ± std position error
@@ -108,7 +148,8 @@ pub fn montecarlo_blueprint(variants: &[String]) -> Blueprint {
 
 /// [`montecarlo_blueprint`], with a landmark ANEES panel only for the variants whose
 /// `landmarks` flag is set (the front-end alone has no landmark covariance, so its panel
-/// would stay empty).
+/// would stay empty). Each panel fits its own y-range (the Rust SDK sets no time series
+/// view's axis range), which the curves' legend says; the bound lines' gives their values.
 pub fn montecarlo_blueprint_with(variants: &[String], landmarks: &[bool]) -> Blueprint {
     let columns: Vec<ContainerLike> = variants
         .iter()
@@ -131,10 +172,9 @@ pub fn montecarlo_blueprint_with(variants: &[String], landmarks: &[bool]) -> Blu
             Vertical::new(views).into()
         })
         .collect();
-    Blueprint::new(Horizontal::new(columns))
+    collapsed(Blueprint::new(Horizontal::new(columns)))
         .with_auto_views(false)
         .with_auto_layout(false)
-        .with_time_panel(TimePanel::new().with_timeline("step"))
 }
 
 /// Blueprint of `sweep.rrd`: for each swept key, a tab with the headline plots against it

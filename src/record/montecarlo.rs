@@ -27,33 +27,40 @@ pub fn log_montecarlo(
         )
     };
     let p = |s: &str| format!("{variant}/{s}");
-    style(p("position_error/mean"), "mean", color, 2.0)?;
+    // Each panel fits its own y-range: the legend says so.
+    style(p("position_error/mean"), "mean (own y-scale)", color, 2.0)?;
     style(p("position_error/mean_plus_std"), "mean + std", faded, 1.0)?;
     style(p("position_error/mean_minus_std"), "mean − std", faded, 1.0)?;
+    let (pl, pu) = crate::stats::anees_bounds(3, runs, crate::montecarlo::CONFIDENCE);
+    let (ll, lu) = crate::stats::anees_bounds(2, runs, crate::montecarlo::CONFIDENCE);
+    let (hl, hu) = crate::stats::anees_bounds(1, runs, crate::montecarlo::CONFIDENCE);
     let heading = !stats.heading_nees.is_empty();
-    let kinds: &[&str] = if heading {
-        &["pose", "landmarks", "heading"]
-    } else {
-        &["pose", "landmarks"]
-    };
-    for kind in kinds {
-        style(p(&format!("anees/{kind}/anees")), "ANEES", color, 2.0)?;
+    let mut kinds = vec![("pose", pl, pu), ("landmarks", ll, lu)];
+    if heading {
+        kinds.push(("heading", hl, hu));
+    }
+    // The bounds' values in their names: each panel has its own y-range, so a bound line
+    // near the axis of a panel that goes up to 80 still says where it is.
+    for (kind, lo, hi) in kinds {
+        style(
+            p(&format!("anees/{kind}/anees")),
+            "ANEES (own y-scale)",
+            color,
+            2.0,
+        )?;
         style(
             p(&format!("anees/{kind}/upper_bound")),
-            "95 % upper bound",
+            &format!("95 % upper bound {hi:.2}"),
             bound,
             1.0,
         )?;
         style(
             p(&format!("anees/{kind}/lower_bound")),
-            "95 % lower bound",
+            &format!("95 % lower bound {lo:.2}"),
             bound,
             1.0,
         )?;
     }
-    let (pl, pu) = crate::stats::anees_bounds(3, runs, crate::montecarlo::CONFIDENCE);
-    let (ll, lu) = crate::stats::anees_bounds(2, runs, crate::montecarlo::CONFIDENCE);
-    let (hl, hu) = crate::stats::anees_bounds(1, runs, crate::montecarlo::CONFIDENCE);
     for (k, e) in stats.position_error.iter().enumerate() {
         rec.set_time_sequence("step", k as i64);
         if e.count() > 0 {

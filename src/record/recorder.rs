@@ -124,6 +124,8 @@ pub struct Recorder {
     cadence: Cadence,
     truth_path: Path2,
     estimate_path: Path2,
+    /// The estimate's colour: its variant's in every recording of an experiment.
+    estimate: [u8; 4],
     /// The per-step entities of the steps since the last block was sent.
     block: Block,
     /// Size of the scene: markers and lines are drawn this many times their size in a
@@ -144,11 +146,19 @@ impl Recorder {
             cadence,
             truth_path: Path2::default(),
             estimate_path: Path2::default(),
+            estimate: ESTIMATE,
             block: Block::default(),
             scale: 1.0,
             last: None,
             errors: Vec::new(),
         }
+    }
+
+    /// Draws the estimate (pose, trajectory) in `color` instead of the default blue: the
+    /// variant's colour, as its curves have in comparisons.
+    pub fn with_estimate_color(mut self, color: Color) -> Self {
+        self.estimate = color.to_array();
+        self
     }
 
     fn each(&mut self, f: impl Fn(&RecordingStream, &str) -> rerun::RecordingStreamResult<()>) {
@@ -167,6 +177,7 @@ impl Recorder {
             .with_colors([TRUTH])
             .with_labels(landmarks.iter().map(|l| l.id.to_string()))
             .with_show_labels(false);
+        let estimate = Color::from(self.estimate);
         let series: Vec<(usize, Option<(String, Color)>)> = self
             .targets
             .iter()
@@ -186,6 +197,12 @@ impl Recorder {
                 Some((variant, color)) => SeriesLines::new()
                     .with_names([variant.as_str()])
                     .with_colors([*color]),
+                // A variant's own recording: its errors in its colour.
+                None if name.ends_with("error [m]") || name.ends_with("error [rad]") => {
+                    SeriesLines::new()
+                        .with_names([name])
+                        .with_colors([estimate])
+                }
                 None => SeriesLines::new().with_names([name]),
             };
             let mut result = Ok(());
@@ -246,11 +263,13 @@ impl Recorder {
         let chunk_ends = (step + 1).is_multiple_of(TRAJECTORY_CHUNK);
         let scale = self.scale as f32;
         let trajectories = &mut self.block.trajectories;
-        for (name, color, path, point) in [
-            ("truth", TRUTH, &mut self.truth_path, s.truth),
+        // Truth thin and grey, the estimate coloured and thicker.
+        for (name, color, width, path, point) in [
+            ("truth", TRUTH, 0.018, &mut self.truth_path, s.truth),
             (
                 "estimate",
-                ESTIMATE,
+                self.estimate,
+                0.03,
                 &mut self.estimate_path,
                 Some(s.estimate),
             ),
@@ -259,7 +278,7 @@ impl Recorder {
                 trajectories.entry((name, chunk)).or_default().row(t).row(
                     [points],
                     color,
-                    0.02 * scale,
+                    width * scale,
                 );
             };
             if let Some(finished) = point.and_then(|p| path.push(step, xy(&p.translation()))) {
@@ -270,7 +289,7 @@ impl Recorder {
             }
         }
         if full {
-            self.block.world(t, s, self.scale);
+            self.block.world(t, s, self.scale, self.estimate);
             self.block.metrics(t, s, m, self.timing);
         }
         self.block.events(t, s);
@@ -356,9 +375,11 @@ impl Recorder {
             .map(|(_, p)| xy(&p.translation()))
             .collect();
         let steps: Vec<u32> = trajectory.iter().map(|(k, _)| *k as u32).collect();
+        // The estimate's colour, faded: the path as the estimator ended up with it.
+        let [r, g, b, _] = self.estimate;
         let strip = LineStrips2D::new([pts])
-            .with_colors([Color::from_rgb(0, 190, 190)])
-            .with_radii([0.025 * self.scale as f32]);
+            .with_colors([Color::from_unmultiplied_rgba(r, g, b, 110)])
+            .with_radii([0.02 * self.scale as f32]);
         let extra = AnyValues::default().with_component_from_data("steps", u32_array(steps));
         self.at_last_step();
         self.each(|rec, p| {
@@ -368,6 +389,18 @@ impl Recorder {
             )
         });
     }
+}
+
+/// Logs a run's summary table (markdown) as the static document at
+/// [`super::blueprint::SUMMARY_ENTITY`], shown in a tab beside the configuration.
+pub fn log_summary_table(
+    rec: &RecordingStream,
+    markdown: &str,
+) -> rerun::RecordingStreamResult<()> {
+    rec.log_static(
+        super::blueprint::SUMMARY_ENTITY.trim_start_matches('/'),
+        &rerun::TextDocument::from_markdown(format!("# Summary\n\n{markdown}")),
+    )
 }
 
 impl Drop for Recorder {
