@@ -73,13 +73,18 @@ impl StepTimes {
     /// growing step time comes from more iterations or from dearer ones.
     pub fn iterations_first_last(&self) -> (f64, f64) {
         let n = self.iterations.len();
-        let tenth = (n / 10).max(1).min(n.max(1));
+        let tenth = tenth_len(n);
         let mean = |v: &[usize]| v.iter().sum::<usize>() as f64 / v.len().max(1) as f64;
         (
-            mean(&self.iterations[..tenth.min(n)]),
-            mean(&self.iterations[n - tenth.min(n)..]),
+            mean(&self.iterations[..tenth]),
+            mean(&self.iterations[n - tenth..]),
         )
     }
+}
+
+/// Steps in a tenth of a run of `n`: at least one, at most the run.
+fn tenth_len(n: usize) -> usize {
+    (n / 10).max(1).min(n)
 }
 
 /// Summary statistics of step times.
@@ -96,7 +101,7 @@ pub struct TimeStats {
 impl TimeStats {
     pub fn of(seconds: &[f64]) -> Self {
         let n = seconds.len();
-        let tenth = (n / 10).max(1).min(n);
+        let tenth = tenth_len(n);
         Self {
             steps: n,
             median: quantile(seconds, 0.5),
