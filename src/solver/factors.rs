@@ -300,6 +300,9 @@ pub struct LinearPrior {
 impl LinearPrior {
     /// Keeps `(JᵀJ, Jᵀr₀)` for the normal equations.
     pub fn with_information(mut self) -> Self {
+        if self.information.is_some() {
+            return self;
+        }
         let jt = self.jacobian.transpose();
         let h = &jt * &self.jacobian;
         self.information = Some((0.5 * (&h + h.transpose()), jt * &self.r0));

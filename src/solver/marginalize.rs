@@ -11,9 +11,10 @@
 //! ```
 //!
 //! `(H_p, b_p)` is the information the removed factors carry about `r`. It is stored as a
-//! [`LinearPrior`] in square-root form: with `H_p = V Λ Vᵀ` (eigenvalues below a relative
-//! threshold dropped), `J = Λ^½ Vᵀ` and `r₀ = −Λ^−½ Vᵀ b_p`, so that `JᵀJ = H_p` and
-//! `Jᵀr₀ = −b_p`.
+//! [`LinearPrior`] in square-root form `(J, r₀)` with `JᵀJ = H_p` and `Jᵀr₀ = −b_p`: from
+//! the Cholesky factor `H_p = L Lᵀ` (`J = Lᵀ`) when `H_p` is positive definite, and
+//! otherwise from `H_p = V Λ Vᵀ` with the eigenvalues below a relative threshold dropped
+//! (`J = Λ^½ Vᵀ`, `r₀ = −Λ^−½ Vᵀ b_p`), see [`square_root`].
 
 use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
 use super::linearize::{normal_equations_fej, Ordering};
@@ -23,8 +24,21 @@ use std::collections::BTreeSet;
 /// Eigenvalues below this fraction of the largest are treated as zero.
 const RELATIVE_EIGEN_THRESHOLD: f64 = 1e-12;
 
-/// Pseudo-inverse of a symmetric positive semi-definite matrix.
+/// A Cholesky factor whose smallest squared pivot is below this fraction of the largest
+/// diagonal entry is not trusted to be of full rank: the eigendecomposition decides.
+const CHOLESKY_RELATIVE_PIVOT: f64 = 1e-9;
+
+/// The pivoted factorisation of a prior's information stops when no pivot left exceeds
+/// this fraction of the largest diagonal entry (the eigenvalue threshold's counterpart).
+const RELATIVE_PIVOT_THRESHOLD: f64 = 1e-12;
+
+/// Pseudo-inverse of a symmetric positive semi-definite matrix: the inverse from its
+/// Cholesky factor when it is clearly of full rank (see [`CHOLESKY_RELATIVE_PIVOT`]), else
+/// from its eigendecomposition with the eigenvalues below a relative threshold dropped.
 fn pseudo_inverse(h: &DMatrix<f64>) -> DMatrix<f64> {
+    if let Some(chol) = positive_definite_cholesky(h) {
+        return chol.inverse();
+    }
     let eig = SymmetricEigen::new(h.clone());
     let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
     let inv = eig.eigenvalues.map(|l| {
@@ -84,24 +98,9 @@ pub fn marginalize_fej(
     // g_p = g_r − H_rm H_mm⁻¹ g_m  (= −b_p)
     let gp = g.rows(nm, nr) - &hrm * &hmm_inv * g.rows(0, nm);
 
-    let eig = SymmetricEigen::new(hp);
-    let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
-    let kept: Vec<usize> = (0..nr)
-        .filter(|&i| {
-            eig.eigenvalues[i] > RELATIVE_EIGEN_THRESHOLD * max && eig.eigenvalues[i] > 0.0
-        })
-        .collect();
-    if kept.is_empty() {
+    let Some((jacobian, r0, information)) = square_root(hp, &gp) else {
         return None;
-    }
-    let mut jacobian = DMatrix::zeros(kept.len(), nr);
-    let mut r0 = DVector::zeros(kept.len());
-    for (row, &i) in kept.iter().enumerate() {
-        let l = eig.eigenvalues[i];
-        let v = eig.eigenvectors.column(i);
-        jacobian.row_mut(row).copy_from(&(l.sqrt() * v.transpose()));
-        r0[row] = v.dot(&gp) / l.sqrt();
-    }
+    };
     let keys: Vec<Key> = keep.into_iter().collect();
     let x_lin = keys
         .iter()
@@ -114,9 +113,101 @@ pub fn marginalize_fej(
         r0,
         information: None,
     };
-    let shift = &prior.jacobian * prior.delta(states);
+    let delta = prior.delta(states);
+    let shift = &prior.jacobian * &delta;
     prior.r0 -= shift;
+    // Around x_lin the gradient is Jᵀr₀ = g_p − H_p (x ⊟ x_lin).
+    prior.information = information.map(|h| {
+        let g0 = &gp - &h * &delta;
+        (h, g0)
+    });
     Some(prior)
+}
+
+/// The Cholesky factorisation of a symmetric `h` when every squared pivot is above
+/// [`CHOLESKY_RELATIVE_PIVOT`] times its largest diagonal entry: a pivot is at least the
+/// smallest eigenvalue, so such an `h` is of full rank in every direction an
+/// eigendecomposition would keep. `None` otherwise.
+fn positive_definite_cholesky(h: &DMatrix<f64>) -> Option<nalgebra::Cholesky<f64, nalgebra::Dyn>> {
+    let max_diagonal = h.diagonal().iter().cloned().fold(0.0, f64::max);
+    let chol = nalgebra::Cholesky::new(h.clone())?;
+    let smallest_pivot = chol
+        .l_dirty()
+        .diagonal()
+        .iter()
+        .map(|d| d * d)
+        .fold(f64::INFINITY, f64::min);
+    (smallest_pivot > CHOLESKY_RELATIVE_PIVOT * max_diagonal).then_some(chol)
+}
+
+/// The information `H_p` with gradient `g_p` in square-root form `(J, r₀)`, `JᵀJ = H_p`,
+/// `Jᵀr₀ = g_p`, with `H_p` itself kept as the prior's information.
+///
+/// `H_p` is positive semi-definite and often singular: a pose that saw only one of the
+/// removed landmarks learns two of its three directions, a prior without the gauge nothing
+/// about the global frame. The factor is Cholesky's with diagonal pivoting,
+/// `P H_p Pᵀ = L Lᵀ`, stopped when the largest pivot left is below a relative threshold of
+/// the largest diagonal entry (the rest of `H_p` is then zero to rounding): it reveals the
+/// rank as an eigendecomposition would, at a tenth of its cost. With `k` pivots taken,
+/// `J = Lᵀ P` (`k × n`) and `r₀` solves `L₁₁ r₀ = (P g_p)₁..k`.
+fn square_root(
+    hp: DMatrix<f64>,
+    gp: &DVector<f64>,
+) -> Option<(DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>)> {
+    let n = hp.nrows();
+    let max_diagonal = hp.diagonal().iter().cloned().fold(0.0, f64::max);
+    if !(max_diagonal > 0.0 && max_diagonal.is_finite()) {
+        return None;
+    }
+    let threshold = RELATIVE_PIVOT_THRESHOLD * max_diagonal;
+    let mut a = hp.clone();
+    let mut perm: Vec<usize> = (0..n).collect();
+    let mut rank = n;
+    for j in 0..n {
+        let (p, pivot) = (j..n)
+            .map(|i| (i, a[(i, i)]))
+            .fold((j, f64::NEG_INFINITY), |m, x| if x.1 > m.1 { x } else { m });
+        if !(pivot > threshold) {
+            rank = j;
+            break;
+        }
+        if p != j {
+            a.swap_rows(j, p);
+            a.swap_columns(j, p);
+            perm.swap(j, p);
+        }
+        let d = pivot.sqrt();
+        a[(j, j)] = d;
+        for i in j + 1..n {
+            a[(i, j)] /= d;
+        }
+        // The trailing block minus the new column's outer product, both triangles (a later
+        // pivot swaps its rows and columns).
+        for c in j + 1..n {
+            let lc = a[(c, j)];
+            for r in j + 1..n {
+                a[(r, c)] -= a[(r, j)] * lc;
+            }
+        }
+    }
+    if rank == 0 {
+        return None;
+    }
+    let mut jacobian = DMatrix::zeros(rank, n);
+    for (i, &col) in perm.iter().enumerate() {
+        for r in 0..rank.min(i + 1) {
+            jacobian[(r, col)] = a[(i, r)];
+        }
+    }
+    let mut r0 = DVector::zeros(rank);
+    for i in 0..rank {
+        let mut sum = gp[perm[i]];
+        for k in 0..i {
+            sum -= a[(i, k)] * r0[k];
+        }
+        r0[i] = sum / a[(i, i)];
+    }
+    Some((jacobian, r0, Some(hp)))
 }
 
 #[cfg(test)]

@@ -74,6 +74,44 @@ impl Values {
     }
 }
 
+/// Slots of sorted, distinct ids: a table over their range when it is narrow (a window's
+/// ids are), a binary search otherwise.
+struct SlotIndex {
+    first: usize,
+    table: Vec<usize>,
+}
+
+impl SlotIndex {
+    fn new(ids: &[usize]) -> Self {
+        let (Some(&first), Some(&last)) = (ids.first(), ids.last()) else {
+            return Self {
+                first: 0,
+                table: Vec::new(),
+            };
+        };
+        let span = last - first + 1;
+        if span > 4 * ids.len() + 64 {
+            return Self {
+                first,
+                table: Vec::new(),
+            };
+        }
+        let mut table = vec![usize::MAX; span];
+        for (slot, &id) in ids.iter().enumerate() {
+            table[id - first] = slot;
+        }
+        Self { first, table }
+    }
+
+    /// The slot of `id`, which must be one of `ids` (the ids this index was built from).
+    fn slot(&self, ids: &[usize], id: usize) -> usize {
+        match self.table.get(id.wrapping_sub(self.first)) {
+            Some(&slot) if slot != usize::MAX => slot,
+            _ => ids.partition_point(|&k| k < id),
+        }
+    }
+}
+
 /// A factor list over contiguous states, with the normal equations' layout.
 pub struct Problem<'a> {
     pub ordering: Ordering,
@@ -115,8 +153,10 @@ impl<'a> Problem<'a> {
     ) -> (Self, Values) {
         // Slots: the keys the factors touch, sorted; found by binary search.
         let (pose_keys, landmark_keys) = touched_ids(factors);
-        let pose_slot = |id: usize| pose_keys.partition_point(|&k| k < id);
-        let landmark_slot = |id: usize| landmark_keys.partition_point(|&k| k < id);
+        let pose_index = SlotIndex::new(&pose_keys);
+        let landmark_index = SlotIndex::new(&landmark_keys);
+        let pose_slot = |id: usize| pose_index.slot(&pose_keys, id);
+        let landmark_slot = |id: usize| landmark_index.slot(&landmark_keys, id);
         let values = Values::new(
             pose_keys.iter().map(|&k| states.pose(k)).collect(),
             landmark_keys.iter().map(|&k| states.landmark(k)).collect(),
