@@ -83,17 +83,19 @@ impl Frontend {
     pub fn track(&mut self, predicted: Pose2, observations: &[Observation]) -> Track {
         // Usable landmarks with their map positions and how often they were seen, looked up
         // once; the longest-tracked first (stable sort, ties by ID).
-        let mut candidates: Vec<Candidate<'_>> = observations
-            .iter()
-            .filter(|o| self.previous.binary_search(&o.id).is_ok())
-            .filter_map(|o| {
-                Some(Candidate {
-                    observation: o,
-                    position: *self.map.get(&o.id)?,
-                    seen: self.seen.get(&o.id).copied().unwrap_or(0),
-                })
-            })
-            .collect();
+        let mut candidates: Vec<Candidate<'_>> = Vec::with_capacity(observations.len());
+        candidates.extend(
+            observations
+                .iter()
+                .filter(|o| self.previous.binary_search(&o.id).is_ok())
+                .filter_map(|o| {
+                    Some(Candidate {
+                        observation: o,
+                        position: *self.map.get(&o.id)?,
+                        seen: self.seen.get(&o.id).copied().unwrap_or(0),
+                    })
+                }),
+        );
         candidates.sort_by_key(|c| (std::cmp::Reverse(c.seen), c.observation.id));
         let candidates = spread(&candidates, self.settings.tracked);
         let tracked: Vec<(u32, Vector2<f64>)> = candidates
@@ -184,26 +186,24 @@ struct Candidate<'a> {
 /// landmarks constrain the heading poorly; spread ones constrain it well.
 fn spread<'a>(candidates: &[Candidate<'a>], n: usize) -> Vec<Candidate<'a>> {
     let mut picked: Vec<Candidate<'a>> = Vec::with_capacity(n.min(candidates.len()));
-    let mut rest: Vec<Candidate<'a>> = candidates.to_vec();
+    // The candidates not picked yet, each with its squared distance to the nearest picked
+    // one (kept up to date as picks are made: one distance per candidate and pick).
+    let mut rest: Vec<(Candidate<'a>, f64)> =
+        candidates.iter().map(|&c| (c, f64::INFINITY)).collect();
     while picked.len() < n && !rest.is_empty() {
-        let best = if picked.is_empty() {
-            0
-        } else {
-            let gap = |c: &Candidate<'_>| {
-                picked
-                    .iter()
-                    .map(|p| (p.position - c.position).norm_squared())
-                    .fold(f64::INFINITY, f64::min)
-            };
-            let mut best = 0;
-            for (i, c) in rest.iter().enumerate() {
-                if gap(c) > gap(&rest[best]) {
+        let mut best = 0;
+        if !picked.is_empty() {
+            for (i, (_, gap)) in rest.iter().enumerate() {
+                if *gap > rest[best].1 {
                     best = i;
                 }
             }
-            best
-        };
-        picked.push(rest.remove(best));
+        }
+        let (p, _) = rest.remove(best);
+        for (c, gap) in &mut rest {
+            *gap = gap.min((p.position - c.position).norm_squared());
+        }
+        picked.push(p);
     }
     picked
 }

@@ -291,9 +291,10 @@ pub struct LinearPrior {
     pub x_lin: Vec<DVector<f64>>,
     pub jacobian: DMatrix<f64>,
     pub r0: DVector<f64>,
-    /// `(JᵀJ, Jᵀr₀)` when kept: the normal equations then take the information matrix as it
-    /// is instead of multiplying the Jacobian out block by block at every iteration, which
-    /// is what a prior over hundreds of landmarks needs.
+    /// `(H, Jᵀr₀)` with `H = JᵀJ` when kept: the normal equations then take the information
+    /// matrix as it is instead of multiplying the Jacobian out block by block at every
+    /// iteration, which is what a prior over hundreds of landmarks needs. A marginalisation
+    /// keeps the Schur complement it computed as `H` (equal to `JᵀJ` to rounding).
     pub information: Option<(DMatrix<f64>, DVector<f64>)>,
 }
 
