@@ -275,6 +275,32 @@ mod tests {
         (ordering, h.try_inverse().unwrap())
     }
 
+    /// `B Bᵀ` of rank `k`: `B` (`n × k`) holds an identity in rows `n − k .. n` (so the
+    /// pivots must be searched for) plus fixed pseudo-random entries of a third, scaled.
+    fn low_rank(n: usize, k: usize, scale: f64) -> DMatrix<f64> {
+        let b = DMatrix::from_fn(n, k, |i, j| {
+            let unit = if i + k == n + j { 1.0 } else { 0.0 };
+            scale * (unit + 0.3 * ((7 * i + 13 * j + 1) as f64).sin())
+        });
+        &b * b.transpose()
+    }
+
+    #[test]
+    fn the_square_root_reveals_the_rank_and_keeps_the_information() {
+        for (n, k) in [(6, 6), (9, 7), (9, 6), (5, 1)] {
+            let h = low_rank(n, k, 30.0);
+            // A gradient in the range of H, as a marginalisation's is.
+            let g = &h * DVector::from_fn(n, |i, _| 0.1 * (i as f64) - 0.2);
+            let (j, r0, info) = square_root(h.clone(), &g).expect("information");
+            assert_eq!(j.nrows(), k, "rank of {n} x {n} with rank {k}");
+            assert_relative_eq!(j.transpose() * &j, h, epsilon = 1e-9 * h.amax());
+            assert_relative_eq!(j.transpose() * &r0, g, epsilon = 1e-9 * g.amax());
+            assert_eq!(info, Some(h));
+        }
+        // Nothing to keep.
+        assert!(square_root(DMatrix::zeros(3, 3), &DVector::zeros(3)).is_none());
+    }
+
     #[test]
     fn marginalising_gives_the_full_solution_on_a_linear_problem() {
         let (states, factors) = linear_problem();
