@@ -11,10 +11,9 @@
 //! ```
 //!
 //! `(H_p, b_p)` is the information the removed factors carry about `r`. It is stored as a
-//! [`LinearPrior`] in square-root form `(J, r₀)` with `JᵀJ = H_p` and `Jᵀr₀ = −b_p`: from
-//! the Cholesky factor `H_p = L Lᵀ` (`J = Lᵀ`) when `H_p` is positive definite, and
-//! otherwise from `H_p = V Λ Vᵀ` with the eigenvalues below a relative threshold dropped
-//! (`J = Λ^½ Vᵀ`, `r₀ = −Λ^−½ Vᵀ b_p`), see [`square_root`].
+//! [`LinearPrior`] in square-root form `(J, r₀)` with `JᵀJ = H_p` and `Jᵀr₀ = −b_p`, from a
+//! Cholesky factorisation with diagonal pivoting that stops at the rank of `H_p` (see
+//! [`square_root`]), and `H_p` itself is kept as the prior's information.
 
 use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
 use super::linearize::{normal_equations_fej, Ordering};
