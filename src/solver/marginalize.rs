@@ -97,9 +97,7 @@ pub fn marginalize_fej(
     // g_p = g_r − H_rm H_mm⁻¹ g_m  (= −b_p)
     let gp = g.rows(nm, nr) - &hrm * &hmm_inv * g.rows(0, nm);
 
-    let Some((jacobian, r0, information)) = square_root(hp, &gp) else {
-        return None;
-    };
+    let (jacobian, r0, information) = square_root(hp, &gp)?;
     let keys: Vec<Key> = keep.into_iter().collect();
     let x_lin = keys
         .iter()
@@ -139,6 +137,9 @@ fn positive_definite_cholesky(h: &DMatrix<f64>) -> Option<nalgebra::Cholesky<f64
     (smallest_pivot > CHOLESKY_RELATIVE_PIVOT * max_diagonal).then_some(chol)
 }
 
+/// A prior's square root `(J, r₀)` and the information it keeps.
+type SquareRoot = (DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>);
+
 /// The information `H_p` with gradient `g_p` in square-root form `(J, r₀)`, `JᵀJ = H_p`,
 /// `Jᵀr₀ = g_p`, with `H_p` itself kept as the prior's information.
 ///
@@ -149,10 +150,7 @@ fn positive_definite_cholesky(h: &DMatrix<f64>) -> Option<nalgebra::Cholesky<f64
 /// the largest diagonal entry (the rest of `H_p` is then zero to rounding): it reveals the
 /// rank as an eigendecomposition would, at a tenth of its cost. With `k` pivots taken,
 /// `J = Lᵀ P` (`k × n`) and `r₀` solves `L₁₁ r₀ = (P g_p)₁..k`.
-fn square_root(
-    hp: DMatrix<f64>,
-    gp: &DVector<f64>,
-) -> Option<(DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>)> {
+fn square_root(hp: DMatrix<f64>, gp: &DVector<f64>) -> Option<SquareRoot> {
     let n = hp.nrows();
     let max_diagonal = hp.diagonal().iter().cloned().fold(0.0, f64::max);
     if !(max_diagonal > 0.0 && max_diagonal.is_finite()) {
@@ -166,7 +164,7 @@ fn square_root(
         let (p, pivot) = (j..n)
             .map(|i| (i, a[(i, i)]))
             .fold((j, f64::NEG_INFINITY), |m, x| if x.1 > m.1 { x } else { m });
-        if !(pivot > threshold) {
+        if pivot.is_nan() || pivot <= threshold {
             rank = j;
             break;
         }
