@@ -97,7 +97,7 @@ pub fn marginalize_fej(
     // g_p = g_r − H_rm H_mm⁻¹ g_m  (= −b_p)
     let gp = g.rows(nm, nr) - &hrm * &hmm_inv * g.rows(0, nm);
 
-    let (jacobian, r0, information) = square_root(hp, &gp)?;
+    let (jacobian, r0) = square_root(&hp, &gp)?;
     let keys: Vec<Key> = keep.into_iter().collect();
     let x_lin = keys
         .iter()
@@ -114,10 +114,8 @@ pub fn marginalize_fej(
     let shift = &prior.jacobian * &delta;
     prior.r0 -= shift;
     // Around x_lin the gradient is Jᵀr₀ = g_p − H_p (x ⊟ x_lin).
-    prior.information = information.map(|h| {
-        let g0 = &gp - &h * &delta;
-        (h, g0)
-    });
+    let g0 = &gp - &hp * &delta;
+    prior.information = Some((hp, g0));
     Some(prior)
 }
 
@@ -137,11 +135,8 @@ fn positive_definite_cholesky(h: &DMatrix<f64>) -> Option<nalgebra::Cholesky<f64
     (smallest_pivot > CHOLESKY_RELATIVE_PIVOT * max_diagonal).then_some(chol)
 }
 
-/// A prior's square root `(J, r₀)` and the information it keeps.
-type SquareRoot = (DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>);
-
 /// The information `H_p` with gradient `g_p` in square-root form `(J, r₀)`, `JᵀJ = H_p`,
-/// `Jᵀr₀ = g_p`, with `H_p` itself kept as the prior's information.
+/// `Jᵀr₀ = g_p`; `None` when `H_p` holds no information.
 ///
 /// `H_p` is positive semi-definite and often singular: a pose that saw only one of the
 /// removed landmarks learns two of its three directions, a prior without the gauge nothing
@@ -150,7 +145,7 @@ type SquareRoot = (DMatrix<f64>, DVector<f64>, Option<DMatrix<f64>>);
 /// the largest diagonal entry (the rest of `H_p` is then zero to rounding): it reveals the
 /// rank as an eigendecomposition would, at a tenth of its cost. With `k` pivots taken,
 /// `J = Lᵀ P` (`k × n`) and `r₀` solves `L₁₁ r₀ = (P g_p)₁..k`.
-fn square_root(hp: DMatrix<f64>, gp: &DVector<f64>) -> Option<SquareRoot> {
+fn square_root(hp: &DMatrix<f64>, gp: &DVector<f64>) -> Option<(DMatrix<f64>, DVector<f64>)> {
     let n = hp.nrows();
     let max_diagonal = hp.diagonal().iter().cloned().fold(0.0, f64::max);
     if !(max_diagonal > 0.0 && max_diagonal.is_finite()) {
@@ -204,7 +199,7 @@ fn square_root(hp: DMatrix<f64>, gp: &DVector<f64>) -> Option<SquareRoot> {
         }
         r0[i] = sum / a[(i, i)];
     }
-    Some((jacobian, r0, Some(hp)))
+    Some((jacobian, r0))
 }
 
 #[cfg(test)]
@@ -283,19 +278,18 @@ mod tests {
     }
 
     #[test]
-    fn the_square_root_reveals_the_rank_and_keeps_the_information() {
+    fn the_square_root_reveals_the_rank() {
         for (n, k) in [(6, 6), (9, 7), (9, 6), (5, 1)] {
             let h = low_rank(n, k, 30.0);
             // A gradient in the range of H, as a marginalisation's is.
             let g = &h * DVector::from_fn(n, |i, _| 0.1 * (i as f64) - 0.2);
-            let (j, r0, info) = square_root(h.clone(), &g).expect("information");
+            let (j, r0) = square_root(&h, &g).expect("information");
             assert_eq!(j.nrows(), k, "rank of {n} x {n} with rank {k}");
             assert_relative_eq!(j.transpose() * &j, h, epsilon = 1e-9 * h.amax());
             assert_relative_eq!(j.transpose() * &r0, g, epsilon = 1e-9 * g.amax());
-            assert_eq!(info, Some(h));
         }
         // Nothing to keep.
-        assert!(square_root(DMatrix::zeros(3, 3), &DVector::zeros(3)).is_none());
+        assert!(square_root(&DMatrix::zeros(3, 3), &DVector::zeros(3)).is_none());
     }
 
     #[test]
