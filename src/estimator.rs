@@ -5,7 +5,7 @@
 //! the estimate that the recorder and the metrics read.
 
 use crate::backend::{Backend, BackendSettings, Horizon, Observability, Removal, Retire, Scope};
-use crate::config::{self, Config, Mode, Variant};
+use crate::config::{self, Config, LmConfig, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings};
 use crate::geometry::Pose2;
 use crate::solver::SolveReport;
@@ -171,7 +171,12 @@ impl Estimator {
                 sensor,
                 observation_sqrt_info: sqrt_info,
                 odometry_sigma: config.odometry.enabled.then_some(config.odometry.sigma),
-                lm: config.backend.lm.clone(),
+                lm: LmConfig {
+                    max_iterations: variant
+                        .max_iterations
+                        .unwrap_or(config.backend.lm.max_iterations),
+                    ..config.backend.lm.clone()
+                },
                 loop_gap: variant.window,
                 observability: config.metrics.observability,
             })

@@ -237,3 +237,28 @@ fn the_observability_diagnostic_runs_only_when_asked_and_changes_no_estimate() {
     e.config.metrics.observability = true;
     assert!(observability(&e, Mode::FullBatch).0.is_empty());
 }
+
+#[test]
+fn an_iteration_budget_caps_the_back_end_and_one_iteration_tracks_the_converged_window() {
+    // The seed's window starts every step close to its optimum (the front-end's pose, the
+    // previous solution): one damped solve per step lands within a percent of the window
+    // solved to convergence, which takes several.
+    let e = experiment(150);
+    let converged = variant(Mode::WindowPrior, 20);
+    let budget = e.variant("window_prior_it1").unwrap();
+    assert_eq!(
+        (budget.mode, budget.max_iterations),
+        (Mode::WindowPrior, Some(1))
+    );
+    let sim = simulate(&e.config);
+    let mut most = 0;
+    let one = run_variant(&e, &budget, &sim, &mut |s: &Snapshot, _: &StepMetrics| {
+        most = most.max(s.backend.as_ref().map_or(0, |r| r.iterations));
+    });
+    let (full, _) = run(&e, &converged);
+    assert_eq!(most, 1, "the budget holds every step to one solve");
+    assert!(full.mean_iterations > 2.0, "{}", full.mean_iterations);
+    let ratio = one.online_position_rmse / full.online_position_rmse;
+    assert!((ratio - 1.0).abs() < 0.01, "online RMSE ratio {ratio}");
+    assert!(one.mean_pose_nees.is_finite());
+}

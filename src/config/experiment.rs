@@ -131,6 +131,7 @@ impl Experiment {
                 window: def.window.unwrap_or(backend.window),
                 retire: def.retire.unwrap_or(def.mode.default_retire()),
                 max_landmarks: def.max_landmarks.or(backend.max_landmarks),
+                max_iterations: def.max_iterations,
             });
         }
         match Mode::ALL.iter().find(|m| m.name() == name) {
@@ -301,6 +302,25 @@ mod tests {
         let e = parse(&text).unwrap();
         let v = e.variant("w5").unwrap();
         assert_eq!((v.mode, v.window), (Mode::WindowPrior, 5));
+        assert_eq!(
+            v.max_iterations, None,
+            "no budget unless the variant sets one"
+        );
+    }
+
+    #[test]
+    fn an_iteration_budget_is_a_back_end_variant_of_at_least_one_iteration() {
+        let with =
+            |def: &str| SEED.replacen("run = [", &format!("define.b = {def}\nrun = [\"b\", "), 1);
+        let e = parse(&with("{ mode = \"window_prior\", max_iterations = 1 }")).unwrap();
+        assert_eq!(e.variant("b").unwrap().max_iterations, Some(1));
+        let msg = err(&with("{ mode = \"window_prior\", max_iterations = 0 }"));
+        assert!(
+            msg.contains("variants.define.b.max_iterations") && msg.contains("at least 1"),
+            "{msg}"
+        );
+        let msg = err(&with("{ mode = \"frontend_only\", max_iterations = 2 }"));
+        assert!(msg.contains("no back-end"), "{msg}");
     }
 
     #[test]

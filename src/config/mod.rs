@@ -402,6 +402,9 @@ pub struct VariantDef {
     pub retire: Option<Retire>,
     /// Overrides `backend.max_landmarks` (map-keeping modes only).
     pub max_landmarks: Option<usize>,
+    /// Overrides `backend.lm.max_iterations`: a budget of LM iterations (damped solves) per
+    /// step for the back-end (back-end modes only).
+    pub max_iterations: Option<usize>,
 }
 
 /// A variant resolved against the experiment: its name and estimator settings.
@@ -413,6 +416,10 @@ pub struct Variant {
     pub retire: Retire,
     /// Map budget of a map-keeping window (`None`: the whole map stays).
     pub max_landmarks: Option<usize>,
+    /// The back-end's LM iterations per step when the variant sets its own budget (`None`:
+    /// `backend.lm.max_iterations`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_iterations: Option<usize>,
 }
 
 impl Variant {
@@ -424,6 +431,7 @@ impl Variant {
             window,
             retire: mode.default_retire(),
             max_landmarks: None,
+            max_iterations: None,
         }
     }
 }

@@ -64,6 +64,7 @@ fn populated() -> Config {
                     window: Some(2),
                     retire: Some(Retire::Anchored),
                     max_landmarks: Some(1),
+                    max_iterations: Some(1),
                 },
             )]
             .into_iter()

@@ -317,6 +317,18 @@ impl Experiment {
                     "must be at least 1",
                 ));
             }
+            if def.max_iterations == Some(0) {
+                return Err(self.invalid(
+                    &format!("variants.define.{name}.max_iterations"),
+                    "must be at least 1",
+                ));
+            }
+            if def.max_iterations.is_some() && def.mode == Mode::FrontendOnly {
+                return Err(self.invalid(
+                    &format!("variants.define.{name}.max_iterations"),
+                    "budgets the back-end's iterations; `frontend_only` has no back-end",
+                ));
+            }
             if def.retire.is_some() && def.mode != Mode::WindowNoPrior {
                 return Err(self.invalid(
                     &format!("variants.define.{name}.retire"),
