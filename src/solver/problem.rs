@@ -126,9 +126,11 @@ pub struct Problem<'a> {
     landmark_points: Vec<Option<Vector2<f64>>>,
     /// Slots of the free states in key order (poses, then landmarks).
     free: Vec<Slot>,
-    /// Observer pose offsets of each eliminated landmark (by its offset), in cross-block
-    /// order.
-    cross_lists: Vec<(usize, Vec<usize>)>,
+    /// Observer pose offsets of the eliminated landmarks, each landmark's in cross-block
+    /// order, one after another.
+    observers: Vec<usize>,
+    /// Each eliminated landmark's offset and the range of its observers in `observers`.
+    cross_lists: Vec<(usize, std::ops::Range<usize>)>,
 }
 
 impl<'a> Problem<'a> {
@@ -151,7 +153,7 @@ impl<'a> Problem<'a> {
         ordering: Ordering,
         points: &LinearizationPoints,
     ) -> (Self, Values) {
-        // Slots: the keys the factors touch, sorted; found by binary search.
+        // Slots: the keys the factors touch, sorted; found through [`SlotIndex`].
         let (pose_keys, landmark_keys) = touched_ids(factors);
         let pose_index = SlotIndex::new(&pose_keys);
         let landmark_index = SlotIndex::new(&landmark_keys);
@@ -191,9 +193,21 @@ impl<'a> Problem<'a> {
             Key::Landmark(l) => Slot::Landmark(landmark_slot(l)),
         };
         // The cross blocks of each eliminated landmark, in the order the observations add
-        // them: each observation's index among them is fixed for the whole solve.
-        let mut cross: Vec<Vec<usize>> = vec![Vec::new(); landmark_keys.len()];
+        // them: each observation's index among them is fixed for the whole solve. Every
+        // landmark's list lives in one array, in a segment as long as its observations (the
+        // most observers it can have).
         let eliminates = |lo: usize| ordering.structured && lo >= ordering.pose_dim;
+        let mut start = vec![0usize; landmark_keys.len() + 1];
+        for f in factors {
+            if let Factor::Observation(o) = f {
+                start[landmark_slot(o.landmark) + 1] += 1;
+            }
+        }
+        for i in 0..landmark_keys.len() {
+            start[i + 1] += start[i];
+        }
+        let mut observers = vec![0usize; start[landmark_keys.len()]];
+        let mut count = vec![0usize; landmark_keys.len()];
         let mut compiled: Vec<Compiled<'a>> = Vec::with_capacity(factors.len());
         for f in factors {
             compiled.push(match f {
@@ -201,12 +215,14 @@ impl<'a> Problem<'a> {
                     let (ps, ls) = (pose_slot(o.pose), landmark_slot(o.landmark));
                     let index = match (pose_offsets[ps], landmark_offsets[ls]) {
                         (Some(po), Some(lo)) if eliminates(lo) => {
-                            let list = &mut cross[ls];
-                            Some(match list.iter().position(|&a| a == po) {
+                            let list = &mut observers[start[ls]..start[ls + 1]];
+                            let n = &mut count[ls];
+                            Some(match list[..*n].iter().position(|&a| a == po) {
                                 Some(i) => i,
                                 None => {
-                                    list.push(po);
-                                    list.len() - 1
+                                    list[*n] = po;
+                                    *n += 1;
+                                    *n - 1
                                 }
                             })
                         }
@@ -236,14 +252,18 @@ impl<'a> Problem<'a> {
             });
         }
         let free = ordering.offsets.keys().map(slot).collect();
-        let cross_lists = cross
-            .into_iter()
-            .zip(&landmark_offsets)
-            .filter_map(|(list, lo)| Some((lo.filter(|&lo| eliminates(lo))?, list)))
+        let cross_lists = landmark_offsets
+            .iter()
+            .enumerate()
+            .filter_map(|(ls, lo)| {
+                let lo = lo.filter(|&lo| eliminates(lo))?;
+                Some((lo, start[ls]..start[ls] + count[ls]))
+            })
             .collect();
         (
             Self {
                 ordering,
+                observers,
                 cross_lists,
                 factors: compiled,
                 pose_keys,
@@ -478,8 +498,8 @@ impl<'a> Problem<'a> {
             self.ordering.pose_dim,
             self.ordering.structured,
         );
-        for (lo, poses) in &self.cross_lists {
-            ne.lay_out_cross(*lo, poses);
+        for (lo, range) in &self.cross_lists {
+            ne.lay_out_cross(*lo, &self.observers[range.clone()]);
         }
         ne
     }
