@@ -30,6 +30,7 @@ fn main() {
     for (file, variant) in [
         ("experiments/seed.toml", "frontend_only"),
         ("experiments/seed.toml", "window_prior"),
+        ("experiments/seed.toml", "window_prior_it1"),
         ("experiments/seed.toml", "window_map"),
         ("experiments/victoria_park.toml", "window_prior"),
         ("experiments/victoria_park.toml", "window_map"),
