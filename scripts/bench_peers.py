@@ -19,6 +19,9 @@ import tempfile
 HERE = os.path.dirname(os.path.abspath(__file__))
 SEED = "experiments/seed.toml"
 VP = "experiments/victoria_park.toml"
+# One back-end LM iteration per step: seed.toml defines it, Victoria Park gets it here.
+BUDGET = "window_prior_it1"
+BUDGET_DEF = ["--set", 'variants.define.window_prior_it1={ mode = "window_prior", max_iterations = 1 }']
 
 
 def run(cmd):
@@ -33,9 +36,9 @@ def quantile(values, q):
     return s[min(len(s) - 1, int(q * len(s)))]
 
 
-def swslam_steps(exe, experiment, variant, tmp):
+def swslam_steps(exe, experiment, variant, tmp, extra=()):
     csv = os.path.join(tmp, "steps.csv")
-    run([exe, "bench", experiment, "--variant", variant, "--csv", csv, "--force"])
+    run([exe, "bench", experiment, "--variant", variant, "--csv", csv, "--force", *extra])
     with open(csv) as f:
         next(f)
         return [float(line.split(",")[3]) for line in f if line.strip()]
@@ -79,12 +82,14 @@ def main():
         for r in range(args.repeats):
             print(f"repeat {r + 1}/{args.repeats}", file=sys.stderr)
             add("seed window", "swslam", swslam_steps(exe, SEED, "window_prior", tmp))
+            add("seed window", BUDGET, swslam_steps(exe, SEED, BUDGET, tmp))
             add("seed front-end", "swslam", swslam_steps(exe, SEED, "frontend_only", tmp))
             g = gtsam(graphs["seed"], "ifls,bfls")
             for side in ("ifls", "bfls"):
                 add("seed window", side, g[side]["step_seconds"])
                 used[("seed window", side)] = g[side]["factorization"]
             add("vp window", "swslam", swslam_steps(exe, VP, "window_prior", tmp))
+            add("vp window", BUDGET, swslam_steps(exe, VP, BUDGET, tmp, BUDGET_DEF))
             add("vp map window", "swslam", swslam_steps(exe, VP, "window_map", tmp))
             g = gtsam(graphs["vp"], "ifls,bfls,lm")
             for side in ("ifls", "bfls"):
@@ -108,18 +113,22 @@ def main():
     print(f"## swslam against GTSAM 4.3 (median of {args.repeats} repeats; µs per step, p99 in brackets)\n")
     print("| problem | swslam | GTSAM | GTSAM / swslam |")
     print("|---|---|---|---|")
+    # ISAM2's update makes one relinearisation and one linear solve per step: the
+    # one-iteration window is its like-for-like counterpart.
     rows = [
-        ("seed.toml, window W = 20", "seed window", "swslam", "IncrementalFixedLagSmoother(20)", "ifls"),
-        ("seed.toml, window W = 20", "seed window", "swslam", "BatchFixedLagSmoother(20)", "bfls"),
-        ("Victoria Park, window W = 20", "vp window", "swslam", "IncrementalFixedLagSmoother(20)", "ifls"),
-        ("Victoria Park, window W = 20", "vp window", "swslam", "BatchFixedLagSmoother(20)", "bfls"),
+        ("seed.toml, window W = 20", "seed window", "swslam", "window_prior", "IncrementalFixedLagSmoother(20)", "ifls"),
+        ("seed.toml, window W = 20", "seed window", BUDGET, BUDGET, "IncrementalFixedLagSmoother(20)", "ifls"),
+        ("seed.toml, window W = 20", "seed window", "swslam", "window_prior", "BatchFixedLagSmoother(20)", "bfls"),
+        ("Victoria Park, window W = 20", "vp window", "swslam", "window_prior", "IncrementalFixedLagSmoother(20)", "ifls"),
+        ("Victoria Park, window W = 20", "vp window", BUDGET, BUDGET, "IncrementalFixedLagSmoother(20)", "ifls"),
+        ("Victoria Park, window W = 20", "vp window", "swslam", "window_prior", "BatchFixedLagSmoother(20)", "bfls"),
     ]
-    for label, row, side, peer, peer_side in rows:
+    for label, row, side, variant, peer, peer_side in rows:
         s, s99 = fig(row, side)
         g, g99 = fig(row, peer_side)
         f = used[(row, peer_side)].lower().replace("multifrontal_", "")
         print(
-            f"| {label} | window_prior {s:.0f} ({s99:.0f}) "
+            f"| {label} | {variant} {s:.0f} ({s99:.0f}) "
             f"| {peer}, {f} {g:.0f} ({g99:.0f}) | {g / s:.2f} |"
         )
     s, s99 = fig("seed front-end", "swslam")
