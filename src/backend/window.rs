@@ -429,7 +429,7 @@ impl Backend {
                     touching.extend(self.gauge_free_prior.iter());
                 }
                 marginalize_fej(&self.states, &touching, &remove, &self.fej_points())
-                    .map(|p| Factor::Linear(p.with_information()))
+                    .map(Factor::Linear)
             };
             let gauge_free = self
                 .settings
@@ -527,7 +527,7 @@ impl Backend {
             let remove: BTreeSet<Key> = [key].into_iter().collect();
             self.gauge_free_prior =
                 marginalize_fej(&self.states, &free, &remove, &self.fej_points())
-                    .map(|p| Factor::Linear(p.with_information()));
+                    .map(Factor::Linear);
         }
         self.map_prior.absorb(&self.states, &touching, key, fej);
         self.observations.retain(|f| !f.touches(key));
@@ -561,7 +561,7 @@ impl Backend {
                 let points = self.fej_points();
                 self.gauge_free_prior =
                     marginalize_fej(&self.states, &[&free], &gone_keys, &points)
-                        .map(|p| Factor::Linear(p.with_information()));
+                        .map(Factor::Linear);
             }
             self.map_prior.remove(&gone_keys);
             for s in gone {

@@ -380,5 +380,15 @@ mod tests {
         assert_eq!(k1, k2);
         assert_relative_eq!(h1, h2, epsilon = 1e-9);
         assert_relative_eq!(g1, g2, epsilon = 1e-9);
+        // Each prior keeps its Schur complement as its information, the one its square root
+        // stands for: JᵀJ and Jᵀr₀.
+        for (p, h, g) in [(&once, &h1, &g1), (&twice, &h2, &g2)] {
+            let (hk, gk) = p
+                .information
+                .as_ref()
+                .expect("a marginal keeps its information");
+            assert_relative_eq!(hk, h, epsilon = 1e-9 * h.amax());
+            assert_relative_eq!(gk, g, epsilon = 1e-9 * g.amax().max(1.0));
+        }
     }
 }
