@@ -210,9 +210,9 @@ impl Estimator {
 
     /// Every landmark's latest estimate, by ID: the front-end's map, or for a back-end
     /// variant each landmark's last estimate before it left the window.
-    pub fn map(&self) -> &BTreeMap<u32, Vector2<f64>> {
+    pub fn map(&self) -> BTreeMap<u32, Vector2<f64>> {
         match self.backend {
-            Some(_) => &self.latest_map,
+            Some(_) => self.latest_map.clone(),
             None => self.frontend.map(),
         }
     }
@@ -234,7 +234,7 @@ impl Estimator {
         let mut timing = Timing::default();
 
         let t = Instant::now();
-        let track = match self.last {
+        let mut track = match self.last {
             None => self.frontend.start(self.initial, &step.observations),
             Some(previous) => {
                 let predicted = step.odometry.map_or(previous, |u| previous.compose(&u));
@@ -264,11 +264,11 @@ impl Estimator {
             window_landmarks: Vec::new(),
             map_landmarks: None,
             loop_closures: None,
-            tracked: track.tracked.clone(),
+            tracked: std::mem::take(&mut track.tracked),
             observations: step.observations.clone(),
             sensor: self.sensor,
             tracking_lost: track.lost,
-            frontend: track.report.clone(),
+            frontend: track.report.take(),
             backend: None,
             events,
             timing,
@@ -283,16 +283,13 @@ impl Estimator {
                 pose: track.pose,
                 covariance: track.covariance,
             });
-            let map = self.frontend.map();
-            snapshot.window_landmarks = step
-                .observations
+            snapshot.window_landmarks = track
+                .observed
                 .iter()
-                .filter_map(|o| {
-                    map.get(&o.id).map(|&position| LandmarkEstimate {
-                        id: o.id,
-                        position,
-                        covariance: None,
-                    })
+                .map(|&(id, position)| LandmarkEstimate {
+                    id,
+                    position,
+                    covariance: None,
                 })
                 .collect();
             return snapshot;

@@ -14,6 +14,7 @@
 
 use crate::config::LmConfig;
 use crate::geometry::{Heading, Pose2, SensorModel};
+use crate::id_map::IdMap;
 use crate::solver::{
     minimise, FactorKind, Objective, ObservationFactor, SolveReport, DAMPING_FLOOR,
 };
@@ -44,34 +45,73 @@ pub struct Track {
     pub report: Option<SolveReport>,
     /// Landmarks initialised at this frame.
     pub initialised: BTreeMap<u32, Vector2<f64>>,
+    /// Every observation's landmark with its map position after this frame, in observation
+    /// order.
+    pub observed: Vec<(u32, Vector2<f64>)>,
+}
+
+/// What the front-end knows of one landmark ID.
+#[derive(Debug, Clone, Copy)]
+struct Known {
+    /// Frames that observed it so far.
+    seen: usize,
+    /// The last frame that observed it (`None`: none yet, only the back-end's map holds it).
+    last_frame: Option<usize>,
+    /// Its map position, valid while `epoch` is the front-end's current map epoch.
+    position: Vector2<f64>,
+    epoch: u64,
 }
 
 #[derive(Debug, Clone)]
 pub struct Frontend {
     settings: FrontendSettings,
-    map: BTreeMap<u32, Vector2<f64>>,
-    /// IDs the previous frame saw, sorted.
-    previous: Vec<u32>,
-    seen: BTreeMap<u32, usize>,
+    /// Every landmark ID seen or mapped so far: one lookup answers whether the previous
+    /// frame saw it, how often it was seen and where the map holds it.
+    known: IdMap<Known>,
+    /// The current map epoch: [`Frontend::set_map`] starts a new one, which leaves out every
+    /// landmark it does not name.
+    epoch: u64,
+    /// Frames registered so far (the next frame's number).
+    frames: usize,
 }
 
 impl Frontend {
     pub fn new(settings: FrontendSettings) -> Self {
         Self {
             settings,
-            map: BTreeMap::new(),
-            previous: Vec::new(),
-            seen: BTreeMap::new(),
+            known: IdMap::default(),
+            epoch: 1,
+            frames: 0,
         }
     }
 
-    pub fn map(&self) -> &BTreeMap<u32, Vector2<f64>> {
-        &self.map
+    /// The map position of a known landmark, if the map holds it.
+    fn position(&self, known: &Known) -> Option<Vector2<f64>> {
+        (known.epoch == self.epoch).then_some(known.position)
     }
 
-    /// Replaces the map (with the back-end's refined landmarks).
-    pub fn set_map(&mut self, map: BTreeMap<u32, Vector2<f64>>) {
-        self.map = map;
+    /// The map: every landmark ID with its position.
+    pub fn map(&self) -> BTreeMap<u32, Vector2<f64>> {
+        self.known
+            .iter()
+            .filter_map(|(&id, k)| Some((id, self.position(k)?)))
+            .collect()
+    }
+
+    /// Replaces the map (with the back-end's refined landmarks): landmarks not in `map` leave
+    /// it, and are initialised again when next observed.
+    pub fn set_map(&mut self, map: impl IntoIterator<Item = (u32, Vector2<f64>)>) {
+        self.epoch += 1;
+        for (id, position) in map {
+            let k = self.known.entry(id).or_insert(Known {
+                seen: 0,
+                last_frame: None,
+                position,
+                epoch: 0,
+            });
+            k.position = position;
+            k.epoch = self.epoch;
+        }
     }
 
     /// Registers a frame whose pose is known (the initial pose): no tracking.
@@ -81,22 +121,23 @@ impl Frontend {
 
     /// Tracks a frame from the predicted pose.
     pub fn track(&mut self, predicted: Pose2, observations: &[Observation]) -> Track {
-        // Usable landmarks with their map positions and how often they were seen, looked up
-        // once; the longest-tracked first (stable sort, ties by ID).
+        // Usable landmarks (seen by the previous frame and in the map) with their map
+        // positions and how often they were seen, looked up once; the longest-tracked first,
+        // ties by ID (the key is unique, so the order is total).
+        let previous = self.frames.checked_sub(1);
         let mut candidates: Vec<Candidate<'_>> = Vec::with_capacity(observations.len());
-        candidates.extend(
-            observations
-                .iter()
-                .filter(|o| self.previous.binary_search(&o.id).is_ok())
-                .filter_map(|o| {
-                    Some(Candidate {
-                        observation: o,
-                        position: *self.map.get(&o.id)?,
-                        seen: self.seen.get(&o.id).copied().unwrap_or(0),
-                    })
-                }),
-        );
-        candidates.sort_by_key(|c| (std::cmp::Reverse(c.seen), c.observation.id));
+        candidates.extend(observations.iter().filter_map(|o| {
+            let k = self.known.get(&o.id)?;
+            if previous.is_none() || k.last_frame != previous {
+                return None;
+            }
+            Some(Candidate {
+                observation: o,
+                position: self.position(k)?,
+                seen: k.seen,
+            })
+        }));
+        candidates.sort_unstable_by_key(|c| (std::cmp::Reverse(c.seen), c.observation.id));
         let candidates = spread(&candidates, self.settings.tracked);
         let tracked: Vec<(u32, Vector2<f64>)> = candidates
             .iter()
@@ -151,17 +192,25 @@ impl Frontend {
         observations: &[Observation],
     ) -> Track {
         let mut initialised = BTreeMap::new();
+        let mut observed = Vec::with_capacity(observations.len());
+        let (frame, epoch) = (self.frames, self.epoch);
         for o in observations {
-            *self.seen.entry(o.id).or_insert(0) += 1;
-            if let std::collections::btree_map::Entry::Vacant(slot) = self.map.entry(o.id) {
-                let l = self.settings.sensor.landmark(&pose, &o.z);
-                slot.insert(l);
-                initialised.insert(o.id, l);
+            let k = self.known.entry(o.id).or_insert(Known {
+                seen: 0,
+                last_frame: None,
+                position: Vector2::zeros(),
+                epoch: 0,
+            });
+            k.seen += 1;
+            k.last_frame = Some(frame);
+            if k.epoch != epoch {
+                k.position = self.settings.sensor.landmark(&pose, &o.z);
+                k.epoch = epoch;
+                initialised.insert(o.id, k.position);
             }
+            observed.push((o.id, k.position));
         }
-        self.previous.clear();
-        self.previous.extend(observations.iter().map(|o| o.id));
-        self.previous.sort_unstable();
+        self.frames += 1;
         Track {
             pose,
             covariance,
@@ -169,6 +218,7 @@ impl Frontend {
             lost,
             report,
             initialised,
+            observed,
         }
     }
 }
@@ -352,6 +402,48 @@ mod tests {
         assert!((l - pose.transform_point(&obs[0].z)).norm() < 1e-12);
         // A landmark already in the map is not initialised again.
         let t = f.track(pose, &obs);
+        assert!(t.initialised.is_empty());
+    }
+
+    #[test]
+    fn a_replaced_map_drops_the_landmarks_it_leaves_out() {
+        let mut f = frontend();
+        let start = Pose2::new(1.0, 1.0, 0.0);
+        let lms = grid();
+        f.start(start, &observe_all(&start, &lms));
+        // The back-end keeps landmarks 0..5, moved by 0.01 in x.
+        let moved = |id: u32| lms[id as usize].1 + Vector2::new(0.01, 0.0);
+        f.set_map((0..5u32).map(|id| (id, moved(id))));
+        let map = f.map();
+        assert_eq!(map.keys().copied().collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
+        assert!((0..5u32).all(|id| map[&id] == moved(id)));
+        let t = f.track(start, &observe_all(&start, &lms));
+        // Only mapped landmarks track, at their replaced positions.
+        assert!(t.tracked.iter().all(|&(id, l)| id < 5 && l == moved(id)));
+        // The left-out ones are initialised again, from this frame.
+        assert_eq!(
+            t.initialised.keys().copied().collect::<Vec<_>>(),
+            vec![5, 6, 7, 8]
+        );
+        // Every observation's landmark, in observation order, where the map now holds it.
+        assert_eq!(t.observed.len(), lms.len());
+        for (&(id, l), (want, _)) in t.observed.iter().zip(&lms) {
+            assert_eq!(id, *want);
+            assert_eq!(l, f.map()[&id]);
+        }
+    }
+
+    #[test]
+    fn a_landmark_unseen_for_a_frame_is_not_tracked_again_until_seen() {
+        let mut f = frontend();
+        let start = Pose2::new(1.0, 1.0, 0.0);
+        let lms = grid();
+        f.start(start, &observe_all(&start, &lms));
+        // Frame 1 sees 0..6 only; frame 2 sees them all; only 0..6 can track.
+        f.track(start, &observe_all(&start, &lms[..6]));
+        let t = f.track(start, &observe_all(&start, &lms));
+        assert_eq!(t.tracked.len(), 5);
+        assert!(t.tracked.iter().all(|(id, _)| *id < 6), "{:?}", t.tracked);
         assert!(t.initialised.is_empty());
     }
 

@@ -93,6 +93,7 @@ mod export;
 mod frontend;
 mod geometry;
 mod graph;
+mod id_map;
 mod metrics;
 mod montecarlo;
 #[cfg(feature = "record")]

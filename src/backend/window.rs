@@ -180,12 +180,11 @@ impl Backend {
         self.states.poses.iter().next_back().map(|(&k, &p)| (k, p))
     }
 
-    /// Landmark ID to state position, for the landmarks in the window.
-    pub fn landmark_map(&self) -> BTreeMap<u32, Vector2<f64>> {
+    /// Landmark ID to state position, for the landmarks in the window, by ID.
+    pub fn landmark_map(&self) -> impl Iterator<Item = (u32, Vector2<f64>)> + '_ {
         self.active
             .iter()
             .map(|(&id, s)| (id, self.states.landmark(*s)))
-            .collect()
     }
 
     pub fn landmark_info(&self, state: usize) -> Option<LandmarkInfo> {
