@@ -3,10 +3,11 @@
 //! Landmark IDs are small integers that the caller chooses (a grid index, a dataset's
 //! barcode), so they need no protection against chosen collisions: one multiplication by a
 //! large odd constant (Fibonacci hashing) will do. `HashMap` picks the bucket from the hash's
-//! low bits, which the multiplication maps one to one (distinct IDs modulo the table size stay
-//! distinct), and a tag byte from its top bits, which the multiplication mixes. A lookup is then a multiply and a probe, against the dozens
-//! of comparisons of an ordered map's descent, and the cost does not grow with the map.
-//! Iteration order is arbitrary: callers that iterate sort first.
+//! low bits, which the multiplication maps one to one (distinct IDs modulo the table size
+//! stay distinct), and a tag byte from its top bits, which the multiplication mixes. A lookup
+//! is then a multiply and a probe, against the dozens of comparisons of an ordered map's
+//! descent, and its cost does not grow with the map. Iteration order is arbitrary: callers
+//! that iterate sort first.
 
 use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
