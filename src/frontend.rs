@@ -73,6 +73,7 @@ pub struct Frontend {
     epoch: u64,
     /// Frames registered so far (the next frame's number).
     frames: usize,
+    scratch: Scratch,
 }
 
 impl Frontend {
@@ -82,6 +83,7 @@ impl Frontend {
             known: IdMap::default(),
             epoch: 1,
             frames: 0,
+            scratch: Scratch::default(),
         }
     }
 
@@ -125,42 +127,52 @@ impl Frontend {
         // positions and how often they were seen, looked up once; the longest-tracked first,
         // ties by ID (the key is unique, so the order is total).
         let previous = self.frames.checked_sub(1);
-        let mut candidates: Vec<Candidate<'_>> = Vec::with_capacity(observations.len());
-        candidates.extend(observations.iter().filter_map(|o| {
-            let k = self.known.get(&o.id)?;
-            if previous.is_none() || k.last_frame != previous {
-                return None;
-            }
-            Some(Candidate {
-                observation: o,
-                position: self.position(k)?,
-                seen: k.seen,
-            })
-        }));
-        candidates.sort_unstable_by_key(|c| (std::cmp::Reverse(c.seen), c.observation.id));
-        let candidates = spread(&candidates, self.settings.tracked);
-        let tracked: Vec<(u32, Vector2<f64>)> = candidates
-            .iter()
-            .map(|c| (c.observation.id, c.position))
-            .collect();
-        if candidates.len() < self.settings.min_tracked {
+        let mut scratch = std::mem::take(&mut self.scratch);
+        scratch.candidates.clear();
+        scratch
+            .candidates
+            .extend(observations.iter().filter_map(|o| {
+                let k = self.known.get(&o.id)?;
+                if previous.is_none() || k.last_frame != previous {
+                    return None;
+                }
+                Some(Candidate {
+                    id: o.id,
+                    z: o.z,
+                    position: self.position(k)?,
+                    seen: k.seen,
+                })
+            }));
+        scratch
+            .candidates
+            .sort_unstable_by_key(|c| (std::cmp::Reverse(c.seen), c.id));
+        spread(
+            &scratch.candidates,
+            self.settings.tracked,
+            &mut scratch.rest,
+            &mut scratch.picked,
+        );
+        let tracked: Vec<(u32, Vector2<f64>)> =
+            scratch.picked.iter().map(|c| (c.id, c.position)).collect();
+        if scratch.picked.len() < self.settings.min_tracked {
+            self.scratch = scratch;
             return self.finish(predicted, None, tracked, true, None, observations);
         }
 
+        let mut pairs = std::mem::take(&mut scratch.pairs);
+        pairs.clear();
+        pairs.extend(scratch.picked.iter().map(|c| {
+            let f = ObservationFactor {
+                pose: 0,
+                landmark: 0,
+                z: c.z,
+                sqrt_info: self.settings.observation_sqrt_info,
+                model: self.settings.sensor,
+            };
+            (f, c.position)
+        }));
         let mut tracking = Tracking {
-            pairs: candidates
-                .iter()
-                .map(|c| {
-                    let f = ObservationFactor {
-                        pose: 0,
-                        landmark: 0,
-                        z: c.observation.z,
-                        sqrt_info: self.settings.observation_sqrt_info,
-                        model: self.settings.sensor,
-                    };
-                    (f, c.position)
-                })
-                .collect(),
+            pairs,
             h: Matrix3::zeros(),
             g: Vector3::zeros(),
         };
@@ -174,12 +186,19 @@ impl Frontend {
             iterations: m.iterations,
             stop: m.stop,
         };
-        if report.stop.is_failure() || !pose.is_finite() {
-            return self.finish(predicted, None, tracked, true, Some(report), observations);
+        let failed = report.stop.is_failure() || !pose.is_finite();
+        let covariance = (!failed).then(|| {
+            tracking.linearize(&pose);
+            tracking.h.cholesky().map(|c| c.inverse())
+        });
+        scratch.pairs = tracking.pairs;
+        self.scratch = scratch;
+        match covariance {
+            None => self.finish(predicted, None, tracked, true, Some(report), observations),
+            Some(covariance) => {
+                self.finish(pose, covariance, tracked, false, Some(report), observations)
+            }
         }
-        tracking.linearize(&pose);
-        let covariance = tracking.h.cholesky().map(|c| c.inverse());
-        self.finish(pose, covariance, tracked, false, Some(report), observations)
     }
 
     fn finish(
@@ -223,23 +242,40 @@ impl Frontend {
     }
 }
 
-/// A landmark the front-end could track with.
-#[derive(Clone, Copy)]
-struct Candidate<'a> {
-    observation: &'a Observation,
+/// A landmark the front-end could track with: its observation, map position and how often
+/// it was seen.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    id: u32,
+    z: Vector2<f64>,
     position: Vector2<f64>,
     seen: usize,
 }
 
-/// Picks `n` of `candidates` (ordered by preference) that are spread out: the first, then
-/// repeatedly the one farthest from those already picked (ties to the earlier). Clustered
-/// landmarks constrain the heading poorly; spread ones constrain it well.
-fn spread<'a>(candidates: &[Candidate<'a>], n: usize) -> Vec<Candidate<'a>> {
-    let mut picked: Vec<Candidate<'a>> = Vec::with_capacity(n.min(candidates.len()));
+/// Buffers a tracking step fills, kept across frames so that a step does not allocate them.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    candidates: Vec<Candidate>,
+    rest: Vec<(Candidate, f64)>,
+    picked: Vec<Candidate>,
+    pairs: Vec<(ObservationFactor, Vector2<f64>)>,
+}
+
+/// Picks `n` of `candidates` (ordered by preference) that are spread out, into `picked`: the
+/// first, then repeatedly the one farthest from those already picked (ties to the earlier).
+/// Clustered landmarks constrain the heading poorly; spread ones constrain it well. `rest` is
+/// a work buffer.
+fn spread(
+    candidates: &[Candidate],
+    n: usize,
+    rest: &mut Vec<(Candidate, f64)>,
+    picked: &mut Vec<Candidate>,
+) {
+    picked.clear();
     // The candidates not picked yet, each with its squared distance to the nearest picked
     // one (kept up to date as picks are made: one distance per candidate and pick).
-    let mut rest: Vec<(Candidate<'a>, f64)> =
-        candidates.iter().map(|&c| (c, f64::INFINITY)).collect();
+    rest.clear();
+    rest.extend(candidates.iter().map(|&c| (c, f64::INFINITY)));
     while picked.len() < n && !rest.is_empty() {
         let mut best = 0;
         if !picked.is_empty() {
@@ -250,12 +286,11 @@ fn spread<'a>(candidates: &[Candidate<'a>], n: usize) -> Vec<Candidate<'a>> {
             }
         }
         let (p, _) = rest.remove(best);
-        for (c, gap) in &mut rest {
+        for (c, gap) in rest.iter_mut() {
             *gap = gap.min((p.position - c.position).norm_squared());
         }
         picked.push(p);
     }
-    picked
 }
 
 /// The pose of one frame from its tracked landmarks, held fixed:
@@ -296,7 +331,7 @@ impl Objective for Tracking {
         }
     }
 
-    fn solve_damped(&mut self, mu: f64) -> Option<(Vec<f64>, f64)> {
+    fn solve_damped(&mut self, mu: f64, out: &mut Vec<f64>) -> Option<f64> {
         let d = self.h.diagonal().map(|v| v.max(DAMPING_FLOOR));
         let a = self.h + Matrix3::from_diagonal(&(d * mu));
         let delta = -a.cholesky()?.solve(&self.g);
@@ -304,7 +339,9 @@ impl Objective for Tracking {
             return None;
         }
         let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - self.g));
-        Some((delta.as_slice().to_vec(), predicted))
+        out.clear();
+        out.extend_from_slice(delta.as_slice());
+        Some(predicted)
     }
 
     fn retract(&self, p: &Pose2, delta: &[f64], out: &mut Pose2) {

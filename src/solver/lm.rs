@@ -74,10 +74,10 @@ pub trait Objective {
     /// Builds the normal equations `H`, `g` at `v`.
     fn linearize(&mut self, v: &Self::Values);
 
-    /// Solves `(H + μD) δ = −g` with `D` the damping scale (the floored diagonal of `H`);
-    /// returns `δ` and the predicted decrease `½ δᵀ(μDδ − g)`, or `None` if the damped
-    /// system is not positive definite.
-    fn solve_damped(&mut self, mu: f64) -> Option<(Vec<f64>, f64)>;
+    /// Solves `(H + μD) δ = −g` with `D` the damping scale (the floored diagonal of `H`),
+    /// writing `δ` into `delta` (its buffer reused across iterations); returns the predicted
+    /// decrease `½ δᵀ(μDδ − g)`, or `None` if the damped system is not positive definite.
+    fn solve_damped(&mut self, mu: f64, delta: &mut Vec<f64>) -> Option<f64>;
 
     /// `out = v ⊞ δ`.
     fn retract(&self, v: &Self::Values, delta: &[f64], out: &mut Self::Values);
@@ -93,7 +93,8 @@ pub struct Minimised {
     pub chi2_before: f64,
 }
 
-/// Minimises `objective` from `values`, in place, with Nielsen's damping rule.
+/// Minimises `objective` from `values`, in place, with Nielsen's damping rule. The objective
+/// is left linearised at the values of its last solve, not necessarily at the result.
 pub fn minimise<O: Objective>(
     objective: &mut O,
     values: &mut O::Values,
@@ -117,9 +118,10 @@ pub fn minimise<O: Objective>(
     let mut mu = cfg.initial_damping;
     let mut nu = 2.0;
     let mut iterations = 0;
+    let mut delta = Vec::new();
     while iterations < cfg.max_iterations {
         iterations += 1;
-        let Some((delta, predicted)) = objective.solve_damped(mu) else {
+        let Some(predicted) = objective.solve_damped(mu, &mut delta) else {
             mu *= nu;
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
@@ -150,6 +152,10 @@ pub fn minimise<O: Objective>(
             nu = 2.0;
             if decrease <= cfg.relative_cost_tolerance * (cost + decrease) {
                 return done(iterations, Stop::CostConverged);
+            }
+            if iterations == cfg.max_iterations {
+                // No solve follows: linearising at the new values would be wasted.
+                break;
             }
             objective.linearize(values);
         } else {
@@ -185,11 +191,12 @@ impl Objective for FactorObjective<'_, '_> {
         self.problem.normal_equations(v, &mut self.ne);
     }
 
-    fn solve_damped(&mut self, mu: f64) -> Option<(Vec<f64>, f64)> {
+    fn solve_damped(&mut self, mu: f64, out: &mut Vec<f64>) -> Option<f64> {
         let delta = self.ne.solve_damped(mu, &mut self.cache)?;
         let d = nalgebra::DVector::from_vec(self.ne.damping_diagonal());
         let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - self.ne.gradient()));
-        Some((delta.data.into(), predicted))
+        *out = delta.data.into();
+        Some(predicted)
     }
 
     fn retract(&self, v: &Values, delta: &[f64], out: &mut Values) {
@@ -246,6 +253,63 @@ mod tests {
     use crate::solver::factors::{isotropic_sqrt_info2, ObservationFactor, PosePriorFactor};
     use approx::assert_relative_eq;
     use nalgebra::{Matrix2, Matrix3, Vector2};
+
+    /// `(x − 3)²` in one unknown, counting its linearisations.
+    struct Parabola {
+        g: f64,
+        linearizations: usize,
+    }
+
+    impl Objective for Parabola {
+        type Values = f64;
+        fn dim(&self) -> usize {
+            1
+        }
+        fn chi2(&self, x: &f64) -> f64 {
+            (x - 3.0).powi(2)
+        }
+        fn linearize(&mut self, x: &f64) {
+            self.g = x - 3.0;
+            self.linearizations += 1;
+        }
+        fn solve_damped(&mut self, mu: f64, delta: &mut Vec<f64>) -> Option<f64> {
+            let d = -self.g / (1.0 + mu);
+            *delta = vec![d];
+            Some(0.5 * d * (mu * d - self.g))
+        }
+        fn retract(&self, x: &f64, delta: &[f64], out: &mut f64) {
+            *out = x + delta[0];
+        }
+        fn state_norm(&self, x: &f64) -> f64 {
+            x.abs()
+        }
+    }
+
+    #[test]
+    fn the_last_solve_of_a_budget_is_not_followed_by_a_linearisation() {
+        let cfg = |max_iterations| LmConfig {
+            max_iterations,
+            relative_cost_tolerance: 1e-30,
+            step_tolerance: 1e-30,
+            initial_damping: 1.0,
+        };
+        for budget in [1, 2, 4] {
+            let mut p = Parabola {
+                g: 0.0,
+                linearizations: 0,
+            };
+            let mut x = 0.0;
+            let m = minimise(&mut p, &mut x, &cfg(budget));
+            // Every solve is accepted (the damped step only shortens the exact one): one
+            // linearisation before each, none after the last.
+            assert_eq!(
+                (m.iterations, m.stop.clone()),
+                (budget, Stop::MaxIterations)
+            );
+            assert_eq!(p.linearizations, budget, "budget {budget}");
+            assert!(x > 0.0 && x < 3.0, "{x}");
+        }
+    }
 
     #[test]
     fn recovers_a_pose_from_exact_observations() {
