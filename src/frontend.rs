@@ -187,6 +187,8 @@ impl Frontend {
             stop: m.stop,
         };
         let failed = report.stop.is_failure() || !pose.is_finite();
+        // `None`: the solve failed and the prediction is kept; else the pose's covariance, if
+        // its information is positive definite.
         let covariance = (!failed).then(|| {
             tracking.linearize(&pose);
             tracking.h.cholesky().map(|c| c.inverse())
