@@ -62,6 +62,18 @@ struct Known {
     epoch: u64,
 }
 
+impl Known {
+    /// A landmark no frame has observed yet, not in any map epoch, at `position`.
+    fn unseen(position: Vector2<f64>) -> Self {
+        Self {
+            seen: 0,
+            last_frame: None,
+            position,
+            epoch: 0,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct Frontend {
     settings: FrontendSettings,
@@ -105,12 +117,7 @@ impl Frontend {
     pub fn set_map(&mut self, map: impl IntoIterator<Item = (u32, Vector2<f64>)>) {
         self.epoch += 1;
         for (id, position) in map {
-            let k = self.known.entry(id).or_insert(Known {
-                seen: 0,
-                last_frame: None,
-                position,
-                epoch: 0,
-            });
+            let k = self.known.entry(id).or_insert(Known::unseen(position));
             k.position = position;
             k.epoch = self.epoch;
         }
@@ -216,12 +223,10 @@ impl Frontend {
         let mut observed = Vec::with_capacity(observations.len());
         let (frame, epoch) = (self.frames, self.epoch);
         for o in observations {
-            let k = self.known.entry(o.id).or_insert(Known {
-                seen: 0,
-                last_frame: None,
-                position: Vector2::zeros(),
-                epoch: 0,
-            });
+            let k = self
+                .known
+                .entry(o.id)
+                .or_insert(Known::unseen(Vector2::zeros()));
             k.seen += 1;
             k.last_frame = Some(frame);
             if k.epoch != epoch {
@@ -466,9 +471,10 @@ mod tests {
         );
         // Every observation's landmark, in observation order, where the map now holds it.
         assert_eq!(t.observed.len(), lms.len());
+        let map = f.map();
         for (&(id, l), (want, _)) in t.observed.iter().zip(&lms) {
             assert_eq!(id, *want);
-            assert_eq!(l, f.map()[&id]);
+            assert_eq!(l, map[&id]);
         }
     }
 
