@@ -286,9 +286,10 @@ pub struct BackendConfig {
     pub lm: LmConfig,
 }
 
-/// Levenberg–Marquardt settings.
+/// Levenberg–Marquardt settings. A key the table leaves out takes its default, as the
+/// whole table does when it is left out.
 #[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct LmConfig {
     pub max_iterations: usize,
     /// Stop when the cost decreases by less than this fraction.

@@ -200,7 +200,7 @@ impl Experiment {
 
 #[cfg(test)]
 mod tests {
-    use super::super::SEED_TOML as SEED;
+    use super::super::{LmConfig, SEED_TOML as SEED};
     use super::*;
 
     fn with(sets: &[(&str, &str)]) -> Result<Experiment> {
@@ -250,6 +250,29 @@ mod tests {
             assert_eq!(a.resolved_toml(), file(&text).resolved_toml(), "{sets:?}");
             assert_ne!(a.resolved_toml(), file(SEED).resolved_toml(), "{sets:?}");
         }
+    }
+
+    #[test]
+    fn one_lm_key_is_set_in_a_file_without_the_lm_table() {
+        let table = "[backend.lm]\nmax_iterations = 20\nrelative_cost_tolerance = 1e-10\n\
+                     step_tolerance = 1e-12\ninitial_damping = 1e-6\n\n";
+        assert!(SEED.contains(table));
+        let without = SEED.replacen(table, "", 1);
+        let sets = [("backend.lm.max_iterations".to_string(), Value::Integer(1))];
+        let set = Experiment::with_overrides(Path::new("exp/seed.toml"), &without, &sets).unwrap();
+        let lm = &set.config.backend.lm;
+        let default = LmConfig::default();
+        assert_eq!(lm.max_iterations, 1);
+        assert_eq!(lm.relative_cost_tolerance, default.relative_cost_tolerance);
+        assert_eq!(lm.step_tolerance, default.step_tolerance);
+        assert_eq!(lm.initial_damping, default.initial_damping);
+        // The same as writing the one key in the file.
+        let one_key = without.replacen(
+            "[variants]",
+            "[backend.lm]\nmax_iterations = 1\n\n[variants]",
+            1,
+        );
+        assert_eq!(set.resolved_toml(), file(&one_key).resolved_toml());
     }
 
     #[test]

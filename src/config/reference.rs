@@ -206,7 +206,7 @@ fn the_reference_runs_and_writes_the_defaults_the_code_has() {
         ),
         (20, 1e-8, 1e-10, 1e-6)
     );
-    assert!(REFERENCE.contains("Defaults: 20, 1e-8,\n                    # 1e-10, 1e-6"));
+    assert!(REFERENCE.contains("Defaults: 20, 1e-8, 1e-10, 1e-6"));
     assert_eq!(
         (default_robot(), default_sigma_v(), default_sigma_omega()),
         (1, 0.05, 0.1)
