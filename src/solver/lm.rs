@@ -75,8 +75,9 @@ pub trait Objective {
     fn linearize(&mut self, v: &Self::Values);
 
     /// Solves `(H + μD) δ = −g` with `D` the damping scale (the floored diagonal of `H`),
-    /// writing `δ` into `delta` (its buffer reused across iterations); returns the predicted
-    /// decrease `½ δᵀ(μDδ − g)`, or `None` if the damped system is not positive definite.
+    /// writing `δ` into `delta`, a buffer `minimise` keeps across iterations (an objective
+    /// may reuse its allocation); returns the predicted decrease `½ δᵀ(μDδ − g)`, or `None`
+    /// if the damped system is not positive definite.
     fn solve_damped(&mut self, mu: f64, delta: &mut Vec<f64>) -> Option<f64>;
 
     /// `out = v ⊞ δ`.
@@ -195,6 +196,7 @@ impl Objective for FactorObjective<'_, '_> {
         let delta = self.ne.solve_damped(mu, &mut self.cache)?;
         let d = nalgebra::DVector::from_vec(self.ne.damping_diagonal());
         let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - self.ne.gradient()));
+        // The solve allocates its result; it replaces the buffer rather than being copied in.
         *out = delta.data.into();
         Some(predicted)
     }
