@@ -359,37 +359,43 @@ impl Estimator {
             })
             .collect();
         let keeps_map = self.variant.mode.keeps_map();
-        let shown: BTreeSet<usize> = if full || keeps_map {
-            let poses: BTreeSet<usize> = snapshot.window_poses.iter().map(|p| p.step).collect();
-            backend.landmarks_observed_by(&poses)
-        } else {
-            states.landmarks.keys().copied().collect()
-        };
+        // By landmark ID; a later state of an ID replaces an earlier one.
         let estimates = |ids: &mut dyn Iterator<Item = usize>| -> Vec<LandmarkEstimate> {
-            let mut by_id: BTreeMap<u32, LandmarkEstimate> = BTreeMap::new();
-            for s in ids {
-                if let Some(info) = backend.landmark_info(s) {
-                    by_id.insert(
-                        info.id,
-                        LandmarkEstimate {
-                            id: info.id,
-                            position: states.landmark(s),
-                            covariance: cov.landmarks.get(&s).copied().flatten(),
-                        },
-                    );
+            let mut found: Vec<LandmarkEstimate> = ids
+                .filter_map(|s| {
+                    backend.landmark_info(s).map(|info| LandmarkEstimate {
+                        id: info.id,
+                        position: states.landmark(s),
+                        covariance: cov.landmarks.get(&s).copied().flatten(),
+                    })
+                })
+                .collect();
+            // Stable: the states of one ID stay in the order they came.
+            found.sort_by_key(|e| e.id);
+            let mut out: Vec<LandmarkEstimate> = Vec::with_capacity(found.len());
+            for e in found {
+                match out.last_mut() {
+                    Some(last) if last.id == e.id => *last = e,
+                    _ => out.push(e),
                 }
             }
-            by_id.into_values().collect()
+            out
         };
-        snapshot.window_landmarks = estimates(&mut shown.iter().copied());
-        if keeps_map {
-            snapshot.map_landmarks = Some(estimates(
-                &mut states
-                    .landmarks
-                    .keys()
-                    .copied()
-                    .filter(|s| !shown.contains(s)),
-            ));
+        if full || keeps_map {
+            let poses: BTreeSet<usize> = snapshot.window_poses.iter().map(|p| p.step).collect();
+            let shown = backend.landmarks_observed_by(&poses);
+            snapshot.window_landmarks = estimates(&mut shown.iter().copied());
+            if keeps_map {
+                snapshot.map_landmarks = Some(estimates(
+                    &mut states
+                        .landmarks
+                        .keys()
+                        .copied()
+                        .filter(|s| !shown.contains(s)),
+                ));
+            }
+        } else {
+            snapshot.window_landmarks = estimates(&mut states.landmarks.keys().copied());
         }
         snapshot.estimate = latest;
         snapshot.covariance = cov.poses.get(&latest_step).copied().flatten();

@@ -28,6 +28,7 @@ use crate::solver::{
 };
 use crate::step::Observation;
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
+use std::borrow::Cow;
 use std::collections::{BTreeMap, BTreeSet};
 
 /// How the back-end bounds its problem.
@@ -150,6 +151,23 @@ pub struct Backend {
     /// (in information form, for the map-keeping window too), made by the same
     /// marginalisations at the same linearisation points as the real one.
     gauge_free_prior: Option<Factor>,
+    /// With first-estimate Jacobians, the sliding window's prior's linearisation points,
+    /// made once when the prior is (every solve, marginalisation and covariance reads them).
+    prior_points: LinearizationPoints,
+}
+
+/// The linearisation points that Jacobians must use (with FEJ: the prior's), from the
+/// backend's fields (so that its states can be borrowed mutably alongside).
+fn fej_points<'s>(
+    horizon: Horizon,
+    prior_points: &'s LinearizationPoints,
+    map_prior: &MapPrior,
+) -> Cow<'s, LinearizationPoints> {
+    match horizon {
+        Horizon::Window { fej: true, .. } => Cow::Borrowed(prior_points),
+        Horizon::MapWindow { fej: true, .. } => Cow::Owned(map_prior.points()),
+        _ => Cow::Owned(LinearizationPoints::new()),
+    }
 }
 
 impl Backend {
@@ -168,6 +186,7 @@ impl Backend {
             map_prior: MapPrior::default(),
             last_seen: BTreeMap::new(),
             gauge_free_prior: None,
+            prior_points: LinearizationPoints::new(),
         }
     }
 
@@ -294,17 +313,8 @@ impl Backend {
     }
 
     /// The linearisation points that Jacobians must use (with FEJ: the prior's).
-    fn fej_points(&self) -> LinearizationPoints {
-        match (self.settings.horizon, &self.prior) {
-            (Horizon::Window { fej: true, .. }, Some(Factor::Linear(p))) => p
-                .keys
-                .iter()
-                .copied()
-                .zip(p.x_lin.iter().cloned())
-                .collect(),
-            (Horizon::MapWindow { fej: true, .. }, _) => self.map_prior.points(),
-            _ => LinearizationPoints::new(),
-        }
+    fn fej_points(&self) -> Cow<'_, LinearizationPoints> {
+        fej_points(self.settings.horizon, &self.prior_points, &self.map_prior)
     }
 
     /// The map prior's keys that the window's factors touch: its marginal over them is the
@@ -314,7 +324,7 @@ impl Backend {
             .observations
             .iter()
             .chain(self.gauge.iter())
-            .flat_map(|f| f.keys())
+            .flat_map(|f| f.key_iter())
             .collect();
         self.map_prior
             .keys()
@@ -338,7 +348,7 @@ impl Backend {
     /// to its conditional mean.
     pub fn solve(&mut self) -> SolveReport {
         self.refresh_map_marginal();
-        let points = self.fej_points();
+        let points = fej_points(self.settings.horizon, &self.prior_points, &self.map_prior);
         // The factors borrowed field by field, so that the states can be borrowed mutably.
         let refs: Vec<&Factor> = self
             .observations
@@ -441,6 +451,15 @@ impl Backend {
                 _ => 0,
             };
             self.prior = new_prior;
+            self.prior_points = match &self.prior {
+                Some(Factor::Linear(p)) => p
+                    .keys
+                    .iter()
+                    .copied()
+                    .zip(p.x_lin.iter().cloned())
+                    .collect(),
+                _ => LinearizationPoints::new(),
+            };
             self.gauge_free_prior = gauge_free;
         }
         self.observations.retain(|f| !touches(f));
@@ -487,7 +506,7 @@ impl Backend {
             self.states.clone(),
             self.factors().into_iter().cloned().collect(),
             self.fixed.clone(),
-            self.fej_points(),
+            self.fej_points().into_owned(),
             remove,
             Key::Pose(latest),
         ))

@@ -111,61 +111,89 @@ const ENVELOPE_SHARE: f64 = 0.35;
 /// is a small part of the triangle and its factorisation costs `Σ (i − first[i])²`
 /// instead of `n³/3`.
 pub(super) struct Envelope {
-    /// The factor, row-major in a dense `n × n` buffer (only the envelope is written).
+    /// The factor's rows, packed one after another: row `i` holds columns `first[i]..=i`
+    /// from `start[i]` on (only the envelope is stored, so nothing is zeroed beyond it).
     l: Vec<f64>,
     first: Vec<usize>,
-    n: usize,
+    start: Vec<usize>,
 }
 
 impl Envelope {
-    /// First non-zero column of each row of the lower triangle of `m`.
+    /// First non-zero column of each row of the lower triangle of `m` (the row itself when
+    /// there is none). Read column by column, as `m` is stored: the first column with a
+    /// non-zero in row `i` is its first non-zero.
     fn profile(m: &DMatrix<f64>) -> Vec<usize> {
-        (0..m.nrows())
-            .map(|i| (0..i).find(|&j| m[(i, j)] != 0.0).unwrap_or(i))
-            .collect()
+        let n = m.nrows();
+        // `first[i] == i`: no non-zero found in row `i` yet.
+        let mut first: Vec<usize> = (0..n).collect();
+        for (j, col) in m.as_slice().chunks_exact(n.max(1)).enumerate() {
+            for (i, (f, &v)) in first.iter_mut().zip(col).enumerate().skip(j + 1) {
+                if *f == i && v != 0.0 {
+                    *f = j;
+                }
+            }
+        }
+        first
     }
 
     /// Factorises `m` (lower triangle read) within `first`.
     fn factor(m: &DMatrix<f64>, first: Vec<usize>) -> Option<Self> {
         let n = m.nrows();
-        let mut l = vec![0.0; n * n];
+        let mut start = Vec::with_capacity(n + 1);
+        let mut len = 0;
+        for (i, &f) in first.iter().enumerate() {
+            start.push(len);
+            len += i - f + 1;
+        }
+        start.push(len);
+        let mut l = vec![0.0; len];
         for i in 0..n {
             let fi = first[i];
+            let (done, row_i) = l.split_at_mut(start[i]);
             for j in fi..i {
                 let fj = first[j].max(fi);
+                let row_j = &done[start[j]..start[j + 1]];
+                let lj = |k: usize| row_j[k - first[j]];
                 let mut sum = m[(i, j)];
                 for k in fj..j {
-                    sum -= l[i * n + k] * l[j * n + k];
+                    sum -= row_i[k - fi] * lj(k);
                 }
-                l[i * n + j] = sum / l[j * n + j];
+                row_i[j - fi] = sum / lj(j);
             }
             let mut d = m[(i, i)];
-            for k in fi..i {
-                d -= l[i * n + k] * l[i * n + k];
+            for &x in &row_i[..i - fi] {
+                d -= x * x;
             }
             if !(d > 0.0 && d.is_finite()) {
                 return None;
             }
-            l[i * n + i] = d.sqrt();
+            row_i[i - fi] = d.sqrt();
         }
-        Some(Self { l, first, n })
+        Some(Self { l, first, start })
+    }
+
+    /// Row `i` of the factor, columns `first[i]..=i`.
+    fn row(&self, i: usize) -> &[f64] {
+        &self.l[self.start[i]..self.start[i + 1]]
     }
 
     /// Solves `LLᵀ x = b` in place.
     fn solve_in_place(&self, b: &mut [f64]) {
-        let (n, l) = (self.n, &self.l);
+        let n = self.first.len();
         for i in 0..n {
+            let (row, fi) = (self.row(i), self.first[i]);
             let mut sum = b[i];
-            for k in self.first[i]..i {
-                sum -= l[i * n + k] * b[k];
+            for k in fi..i {
+                sum -= row[k - fi] * b[k];
             }
-            b[i] = sum / l[i * n + i];
+            b[i] = sum / row[i - fi];
         }
         for i in (0..n).rev() {
-            b[i] /= l[i * n + i];
+            let (row, fi) = (self.row(i), self.first[i]);
+            b[i] /= row[i - fi];
             let xi = b[i];
-            for k in self.first[i]..i {
-                b[k] -= l[i * n + k] * xi;
+            for k in fi..i {
+                b[k] -= row[k - fi] * xi;
             }
         }
     }
@@ -256,6 +284,29 @@ mod tests {
         m[(n - 1, 2)] = 0.5;
         m[(2, n - 1)] = 0.5;
         m
+    }
+
+    #[test]
+    fn the_profile_is_each_rows_first_non_zero_of_the_lower_triangle() {
+        // Zeros scattered below the diagonal, junk above it (the reduced system's upper
+        // triangle is not kept up to date), and an empty row.
+        let n = 40;
+        let m = DMatrix::from_fn(n, n, |i, j| {
+            if j > i {
+                1.0
+            } else if i == 17 && j < i {
+                0.0
+            } else if (i * 13 + j * 7) % 5 == 0 || j == i || i - j < 2 {
+                (i + j) as f64 * 0.1 + 1.0
+            } else {
+                0.0
+            }
+        });
+        let expected: Vec<usize> = (0..n)
+            .map(|i| (0..i).find(|&j| m[(i, j)] != 0.0).unwrap_or(i))
+            .collect();
+        assert_eq!(Envelope::profile(&m), expected);
+        assert_eq!(expected[17], 17);
     }
 
     #[test]

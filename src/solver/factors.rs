@@ -353,6 +353,21 @@ impl Factor {
         }
     }
 
+    /// The keys of [`Self::keys`], in the same order, without allocating.
+    pub fn key_iter(&self) -> impl Iterator<Item = Key> + '_ {
+        let (a, b, rest): (Option<Key>, Option<Key>, &[Key]) = match self {
+            Factor::Observation(f) => (
+                Some(Key::Pose(f.pose)),
+                Some(Key::Landmark(f.landmark)),
+                &[],
+            ),
+            Factor::Odometry(f) => (Some(Key::Pose(f.from)), Some(Key::Pose(f.to)), &[]),
+            Factor::PosePrior(f) => (Some(Key::Pose(f.pose)), None, &[]),
+            Factor::Linear(f) => (None, None, &f.keys),
+        };
+        a.into_iter().chain(b).chain(rest.iter().copied())
+    }
+
     pub fn touches(&self, key: Key) -> bool {
         match self {
             Factor::Observation(f) => key == Key::Pose(f.pose) || key == Key::Landmark(f.landmark),
@@ -476,6 +491,40 @@ pub fn diagonal_sqrt_info3(sigma: [f64; 3]) -> Matrix3<f64> {
 mod tests {
     use super::*;
     use approx::assert_relative_eq;
+
+    #[test]
+    fn key_iter_gives_the_keys_in_their_order() {
+        let factors = [
+            Factor::Observation(ObservationFactor {
+                pose: 4,
+                landmark: 9,
+                z: Vector2::new(1.0, 0.5),
+                sqrt_info: isotropic_sqrt_info2(0.1),
+                model: crate::geometry::SensorModel::Xy,
+            }),
+            Factor::Odometry(OdometryFactor {
+                from: 3,
+                to: 4,
+                z: Vector3::new(1.0, 0.0, 0.1),
+                sqrt_info: Matrix3::identity(),
+            }),
+            Factor::PosePrior(PosePriorFactor {
+                pose: 2,
+                mean: Pose2::new(0.0, 0.0, 0.0),
+                sqrt_info: Matrix3::identity(),
+            }),
+            Factor::Linear(LinearPrior {
+                keys: vec![Key::Pose(5), Key::Landmark(1), Key::Landmark(0)],
+                x_lin: vec![DVector::zeros(3), DVector::zeros(2), DVector::zeros(2)],
+                jacobian: DMatrix::identity(7, 7),
+                r0: DVector::zeros(7),
+                information: None,
+            }),
+        ];
+        for f in &factors {
+            assert_eq!(f.key_iter().collect::<Vec<_>>(), f.keys());
+        }
+    }
 
     fn states() -> States {
         let mut s = States::default();

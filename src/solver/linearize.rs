@@ -8,7 +8,7 @@
 use super::factors::{Factor, Key, LinearizationPoints, States};
 use super::normal_equations::NormalEquations;
 use super::problem::Problem;
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 
 /// Position of every free state in the stacked tangent vector.
 ///
@@ -18,12 +18,63 @@ use std::collections::{BTreeMap, BTreeSet};
 /// landmarks) can be eliminated by the Schur complement.
 #[derive(Debug, Clone, Default)]
 pub struct Ordering {
-    pub offsets: BTreeMap<Key, usize>,
+    pub offsets: KeyOffsets,
     pub dim: usize,
     /// Dimension of the leading run kept in the reduced system: the poses, and the landmarks
     /// that a prior couples.
     pub pose_dim: usize,
     pub structured: bool,
+}
+
+/// Each free key's offset, looked up by key and iterated in key order: a sorted array (one
+/// allocation per ordering; a problem orders a few hundred keys at most per step).
+#[derive(Debug, Clone, Default)]
+pub struct KeyOffsets {
+    entries: Vec<(Key, usize)>,
+}
+
+impl KeyOffsets {
+    /// From distinct keys with their offsets, in any order.
+    fn new(mut entries: Vec<(Key, usize)>) -> Self {
+        entries.sort_unstable_by_key(|e| e.0);
+        debug_assert!(entries.windows(2).all(|w| w[0].0 != w[1].0), "a key twice");
+        Self { entries }
+    }
+
+    pub fn get(&self, key: &Key) -> Option<&usize> {
+        self.entries
+            .binary_search_by_key(key, |e| e.0)
+            .ok()
+            .map(|i| &self.entries[i].1)
+    }
+
+    pub fn contains_key(&self, key: &Key) -> bool {
+        self.get(key).is_some()
+    }
+
+    /// The keys in key order.
+    pub fn keys(&self) -> impl Iterator<Item = &Key> + '_ {
+        self.entries.iter().map(|e| &e.0)
+    }
+
+    #[cfg(test)]
+    pub fn into_keys(self) -> impl Iterator<Item = Key> {
+        self.entries.into_iter().map(|e| e.0)
+    }
+
+    /// `(key, offset)` in key order.
+    #[cfg(test)]
+    pub fn iter(&self) -> impl Iterator<Item = (&Key, &usize)> + '_ {
+        self.entries.iter().map(|e| (&e.0, &e.1))
+    }
+}
+
+impl std::ops::Index<&Key> for KeyOffsets {
+    type Output = usize;
+
+    fn index(&self, key: &Key) -> &usize {
+        self.get(key).expect("the key is in the ordering")
+    }
 }
 
 /// The pose ids and the landmark ids that `factors` touch, each sorted and without repeats.
@@ -38,7 +89,7 @@ pub(crate) fn touched_ids(factors: &[&Factor]) -> (Vec<usize>, Vec<usize>) {
                 landmarks.push(o.landmark);
             }
             _ => {
-                for k in f.keys() {
+                for k in f.key_iter() {
                     match k {
                         Key::Pose(p) => poses.push(p),
                         Key::Landmark(l) => landmarks.push(l),
@@ -95,7 +146,7 @@ impl Ordering {
         let coupled: BTreeSet<Key> = factors
             .iter()
             .filter(|f| !matches!(f, Factor::Observation(_) | Factor::Odometry(_)))
-            .flat_map(|f| f.keys())
+            .flat_map(|f| f.key_iter())
             .filter(|k| matches!(k, Key::Landmark(_)))
             .collect();
         if coupled.is_empty() {
@@ -115,7 +166,8 @@ impl Ordering {
 
     /// The given keys in the given order.
     pub fn from_keys(keys: impl IntoIterator<Item = Key>, factors: &[&Factor]) -> Self {
-        let mut offsets = BTreeMap::new();
+        let keys = keys.into_iter();
+        let mut offsets = Vec::with_capacity(keys.size_hint().0);
         let mut dim = 0;
         let mut pose_dim = 0;
         let mut in_prefix = true;
@@ -126,14 +178,14 @@ impl Ordering {
                 Key::Pose(_) => structured = false,
                 Key::Landmark(_) => in_prefix = false,
             }
-            offsets.insert(k, dim);
+            offsets.push((k, dim));
             dim += k.dim();
         }
+        let offsets = KeyOffsets::new(offsets);
         // An observation touches one landmark; only the other factors can couple two.
         structured &= factors.iter().all(|f| {
             matches!(f, Factor::Observation(_))
-                || f.keys()
-                    .iter()
+                || f.key_iter()
                     .filter(|k| matches!(k, Key::Landmark(_)) && offsets.contains_key(k))
                     .count()
                     <= 1
@@ -165,7 +217,7 @@ pub fn normal_equations_fej(
     ordering: &Ordering,
     points: &LinearizationPoints,
 ) -> NormalEquations {
-    let (problem, values) = Problem::with_ordering(states, factors, ordering.clone(), points);
+    let (problem, values) = Problem::with_ordering(states, factors, ordering, points);
     let mut ne = problem.new_normal_equations();
     problem.normal_equations(&values, &mut ne);
     ne
@@ -178,6 +230,27 @@ mod tests {
     use crate::solver::factors::{isotropic_sqrt_info2, ObservationFactor};
     use approx::assert_relative_eq;
     use nalgebra::{Matrix3, Vector2};
+
+    #[test]
+    fn key_offsets_find_every_key_and_iterate_in_key_order() {
+        let given = vec![
+            (Key::Pose(7), 0),
+            (Key::Landmark(2), 3),
+            (Key::Pose(1), 5),
+            (Key::Landmark(0), 8),
+        ];
+        let offsets = KeyOffsets::new(given.clone());
+        for (k, o) in &given {
+            assert_eq!(offsets.get(k), Some(o));
+            assert_eq!(offsets[k], *o);
+            assert!(offsets.contains_key(k));
+        }
+        assert_eq!(offsets.get(&Key::Pose(2)), None);
+        assert!(!offsets.contains_key(&Key::Landmark(7)));
+        let mut sorted: Vec<Key> = given.iter().map(|e| e.0).collect();
+        sorted.sort();
+        assert_eq!(offsets.keys().copied().collect::<Vec<_>>(), sorted);
+    }
 
     #[test]
     fn sort_unique_equals_sort_and_dedup_on_narrow_and_wide_ranges() {

@@ -181,7 +181,7 @@ impl Objective for FactorObjective<'_, '_> {
     type Values = Values;
 
     fn dim(&self) -> usize {
-        self.problem.ordering.dim
+        self.problem.dim()
     }
 
     fn chi2(&self, v: &Values) -> f64 {

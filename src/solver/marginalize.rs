@@ -75,7 +75,7 @@ pub fn marginalize_fej(
 ) -> Option<LinearPrior> {
     let keep: BTreeSet<Key> = factors
         .iter()
-        .flat_map(|f| f.keys())
+        .flat_map(|f| f.key_iter())
         .filter(|k| !remove.contains(k))
         .collect();
     if keep.is_empty() {
@@ -261,7 +261,7 @@ mod tests {
         let ne = normal_equations(states, factors, &ordering);
         let h = ne.to_dense();
         let delta = h.clone().cholesky().unwrap().solve(&(-ne.gradient()));
-        for (&k, &o) in &ordering.offsets {
+        for (&k, &o) in ordering.offsets.iter() {
             states.retract(k, &delta.as_slice()[o..o + k.dim()]);
         }
         (ordering, h.try_inverse().unwrap())

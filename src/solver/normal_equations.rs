@@ -32,16 +32,33 @@ const DENSE_MAX_DIM: usize = 300;
 /// Smallest damping scale of a state.
 pub const DAMPING_FLOOR: f64 = 1e-9;
 
+/// A cross block `H_pj` by the pose's offset in the reduced system.
+type Cross = (usize, Matrix3x2<f64>);
+
 /// One eliminated landmark's blocks: `H_jj`, `g_j`, and `H_pj` for every pose that observes
-/// it, by the pose's offset in the reduced system.
+/// it. The cross blocks of a landmark whose observers were laid out beforehand
+/// ([`NormalEquations::lay_out_cross`]) are a segment of one array shared by all landmarks
+/// (one allocation for the system, not one per landmark); the others are in `cross`.
 #[derive(Clone, Default)]
 struct LandmarkBlock {
     hll: Matrix2<f64>,
     g: Vector2<f64>,
-    cross: Vec<(usize, Matrix3x2<f64>)>,
-    /// The observers were laid out beforehand ([`NormalEquations::lay_out_cross`]): clearing
-    /// zeroes their blocks and keeps them.
-    laid_out: bool,
+    /// `(start, len)` of the laid-out segment.
+    segment: Option<(usize, usize)>,
+    cross: Vec<Cross>,
+    /// Clearing zeroes the blocks of `cross` and keeps them: they were laid out (a laid-out
+    /// segment moves here when a block for a pose outside it is added).
+    keep: bool,
+}
+
+impl LandmarkBlock {
+    /// The cross blocks, with `laid` the laid-out array.
+    fn cross<'s>(&'s self, laid: &'s [Cross]) -> &'s [Cross] {
+        match self.segment {
+            Some((start, len)) => &laid[start..start + len],
+            None => &self.cross,
+        }
+    }
 }
 
 /// Adds the `R × C` `block` at offsets `(a, b)` of a dense symmetric matrix and its
@@ -109,6 +126,8 @@ enum Storage {
         /// `H_pp`, dense.
         poses: DMatrix<f64>,
         landmarks: Vec<LandmarkBlock>,
+        /// The laid-out cross blocks of every landmark, one segment after another.
+        laid: Vec<Cross>,
     },
     General(General),
 }
@@ -150,6 +169,7 @@ impl NormalEquations {
             Storage::Schur {
                 poses: DMatrix::zeros(pose_dim, pose_dim),
                 landmarks: vec![LandmarkBlock::default(); (dim - pose_dim) / 2],
+                laid: Vec::new(),
             }
         } else {
             Storage::General(General::new(dim))
@@ -166,12 +186,19 @@ impl NormalEquations {
     pub fn clear(&mut self) {
         self.gradient.as_mut_slice().fill(0.0);
         match &mut self.storage {
-            Storage::Schur { poses, landmarks } => {
+            Storage::Schur {
+                poses,
+                landmarks,
+                laid,
+            } => {
                 poses.as_mut_slice().fill(0.0);
+                for (_, w) in laid.iter_mut() {
+                    *w = Matrix3x2::zeros();
+                }
                 for l in landmarks {
                     l.hll = Matrix2::zeros();
                     l.g = Vector2::zeros();
-                    if l.laid_out {
+                    if l.keep {
                         for (_, w) in &mut l.cross {
                             *w = Matrix3x2::zeros();
                         }
@@ -211,7 +238,11 @@ impl NormalEquations {
             Storage::General(g) => {
                 g.add(row, col, block.nrows(), block.ncols(), |i, j| block[(i, j)])
             }
-            Storage::Schur { poses, landmarks } => match (row < pd, col < pd) {
+            Storage::Schur {
+                poses,
+                landmarks,
+                laid,
+            } => match (row < pd, col < pd) {
                 (true, true) => {
                     let (r, c) = (block.nrows(), block.ncols());
                     let mut v = poses.view_mut((row, col), (r, c));
@@ -222,14 +253,14 @@ impl NormalEquations {
                     }
                 }
                 (true, false) => add_cross(
-                    landmarks,
-                    (col - pd) / 2,
+                    &mut landmarks[(col - pd) / 2],
+                    laid,
                     row,
                     Matrix3x2::from_fn(|i, j| block[(i, j)]),
                 ),
                 (false, true) => add_cross(
-                    landmarks,
-                    (row - pd) / 2,
+                    &mut landmarks[(row - pd) / 2],
+                    laid,
                     col,
                     Matrix3x2::from_fn(|i, j| block[(j, i)]),
                 ),
@@ -280,16 +311,29 @@ impl NormalEquations {
         }
     }
 
+    /// Makes room for `n` laid-out cross blocks in all (what [`Self::lay_out_cross`] will lay
+    /// out), so that laying them out allocates once.
+    pub fn reserve_cross(&mut self, n: usize) {
+        if let Storage::Schur { laid, .. } = &mut self.storage {
+            laid.reserve_exact(n);
+        }
+    }
+
     /// Lays out the cross blocks of the eliminated landmark at offset `landmark`: one per
     /// pose offset in `poses`, in that order, so that [`Self::add_observation_at`] adds into
     /// them by index.
     pub fn lay_out_cross(&mut self, landmark: usize, poses: &[usize]) {
         let pd = self.pose_dim;
-        if let Storage::Schur { landmarks, .. } = &mut self.storage {
+        if let Storage::Schur {
+            landmarks, laid, ..
+        } = &mut self.storage
+        {
             if landmark >= pd {
                 let l = &mut landmarks[(landmark - pd) / 2];
-                l.cross = poses.iter().map(|&p| (p, Matrix3x2::zeros())).collect();
-                l.laid_out = true;
+                l.segment = Some((laid.len(), poses.len()));
+                l.cross.clear();
+                l.keep = false;
+                laid.extend(poses.iter().map(|&p| (p, Matrix3x2::zeros())));
             }
         }
     }
@@ -320,7 +364,12 @@ impl NormalEquations {
         r: &Vector2<f64>,
     ) {
         let pd = self.pose_dim;
-        if let Storage::Schur { poses, landmarks } = &mut self.storage {
+        if let Storage::Schur {
+            poses,
+            landmarks,
+            laid,
+        } = &mut self.storage
+        {
             if let Some(po) = pose {
                 add_dense(poses, po, po, &(jp.transpose() * jp));
                 let gp = jp.transpose() * r;
@@ -340,17 +389,18 @@ impl NormalEquations {
                 return;
             }
             if let Some(lo) = landmark {
-                let j = (lo - pd) / 2;
+                let l = &mut landmarks[(lo - pd) / 2];
                 let gl = jl.transpose() * r;
-                landmarks[j].hll += jl.transpose() * jl;
-                landmarks[j].g += gl;
+                l.hll += jl.transpose() * jl;
+                l.g += gl;
                 self.gradient[lo] += gl.x;
                 self.gradient[lo + 1] += gl.y;
                 if let Some(po) = pose {
                     let w = jp.transpose() * jl;
-                    match cross {
-                        Some(i) if landmarks[j].laid_out => landmarks[j].cross[i].1 += w,
-                        _ => add_cross(landmarks, j, po, w),
+                    match (cross, l.segment) {
+                        (Some(i), Some((start, _))) => laid[start + i].1 += w,
+                        (Some(i), None) if l.keep => l.cross[i].1 += w,
+                        _ => add_cross(l, laid, po, w),
                     }
                 }
             }
@@ -412,8 +462,11 @@ impl NormalEquations {
     /// Diagonal of `H`.
     fn diagonal(&self) -> Vec<f64> {
         match &self.storage {
-            Storage::Schur { poses, landmarks } => {
-                let mut d: Vec<f64> = poses.diagonal().iter().copied().collect();
+            Storage::Schur {
+                poses, landmarks, ..
+            } => {
+                let mut d: Vec<f64> = Vec::with_capacity(self.dim);
+                d.extend((0..poses.nrows()).map(|i| poses[(i, i)]));
                 for l in landmarks {
                     d.push(l.hll[(0, 0)]);
                     d.push(l.hll[(1, 1)]);
@@ -435,12 +488,16 @@ impl NormalEquations {
         let mut h = DMatrix::zeros(self.dim, self.dim);
         let pd = self.pose_dim;
         match &self.storage {
-            Storage::Schur { poses, landmarks } => {
+            Storage::Schur {
+                poses,
+                landmarks,
+                laid,
+            } => {
                 h.view_mut((0, 0), (pd, pd)).copy_from(poses);
                 for (j, l) in landmarks.iter().enumerate() {
                     let o = pd + 2 * j;
                     h.fixed_view_mut::<2, 2>(o, o).copy_from(&l.hll);
-                    for (a, w) in &l.cross {
+                    for (a, w) in l.cross(laid) {
                         h.fixed_view_mut::<3, 2>(*a, o).copy_from(w);
                         h.fixed_view_mut::<2, 3>(o, *a).copy_from(&w.transpose());
                     }
@@ -497,7 +554,12 @@ impl NormalEquations {
     /// `None` if a landmark block is not positive definite. The general storage has none.
     fn schur_complement(&self, mu: f64, damp: &[f64]) -> Option<SchurComplement> {
         let pd = self.pose_dim;
-        let Storage::Schur { poses, landmarks } = &self.storage else {
+        let Storage::Schur {
+            poses,
+            landmarks,
+            laid,
+        } = &self.storage
+        else {
             return None;
         };
         let mut inv = Vec::with_capacity(landmarks.len());
@@ -516,9 +578,10 @@ impl NormalEquations {
         let mut s = poses.clone();
         for (l, ai) in landmarks.iter().zip(&inv) {
             // Only the lower triangle: the Cholesky reads no more.
-            for (x, (a, wa)) in l.cross.iter().enumerate() {
+            let cross = l.cross(laid);
+            for (x, (a, wa)) in cross.iter().enumerate() {
                 let wa_ai = wa * ai;
-                for (b, wb) in &l.cross[x..] {
+                for (b, wb) in &cross[x..] {
                     let block = -(wa_ai * wb.transpose());
                     if a >= b {
                         let mut v = s.fixed_view_mut::<3, 3>(*a, *b);
@@ -558,14 +621,19 @@ impl NormalEquations {
                 let x = c.solve(&DMatrix::from_column_slice(self.dim, 1, b.as_slice()));
                 DVector::from_column_slice(x.as_slice())
             }
-            (FactorizationKind::Schur { reduced, inv }, Storage::Schur { landmarks, .. }) => {
+            (
+                FactorizationKind::Schur { reduced, inv },
+                Storage::Schur {
+                    landmarks, laid, ..
+                },
+            ) => {
                 let mut x = DVector::zeros(self.dim);
                 // rhs_p = b_p − Σ_j H_pj H_jj⁻¹ b_j
                 let mut rhs = b.rows(0, pd).into_owned();
                 for (j, (l, ai)) in landmarks.iter().zip(inv).enumerate() {
                     let bj = Vector2::new(b[pd + 2 * j], b[pd + 2 * j + 1]);
                     let t = ai * bj;
-                    for (a, w) in &l.cross {
+                    for (a, w) in l.cross(laid) {
                         let v = w * t;
                         for i in 0..3 {
                             rhs[a + i] -= v[i];
@@ -578,7 +646,7 @@ impl NormalEquations {
                 }
                 for (j, (l, ai)) in landmarks.iter().zip(inv).enumerate() {
                     let mut bj = Vector2::new(b[pd + 2 * j], b[pd + 2 * j + 1]);
-                    for (a, w) in &l.cross {
+                    for (a, w) in l.cross(laid) {
                         bj -= w.transpose() * x.fixed_rows::<3>(*a);
                     }
                     let xj = ai * bj;
@@ -618,7 +686,12 @@ impl NormalEquations {
         let f = self.factorize(0.0, &mut SymbolicCache::default())?;
         let pd = self.pose_dim;
         let out: Vec<DMatrix<f64>> = match (&f.inner, &self.storage) {
-            (FactorizationKind::Schur { reduced, inv }, Storage::Schur { landmarks, .. }) => {
+            (
+                FactorizationKind::Schur { reduced, inv },
+                Storage::Schur {
+                    landmarks, laid, ..
+                },
+            ) => {
                 // Blocks of the reduced system whose columns of S⁻¹ are needed, by offset and
                 // size: the requested ones, and the observers of requested landmarks.
                 let mut needed: Vec<(usize, usize)> = Vec::new();
@@ -626,7 +699,12 @@ impl NormalEquations {
                     if o < pd {
                         needed.push((o, n));
                     } else {
-                        needed.extend(landmarks[(o - pd) / 2].cross.iter().map(|(a, _)| (*a, 3)));
+                        needed.extend(
+                            landmarks[(o - pd) / 2]
+                                .cross(laid)
+                                .iter()
+                                .map(|(a, _)| (*a, 3)),
+                        );
                     }
                 }
                 needed.sort_unstable();
@@ -660,7 +738,7 @@ impl NormalEquations {
                             // Σ_jj = A⁻¹ + A⁻¹ H_jp S⁻¹ H_pj A⁻¹
                             let j = (o - pd) / 2;
                             let ai = inv[j];
-                            let cross = &landmarks[j].cross;
+                            let cross = landmarks[j].cross(laid);
                             let mut m = Matrix2::zeros();
                             for (a, wa) in cross {
                                 for (b, wb) in cross {
@@ -710,11 +788,22 @@ impl NormalEquations {
     }
 }
 
-fn add_cross(landmarks: &mut [LandmarkBlock], j: usize, pose: usize, block: Matrix3x2<f64>) {
-    let cross = &mut landmarks[j].cross;
-    match cross.iter_mut().find(|(a, _)| *a == pose) {
+/// Adds `block` to the landmark's cross block for `pose`, making one if it has none. A
+/// laid-out landmark that gets a block outside its segment moves its blocks to its own list.
+fn add_cross(l: &mut LandmarkBlock, laid: &mut [Cross], pose: usize, block: Matrix3x2<f64>) {
+    if let Some((start, len)) = l.segment {
+        let segment = &mut laid[start..start + len];
+        if let Some((_, w)) = segment.iter_mut().find(|(a, _)| *a == pose) {
+            *w += block;
+            return;
+        }
+        l.cross = segment.to_vec();
+        l.segment = None;
+        l.keep = true;
+    }
+    match l.cross.iter_mut().find(|(a, _)| *a == pose) {
         Some((_, w)) => *w += block,
-        None => cross.push((pose, block)),
+        None => l.cross.push((pose, block)),
     }
 }
 
@@ -821,6 +910,59 @@ mod tests {
             }
             assert_relative_eq!(ne.max_diagonal(), dense.diagonal().max(), epsilon = 1e-12);
         }
+    }
+
+    #[test]
+    fn laid_out_cross_blocks_and_a_block_outside_them_build_the_same_system() {
+        // Two landmarks laid out in the shared array; one then gets a block for a pose
+        // outside its segment (moving it to its own list). Built twice with a clear between,
+        // as every LM iteration does, H must be the dense sum of the same blocks, and the
+        // Schur path must solve it.
+        let (poses, landmarks) = (4, 2);
+        let (pd, dim) = (3 * poses, 3 * poses + 2 * landmarks);
+        let mut ne = NormalEquations::new(dim, pd, true);
+        ne.reserve_cross(3);
+        ne.lay_out_cross(pd, &[0, 6]);
+        ne.lay_out_cross(pd + 2, &[3]);
+        let jp = nalgebra::Matrix2x3::new(1.0, 0.2, -0.3, 0.1, 0.9, 0.4);
+        let jl = Matrix2::new(1.5, 0.1, -0.2, 1.2);
+        let r = Vector2::new(0.3, -0.1);
+        let outside = DMatrix::from_fn(3, 2, |i, j| 0.1 * (i + 2 * j) as f64 + 0.05);
+        let prior = DMatrix::<f64>::identity(3, 3) * 4.0;
+        // (pose, landmark, the pose's index in the landmark's laid-out observers)
+        let observations = [(0, pd, 0), (6, pd, 1), (3, pd + 2, 0), (0, pd, 0)];
+        let mut expected = DMatrix::zeros(dim, dim);
+        for &(pose, landmark, _) in &observations {
+            let mut j = DMatrix::zeros(2, dim);
+            j.fixed_view_mut::<2, 3>(0, pose).copy_from(&jp);
+            j.fixed_view_mut::<2, 2>(0, landmark).copy_from(&jl);
+            expected += j.transpose() * j;
+        }
+        for p in 0..poses {
+            let mut v = expected.view_mut((3 * p, 3 * p), (3, 3));
+            v += &prior;
+        }
+        let mut v = expected.view_mut((9, pd), (3, 2));
+        v += &outside;
+        let mut v = expected.view_mut((pd, 9), (2, 3));
+        v += outside.transpose();
+        for _ in 0..2 {
+            ne.clear();
+            for &(pose, landmark, index) in &observations {
+                ne.add_observation_at(Some(pose), Some(landmark), Some(index), &jp, &jl, &r);
+            }
+            for p in 0..poses {
+                ne.add_hessian_block(3 * p, 3 * p, &prior);
+            }
+            ne.add_hessian_block(9, pd, &outside);
+            assert_relative_eq!(ne.to_dense(), expected, epsilon = 1e-12);
+        }
+        let x = ne
+            .solve_damped(1e-3, &mut SymbolicCache::default())
+            .unwrap();
+        let d = DVector::from_vec(ne.damping_diagonal());
+        let m = &expected + DMatrix::from_diagonal(&d) * 1e-3;
+        assert_relative_eq!(&m * &x, -ne.gradient(), epsilon = 1e-10);
     }
 
     #[test]

@@ -114,7 +114,11 @@ impl SlotIndex {
 
 /// A factor list over contiguous states, with the normal equations' layout.
 pub struct Problem<'a> {
-    pub ordering: Ordering,
+    /// The normal equations' layout: dimension, reduced dimension, and whether the landmarks
+    /// after the reduced part are eliminated (of the [`Ordering`] it was compiled with).
+    dim: usize,
+    pose_dim: usize,
+    structured: bool,
     factors: Vec<Compiled<'a>>,
     pose_keys: Vec<usize>,
     landmark_keys: Vec<usize>,
@@ -143,14 +147,14 @@ impl<'a> Problem<'a> {
         points: &LinearizationPoints,
     ) -> (Self, Values) {
         let ordering = Ordering::new(factors, fixed);
-        Self::with_ordering(states, factors, ordering, points)
+        Self::with_ordering(states, factors, &ordering, points)
     }
 
     /// As [`Problem::new`] with a given ordering (its keys are the free states).
     pub fn with_ordering(
         states: &States,
         factors: &[&'a Factor],
-        ordering: Ordering,
+        ordering: &Ordering,
         points: &LinearizationPoints,
     ) -> (Self, Values) {
         // Slots: the keys the factors touch, sorted; found through [`SlotIndex`].
@@ -262,7 +266,9 @@ impl<'a> Problem<'a> {
             .collect();
         (
             Self {
-                ordering,
+                dim: ordering.dim,
+                pose_dim: ordering.pose_dim,
+                structured: ordering.structured,
                 observers,
                 cross_lists,
                 factors: compiled,
@@ -490,14 +496,16 @@ impl<'a> Problem<'a> {
         }
     }
 
+    /// Dimension of the normal equations (0: nothing to optimise).
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
     /// Fresh normal equations with this problem's layout, the cross blocks of every
     /// eliminated landmark laid out.
     pub fn new_normal_equations(&self) -> NormalEquations {
-        let mut ne = NormalEquations::new(
-            self.ordering.dim,
-            self.ordering.pose_dim,
-            self.ordering.structured,
-        );
+        let mut ne = NormalEquations::new(self.dim, self.pose_dim, self.structured);
+        ne.reserve_cross(self.cross_lists.iter().map(|(_, r)| r.len()).sum());
         for (lo, range) in &self.cross_lists {
             ne.lay_out_cross(*lo, &self.observers[range.clone()]);
         }
