@@ -344,13 +344,10 @@ pub struct Linearized {
 }
 
 impl Factor {
+    /// The states the factor touches, in its order (pose before landmark, `from` before `to`,
+    /// a linear prior's in its own).
     pub fn keys(&self) -> Vec<Key> {
-        match self {
-            Factor::Observation(f) => vec![Key::Pose(f.pose), Key::Landmark(f.landmark)],
-            Factor::Odometry(f) => vec![Key::Pose(f.from), Key::Pose(f.to)],
-            Factor::PosePrior(f) => vec![Key::Pose(f.pose)],
-            Factor::Linear(f) => f.keys.clone(),
-        }
+        self.key_iter().collect()
     }
 
     /// The keys of [`Self::keys`], in the same order, without allocating.
@@ -493,7 +490,7 @@ mod tests {
     use approx::assert_relative_eq;
 
     #[test]
-    fn key_iter_gives_the_keys_in_their_order() {
+    fn keys_come_in_the_factors_order() {
         let factors = [
             Factor::Observation(ObservationFactor {
                 pose: 4,
@@ -521,8 +518,15 @@ mod tests {
                 information: None,
             }),
         ];
-        for f in &factors {
-            assert_eq!(f.key_iter().collect::<Vec<_>>(), f.keys());
+        let expected = [
+            vec![Key::Pose(4), Key::Landmark(9)],
+            vec![Key::Pose(3), Key::Pose(4)],
+            vec![Key::Pose(2)],
+            vec![Key::Pose(5), Key::Landmark(1), Key::Landmark(0)],
+        ];
+        for (f, keys) in factors.iter().zip(expected) {
+            assert_eq!(f.key_iter().collect::<Vec<_>>(), keys);
+            assert_eq!(f.keys(), keys);
         }
     }
 
