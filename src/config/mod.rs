@@ -292,7 +292,8 @@ pub struct BackendConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct LmConfig {
     pub max_iterations: usize,
-    /// Stop when the cost decreases by less than this fraction.
+    /// Stop when the cost decreases by less than this fraction, or when a rejected step
+    /// changes it by less and the model predicted no larger decrease.
     pub relative_cost_tolerance: f64,
     /// Stop when the step norm is below this fraction of the state norm.
     pub step_tolerance: f64,

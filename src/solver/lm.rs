@@ -12,7 +12,10 @@
 //! else:  reject, μ ← μ · ν, ν ← 2ν
 //! ```
 //!
-//! It stops when an accepted step lowers the cost by less than a relative tolerance, when
+//! It stops when an accepted step lowers the cost by less than a relative tolerance, when a
+//! rejected step changes the cost by less than that tolerance and the model predicted no
+//! larger decrease (the values are converged: with first-estimate Jacobians the model's
+//! gradient is not quite the cost's, and below that scale no step lowers the cost), when
 //! the step is small against the state, or after a maximum number of iterations.
 
 use super::cholesky::SymbolicCache;
@@ -160,6 +163,16 @@ pub fn minimise<O: Objective>(
             }
             objective.linearize(values);
         } else {
+            // A rejected step that the model and the cost both say changes the cost by less
+            // than the tolerance: nothing is left to gain at the tolerance, so the values
+            // (which this step did not move) have converged. Without this test LM raises the
+            // damping step after step, because the cost cannot follow the model below the
+            // scale at which the two differ: with first-estimate Jacobians the model's
+            // gradient is not the cost's, and the FEJ optimum is not the cost's minimum.
+            let tolerance = cfg.relative_cost_tolerance * cost;
+            if predicted <= tolerance && (new_cost - cost).abs() <= tolerance {
+                return done(iterations, Stop::CostConverged);
+            }
             mu *= nu;
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
@@ -311,6 +324,67 @@ mod tests {
             assert_eq!(p.linearizations, budget, "budget {budget}");
             assert!(x > 0.0 && x < 3.0, "{x}");
         }
+    }
+
+    /// `(x − 3)² + 2` with a model whose gradient is off by `bias`, as first-estimate
+    /// Jacobians make it: the model's optimum is at `3 + bias`, the cost's at 3.
+    struct Biased {
+        bias: f64,
+        g: f64,
+    }
+
+    impl Objective for Biased {
+        type Values = f64;
+        fn dim(&self) -> usize {
+            1
+        }
+        fn chi2(&self, x: &f64) -> f64 {
+            (x - 3.0).powi(2) + 2.0
+        }
+        fn linearize(&mut self, x: &f64) {
+            self.g = x - 3.0 - self.bias;
+        }
+        fn solve_damped(&mut self, mu: f64, delta: &mut Vec<f64>) -> Option<f64> {
+            let d = -self.g / (1.0 + mu);
+            *delta = vec![d];
+            Some(0.5 * d * (mu * d - self.g))
+        }
+        fn retract(&self, x: &f64, delta: &[f64], out: &mut f64) {
+            *out = x + delta[0];
+        }
+        fn state_norm(&self, x: &f64) -> f64 {
+            x.abs()
+        }
+    }
+
+    #[test]
+    fn a_rejected_step_below_the_cost_tolerance_ends_the_solve() {
+        // At the cost's minimum the model still asks for a step of 1e-5, which raises the
+        // cost by 5e-11: below the tolerance (1e-8 of a cost of 1), so the solve has
+        // converged and stops at its first solve, where it is.
+        let cfg = |relative_cost_tolerance| LmConfig {
+            max_iterations: 100,
+            relative_cost_tolerance,
+            step_tolerance: 1e-14,
+            initial_damping: 1e-6,
+        };
+        let mut p = Biased { bias: 1e-5, g: 0.0 };
+        let mut x = 3.0;
+        let m = minimise(&mut p, &mut x, &cfg(1e-8));
+        assert_eq!((m.iterations, m.stop), (1, Stop::CostConverged));
+        assert_eq!(x, 3.0);
+        // With a tolerance below that change, the damping is raised step after step (each
+        // step shorter, each rejected) until the model too predicts less than the tolerance.
+        let mut x = 3.0;
+        let m = minimise(&mut p, &mut x, &cfg(1e-14));
+        assert_eq!(m.stop, Stop::CostConverged);
+        assert!(m.iterations > 5, "{}", m.iterations);
+        assert_eq!(x, 3.0);
+        // Away from the optimum the steps are accepted and the bias is where it ends.
+        let mut x = 0.0;
+        let m = minimise(&mut p, &mut x, &cfg(1e-8));
+        assert!(!m.stop.is_failure());
+        assert!((x - 3.0).abs() < 2e-5, "{x}");
     }
 
     #[test]
