@@ -269,8 +269,13 @@ mod tests {
     use approx::assert_relative_eq;
     use nalgebra::{Matrix2, Matrix3, Vector2};
 
-    /// `(x − 3)²` in one unknown, counting its linearisations.
+    /// `(x − 3)² + floor` in one unknown, counting its linearisations, with a model whose
+    /// gradient is off by `bias` (as first-estimate Jacobians make it: the model's optimum
+    /// is then at `3 + bias`, the cost's at 3).
+    #[derive(Default)]
     struct Parabola {
+        floor: f64,
+        bias: f64,
         g: f64,
         linearizations: usize,
     }
@@ -281,10 +286,10 @@ mod tests {
             1
         }
         fn chi2(&self, x: &f64) -> f64 {
-            (x - 3.0).powi(2)
+            (x - 3.0).powi(2) + self.floor
         }
         fn linearize(&mut self, x: &f64) {
-            self.g = x - 3.0;
+            self.g = x - 3.0 - self.bias;
             self.linearizations += 1;
         }
         fn solve_damped(&mut self, mu: f64, delta: &mut Vec<f64>) -> Option<f64> {
@@ -309,10 +314,7 @@ mod tests {
             initial_damping: 1.0,
         };
         for budget in [1, 2, 4] {
-            let mut p = Parabola {
-                g: 0.0,
-                linearizations: 0,
-            };
+            let mut p = Parabola::default();
             let mut x = 0.0;
             let m = minimise(&mut p, &mut x, &cfg(budget));
             // Every solve is accepted (the damped step only shortens the exact one): one
@@ -323,37 +325,6 @@ mod tests {
             );
             assert_eq!(p.linearizations, budget, "budget {budget}");
             assert!(x > 0.0 && x < 3.0, "{x}");
-        }
-    }
-
-    /// `(x − 3)² + 2` with a model whose gradient is off by `bias`, as first-estimate
-    /// Jacobians make it: the model's optimum is at `3 + bias`, the cost's at 3.
-    struct Biased {
-        bias: f64,
-        g: f64,
-    }
-
-    impl Objective for Biased {
-        type Values = f64;
-        fn dim(&self) -> usize {
-            1
-        }
-        fn chi2(&self, x: &f64) -> f64 {
-            (x - 3.0).powi(2) + 2.0
-        }
-        fn linearize(&mut self, x: &f64) {
-            self.g = x - 3.0 - self.bias;
-        }
-        fn solve_damped(&mut self, mu: f64, delta: &mut Vec<f64>) -> Option<f64> {
-            let d = -self.g / (1.0 + mu);
-            *delta = vec![d];
-            Some(0.5 * d * (mu * d - self.g))
-        }
-        fn retract(&self, x: &f64, delta: &[f64], out: &mut f64) {
-            *out = x + delta[0];
-        }
-        fn state_norm(&self, x: &f64) -> f64 {
-            x.abs()
         }
     }
 
@@ -368,7 +339,11 @@ mod tests {
             step_tolerance: 1e-14,
             initial_damping: 1e-6,
         };
-        let mut p = Biased { bias: 1e-5, g: 0.0 };
+        let mut p = Parabola {
+            floor: 2.0,
+            bias: 1e-5,
+            ..Parabola::default()
+        };
         let mut x = 3.0;
         let m = minimise(&mut p, &mut x, &cfg(1e-8));
         assert_eq!((m.iterations, m.stop), (1, Stop::CostConverged));
