@@ -293,7 +293,7 @@ pub struct BackendConfig {
 pub struct LmConfig {
     pub max_iterations: usize,
     /// Stop when the cost decreases by less than this fraction, or when a rejected step
-    /// changes it by less and the model predicted no larger decrease.
+    /// was predicted to decrease it by less.
     pub relative_cost_tolerance: f64,
     /// Stop when the step norm is below this fraction of the state norm.
     pub step_tolerance: f64,

@@ -13,10 +13,10 @@
 //! ```
 //!
 //! It stops when an accepted step lowers the cost by less than a relative tolerance, when a
-//! rejected step changes the cost by less than that tolerance and the model predicted no
-//! larger decrease (the values are converged: with first-estimate Jacobians the model's
-//! gradient is not quite the cost's, and below that scale no step lowers the cost), when
-//! the step is small against the state, or after a maximum number of iterations.
+//! rejected step's predicted decrease is below that tolerance (the model sees nothing left
+//! to gain: with first-estimate Jacobians the model's gradient is not quite the cost's, and
+//! near the solution the cost cannot follow it), when the step is small against the state,
+//! or after a maximum number of iterations.
 
 use super::cholesky::SymbolicCache;
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
@@ -163,14 +163,15 @@ pub fn minimise<O: Objective>(
             }
             objective.linearize(values);
         } else {
-            // A rejected step that the model and the cost both say changes the cost by less
-            // than the tolerance: nothing is left to gain at the tolerance, so the values
-            // (which this step did not move) have converged. Without this test LM raises the
-            // damping step after step, because the cost cannot follow the model below the
-            // scale at which the two differ: with first-estimate Jacobians the model's
-            // gradient is not the cost's, and the FEJ optimum is not the cost's minimum.
+            // A rejected step whose model predicted a decrease below the tolerance: the model
+            // sees nothing left to gain at the tolerance, so the values (which this step did
+            // not move) have converged. Without this test LM raises the damping step after
+            // step, because near the solution the cost does not follow the model: with
+            // first-estimate Jacobians the model's gradient is not the cost's, and the FEJ
+            // solution is not the cost's minimum. (A larger damping only shortens the step
+            // and its predicted decrease.)
             let tolerance = cfg.relative_cost_tolerance * cost;
-            if predicted <= tolerance && (new_cost - cost).abs() <= tolerance {
+            if predicted > 0.0 && predicted <= tolerance {
                 return done(iterations, Stop::CostConverged);
             }
             mu *= nu;
@@ -330,9 +331,9 @@ mod tests {
 
     #[test]
     fn a_rejected_step_below_the_cost_tolerance_ends_the_solve() {
-        // At the cost's minimum the model still asks for a step of 1e-5, which raises the
-        // cost by 5e-11: below the tolerance (1e-8 of a cost of 1), so the solve has
-        // converged and stops at its first solve, where it is.
+        // At the cost's minimum the model still asks for a step of 1e-5, predicting a
+        // decrease of 5e-11 (the cost rises by as much): below the tolerance (1e-8 of a cost
+        // of 1), so the solve has converged and stops at its first solve, where it is.
         let cfg = |relative_cost_tolerance| LmConfig {
             max_iterations: 100,
             relative_cost_tolerance,
@@ -348,8 +349,8 @@ mod tests {
         let m = minimise(&mut p, &mut x, &cfg(1e-8));
         assert_eq!((m.iterations, m.stop), (1, Stop::CostConverged));
         assert_eq!(x, 3.0);
-        // With a tolerance below that change, the damping is raised step after step (each
-        // step shorter, each rejected) until the model too predicts less than the tolerance.
+        // With a tolerance below that, the damping is raised step after step (each step
+        // shorter, each rejected) until the model predicts less than the tolerance.
         let mut x = 3.0;
         let m = minimise(&mut p, &mut x, &cfg(1e-14));
         assert_eq!(m.stop, Stop::CostConverged);
