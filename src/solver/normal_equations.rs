@@ -35,28 +35,45 @@ pub const DAMPING_FLOOR: f64 = 1e-9;
 /// A cross block `H_pj` by the pose's offset in the reduced system.
 type Cross = (usize, Matrix3x2<f64>);
 
+/// Where one landmark's cross blocks are.
+#[derive(Clone)]
+enum CrossBlocks {
+    /// Laid out beforehand ([`NormalEquations::lay_out_cross`]): `len` blocks from `start`
+    /// of the array shared by all landmarks (one allocation for the system, not one per
+    /// landmark).
+    Laid { start: usize, len: usize },
+    /// Laid out, then moved to a list of its own by a block for a pose outside the
+    /// segment: clearing zeroes the blocks and keeps them.
+    Kept(Vec<Cross>),
+    /// Not laid out: one block per observer as the blocks come, emptied by clearing.
+    Dynamic(Vec<Cross>),
+}
+
 /// One eliminated landmark's blocks: `H_jj`, `g_j`, and `H_pj` for every pose that observes
-/// it. The cross blocks of a landmark whose observers were laid out beforehand
-/// ([`NormalEquations::lay_out_cross`]) are a segment of one array shared by all landmarks
-/// (one allocation for the system, not one per landmark); the others are in `cross`.
-#[derive(Clone, Default)]
+/// it.
+#[derive(Clone)]
 struct LandmarkBlock {
     hll: Matrix2<f64>,
     g: Vector2<f64>,
-    /// `(start, len)` of the laid-out segment.
-    segment: Option<(usize, usize)>,
-    cross: Vec<Cross>,
-    /// Clearing zeroes the blocks of `cross` and keeps them: they were laid out (a laid-out
-    /// segment moves here when a block for a pose outside it is added).
-    keep: bool,
+    cross: CrossBlocks,
+}
+
+impl Default for LandmarkBlock {
+    fn default() -> Self {
+        Self {
+            hll: Matrix2::zeros(),
+            g: Vector2::zeros(),
+            cross: CrossBlocks::Dynamic(Vec::new()),
+        }
+    }
 }
 
 impl LandmarkBlock {
     /// The cross blocks, with `laid` the laid-out array.
     fn cross<'s>(&'s self, laid: &'s [Cross]) -> &'s [Cross] {
-        match self.segment {
-            Some((start, len)) => &laid[start..start + len],
-            None => &self.cross,
+        match &self.cross {
+            CrossBlocks::Laid { start, len } => &laid[*start..*start + *len],
+            CrossBlocks::Kept(own) | CrossBlocks::Dynamic(own) => own,
         }
     }
 }
@@ -198,12 +215,14 @@ impl NormalEquations {
                 for l in landmarks {
                     l.hll = Matrix2::zeros();
                     l.g = Vector2::zeros();
-                    if l.keep {
-                        for (_, w) in &mut l.cross {
-                            *w = Matrix3x2::zeros();
+                    match &mut l.cross {
+                        CrossBlocks::Laid { .. } => {}
+                        CrossBlocks::Kept(own) => {
+                            for (_, w) in own {
+                                *w = Matrix3x2::zeros();
+                            }
                         }
-                    } else {
-                        l.cross.clear();
+                        CrossBlocks::Dynamic(own) => own.clear(),
                     }
                 }
             }
@@ -330,9 +349,10 @@ impl NormalEquations {
         {
             if landmark >= pd {
                 let l = &mut landmarks[(landmark - pd) / 2];
-                l.segment = Some((laid.len(), poses.len()));
-                l.cross.clear();
-                l.keep = false;
+                l.cross = CrossBlocks::Laid {
+                    start: laid.len(),
+                    len: poses.len(),
+                };
                 laid.extend(poses.iter().map(|&p| (p, Matrix3x2::zeros())));
             }
         }
@@ -397,9 +417,9 @@ impl NormalEquations {
                 self.gradient[lo + 1] += gl.y;
                 if let Some(po) = pose {
                     let w = jp.transpose() * jl;
-                    match (cross, l.segment) {
-                        (Some(i), Some((start, _))) => laid[start + i].1 += w,
-                        (Some(i), None) if l.keep => l.cross[i].1 += w,
+                    match (cross, &mut l.cross) {
+                        (Some(i), CrossBlocks::Laid { start, .. }) => laid[*start + i].1 += w,
+                        (Some(i), CrossBlocks::Kept(own)) => own[i].1 += w,
                         _ => add_cross(l, laid, po, w),
                     }
                 }
@@ -791,19 +811,24 @@ impl NormalEquations {
 /// Adds `block` to the landmark's cross block for `pose`, making one if it has none. A
 /// laid-out landmark that gets a block outside its segment moves its blocks to its own list.
 fn add_cross(l: &mut LandmarkBlock, laid: &mut [Cross], pose: usize, block: Matrix3x2<f64>) {
-    if let Some((start, len)) = l.segment {
-        let segment = &mut laid[start..start + len];
-        if let Some((_, w)) = segment.iter_mut().find(|(a, _)| *a == pose) {
-            *w += block;
-            return;
+    let own = match &mut l.cross {
+        CrossBlocks::Laid { start, len } => {
+            let segment = &mut laid[*start..*start + *len];
+            if let Some((_, w)) = segment.iter_mut().find(|(a, _)| *a == pose) {
+                *w += block;
+                return;
+            }
+            l.cross = CrossBlocks::Kept(segment.to_vec());
+            let CrossBlocks::Kept(own) = &mut l.cross else {
+                unreachable!("just moved")
+            };
+            own
         }
-        l.cross = segment.to_vec();
-        l.segment = None;
-        l.keep = true;
-    }
-    match l.cross.iter_mut().find(|(a, _)| *a == pose) {
+        CrossBlocks::Kept(own) | CrossBlocks::Dynamic(own) => own,
+    };
+    match own.iter_mut().find(|(a, _)| *a == pose) {
         Some((_, w)) => *w += block,
-        None => l.cross.push((pose, block)),
+        None => own.push((pose, block)),
     }
 }
 
