@@ -451,8 +451,9 @@ impl Backend {
                 _ => 0,
             };
             self.prior = new_prior;
-            self.prior_points = match &self.prior {
-                Some(Factor::Linear(p)) => p
+            // Only FEJ reads them ([`fej_points`]).
+            self.prior_points = match (&self.prior, self.settings.horizon) {
+                (Some(Factor::Linear(p)), Horizon::Window { fej: true, .. }) => p
                     .keys
                     .iter()
                     .copied()

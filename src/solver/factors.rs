@@ -365,6 +365,8 @@ impl Factor {
         a.into_iter().chain(b).chain(rest.iter().copied())
     }
 
+    /// Whether the factor touches `key`: [`Self::key_iter`]'s keys compared in place (a
+    /// search of the iterator made the window's retirement of a pose a third dearer).
     pub fn touches(&self, key: Key) -> bool {
         match self {
             Factor::Observation(f) => key == Key::Pose(f.pose) || key == Key::Landmark(f.landmark),
