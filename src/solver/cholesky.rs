@@ -6,10 +6,12 @@
 //! of one problem): the values are scattered straight into their compressed-column slots and
 //! only the numeric factorisation is repeated.
 
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt;
 use faer::linalg::solvers::SolveCore;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, Triplet};
-use faer::{Conj, Side};
+use faer::{Conj, Mat, Par, Side};
 use nalgebra::DMatrix;
 
 /// The symbolic analysis of a sparse pattern, kept across factorisations.
@@ -95,10 +97,70 @@ impl Pattern {
 pub(super) enum Cholesky {
     /// faer's dense factorisation: its blocked triangular solves make the many right-hand
     /// sides of a covariance extraction several times cheaper than nalgebra's column loops.
-    Dense(faer::linalg::solvers::Llt<f64>),
+    Dense(Dense),
     /// A factor that stays inside the matrix's envelope (see [`Envelope`]).
     Envelope(Envelope),
     Sparse(Llt<usize, f64>),
+}
+
+/// faer's blocked dense `LLᵀ`, in storage a refactorisation of the same size reuses: the
+/// factor (its upper triangle kept zero) and the factorisation's scratch memory. The same
+/// calls as faer's `Llt`, so the same factor to the last bit.
+pub(super) struct Dense {
+    l: Mat<f64>,
+    scratch: MemBuffer,
+    /// The storage of the matrix's envelope profile, kept for the next factorisation.
+    profile: Vec<usize>,
+}
+
+impl Dense {
+    fn parallelism() -> Par {
+        faer::get_global_parallelism()
+    }
+
+    /// Factorises `m` (lower triangle read) in `previous`'s storage when it has `m`'s size.
+    fn factor(m: &DMatrix<f64>, previous: Option<Dense>, profile: Vec<usize>) -> Option<Self> {
+        let n = m.nrows();
+        let par = Self::parallelism();
+        let mut d = match previous {
+            Some(d) if d.l.nrows() == n => Dense { profile, ..d },
+            _ => Dense {
+                profile,
+                l: Mat::zeros(n, n),
+                scratch: MemBuffer::new(llt::factor::cholesky_in_place_scratch::<f64>(
+                    n,
+                    par,
+                    Default::default(),
+                )),
+            },
+        };
+        // The upper triangle is zero (new, or cleared after the last factorisation).
+        d.l.copy_from_triangular_lower(faer::MatRef::from_column_major_slice(m.as_slice(), n, n));
+        let factored = llt::factor::cholesky_in_place(
+            d.l.as_mut(),
+            Default::default(),
+            par,
+            MemStack::new(&mut d.scratch),
+            Default::default(),
+        );
+        factored.ok()?;
+        for j in 1..n {
+            for i in 0..j {
+                d.l[(i, j)] = 0.0;
+            }
+        }
+        Some(d)
+    }
+
+    fn solve_in_place(&self, rhs: faer::MatMut<'_, f64>) {
+        llt::solve::solve_in_place_with_conj(
+            self.l.as_ref(),
+            Conj::No,
+            rhs,
+            Self::parallelism(),
+            MemStack::new(&mut []),
+        );
+    }
 }
 
 /// Below this share of the lower triangle, a matrix's envelope is factorised on its own.
@@ -122,10 +184,11 @@ impl Envelope {
     /// First non-zero column of each row of the lower triangle of `m` (the row itself when
     /// there is none). Read column by column, as `m` is stored: the first column with a
     /// non-zero in row `i` is its first non-zero.
-    fn profile(m: &DMatrix<f64>) -> Vec<usize> {
+    fn profile(m: &DMatrix<f64>, first: &mut Vec<usize>) {
         let n = m.nrows();
         // `first[i] == i`: no non-zero found in row `i` yet.
-        let mut first: Vec<usize> = (0..n).collect();
+        first.clear();
+        first.extend(0..n);
         for (j, col) in m.as_slice().chunks_exact(n.max(1)).enumerate() {
             for (i, (f, &v)) in first.iter_mut().zip(col).enumerate().skip(j + 1) {
                 if *f == i && v != 0.0 {
@@ -133,20 +196,26 @@ impl Envelope {
                 }
             }
         }
-        first
     }
 
-    /// Factorises `m` (lower triangle read) within `first`.
-    fn factor(m: &DMatrix<f64>, first: Vec<usize>) -> Option<Self> {
+    /// Factorises `m` (lower triangle read) within `first`, in `l` and `start` (their
+    /// contents are replaced; their storage is kept).
+    fn factor(
+        m: &DMatrix<f64>,
+        first: Vec<usize>,
+        mut l: Vec<f64>,
+        mut start: Vec<usize>,
+    ) -> Option<Self> {
         let n = m.nrows();
-        let mut start = Vec::with_capacity(n + 1);
+        start.clear();
         let mut len = 0;
         for (i, &f) in first.iter().enumerate() {
             start.push(len);
             len += i - f + 1;
         }
         start.push(len);
-        let mut l = vec![0.0; len];
+        l.clear();
+        l.resize(len, 0.0);
         for i in 0..n {
             let fi = first[i];
             let (done, row_i) = l.split_at_mut(start[i]);
@@ -203,16 +272,29 @@ impl Cholesky {
     /// Dense factorisation of a full symmetric matrix (its lower triangle is read), within
     /// its envelope when that is a small part of the triangle.
     pub(super) fn dense(m: &DMatrix<f64>) -> Option<Self> {
+        Self::dense_reusing(m, None)
+    }
+
+    /// As [`Self::dense`], in the storage of `previous` (a factorisation this one replaces)
+    /// where it fits: refactorising a system of unchanged shape allocates nothing.
+    pub(super) fn dense_reusing(m: &DMatrix<f64>, previous: Option<Cholesky>) -> Option<Self> {
         let n = m.nrows();
+        let (mut first, l, start, dense) = match previous {
+            Some(Cholesky::Envelope(e)) => (e.first, e.l, e.start, None),
+            Some(Cholesky::Dense(mut d)) => {
+                let first = std::mem::take(&mut d.profile);
+                (first, Vec::new(), Vec::new(), Some(d))
+            }
+            _ => (Vec::new(), Vec::new(), Vec::new(), None),
+        };
         if n > 24 {
-            let first = Envelope::profile(m);
+            Envelope::profile(m, &mut first);
             let area: usize = first.iter().enumerate().map(|(i, f)| i - f + 1).sum();
             if (area as f64) < ENVELOPE_SHARE * (n * (n + 1) / 2) as f64 {
-                return Envelope::factor(m, first).map(Cholesky::Envelope);
+                return Envelope::factor(m, first, l, start).map(Cholesky::Envelope);
             }
         }
-        let a = faer::MatRef::from_column_major_slice(m.as_slice(), m.nrows(), m.ncols());
-        a.llt(Side::Lower).ok().map(Cholesky::Dense)
+        Dense::factor(m, dense, first).map(Cholesky::Dense)
     }
 
     /// Sparse factorisation from lower-triangle triplets (duplicates summed) plus `diagonal`
@@ -251,7 +333,7 @@ impl Cholesky {
         let mut x = b.clone();
         let rhs = faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), b.nrows(), b.ncols());
         match self {
-            Cholesky::Dense(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
+            Cholesky::Dense(d) => d.solve_in_place(rhs),
             Cholesky::Envelope(e) => {
                 for c in 0..b.ncols() {
                     e.solve_in_place(x.column_mut(c).as_mut_slice());
@@ -260,6 +342,21 @@ impl Cholesky {
             Cholesky::Sparse(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
         }
         x
+    }
+
+    /// Solves for one right-hand side in place.
+    pub(super) fn solve_vector(&self, x: &mut [f64]) {
+        let n = x.len();
+        match self {
+            Cholesky::Dense(d) => {
+                d.solve_in_place(faer::MatMut::from_column_major_slice_mut(x, n, 1))
+            }
+            Cholesky::Envelope(e) => e.solve_in_place(x),
+            Cholesky::Sparse(llt) => llt.solve_in_place_with_conj(
+                Conj::No,
+                faer::MatMut::from_column_major_slice_mut(x, n, 1),
+            ),
+        }
     }
 }
 
@@ -305,7 +402,9 @@ mod tests {
         let expected: Vec<usize> = (0..n)
             .map(|i| (0..i).find(|&j| m[(i, j)] != 0.0).unwrap_or(i))
             .collect();
-        assert_eq!(Envelope::profile(&m), expected);
+        let mut first = vec![7; 3];
+        Envelope::profile(&m, &mut first);
+        assert_eq!(first, expected);
         assert_eq!(expected[17], 17);
     }
 

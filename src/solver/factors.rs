@@ -130,14 +130,21 @@ impl States {
 
     /// `x ⊟ x0` for one state, `x0` a flat value from [`States::value`].
     pub fn difference(&self, key: Key, x0: &DVector<f64>) -> DVector<f64> {
+        let mut d = DVector::zeros(key.dim());
+        self.difference_into(key, x0, d.as_mut_slice());
+        d
+    }
+
+    /// [`Self::difference`] into `out` (`key.dim()` long).
+    pub fn difference_into(&self, key: Key, x0: &DVector<f64>, out: &mut [f64]) {
         match key {
             Key::Pose(k) => {
                 let d = self.pose(k).boxminus(&Pose2::new(x0[0], x0[1], x0[2]));
-                DVector::from_column_slice(d.as_slice())
+                out.copy_from_slice(d.as_slice());
             }
-            Key::Landmark(k) => DVector::from_column_slice(
-                (self.landmark(k) - Vector2::new(x0[0], x0[1])).as_slice(),
-            ),
+            Key::Landmark(k) => {
+                out.copy_from_slice((self.landmark(k) - Vector2::new(x0[0], x0[1])).as_slice())
+            }
         }
     }
 }
@@ -319,9 +326,9 @@ impl LinearPrior {
         let mut d = DVector::zeros(self.dim());
         let mut off = 0;
         for (key, x0) in self.keys.iter().zip(&self.x_lin) {
-            d.rows_mut(off, key.dim())
-                .copy_from(&states.difference(*key, x0));
-            off += key.dim();
+            let n = key.dim();
+            states.difference_into(*key, x0, &mut d.as_mut_slice()[off..off + n]);
+            off += n;
         }
         d
     }

@@ -4,9 +4,11 @@
 use super::cholesky::{Cholesky, SymbolicCache};
 use super::factors::{Factor, Key, LinearizationPoints, States};
 use super::linearize::{normal_equations_fej, Ordering};
+use super::lm::levenberg_marquardt_fej;
 use super::marginalize::marginalize_fej;
 use super::normal_equations::NormalEquations;
 use super::problem::{Problem, Values};
+use crate::config::LmConfig;
 use nalgebra::DMatrix;
 use std::collections::BTreeSet;
 
@@ -94,6 +96,21 @@ impl Kernels {
     pub fn solve(ne: &NormalEquations, mu: f64) -> Option<f64> {
         ne.solve_damped(mu, &mut SymbolicCache::default())
             .map(|d| d.norm())
+    }
+
+    /// Levenberg–Marquardt on the window from its current values, as a step's solve runs,
+    /// for `iterations` iterations exactly (no tolerance ends it earlier); returns the
+    /// iterations it ran.
+    pub fn lm(&self, iterations: usize) -> usize {
+        let mut states = self.states.clone();
+        let cfg = LmConfig {
+            max_iterations: iterations,
+            relative_cost_tolerance: 0.0,
+            step_tolerance: 0.0,
+            ..LmConfig::default()
+        };
+        levenberg_marquardt_fej(&mut states, &self.refs(), &self.fixed, &cfg, &self.points)
+            .iterations
     }
 
     /// Marginalise what the shrink removes into a prior; returns the prior's dimension.

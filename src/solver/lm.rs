@@ -18,9 +18,8 @@
 //! near the solution the cost cannot follow it), when the step is small against the state,
 //! or after a maximum number of iterations.
 
-use super::cholesky::SymbolicCache;
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
-use super::normal_equations::NormalEquations;
+use super::normal_equations::{NormalEquations, Workspace};
 use super::problem::{Problem, Values};
 use crate::config::LmConfig;
 use std::collections::{BTreeMap, BTreeSet};
@@ -188,7 +187,7 @@ pub fn minimise<O: Objective>(
 struct FactorObjective<'p, 'a> {
     problem: &'p Problem<'a>,
     ne: NormalEquations,
-    cache: SymbolicCache,
+    ws: Workspace,
 }
 
 impl Objective for FactorObjective<'_, '_> {
@@ -207,11 +206,24 @@ impl Objective for FactorObjective<'_, '_> {
     }
 
     fn solve_damped(&mut self, mu: f64, out: &mut Vec<f64>) -> Option<f64> {
-        let delta = self.ne.solve_damped(mu, &mut self.cache)?;
-        let d = nalgebra::DVector::from_vec(self.ne.damping_diagonal());
-        let predicted = 0.5 * delta.dot(&(mu * delta.component_mul(&d) - self.ne.gradient()));
-        // The solve allocates its result; it replaces the buffer rather than being copied in.
-        *out = delta.data.into();
+        if !self.ne.solve_damped_in(mu, &mut self.ws) {
+            return None;
+        }
+        let (delta, d, g) = (self.ws.delta(), self.ws.damping(), self.ne.gradient());
+        // `δ · (μ D δ − g)`, in the workspace's vectors.
+        out.clear();
+        out.extend(
+            delta
+                .iter()
+                .zip(d)
+                .zip(g.iter())
+                .map(|((x, d), g)| mu * (x * d) - g),
+        );
+        let n = delta.len();
+        let predicted = 0.5
+            * nalgebra::DVectorView::from_slice(delta, n)
+                .dot(&nalgebra::DVectorView::from_slice(out, n));
+        out.copy_from_slice(delta);
         Some(predicted)
     }
 
@@ -248,7 +260,7 @@ pub fn levenberg_marquardt_fej(
     let mut objective = FactorObjective {
         problem: &problem,
         ne: problem.new_normal_equations(),
-        cache: SymbolicCache::default(),
+        ws: Workspace::default(),
     };
     let m = minimise(&mut objective, &mut values, cfg);
     problem.write_back(&values, states);

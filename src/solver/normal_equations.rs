@@ -19,12 +19,8 @@
 
 use super::cholesky::{Cholesky, SymbolicCache};
 use faer::sparse::Triplet;
-use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
+use nalgebra::{DMatrix, DVector, DVectorView, Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
 use std::collections::HashMap;
-
-/// The inverse of each damped landmark block, and the reduced pose system (lower
-/// triangle) when there are poses.
-type SchurComplement = (Vec<Matrix2<f64>>, Option<DMatrix<f64>>);
 
 /// Reduced systems up to this dimension are factorised densely.
 const DENSE_MAX_DIM: usize = 300;
@@ -172,6 +168,33 @@ enum FactorizationKind {
         inv: Vec<Matrix2<f64>>,
     },
     General(Cholesky),
+}
+
+/// What an LM solve keeps from one iteration to the next: the damping scale, the reduced
+/// system and the factorisation (the landmark inverses and the factor), the solve's
+/// vectors, and the sparse pattern's symbolic analysis. Each is refilled in place, so
+/// solving a system of unchanged shape again allocates nothing (the sparse path excepted).
+#[derive(Default)]
+pub struct Workspace {
+    cache: SymbolicCache,
+    damp: Vec<f64>,
+    reduced: DMatrix<f64>,
+    factorization: Option<Factorization>,
+    b: Vec<f64>,
+    rhs: Vec<f64>,
+    delta: Vec<f64>,
+}
+
+impl Workspace {
+    /// The last [`NormalEquations::solve_damped_in`]'s solution.
+    pub fn delta(&self) -> &[f64] {
+        &self.delta
+    }
+
+    /// The damping scale `D` of the last factorisation.
+    pub fn damping(&self) -> &[f64] {
+        &self.damp
+    }
 }
 
 impl NormalEquations {
@@ -479,28 +502,30 @@ impl NormalEquations {
         }
     }
 
-    /// Diagonal of `H`.
-    fn diagonal(&self) -> Vec<f64> {
+    /// Diagonal of `H`, into `d`.
+    fn diagonal_into(&self, d: &mut Vec<f64>) {
+        d.clear();
         match &self.storage {
             Storage::Schur {
                 poses, landmarks, ..
             } => {
-                let mut d: Vec<f64> = Vec::with_capacity(self.dim);
+                d.reserve(self.dim);
                 d.extend((0..poses.nrows()).map(|i| poses[(i, i)]));
                 for l in landmarks {
                     d.push(l.hll[(0, 0)]);
                     d.push(l.hll[(1, 1)]);
                 }
-                d
             }
-            Storage::General(g) => g.diag.clone(),
+            Storage::General(g) => d.extend_from_slice(&g.diag),
         }
     }
 
     #[cfg(test)]
     /// The largest diagonal entry of `H`.
     pub fn max_diagonal(&self) -> f64 {
-        self.diagonal().into_iter().fold(0.0, f64::max)
+        let mut d = Vec::new();
+        self.diagonal_into(&mut d);
+        d.into_iter().fold(0.0, f64::max)
     }
 
     /// `H` as a dense matrix (for small problems and tests).
@@ -538,41 +563,79 @@ impl NormalEquations {
     /// The damping scale `D`: the diagonal of `H`, floored so that a state without
     /// information still gets damped.
     pub fn damping_diagonal(&self) -> Vec<f64> {
-        self.diagonal()
-            .into_iter()
-            .map(|d| d.max(DAMPING_FLOOR))
-            .collect()
+        let mut d = Vec::new();
+        self.damping_into(&mut d);
+        d
+    }
+
+    /// [`Self::damping_diagonal`] into `d`.
+    fn damping_into(&self, d: &mut Vec<f64>) {
+        self.diagonal_into(d);
+        for v in d.iter_mut() {
+            *v = v.max(DAMPING_FLOOR);
+        }
     }
 
     /// Cholesky factorisation of `H + μD` (Marquardt's scaled damping, `D` from
     /// [`Self::damping_diagonal`]); `None` if it is not positive definite.
     pub fn factorize(&self, mu: f64, cache: &mut SymbolicCache) -> Option<Factorization> {
-        let damp = self.damping_diagonal();
-        match &self.storage {
+        let mut ws = Workspace {
+            cache: std::mem::take(cache),
+            ..Workspace::default()
+        };
+        let ok = self.factorize_in(mu, &mut ws);
+        *cache = ws.cache;
+        ok.then_some(ws.factorization).flatten()
+    }
+
+    /// [`Self::factorize`] into `ws.factorization`, in the storage of the factorisation it
+    /// replaces; false if `H + μD` is not positive definite (then `ws` holds none).
+    fn factorize_in(&self, mu: f64, ws: &mut Workspace) -> bool {
+        self.damping_into(&mut ws.damp);
+        let previous = ws.factorization.take();
+        ws.factorization = match &self.storage {
             Storage::General(g) => {
-                let damping: Vec<f64> = damp.iter().map(|d| mu * d).collect();
-                let c = Cholesky::sparse(self.dim, &g.triplets, &damping, cache)?;
-                Some(Factorization {
-                    inner: FactorizationKind::General(c),
+                let damping: Vec<f64> = ws.damp.iter().map(|d| mu * d).collect();
+                Cholesky::sparse(self.dim, &g.triplets, &damping, &mut ws.cache).map(|c| {
+                    Factorization {
+                        inner: FactorizationKind::General(c),
+                    }
                 })
             }
             Storage::Schur { .. } => {
-                let (inv, s) = self.schur_complement(mu, &damp)?;
-                let reduced = match s {
-                    None => None,
-                    Some(s) => Some(Cholesky::dense(&s)?),
+                let (mut inv, old) = match previous {
+                    Some(Factorization {
+                        inner: FactorizationKind::Schur { reduced, inv },
+                    }) => (inv, reduced),
+                    _ => (Vec::new(), None),
                 };
-                Some(Factorization {
+                if !self.schur_complement(mu, &ws.damp, &mut inv, &mut ws.reduced) {
+                    return false;
+                }
+                let reduced = if self.pose_dim == 0 {
+                    Some(None)
+                } else {
+                    Cholesky::dense_reusing(&ws.reduced, old).map(Some)
+                };
+                reduced.map(|reduced| Factorization {
                     inner: FactorizationKind::Schur { reduced, inv },
                 })
             }
-        }
+        };
+        ws.factorization.is_some()
     }
 
     /// The landmarks eliminated from `H + μD`: the inverse of each damped landmark block
-    /// and the reduced system `S` (its lower triangle; `None` without a reduced part);
-    /// `None` if a landmark block is not positive definite. The general storage has none.
-    fn schur_complement(&self, mu: f64, damp: &[f64]) -> Option<SchurComplement> {
+    /// into `inv` and the reduced system `S` into `s` (its lower triangle; left alone
+    /// without a reduced part); false if a landmark block is not positive definite or the
+    /// storage is the general one, which has none.
+    fn schur_complement(
+        &self,
+        mu: f64,
+        damp: &[f64],
+        inv: &mut Vec<Matrix2<f64>>,
+        s: &mut DMatrix<f64>,
+    ) -> bool {
         let pd = self.pose_dim;
         let Storage::Schur {
             poses,
@@ -580,23 +643,31 @@ impl NormalEquations {
             laid,
         } = &self.storage
         else {
-            return None;
+            return false;
         };
-        let mut inv = Vec::with_capacity(landmarks.len());
+        inv.clear();
+        inv.reserve(landmarks.len());
         for (j, l) in landmarks.iter().enumerate() {
             let o = pd + 2 * j;
             let a = l.hll + Matrix2::new(mu * damp[o], 0.0, 0.0, mu * damp[o + 1]);
             // Positive definite 2×2: positive determinant and trace.
             if !(a.determinant() > 0.0 && a.trace() > 0.0) {
-                return None;
+                return false;
             }
-            inv.push(a.try_inverse()?);
+            let Some(ai) = a.try_inverse() else {
+                return false;
+            };
+            inv.push(ai);
         }
         if pd == 0 {
-            return Some((inv, None));
+            return true;
         }
-        let mut s = poses.clone();
-        for (l, ai) in landmarks.iter().zip(&inv) {
+        if s.shape() == poses.shape() {
+            s.copy_from(poses);
+        } else {
+            s.clone_from(poses);
+        }
+        for (l, ai) in landmarks.iter().zip(inv.iter()) {
             // Only the lower triangle: the Cholesky reads no more.
             let cross = l.cross(laid);
             for (x, (a, wa)) in cross.iter().enumerate() {
@@ -616,30 +687,60 @@ impl NormalEquations {
         for i in 0..pd {
             s[(i, i)] += mu * damp[i];
         }
-        Some((inv, Some(s)))
+        true
     }
 
     /// The reduced system of `H + μD` (lower triangle), for timing the Schur complement
     /// apart from the factorisation.
     pub fn reduced_system(&self, mu: f64) -> Option<DMatrix<f64>> {
-        self.schur_complement(mu, &self.damping_diagonal())?.1
+        let mut s = DMatrix::zeros(0, 0);
+        let ok = self.schur_complement(mu, &self.damping_diagonal(), &mut Vec::new(), &mut s);
+        (ok && self.pose_dim > 0).then_some(s)
     }
 
     /// Solves `(H + μD) δ = −g`; `None` if the system is not positive definite or the
     /// solution is not finite.
     pub fn solve_damped(&self, mu: f64, cache: &mut SymbolicCache) -> Option<DVector<f64>> {
-        let f = self.factorize(mu, cache)?;
-        let x = self.solve_with(&f, &(-&self.gradient));
-        x.iter().all(|v| v.is_finite()).then_some(x)
+        let mut ws = Workspace {
+            cache: std::mem::take(cache),
+            ..Workspace::default()
+        };
+        let ok = self.solve_damped_in(mu, &mut ws);
+        *cache = ws.cache;
+        ok.then(|| DVector::from_vec(ws.delta))
     }
 
-    /// Solves `(H + μI) x = b` with a factorisation of this system.
-    fn solve_with(&self, f: &Factorization, b: &DVector<f64>) -> DVector<f64> {
+    /// [`Self::solve_damped`] in `ws`: the solution is [`Workspace::delta`] and the damping
+    /// scale [`Workspace::damping`]; false if there is none.
+    pub fn solve_damped_in(&self, mu: f64, ws: &mut Workspace) -> bool {
+        if !self.factorize_in(mu, ws) {
+            return false;
+        }
+        let Workspace {
+            factorization,
+            b,
+            rhs,
+            delta,
+            ..
+        } = ws;
+        let Some(f) = factorization else {
+            return false;
+        };
+        b.clear();
+        b.extend(self.gradient.iter().map(|g| -g));
+        self.solve_with(f, b, rhs, delta);
+        delta.iter().all(|v| v.is_finite())
+    }
+
+    /// Solves `(H + μI) x = b` with a factorisation of this system, into `x` (`rhs` is the
+    /// reduced right-hand side's storage).
+    fn solve_with(&self, f: &Factorization, b: &[f64], rhs: &mut Vec<f64>, x: &mut Vec<f64>) {
         let pd = self.pose_dim;
+        x.clear();
         match (&f.inner, &self.storage) {
             (FactorizationKind::General(c), _) => {
-                let x = c.solve(&DMatrix::from_column_slice(self.dim, 1, b.as_slice()));
-                DVector::from_column_slice(x.as_slice())
+                x.extend_from_slice(b);
+                c.solve_vector(x);
             }
             (
                 FactorizationKind::Schur { reduced, inv },
@@ -647,9 +748,10 @@ impl NormalEquations {
                     landmarks, laid, ..
                 },
             ) => {
-                let mut x = DVector::zeros(self.dim);
+                x.resize(self.dim, 0.0);
                 // rhs_p = b_p − Σ_j H_pj H_jj⁻¹ b_j
-                let mut rhs = b.rows(0, pd).into_owned();
+                rhs.clear();
+                rhs.extend_from_slice(&b[..pd]);
                 for (j, (l, ai)) in landmarks.iter().zip(inv).enumerate() {
                     let bj = Vector2::new(b[pd + 2 * j], b[pd + 2 * j + 1]);
                     let t = ai * bj;
@@ -660,20 +762,21 @@ impl NormalEquations {
                         }
                     }
                 }
+                let (xp, xl) = x.split_at_mut(pd);
                 if let Some(c) = reduced {
-                    let xp = c.solve(&DMatrix::from_column_slice(pd, 1, rhs.as_slice()));
-                    x.rows_mut(0, pd).copy_from_slice(xp.as_slice());
+                    c.solve_vector(rhs);
+                    xp.copy_from_slice(rhs);
                 }
+                let xp = DVectorView::from_slice(xp, pd);
                 for (j, (l, ai)) in landmarks.iter().zip(inv).enumerate() {
                     let mut bj = Vector2::new(b[pd + 2 * j], b[pd + 2 * j + 1]);
                     for (a, w) in l.cross(laid) {
-                        bj -= w.transpose() * x.fixed_rows::<3>(*a);
+                        bj -= w.transpose() * xp.fixed_rows::<3>(*a);
                     }
                     let xj = ai * bj;
-                    x[pd + 2 * j] = xj.x;
-                    x[pd + 2 * j + 1] = xj.y;
+                    xl[2 * j] = xj.x;
+                    xl[2 * j + 1] = xj.y;
                 }
-                x
             }
             (FactorizationKind::Schur { .. }, Storage::General(_)) => {
                 unreachable!("a factorisation belongs to the system that made it")
@@ -686,10 +789,11 @@ impl NormalEquations {
     pub fn covariance_columns(&self, dims: &[usize]) -> Option<DMatrix<f64>> {
         let f = self.factorize(0.0, &mut SymbolicCache::default())?;
         let mut out = DMatrix::zeros(dims.len(), dims.len());
-        let mut e = DVector::zeros(self.dim);
+        let mut e = vec![0.0; self.dim];
+        let (mut rhs, mut x) = (Vec::new(), Vec::new());
         for (c, &d) in dims.iter().enumerate() {
             e[d] = 1.0;
-            let x = self.solve_with(&f, &e);
+            self.solve_with(&f, &e, &mut rhs, &mut x);
             e[d] = 0.0;
             for (r, &i) in dims.iter().enumerate() {
                 out[(r, c)] = x[i];

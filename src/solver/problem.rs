@@ -19,6 +19,7 @@ use super::linearize::{touched_ids, Ordering};
 use super::normal_equations::NormalEquations;
 use crate::geometry::{Heading, Pose2};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
+use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet};
 
 /// A state's place in the arrays.
@@ -56,11 +57,29 @@ enum Compiled<'a> {
 
 /// The values a solve works on: poses and landmarks by slot, with the sine and cosine of
 /// every pose's heading.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub struct Values {
     pub poses: Vec<Pose2>,
     pub landmarks: Vec<Vector2<f64>>,
     pub headings: Vec<Heading>,
+}
+
+/// By hand for `clone_from`, which copies into the vectors' storage (the LM's candidate is
+/// refilled so on every iteration).
+impl Clone for Values {
+    fn clone(&self) -> Self {
+        Self {
+            poses: self.poses.clone(),
+            landmarks: self.landmarks.clone(),
+            headings: self.headings.clone(),
+        }
+    }
+
+    fn clone_from(&mut self, source: &Self) {
+        self.poses.clone_from(&source.poses);
+        self.landmarks.clone_from(&source.landmarks);
+        self.headings.clone_from(&source.headings);
+    }
 }
 
 impl Values {
@@ -135,6 +154,20 @@ pub struct Problem<'a> {
     observers: Vec<usize>,
     /// Each eliminated landmark's offset and the range of its observers in `observers`.
     cross_lists: Vec<(usize, std::ops::Range<usize>)>,
+    /// The vectors a linear prior's evaluation fills, kept across LM iterations.
+    scratch: RefCell<LinearScratch>,
+}
+
+/// What evaluating a linear prior fills: `x ⊟ x_lin`, its residual `r₀ + J δ` (as long as
+/// the prior's rows), its gradient `H δ + Jᵀr₀` (as long as its states), and the offsets of
+/// its free blocks. Kept in the problem so that neither an iteration's linearisation nor its
+/// χ² allocates.
+#[derive(Default)]
+struct LinearScratch {
+    delta: DVector<f64>,
+    residual: DVector<f64>,
+    gradient: DVector<f64>,
+    at: Vec<(usize, usize, usize)>,
 }
 
 impl<'a> Problem<'a> {
@@ -271,6 +304,7 @@ impl<'a> Problem<'a> {
                 structured: ordering.structured,
                 observers,
                 cross_lists,
+                scratch: RefCell::default(),
                 factors: compiled,
                 pose_keys,
                 landmark_keys,
@@ -284,9 +318,18 @@ impl<'a> Problem<'a> {
         )
     }
 
-    /// `x ⊟ x_lin` of a linear prior at `v`.
-    fn linear_delta(f: &LinearPrior, slots: &[Slot], v: &Values) -> DVector<f64> {
-        let mut d = DVector::zeros(f.dim());
+    /// `v` with `n` entries (their values to be overwritten).
+    fn resize(v: &mut DVector<f64>, n: usize) {
+        if v.len() != n {
+            *v = DVector::zeros(n);
+        }
+    }
+
+    /// `x ⊟ x_lin` of a linear prior at `v`, into `d`.
+    fn linear_delta(f: &LinearPrior, slots: &[Slot], v: &Values, d: &mut DVector<f64>) {
+        if d.len() != f.dim() {
+            *d = DVector::zeros(f.dim());
+        }
         let mut o = 0;
         for (slot, x0) in slots.iter().zip(&f.x_lin) {
             match *slot {
@@ -302,11 +345,11 @@ impl<'a> Problem<'a> {
                 }
             }
         }
-        d
+        debug_assert_eq!(o, f.dim());
     }
 
     /// χ² of one factor at `v`.
-    fn factor_chi2(c: &Compiled<'_>, v: &Values) -> f64 {
+    fn factor_chi2(&self, c: &Compiled<'_>, v: &Values) -> f64 {
         match c {
             Compiled::Observation {
                 f,
@@ -330,14 +373,23 @@ impl<'a> Problem<'a> {
                 DVector::from_column_slice(r.as_slice()).norm_squared()
             }
             Compiled::Linear { f, slots } => {
-                (&f.r0 + &f.jacobian * Self::linear_delta(f, slots, v)).norm_squared()
+                let mut scratch = self.scratch.borrow_mut();
+                let LinearScratch {
+                    delta, residual, ..
+                } = &mut *scratch;
+                Self::linear_delta(f, slots, v, delta);
+                // r₀ + J δ, summed as r₀ᵢ + (J δ)ᵢ.
+                Self::resize(residual, f.r0.len());
+                f.jacobian.mul_to(delta, residual);
+                *residual += &f.r0;
+                residual.norm_squared()
             }
         }
     }
 
     /// χ² of all factors at `v`, summed in the factors' order.
     pub fn chi2(&self, v: &Values) -> f64 {
-        self.factors.iter().map(|c| Self::factor_chi2(c, v)).sum()
+        self.factors.iter().map(|c| self.factor_chi2(c, v)).sum()
     }
 
     /// χ² by factor kind at `v`.
@@ -350,7 +402,7 @@ impl<'a> Problem<'a> {
                 Compiled::PosePrior { .. } => FactorKind::Gauge,
                 Compiled::Linear { .. } => FactorKind::Prior,
             };
-            *out.entry(kind).or_insert(0.0) += Self::factor_chi2(c, v);
+            *out.entry(kind).or_insert(0.0) += self.factor_chi2(c, v);
         }
         out
     }
@@ -411,11 +463,22 @@ impl<'a> Problem<'a> {
                         Slot::Pose(p) => self.pose_offsets[p],
                         Slot::Landmark(l) => self.landmark_offsets[l],
                     };
-                    let delta = Self::linear_delta(f, slots, v);
+                    let mut scratch = self.scratch.borrow_mut();
+                    let LinearScratch {
+                        delta,
+                        gradient,
+                        at,
+                        ..
+                    } = &mut *scratch;
+                    Self::linear_delta(f, slots, v, delta);
                     if let Some((h, g0)) = &f.information {
                         // A prior that keeps its information: H as it is, g = H δ + Jᵀr₀.
-                        let g = h * delta + g0;
-                        let mut at = Vec::with_capacity(slots.len());
+                        Self::resize(gradient, h.nrows());
+                        h.mul_to(delta, gradient);
+                        *gradient += g0;
+                        let g = &*gradient;
+                        at.clear();
+                        at.reserve(slots.len());
                         let mut o = 0;
                         for s in slots {
                             let n = if matches!(s, Slot::Pose(_)) { 3 } else { 2 };
@@ -424,10 +487,10 @@ impl<'a> Problem<'a> {
                             }
                             o += n;
                         }
-                        ne.add_information(&at, h, &g);
+                        ne.add_information(at, h, g);
                         continue;
                     }
-                    let residual = &f.r0 + &f.jacobian * delta;
+                    let residual = &f.r0 + &f.jacobian * &*delta;
                     let mut free = Vec::with_capacity(slots.len());
                     let mut o = 0;
                     for s in slots {

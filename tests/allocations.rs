@@ -1,0 +1,83 @@
+//! Heap allocations of the solver's iterations, counted per thread by a global allocator:
+//! an LM iteration of the window (linearisation, Schur complement, factorisation,
+//! back-substitution, retraction, χ²) refills the storage of the one before it, so a solve
+//! allocates the same whether it runs one iteration or several. `cargo bench --bench
+//! allocations` counts whole steps.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::path::Path;
+
+struct Counting;
+
+thread_local! {
+    /// Allocations (and reallocations) made by this thread.
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn count() {
+    // A constant-initialised `Cell` has no destructor: it is there until the thread ends.
+    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count();
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count();
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations_of<T>(f: impl FnOnce() -> T) -> (T, usize) {
+    let before = ALLOCATIONS.with(Cell::get);
+    let out = f();
+    (out, ALLOCATIONS.with(Cell::get) - before)
+}
+
+/// The reference window (`seed.toml`, `window_prior`, W = 20) after `steps` steps.
+fn window(steps: usize) -> swslam::Kernels {
+    let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
+    let (source, _) = swslam::load_source(&mut e, true).unwrap();
+    let v = e.variant("window_prior").unwrap();
+    let mut estimator = swslam::Estimator::new(&e.config, &v);
+    for s in &source.steps[..steps] {
+        estimator.step(s);
+    }
+    estimator.kernels().expect("a back-end variant")
+}
+
+#[test]
+fn an_lm_iteration_of_the_window_allocates_nothing() {
+    let k = window(60);
+    let (poses, landmarks, _) = k.size();
+    assert!(
+        poses >= 20 && landmarks > 30,
+        "a full window: {poses} poses, {landmarks} landmarks"
+    );
+    let (one, a1) = allocations_of(|| k.lm(1));
+    let (six, a6) = allocations_of(|| k.lm(6));
+    assert_eq!(
+        (one, six),
+        (1, 6),
+        "the solves ran the iterations asked for"
+    );
+    assert!(
+        a1 > 0,
+        "the counter counts: compiling the problem allocates"
+    );
+    assert_eq!(
+        a6,
+        a1,
+        "five more iterations allocated {} more times",
+        a6 as i64 - a1 as i64
+    );
+}
