@@ -422,7 +422,9 @@ impl Backend {
         }
         let mut remove: BTreeSet<Key> = anchored.iter().map(|&s| Key::Landmark(s)).collect();
         remove.insert(Key::Pose(oldest));
-        let touches = |f: &Factor| remove.iter().any(|&k| f.touches(k));
+        // Searched once per factor: a slice, not the set's tree.
+        let removed: Vec<Key> = remove.iter().copied().collect();
+        let touches = |f: &Factor| removed.iter().any(|&k| f.touches(k));
 
         let mut prior_dim = 0;
         if prior {

@@ -374,6 +374,7 @@ impl Factor {
 
     /// Whether the factor touches `key`: [`Self::key_iter`]'s keys compared in place (a
     /// search of the iterator made the window's retirement of a pose a third dearer).
+    #[inline]
     pub fn touches(&self, key: Key) -> bool {
         match self {
             Factor::Observation(f) => key == Key::Pose(f.pose) || key == Key::Landmark(f.landmark),
