@@ -657,13 +657,45 @@ impl Backend {
             .collect();
         let ne = (!ranges.is_empty())
             .then(|| normal_equations_fej(&self.states, &factors, &ordering, &self.fej_points()));
-        let blocks = match &ne {
-            None => Some(Vec::new()),
-            Some(ne) => ne.covariance_blocks(&ranges),
+        // Every wanted state, `None` until its block is found.
+        let mut out = Covariances::default();
+        for &k in &wanted {
+            match k {
+                Key::Pose(p) => {
+                    out.poses.insert(p, None);
+                }
+                Key::Landmark(l) => {
+                    out.landmarks.insert(l, None);
+                }
+            }
+        }
+        // The free states' blocks as computed (column by column, in a fixed array each),
+        // kept only if every one is finite, and then symmetrised.
+        let mut blocks: Vec<[f64; 9]> = Vec::with_capacity(free.len());
+        let solved = match &ne {
+            None => true,
+            Some(ne) => ne.covariance_blocks_each(&ranges, |_, b| {
+                let mut flat = [0.0; 9];
+                flat[..b.len()]
+                    .iter_mut()
+                    .zip(b.iter())
+                    .for_each(|(f, v)| *f = *v);
+                blocks.push(flat);
+            }),
         };
-        let mut by_key: BTreeMap<Key, DMatrix<f64>> = BTreeMap::new();
-        if let Some(blocks) = blocks {
-            by_key.extend(free.into_iter().zip(blocks));
+        if solved && blocks.iter().all(|b| b.iter().all(|v| v.is_finite())) {
+            for (k, b) in free.iter().zip(&blocks) {
+                let n = k.dim();
+                let at = |i: usize, j: usize| 0.5 * (b[i + n * j] + b[j + n * i]);
+                match *k {
+                    Key::Pose(p) => {
+                        out.poses.insert(p, Some(Matrix3::from_fn(at)));
+                    }
+                    Key::Landmark(l) => {
+                        out.landmarks.insert(l, Some(Matrix2::from_fn(at)));
+                    }
+                }
+            }
         }
         if all && matches!(self.settings.horizon, Horizon::MapWindow { .. }) {
             // The map outside the window: the prior's covariance given what the window's
@@ -693,20 +725,12 @@ impl Backend {
             if let Some(blocks) =
                 p_known.and_then(|p| self.map_prior.posterior_blocks(&known, &p, &map))
             {
-                by_key.extend(map.into_iter().zip(blocks));
-            }
-        }
-        let mut out = Covariances::default();
-        for k in wanted {
-            let block = by_key.get(&k);
-            match k {
-                Key::Pose(p) => {
-                    out.poses
-                        .insert(p, block.map(|b| Matrix3::from_fn(|i, j| b[(i, j)])));
-                }
-                Key::Landmark(l) => {
-                    out.landmarks
-                        .insert(l, block.map(|b| Matrix2::from_fn(|i, j| b[(i, j)])));
+                for (k, b) in map.into_iter().zip(blocks) {
+                    // Only the wanted ones (all of them when the map's blocks are wanted).
+                    let Key::Landmark(l) = k else { continue };
+                    if let Some(slot) = out.landmarks.get_mut(&l) {
+                        *slot = Some(Matrix2::from_fn(|i, j| b[(i, j)]));
+                    }
                 }
             }
         }

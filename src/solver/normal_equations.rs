@@ -19,7 +19,9 @@
 
 use super::cholesky::{Cholesky, SymbolicCache};
 use faer::sparse::Triplet;
-use nalgebra::{DMatrix, DVector, DVectorView, Matrix2, Matrix3, Matrix3x2, Vector2, Vector3};
+use nalgebra::{
+    DMatrix, DMatrixView, DVector, DVectorView, Matrix2, Matrix3, Matrix3x2, Vector2, Vector3,
+};
 use std::collections::HashMap;
 
 /// Reduced systems up to this dimension are factorised densely.
@@ -804,12 +806,36 @@ impl NormalEquations {
             .then(|| 0.5 * (&out + out.transpose()))
     }
 
-    /// Diagonal blocks of `H⁻¹` for the given `(offset, size)` ranges; `None` if `H` is
-    /// singular.
+    /// Diagonal blocks of `H⁻¹` for the given `(offset, size)` ranges, symmetrised; `None`
+    /// if `H` is singular or a block is not finite.
     pub fn covariance_blocks(&self, ranges: &[(usize, usize)]) -> Option<Vec<DMatrix<f64>>> {
-        let f = self.factorize(0.0, &mut SymbolicCache::default())?;
+        let mut out = Vec::with_capacity(ranges.len());
+        if !self.covariance_blocks_each(ranges, |_, b| out.push(b.into_owned())) {
+            return None;
+        }
+        out.into_iter()
+            .map(|b| {
+                b.iter()
+                    .all(|v| v.is_finite())
+                    .then(|| 0.5 * (&b + b.transpose()))
+            })
+            .collect()
+    }
+
+    /// The diagonal blocks of `H⁻¹` for the given `(offset, size)` ranges, each handed to
+    /// `block` with its range's index as it is extracted (as computed, not symmetrised), so
+    /// that a caller keeps them without a matrix of its own per block; false (and no block)
+    /// if `H` is singular.
+    pub fn covariance_blocks_each(
+        &self,
+        ranges: &[(usize, usize)],
+        mut block: impl FnMut(usize, DMatrixView<'_, f64>),
+    ) -> bool {
+        let Some(f) = self.factorize(0.0, &mut SymbolicCache::default()) else {
+            return false;
+        };
         let pd = self.pose_dim;
-        let out: Vec<DMatrix<f64>> = match (&f.inner, &self.storage) {
+        match (&f.inner, &self.storage) {
             (
                 FactorizationKind::Schur { reduced, inv },
                 Storage::Schur {
@@ -853,29 +879,26 @@ impl NormalEquations {
                     }
                     _ => DMatrix::zeros(pd, 0),
                 };
-                ranges
-                    .iter()
-                    .map(|&(o, n)| {
-                        if o < pd {
-                            sinv.view((o, col[&o]), (n, n)).into_owned()
-                        } else {
-                            // Σ_jj = A⁻¹ + A⁻¹ H_jp S⁻¹ H_pj A⁻¹
-                            let j = (o - pd) / 2;
-                            let ai = inv[j];
-                            let cross = landmarks[j].cross(laid);
-                            let mut m = Matrix2::zeros();
-                            for (a, wa) in cross {
-                                for (b, wb) in cross {
-                                    let block: Matrix3<f64> =
-                                        sinv.fixed_view::<3, 3>(*a, col[b]).into_owned();
-                                    m += wa.transpose() * block * wb;
-                                }
+                for (i, &(o, n)) in ranges.iter().enumerate() {
+                    if o < pd {
+                        block(i, sinv.view((o, col[&o]), (n, n)));
+                    } else {
+                        // Σ_jj = A⁻¹ + A⁻¹ H_jp S⁻¹ H_pj A⁻¹
+                        let j = (o - pd) / 2;
+                        let ai = inv[j];
+                        let cross = landmarks[j].cross(laid);
+                        let mut m = Matrix2::zeros();
+                        for (a, wa) in cross {
+                            for (b, wb) in cross {
+                                let sab: Matrix3<f64> =
+                                    sinv.fixed_view::<3, 3>(*a, col[b]).into_owned();
+                                m += wa.transpose() * sab * wb;
                             }
-                            let s = ai + ai * m * ai;
-                            DMatrix::from_column_slice(2, 2, s.as_slice())
                         }
-                    })
-                    .collect()
+                        let s = ai + ai * m * ai;
+                        block(i, DMatrixView::from_slice(s.as_slice(), 2, 2));
+                    }
+                }
             }
             _ => {
                 let cols: usize = ranges.iter().map(|r| r.1).sum();
@@ -892,23 +915,13 @@ impl NormalEquations {
                     FactorizationKind::Schur { .. } => unreachable!(),
                 };
                 let mut c = 0;
-                ranges
-                    .iter()
-                    .map(|&(o, n)| {
-                        let b = x.view((o, c), (n, n)).into_owned();
-                        c += n;
-                        b
-                    })
-                    .collect()
+                for (i, &(o, n)) in ranges.iter().enumerate() {
+                    block(i, x.view((o, c), (n, n)));
+                    c += n;
+                }
             }
-        };
-        out.into_iter()
-            .map(|b| {
-                b.iter()
-                    .all(|v| v.is_finite())
-                    .then(|| 0.5 * (&b + b.transpose()))
-            })
-            .collect()
+        }
+        true
     }
 }
 
