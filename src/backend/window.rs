@@ -454,15 +454,21 @@ impl Backend {
             };
             self.prior = new_prior;
             // Only FEJ reads them ([`fej_points`]).
-            self.prior_points = match (&self.prior, self.settings.horizon) {
-                (Some(Factor::Linear(p)), Horizon::Window { fej: true, .. }) => p
-                    .keys
-                    .iter()
-                    .copied()
-                    .zip(p.x_lin.iter().cloned())
-                    .collect(),
-                _ => LinearizationPoints::new(),
-            };
+            match (&self.prior, self.settings.horizon) {
+                (Some(Factor::Linear(p)), Horizon::Window { fej: true, .. }) => {
+                    // The new prior keeps the points of the keys it shares with the old one
+                    // (it was linearised there), so the map is updated, not rebuilt. Its keys
+                    // are sorted.
+                    debug_assert!(p.keys.is_sorted());
+                    self.prior_points
+                        .retain(|k, _| p.keys.binary_search(k).is_ok());
+                    for (k, x) in p.keys.iter().zip(&p.x_lin) {
+                        let kept = self.prior_points.entry(*k).or_insert_with(|| x.clone());
+                        debug_assert_eq!(kept, x, "a kept key keeps its point");
+                    }
+                }
+                _ => self.prior_points.clear(),
+            }
             self.gauge_free_prior = gauge_free;
         }
         self.observations.retain(|f| !touches(f));

@@ -355,6 +355,14 @@ impl NormalEquations {
         }
     }
 
+    /// Makes room for `n` entries of a system kept as entries (the general storage), so that
+    /// accumulating them allocates once; the Schur storage has none.
+    pub fn reserve_entries(&mut self, n: usize) {
+        if let Storage::General(g) = &mut self.storage {
+            g.triplets.reserve(n);
+        }
+    }
+
     /// Makes room for `n` laid-out cross blocks in all (what [`Self::lay_out_cross`] will lay
     /// out), so that laying them out allocates once.
     pub fn reserve_cross(&mut self, n: usize) {

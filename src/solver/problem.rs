@@ -568,6 +568,19 @@ impl<'a> Problem<'a> {
     /// eliminated landmark laid out.
     pub fn new_normal_equations(&self) -> NormalEquations {
         let mut ne = NormalEquations::new(self.dim, self.pose_dim, self.structured);
+        // At most the lower triangle of each factor's blocks, for a system kept as entries.
+        let entries = |n: usize| n * (n + 1) / 2;
+        ne.reserve_entries(
+            self.factors
+                .iter()
+                .map(|c| match c {
+                    Compiled::Observation { .. } => entries(5),
+                    Compiled::Odometry { .. } => entries(6),
+                    Compiled::PosePrior { .. } => entries(3),
+                    Compiled::Linear { f, .. } => entries(f.dim()),
+                })
+                .sum(),
+        );
         ne.reserve_cross(self.cross_lists.iter().map(|(_, r)| r.len()).sum());
         for (lo, range) in &self.cross_lists {
             ne.lay_out_cross(*lo, &self.observers[range.clone()]);
