@@ -67,7 +67,8 @@ pub struct ExperimentArgs {
     /// Override the experiment's seed.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Override the number of steps.
+    /// Override the number of steps: a simulation's `motion.steps`, or for a dataset
+    /// `dataset.max_steps` (its first N steps).
     #[arg(long)]
     pub steps: Option<usize>,
 }
@@ -118,7 +119,10 @@ impl ExperimentArgs {
             e.config.seed = seed;
         }
         if let Some(steps) = self.steps {
-            e.config.motion.steps = steps;
+            match e.config.dataset.as_mut() {
+                Some(d) => d.max_steps = Some(steps),
+                None => e.config.motion.steps = steps,
+            }
         }
         e.validate()?;
         self.check_memory(&e, 1)?;
@@ -315,6 +319,23 @@ mod tests {
             four.contains("3.91 MiB of memory") && four.contains("4 runs at once"),
             "{four}"
         );
+    }
+
+    #[test]
+    fn steps_override_a_simulation_s_motion_and_a_dataset_s_length() {
+        let args = |file: &str| ExperimentArgs {
+            experiment: PathBuf::from(file),
+            seed: None,
+            steps: Some(120),
+        };
+        let sim = args("experiments/seed.toml")
+            .load_with(&SetArgs::default())
+            .unwrap();
+        assert_eq!(sim.config.motion.steps, 120);
+        let data = args("experiments/victoria_park.toml")
+            .load_with(&SetArgs::default())
+            .unwrap();
+        assert_eq!(data.config.dataset.unwrap().max_steps, Some(120));
     }
 
     #[test]
