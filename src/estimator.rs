@@ -361,15 +361,16 @@ impl Estimator {
         let keeps_map = self.variant.mode.keeps_map();
         // By landmark ID; a later state of an ID replaces an earlier one.
         let estimates = |ids: &mut dyn Iterator<Item = usize>| -> Vec<LandmarkEstimate> {
-            let mut found: Vec<LandmarkEstimate> = ids
-                .filter_map(|s| {
-                    backend.landmark_info(s).map(|info| LandmarkEstimate {
-                        id: info.id,
-                        position: states.landmark(s),
-                        covariance: cov.landmarks.get(&s).copied().flatten(),
-                    })
+            // At its final size at once: the ids' upper bound.
+            let mut found: Vec<LandmarkEstimate> =
+                Vec::with_capacity(ids.size_hint().1.unwrap_or(0));
+            found.extend(ids.filter_map(|s| {
+                backend.landmark_info(s).map(|info| LandmarkEstimate {
+                    id: info.id,
+                    position: states.landmark(s),
+                    covariance: cov.landmarks.get(&s).copied().flatten(),
                 })
-                .collect();
+            }));
             // Stable: the states of one ID stay in the order they came.
             found.sort_by_key(|e| e.id);
             let mut out: Vec<LandmarkEstimate> = Vec::with_capacity(found.len());

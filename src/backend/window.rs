@@ -431,8 +431,8 @@ impl Backend {
             // The real prior, and for the observability diagnostic the same marginalisation
             // without the gauge: one expression, so that both are made the same way.
             let marginalise = |with_gauge: bool| {
-                let mut touching: Vec<&Factor> =
-                    self.observations.iter().filter(|f| touches(f)).collect();
+                let mut touching: Vec<&Factor> = Vec::with_capacity(self.observations.len() + 2);
+                touching.extend(self.observations.iter().filter(|f| touches(f)));
                 if with_gauge {
                     touching.extend(self.gauge.iter().filter(|f| touches(f)));
                     touching.extend(self.prior.iter());
@@ -652,11 +652,13 @@ impl Backend {
                 .collect();
             wanted.extend(seen.into_iter().map(Key::Landmark));
         }
-        let free: Vec<Key> = wanted
-            .iter()
-            .copied()
-            .filter(|k| ordering.offsets.contains_key(k))
-            .collect();
+        let mut free: Vec<Key> = Vec::with_capacity(wanted.len());
+        free.extend(
+            wanted
+                .iter()
+                .copied()
+                .filter(|k| ordering.offsets.contains_key(k)),
+        );
         let ranges: Vec<(usize, usize)> = free
             .iter()
             .map(|k| (ordering.offsets[k], k.dim()))

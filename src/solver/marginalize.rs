@@ -73,11 +73,16 @@ pub fn marginalize_fej(
     remove: &BTreeSet<Key>,
     points: &LinearizationPoints,
 ) -> Option<LinearPrior> {
-    let keep: BTreeSet<Key> = factors
-        .iter()
-        .flat_map(|f| f.key_iter())
-        .filter(|k| !remove.contains(k))
-        .collect();
+    // The kept keys, sorted and distinct.
+    let mut keep: Vec<Key> = Vec::with_capacity(factors.iter().map(|f| f.key_iter().count()).sum());
+    keep.extend(
+        factors
+            .iter()
+            .flat_map(|f| f.key_iter())
+            .filter(|k| !remove.contains(k)),
+    );
+    keep.sort_unstable();
+    keep.dedup();
     if keep.is_empty() {
         return None;
     }
@@ -98,7 +103,7 @@ pub fn marginalize_fej(
     let gp = g.rows(nm, nr) - &hrm * &hmm_inv * g.rows(0, nm);
 
     let (jacobian, r0) = square_root(&hp, &gp)?;
-    let keys: Vec<Key> = keep.into_iter().collect();
+    let keys = keep;
     let x_lin = keys
         .iter()
         .map(|&k| points.get(&k).cloned().unwrap_or_else(|| states.value(k)))

@@ -22,7 +22,6 @@ use faer::sparse::Triplet;
 use nalgebra::{
     DMatrix, DMatrixView, DVector, DVectorView, Matrix2, Matrix3, Matrix3x2, Vector2, Vector3,
 };
-use std::collections::HashMap;
 
 /// Reduced systems up to this dimension are factorised densely.
 const DENSE_MAX_DIM: usize = 300;
@@ -852,35 +851,42 @@ impl NormalEquations {
             ) => {
                 // Blocks of the reduced system whose columns of S⁻¹ are needed, by offset and
                 // size: the requested ones, and the observers of requested landmarks.
-                let mut needed: Vec<(usize, usize)> = Vec::new();
+                let observers = |o: usize| landmarks[(o - pd) / 2].cross(laid);
+                let mut needed: Vec<(usize, usize)> = Vec::with_capacity(
+                    ranges
+                        .iter()
+                        .map(|&(o, _)| if o < pd { 1 } else { observers(o).len() })
+                        .sum(),
+                );
                 for &(o, n) in ranges {
                     if o < pd {
                         needed.push((o, n));
                     } else {
-                        needed.extend(
-                            landmarks[(o - pd) / 2]
-                                .cross(laid)
-                                .iter()
-                                .map(|(a, _)| (*a, 3)),
-                        );
+                        needed.extend(observers(o).iter().map(|(a, _)| (*a, 3)));
                     }
                 }
                 needed.sort_unstable();
                 needed.dedup();
-                // Column of S⁻¹'s extract where each needed block starts.
-                let mut col: HashMap<usize, usize> = HashMap::new();
+                // Column of S⁻¹'s extract where each needed block starts, by the block's
+                // offset (`needed` is sorted by it).
+                let mut starts: Vec<usize> = Vec::with_capacity(needed.len());
                 let mut width = 0;
-                for &(a, n) in &needed {
-                    col.insert(a, width);
+                for &(_, n) in &needed {
+                    starts.push(width);
                     width += n;
                 }
+                let col = |a: usize| {
+                    let i = needed.partition_point(|&(o, _)| o < a);
+                    debug_assert_eq!(needed[i].0, a, "a needed block");
+                    starts[i]
+                };
                 // Columns of S⁻¹ for the needed blocks: S X = E.
                 let sinv = match reduced {
                     Some(c) if !needed.is_empty() => {
                         let mut e = DMatrix::zeros(pd, width);
                         for &(a, n) in &needed {
                             for k in 0..n {
-                                e[(a + k, col[&a] + k)] = 1.0;
+                                e[(a + k, col(a) + k)] = 1.0;
                             }
                         }
                         c.solve(&e)
@@ -889,7 +895,7 @@ impl NormalEquations {
                 };
                 for (i, &(o, n)) in ranges.iter().enumerate() {
                     if o < pd {
-                        block(i, sinv.view((o, col[&o]), (n, n)));
+                        block(i, sinv.view((o, col(o)), (n, n)));
                     } else {
                         // Σ_jj = A⁻¹ + A⁻¹ H_jp S⁻¹ H_pj A⁻¹
                         let j = (o - pd) / 2;
@@ -899,7 +905,7 @@ impl NormalEquations {
                         for (a, wa) in cross {
                             for (b, wb) in cross {
                                 let sab: Matrix3<f64> =
-                                    sinv.fixed_view::<3, 3>(*a, col[b]).into_owned();
+                                    sinv.fixed_view::<3, 3>(*a, col(*b)).into_owned();
                                 m += wa.transpose() * sab * wb;
                             }
                         }

@@ -289,14 +289,11 @@ impl<'a> Problem<'a> {
             });
         }
         let free = ordering.offsets.keys().map(slot).collect();
-        let cross_lists = landmark_offsets
-            .iter()
-            .enumerate()
-            .filter_map(|(ls, lo)| {
-                let lo = lo.filter(|&lo| eliminates(lo))?;
-                Some((lo, start[ls]..start[ls] + count[ls]))
-            })
-            .collect();
+        let mut cross_lists = Vec::with_capacity(landmark_offsets.len());
+        cross_lists.extend(landmark_offsets.iter().enumerate().filter_map(|(ls, lo)| {
+            let lo = lo.filter(|&lo| eliminates(lo))?;
+            Some((lo, start[ls]..start[ls] + count[ls]))
+        }));
         (
             Self {
                 dim: ordering.dim,
