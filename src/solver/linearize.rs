@@ -79,8 +79,14 @@ impl std::ops::Index<&Key> for KeyOffsets {
 
 /// The pose ids and the landmark ids that `factors` touch, each sorted and without repeats.
 pub(crate) fn touched_ids(factors: &[&Factor]) -> (Vec<usize>, Vec<usize>) {
-    let mut poses: Vec<usize> = Vec::with_capacity(factors.len());
-    let mut landmarks: Vec<usize> = Vec::with_capacity(factors.len());
+    // One id each per observation, and room for every key of the other factors.
+    let others: usize = factors
+        .iter()
+        .filter(|f| !matches!(f, Factor::Observation(_)))
+        .map(|f| f.key_iter().count())
+        .sum();
+    let mut poses: Vec<usize> = Vec::with_capacity(factors.len() + others);
+    let mut landmarks: Vec<usize> = Vec::with_capacity(factors.len() + others);
     for f in factors {
         match f {
             // The common case, without the allocation of `keys()`.
