@@ -588,13 +588,24 @@ impl NormalEquations {
     /// Cholesky factorisation of `H + μD` (Marquardt's scaled damping, `D` from
     /// [`Self::damping_diagonal`]); `None` if it is not positive definite.
     pub fn factorize(&self, mu: f64, cache: &mut SymbolicCache) -> Option<Factorization> {
+        self.in_new_workspace(cache, |ne, ws| ne.factorize_in(mu, ws))?
+            .factorization
+    }
+
+    /// Runs `run` in a new workspace around `cache` (handed back after), for a solve that
+    /// keeps no workspace of its own; the workspace if `run` succeeded.
+    fn in_new_workspace(
+        &self,
+        cache: &mut SymbolicCache,
+        run: impl FnOnce(&Self, &mut Workspace) -> bool,
+    ) -> Option<Workspace> {
         let mut ws = Workspace {
             cache: std::mem::take(cache),
             ..Workspace::default()
         };
-        let ok = self.factorize_in(mu, &mut ws);
-        *cache = ws.cache;
-        ok.then_some(ws.factorization).flatten()
+        let ok = run(self, &mut ws);
+        *cache = std::mem::take(&mut ws.cache);
+        ok.then_some(ws)
     }
 
     /// [`Self::factorize`] into `ws.factorization`, in the storage of the factorisation it
@@ -710,13 +721,8 @@ impl NormalEquations {
     /// Solves `(H + μD) δ = −g`; `None` if the system is not positive definite or the
     /// solution is not finite.
     pub fn solve_damped(&self, mu: f64, cache: &mut SymbolicCache) -> Option<DVector<f64>> {
-        let mut ws = Workspace {
-            cache: std::mem::take(cache),
-            ..Workspace::default()
-        };
-        let ok = self.solve_damped_in(mu, &mut ws);
-        *cache = ws.cache;
-        ok.then(|| DVector::from_vec(ws.delta))
+        self.in_new_workspace(cache, |ne, ws| ne.solve_damped_in(mu, ws))
+            .map(|ws| DVector::from_vec(ws.delta))
     }
 
     /// [`Self::solve_damped`] in `ws`: the solution is [`Workspace::delta`] and the damping

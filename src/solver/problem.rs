@@ -324,9 +324,7 @@ impl<'a> Problem<'a> {
 
     /// `x ⊟ x_lin` of a linear prior at `v`, into `d`.
     fn linear_delta(f: &LinearPrior, slots: &[Slot], v: &Values, d: &mut DVector<f64>) {
-        if d.len() != f.dim() {
-            *d = DVector::zeros(f.dim());
-        }
+        Self::resize(d, f.dim());
         let mut o = 0;
         for (slot, x0) in slots.iter().zip(&f.x_lin) {
             match *slot {
