@@ -471,6 +471,73 @@ fn the_summary_is_written_at_full_precision_with_its_anees_verdict_and_a_sidecar
 }
 
 #[test]
+fn montecarlo_prints_the_pose_heading_and_landmark_anees_of_its_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mc");
+    let o = swslam(&[
+        "montecarlo",
+        "experiments/seed.toml",
+        "--runs",
+        "2",
+        "--steps",
+        "20",
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let csv = std::fs::read_to_string(out.join("montecarlo_summary.csv")).unwrap();
+    let table = String::from_utf8_lossy(&o.stdout);
+    let header = table
+        .lines()
+        .find(|l| l.starts_with("variant"))
+        .unwrap_or_else(|| panic!("no table header: {table}"));
+    let at = |name: &str| {
+        header
+            .find(name)
+            .unwrap_or_else(|| panic!("no {name} column: {header}"))
+    };
+    // In this order, each as "ANEES [lower, upper] verdict".
+    assert!(at("pose ANEES") < at("heading ANEES"), "{header}");
+    assert!(at("heading ANEES") < at("landmark ANEES"), "{header}");
+    for variant in ["full_batch", "window_prior"] {
+        let row = table
+            .lines()
+            .find(|l| l.starts_with(&format!("{variant} ")))
+            .unwrap_or_else(|| panic!("no row {variant}: {table}"));
+        let cell = |c: &str| summary_cell(&csv, variant, c).parse::<f64>().unwrap();
+        let verdict = |c: &str| {
+            if summary_cell(&csv, variant, &format!("{c}_inside")) == "true" {
+                "inside"
+            } else {
+                "outside"
+            }
+        };
+        let shown: Vec<String> = ["pose_anees", "heading_anees", "landmark_anees"]
+            .iter()
+            .map(|c| {
+                format!(
+                    "{:.2} [{:.2}, {:.2}] {}",
+                    cell(c),
+                    cell(&format!("{c}_lower")),
+                    cell(&format!("{c}_upper")),
+                    verdict(c)
+                )
+            })
+            .collect();
+        let mut from = 0;
+        for s in &shown {
+            let i = row[from..]
+                .find(s.as_str())
+                .unwrap_or_else(|| panic!("{s} not after column {from} of {row}"));
+            from += i + s.len();
+        }
+        // Heading has 1 degree of freedom, the pose 3: their bounds differ.
+        assert_ne!(shown[0], shown[1], "{row}");
+    }
+}
+
+#[test]
 fn a_world_the_robot_never_sees_warns_and_reports_no_nees() {
     let dir = tempfile::tempdir().unwrap();
     let exp = dir.path().join("unseen.toml");

@@ -151,8 +151,8 @@ const CSV: &str = "montecarlo.csv";
 const SUMMARY_CSV: &str = "montecarlo_summary.csv";
 const RRD: &str = "montecarlo.rrd";
 
-/// The per-variant table: mean ± std over runs, ANEES with bounds; undefined values as
-/// [`UNDEFINED`].
+/// The per-variant table: mean ± std over runs, the pose, heading and landmark ANEES with
+/// their bounds; undefined values as [`UNDEFINED`].
 fn print_summary_table(summaries: &[mc::VariantSummary]) {
     let cell = rounded;
     let pm = |s: &mc::Spread, digits: usize| {
@@ -182,11 +182,12 @@ fn print_summary_table(summaries: &[mc::VariantSummary]) {
         "final traj RMSE [m]",
         "RPE pos [m]",
         "pose ANEES [95 % bounds]",
+        "heading ANEES [95 % bounds]",
         "landmark ANEES [95 % bounds]",
         "mean step [ms]",
     ]
     .map(String::from);
-    let rows: Vec<[String; 8]> = summaries
+    let rows: Vec<[String; 9]> = summaries
         .iter()
         .map(|s| {
             [
@@ -196,6 +197,7 @@ fn print_summary_table(summaries: &[mc::VariantSummary]) {
                 pm(&s.final_position_rmse, 4),
                 pm(&s.rpe_position_rmse, 4),
                 consistency(&s.pose),
+                consistency(&s.heading),
                 consistency(&s.landmarks),
                 pm(&s.mean_step_ms, 3),
             ]
