@@ -7,6 +7,8 @@
 //! message where that is impossible.
 
 mod common;
+#[path = "common/rrd.rs"]
+mod rrd;
 
 use common::{names, snapshot, spawn, stderr, swslam, wait_until, Running, LIMIT};
 use std::collections::BTreeMap;
@@ -32,20 +34,6 @@ fn being_written(dir: &Path, needle: &str, published: &[PathBuf]) -> Option<Path
         }
     }
     None
-}
-
-/// Messages in a recording; panics if it does not decode to the end.
-fn decoded_messages(path: &Path) -> usize {
-    use rerun::external::re_log_encoding::DecoderApp;
-    let reader = std::io::BufReader::new(std::fs::File::open(path).unwrap());
-    let mut n = 0;
-    for m in DecoderApp::decode_lazy(reader) {
-        if let Err(e) = m {
-            panic!("{}: {e}", path.display());
-        }
-        n += 1;
-    }
-    n
 }
 
 /// A tmpfs of a given size mounted on a temporary directory, unmounted on drop.
@@ -430,7 +418,7 @@ fn a_viewer_that_accepts_but_never_answers_costs_only_the_live_stream() {
             && err.contains("sent no HTTP/2 frame"),
         "{err}"
     );
-    assert!(decoded_messages(&rrd) > 10);
+    assert!(rrd::message_count(&rrd) > 10);
 }
 
 #[test]
@@ -448,7 +436,7 @@ fn a_viewer_that_stops_reading_costs_only_the_live_stream() {
             "warning: the live stream to {url} stopped (the viewer took no data for 5 s); the recording file is still written in full"
         )
     );
-    assert!(decoded_messages(&rrd) > 10);
+    assert!(rrd::message_count(&rrd) > 10);
 }
 
 #[test]
@@ -479,7 +467,7 @@ fn a_viewer_that_goes_away_mid_run_costs_only_the_live_stream() {
         err.starts_with(&format!("warning: the live stream to {url} stopped")),
         "{err}"
     );
-    assert!(decoded_messages(&rrd) > 10);
+    assert!(rrd::message_count(&rrd) > 10);
 }
 
 /// The official Rerun CLI, if installed (`scripts/install-viewer.sh`, or `SWSLAM_RERUN`).

@@ -2,8 +2,10 @@
 //! entity of the recording contract with one row per step, or, with `--record-every K`,
 //! one row per K steps and whole trajectories.
 
-use rerun::external::re_log_encoding::DecoderApp;
-use rerun::log::{Chunk, LogMsg};
+#[path = "common/rrd.rs"]
+mod rrd;
+
+use rerun::log::Chunk;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
@@ -51,19 +53,11 @@ struct Decoded {
 }
 
 fn decode(path: &Path) -> Decoded {
-    let reader = std::io::BufReader::new(std::fs::File::open(path).unwrap());
     let mut entities: BTreeMap<String, EntityStats> = BTreeMap::new();
-    let mut chunks = Vec::new();
     let mut timelines = std::collections::BTreeSet::new();
     let step = rerun::TimelineName::from("step");
-    for msg in DecoderApp::decode_lazy(reader) {
-        let LogMsg::ArrowMsg(store_id, arrow) = msg.unwrap() else {
-            continue;
-        };
-        if !store_id.is_recording() {
-            continue;
-        }
-        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+    let chunks = rrd::recording_chunks(path);
+    for chunk in &chunks {
         let e = entities.entry(chunk.entity_path().to_string()).or_default();
         for name in chunk.timelines().keys() {
             timelines.insert(name.to_string());
@@ -74,7 +68,6 @@ fn decode(path: &Path) -> Decoded {
             e.rows += tc.num_rows();
             e.steps.extend_from_slice(tc.times_raw());
         }
-        chunks.push(chunk);
     }
     Decoded {
         entities,

@@ -2,10 +2,11 @@
 //! the same `sweep.csv` bit for bit, a point equal to `montecarlo`, resuming, refusing
 //! missing shards, the Slurm script, and `sweep.rrd` plotting against each swept key.
 
+#[path = "common/rrd.rs"]
+mod rrd;
+
 use rerun::external::arrow::array::{Array as _, AsArray as _};
 use rerun::external::arrow::datatypes::Float64Type;
-use rerun::external::re_log_encoding::DecoderApp;
-use rerun::log::{Chunk, LogMsg};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -482,16 +483,8 @@ type Series = (BTreeSet<String>, Vec<(i64, f64)>);
 
 /// Every entity of a recording that holds scalars.
 fn scalars(path: &Path) -> BTreeMap<String, Series> {
-    let reader = std::io::BufReader::new(std::fs::File::open(path).unwrap());
     let mut out: BTreeMap<String, Series> = BTreeMap::new();
-    for msg in DecoderApp::decode_lazy(reader) {
-        let LogMsg::ArrowMsg(store_id, arrow) = msg.unwrap() else {
-            continue;
-        };
-        if !store_id.is_recording() {
-            continue;
-        }
-        let chunk = Chunk::from_arrow_msg(&arrow).unwrap();
+    for chunk in rrd::recording_chunks(path) {
         if chunk.is_static() {
             continue;
         }
