@@ -33,6 +33,8 @@ fn kernels(c: &mut Criterion) {
         b.iter(|| black_box(Kernels::factorize(&reduced)))
     });
     c.bench_function("solve", |b| b.iter(|| black_box(Kernels::solve(&ne, 1e-6))));
+    let mut again = Kernels::repeated_solve(&ne);
+    c.bench_function("solve_again", |b| b.iter(|| black_box(again.run(1e-6))));
     c.bench_function("marginalise", |b| b.iter(|| black_box(k.marginalize())));
     c.bench_function("covariance", |b| b.iter(|| black_box(k.covariance(&ne))));
 }

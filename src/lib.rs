@@ -144,7 +144,7 @@ pub use runner::{
 pub use sim::simulate;
 pub use solver::{FactorKind, SolveReport, Stop};
 #[doc(hidden)]
-pub use solver::{Kernels, Linearizer, NormalEquations};
+pub use solver::{Kernels, Linearizer, NormalEquations, RepeatedSolve};
 pub use stats::anees_bounds;
 pub use step::{Landmark, Observation, Source, Step};
 #[cfg(feature = "record")]

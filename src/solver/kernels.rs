@@ -6,7 +6,7 @@ use super::factors::{Factor, Key, LinearizationPoints, States};
 use super::linearize::{normal_equations_fej, Ordering};
 use super::lm::levenberg_marquardt_fej;
 use super::marginalize::marginalize_fej;
-use super::normal_equations::NormalEquations;
+use super::normal_equations::{NormalEquations, Workspace};
 use super::problem::{Problem, Values};
 use crate::config::LmConfig;
 use nalgebra::DMatrix;
@@ -98,6 +98,15 @@ impl Kernels {
             .map(|d| d.norm())
     }
 
+    /// Damped solves of `ne` into one kept workspace, as every LM iteration after a solve's
+    /// first runs them ([`RepeatedSolve::run`]).
+    pub fn repeated_solve(ne: &NormalEquations) -> RepeatedSolve<'_> {
+        RepeatedSolve {
+            ne,
+            ws: Workspace::default(),
+        }
+    }
+
     /// Levenberg–Marquardt on the window from its current values, as a step's solve runs,
     /// for `iterations` iterations exactly (no tolerance ends it earlier); returns the
     /// iterations it ran.
@@ -129,6 +138,22 @@ impl Kernels {
         let ordering = Ordering::new(&refs, &self.fixed);
         let o = *ordering.offsets.get(&self.latest)?;
         ne.covariance_blocks(&[(o, 3)])?.pop()
+    }
+}
+
+/// Normal equations and the workspace an LM solve keeps across its iterations.
+pub struct RepeatedSolve<'a> {
+    ne: &'a NormalEquations,
+    ws: Workspace,
+}
+
+impl RepeatedSolve<'_> {
+    /// One damped solve (Schur complement, factorisation, back-substitution) into the
+    /// storage the previous one filled; returns `‖δ‖`.
+    pub fn run(&mut self, mu: f64) -> Option<f64> {
+        self.ne
+            .solve_damped_in(mu, &mut self.ws)
+            .then(|| self.ws.delta().iter().map(|d| d * d).sum::<f64>().sqrt())
     }
 }
 

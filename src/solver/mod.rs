@@ -22,7 +22,7 @@ pub use factors::{
     diagonal_sqrt_info3, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,
     ObservationFactor, OdometryFactor, PosePriorFactor, States,
 };
-pub use kernels::{Kernels, Linearizer};
+pub use kernels::{Kernels, Linearizer, RepeatedSolve};
 pub use linearize::{normal_equations_fej, Ordering};
 pub use lm::{
     levenberg_marquardt, levenberg_marquardt_fej, minimise, Objective, SolveReport, Stop,

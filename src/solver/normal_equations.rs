@@ -1043,6 +1043,31 @@ mod tests {
     }
 
     #[test]
+    fn a_kept_workspace_solves_as_a_new_one_bit_for_bit() {
+        // One workspace through systems of every path and of changing sizes, as LM keeps it
+        // over its iterations: each solve equals a solve in a new workspace, bit for bit.
+        // Each shape twice in a row, the second with another H and g.
+        let systems: Vec<NormalEquations> =
+            [(5, 7, true), (120, 40, true), (6, 9, true), (30, 25, false)]
+                .into_iter()
+                .flat_map(|(p, l, s)| {
+                    let mut other = system(p, l, s).0;
+                    other.add_hessian_block(0, 0, &DMatrix::from_diagonal_element(3, 3, 0.7));
+                    other.add_gradient(0, &[1.0, -2.0, 0.5]);
+                    [system(p, l, s).0, other]
+                })
+                .collect();
+        let mut ws = Workspace::default();
+        for ne in &systems {
+            for mu in [1e-3, 10.0, 0.0] {
+                let fresh = ne.solve_damped(mu, &mut SymbolicCache::default()).unwrap();
+                assert!(ne.solve_damped_in(mu, &mut ws));
+                assert_eq!(ws.delta(), fresh.as_slice(), "mu {mu}, dim {}", ne.dim);
+            }
+        }
+    }
+
+    #[test]
     fn every_path_solves_the_same_system() {
         // Dense reduced system, sparse reduced system, and the general sparse path.
         for (poses, landmarks, structured) in

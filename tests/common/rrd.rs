@@ -10,9 +10,14 @@ use std::path::Path;
 /// Every message of `path` (recording and blueprint). Panics unless it decodes to the end.
 pub fn message_count(path: &Path) -> usize {
     let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    DecoderApp::decode_lazy(std::io::BufReader::new(file))
-        .map(|m| m.unwrap_or_else(|e| panic!("{}: {e}", path.display())))
-        .count()
+    let mut n = 0;
+    for msg in DecoderApp::decode_lazy(std::io::BufReader::new(file)) {
+        if let Err(e) = msg {
+            panic!("{}: {e}", path.display());
+        }
+        n += 1;
+    }
+    n
 }
 
 /// The chunks of the recording store of `path`, in the order written (the blueprint's are
