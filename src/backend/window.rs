@@ -22,13 +22,14 @@ use super::observability::{observability, Observability};
 use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
 use crate::solver::{
-    diagonal_sqrt_info3, levenberg_marquardt_fej, marginalize_fej, normal_equations_fej, Factor,
+    diagonal_sqrt_info3, levenberg_marquardt_fej_in, marginalize_fej, normal_equations_fej, Factor,
     Kernels, Key, LinearizationPoints, ObservationFactor, OdometryFactor, Ordering,
-    PosePriorFactor, SolveReport, States,
+    PosePriorFactor, SolveReport, States, Workspace,
 };
 use crate::step::Observation;
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
 use std::borrow::Cow;
+use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet};
 
 /// How the back-end bounds its problem.
@@ -154,6 +155,26 @@ pub struct Backend {
     /// With first-estimate Jacobians, the sliding window's prior's linearisation points,
     /// made once when the prior is (every solve, marginalisation and covariance reads them).
     prior_points: LinearizationPoints,
+    /// The storage of the solve's and the covariance's factorisations, kept from step to
+    /// step: the window's reduced system keeps its shape, so it is refactorised in place.
+    workspace: KeptWorkspace,
+}
+
+/// A [`Workspace`] kept across steps. It is storage only: a clone starts with an empty one,
+/// and no result depends on what it holds.
+#[derive(Default)]
+struct KeptWorkspace(RefCell<Workspace>);
+
+impl Clone for KeptWorkspace {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for KeptWorkspace {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("KeptWorkspace")
+    }
 }
 
 /// The linearisation points that Jacobians must use (with FEJ: the prior's), from the
@@ -187,6 +208,7 @@ impl Backend {
             last_seen: BTreeMap::new(),
             gauge_free_prior: None,
             prior_points: LinearizationPoints::new(),
+            workspace: KeptWorkspace::default(),
         }
     }
 
@@ -356,12 +378,13 @@ impl Backend {
             .chain(self.gauge.iter())
             .chain(self.prior.iter())
             .collect();
-        let report = levenberg_marquardt_fej(
+        let report = levenberg_marquardt_fej_in(
             &mut self.states,
             &refs,
             &self.fixed,
             &self.settings.lm,
             &points,
+            &mut self.workspace.0.borrow_mut(),
         );
         if let (Horizon::MapWindow { .. }, Some(Factor::Linear(p))) =
             (self.settings.horizon, &self.prior)
@@ -682,14 +705,16 @@ impl Backend {
         let mut blocks: Vec<[f64; 9]> = Vec::with_capacity(free.len());
         let solved = match &ne {
             None => true,
-            Some(ne) => ne.covariance_blocks_each(&ranges, |_, b| {
-                let mut flat = [0.0; 9];
-                flat[..b.len()]
-                    .iter_mut()
-                    .zip(b.iter())
-                    .for_each(|(f, v)| *f = *v);
-                blocks.push(flat);
-            }),
+            Some(ne) => {
+                ne.covariance_blocks_each_in(&ranges, &mut self.workspace.0.borrow_mut(), |_, b| {
+                    let mut flat = [0.0; 9];
+                    flat[..b.len()]
+                        .iter_mut()
+                        .zip(b.iter())
+                        .for_each(|(f, v)| *f = *v);
+                    blocks.push(flat);
+                })
+            }
         };
         if solved && blocks.iter().all(|b| b.iter().all(|v| v.is_finite())) {
             for (k, b) in free.iter().zip(&blocks) {

@@ -184,13 +184,13 @@ pub fn minimise<O: Objective>(
 }
 
 /// A compiled factor problem with its normal equations, as an [`Objective`].
-struct FactorObjective<'p, 'a> {
+struct FactorObjective<'p, 'a, 'w> {
     problem: &'p Problem<'a>,
     ne: NormalEquations,
-    ws: Workspace,
+    ws: &'w mut Workspace,
 }
 
-impl Objective for FactorObjective<'_, '_> {
+impl Objective for FactorObjective<'_, '_, '_> {
     type Values = Values;
 
     fn dim(&self) -> usize {
@@ -206,7 +206,7 @@ impl Objective for FactorObjective<'_, '_> {
     }
 
     fn solve_damped(&mut self, mu: f64, out: &mut Vec<f64>) -> Option<f64> {
-        if !self.ne.solve_damped_in(mu, &mut self.ws) {
+        if !self.ne.solve_damped_in(mu, self.ws) {
             return None;
         }
         let (delta, d, g) = (self.ws.delta(), self.ws.damping(), self.ne.gradient());
@@ -256,11 +256,33 @@ pub fn levenberg_marquardt_fej(
     cfg: &LmConfig,
     points: &LinearizationPoints,
 ) -> SolveReport {
+    levenberg_marquardt_fej_in(
+        states,
+        factors,
+        fixed,
+        cfg,
+        points,
+        &mut Workspace::default(),
+    )
+}
+
+/// [`levenberg_marquardt_fej`] with its factorisations and solves in `ws`, which a caller
+/// keeps from one solve to the next (a window's from step to step): a system of the shape
+/// of the last one is factorised in its storage. The result does not depend on what `ws`
+/// held.
+pub fn levenberg_marquardt_fej_in(
+    states: &mut States,
+    factors: &[&Factor],
+    fixed: &BTreeSet<Key>,
+    cfg: &LmConfig,
+    points: &LinearizationPoints,
+    ws: &mut Workspace,
+) -> SolveReport {
     let (problem, mut values) = Problem::new(states, factors, fixed, points);
     let mut objective = FactorObjective {
         problem: &problem,
         ne: problem.new_normal_equations(),
-        ws: Workspace::default(),
+        ws,
     };
     let m = minimise(&mut objective, &mut values, cfg);
     problem.write_back(&values, states);

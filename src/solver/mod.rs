@@ -25,7 +25,7 @@ pub use factors::{
 pub use kernels::{Kernels, Linearizer, RepeatedSolve};
 pub use linearize::{normal_equations_fej, Ordering};
 pub use lm::{
-    levenberg_marquardt, levenberg_marquardt_fej, minimise, Objective, SolveReport, Stop,
+    levenberg_marquardt, levenberg_marquardt_fej_in, minimise, Objective, SolveReport, Stop,
 };
 pub use marginalize::marginalize_fej;
-pub use normal_equations::{NormalEquations, DAMPING_FLOOR};
+pub use normal_equations::{NormalEquations, Workspace, DAMPING_FLOOR};

@@ -842,9 +842,23 @@ impl NormalEquations {
     pub fn covariance_blocks_each(
         &self,
         ranges: &[(usize, usize)],
+        block: impl FnMut(usize, DMatrixView<'_, f64>),
+    ) -> bool {
+        self.covariance_blocks_each_in(ranges, &mut Workspace::default(), block)
+    }
+
+    /// [`Self::covariance_blocks_each`] with the factorisation in `ws` (in the storage of the
+    /// one it holds, as a solve's).
+    pub fn covariance_blocks_each_in(
+        &self,
+        ranges: &[(usize, usize)],
+        ws: &mut Workspace,
         mut block: impl FnMut(usize, DMatrixView<'_, f64>),
     ) -> bool {
-        let Some(f) = self.factorize(0.0, &mut SymbolicCache::default()) else {
+        if !self.factorize_in(0.0, ws) {
+            return false;
+        }
+        let Some(f) = &ws.factorization else {
             return false;
         };
         let pd = self.pose_dim;
