@@ -155,9 +155,12 @@ pub struct Backend {
     /// With first-estimate Jacobians, the sliding window's prior's linearisation points,
     /// made once when the prior is (every solve, marginalisation and covariance reads them).
     prior_points: LinearizationPoints,
-    /// The storage of the solve's and the covariance's factorisations, kept from step to
-    /// step: the window's reduced system keeps its shape, so it is refactorised in place.
-    workspace: KeptWorkspace,
+    /// The storage of the solve's factorisations and of the covariance's, each kept from
+    /// step to step: each sees a reduced system of one shape once the window is full (the
+    /// solve's with the new pose, the covariance's after the oldest has left), so it is
+    /// refactorised in place.
+    solve_workspace: KeptWorkspace,
+    covariance_workspace: KeptWorkspace,
 }
 
 /// A [`Workspace`] kept across steps. It is storage only: a clone starts with an empty one,
@@ -208,7 +211,8 @@ impl Backend {
             last_seen: BTreeMap::new(),
             gauge_free_prior: None,
             prior_points: LinearizationPoints::new(),
-            workspace: KeptWorkspace::default(),
+            solve_workspace: KeptWorkspace::default(),
+            covariance_workspace: KeptWorkspace::default(),
         }
     }
 
@@ -384,7 +388,7 @@ impl Backend {
             &self.fixed,
             &self.settings.lm,
             &points,
-            &mut self.workspace.0.borrow_mut(),
+            &mut self.solve_workspace.0.borrow_mut(),
         );
         if let (Horizon::MapWindow { .. }, Some(Factor::Linear(p))) =
             (self.settings.horizon, &self.prior)
@@ -705,16 +709,18 @@ impl Backend {
         let mut blocks: Vec<[f64; 9]> = Vec::with_capacity(free.len());
         let solved = match &ne {
             None => true,
-            Some(ne) => {
-                ne.covariance_blocks_each_in(&ranges, &mut self.workspace.0.borrow_mut(), |_, b| {
+            Some(ne) => ne.covariance_blocks_each_in(
+                &ranges,
+                &mut self.covariance_workspace.0.borrow_mut(),
+                |_, b| {
                     let mut flat = [0.0; 9];
                     flat[..b.len()]
                         .iter_mut()
                         .zip(b.iter())
                         .for_each(|(f, v)| *f = *v);
                     blocks.push(flat);
-                })
-            }
+                },
+            ),
         };
         if solved && blocks.iter().all(|b| b.iter().all(|v| v.is_finite())) {
             for (k, b) in free.iter().zip(&blocks) {
