@@ -21,10 +21,11 @@ use super::map_prior::MapPrior;
 use super::observability::{observability, Observability};
 use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
+use crate::solver::CompileStorage;
 use crate::solver::{
-    diagonal_sqrt_info3, levenberg_marquardt_fej_in, marginalize_fej, normal_equations_fej, Factor,
-    Kernels, Key, LinearizationPoints, ObservationFactor, OdometryFactor, Ordering,
-    PosePriorFactor, SolveReport, States, Workspace,
+    diagonal_sqrt_info3, levenberg_marquardt_fej_in, marginalize_fej, marginalize_fej_in,
+    normal_equations_fej_in, Factor, Kernels, Key, LinearizationPoints, ObservationFactor,
+    OdometryFactor, Ordering, PosePriorFactor, SolveReport, States, Workspace,
 };
 use crate::step::Observation;
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
@@ -159,24 +160,29 @@ pub struct Backend {
     /// step to step: each sees a reduced system of one shape once the window is full (the
     /// solve's with the new pose, the covariance's after the oldest has left), so it is
     /// refactorised in place.
-    solve_workspace: KeptWorkspace,
-    covariance_workspace: KeptWorkspace,
+    solve_workspace: Kept<Workspace>,
+    covariance_workspace: Kept<Workspace>,
+    /// The storage of the compiled problems of the solve, the marginalisation and the
+    /// covariance, kept from step to step (one each, at the sizes of its own problem).
+    solve_compile: Kept<CompileStorage>,
+    marginal_compile: Kept<CompileStorage>,
+    covariance_compile: Kept<CompileStorage>,
 }
 
-/// A [`Workspace`] kept across steps. It is storage only: a clone starts with an empty one,
-/// and no result depends on what it holds.
+/// Solver storage kept across steps ([`Workspace`], [`CompileStorage`]). It is storage
+/// only: a clone starts with an empty one, and no result depends on what it holds.
 #[derive(Default)]
-struct KeptWorkspace(RefCell<Workspace>);
+struct Kept<T>(RefCell<T>);
 
-impl Clone for KeptWorkspace {
+impl<T: Default> Clone for Kept<T> {
     fn clone(&self) -> Self {
         Self::default()
     }
 }
 
-impl std::fmt::Debug for KeptWorkspace {
+impl<T> std::fmt::Debug for Kept<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str("KeptWorkspace")
+        f.write_str("Kept")
     }
 }
 
@@ -211,8 +217,11 @@ impl Backend {
             last_seen: BTreeMap::new(),
             gauge_free_prior: None,
             prior_points: LinearizationPoints::new(),
-            solve_workspace: KeptWorkspace::default(),
-            covariance_workspace: KeptWorkspace::default(),
+            solve_workspace: Kept::default(),
+            covariance_workspace: Kept::default(),
+            solve_compile: Kept::default(),
+            marginal_compile: Kept::default(),
+            covariance_compile: Kept::default(),
         }
     }
 
@@ -389,6 +398,7 @@ impl Backend {
             &self.settings.lm,
             &points,
             &mut self.solve_workspace.0.borrow_mut(),
+            &mut self.solve_compile.0.borrow_mut(),
         );
         if let (Horizon::MapWindow { .. }, Some(Factor::Linear(p))) =
             (self.settings.horizon, &self.prior)
@@ -466,8 +476,14 @@ impl Backend {
                 } else {
                     touching.extend(self.gauge_free_prior.iter());
                 }
-                marginalize_fej(&self.states, &touching, &remove, &self.fej_points())
-                    .map(Factor::Linear)
+                marginalize_fej_in(
+                    &self.states,
+                    &touching,
+                    &remove,
+                    &self.fej_points(),
+                    &mut self.marginal_compile.0.borrow_mut(),
+                )
+                .map(Factor::Linear)
             };
             let gauge_free = self
                 .settings
@@ -690,8 +706,15 @@ impl Backend {
             .iter()
             .map(|k| (ordering.offsets[k], k.dim()))
             .collect();
-        let ne = (!ranges.is_empty())
-            .then(|| normal_equations_fej(&self.states, &factors, &ordering, &self.fej_points()));
+        let ne = (!ranges.is_empty()).then(|| {
+            normal_equations_fej_in(
+                &self.states,
+                &factors,
+                &ordering,
+                &self.fej_points(),
+                &mut self.covariance_compile.0.borrow_mut(),
+            )
+        });
         // Every wanted state, `None` until its block is found.
         let mut out = Covariances::default();
         for &k in &wanted {
@@ -845,6 +868,34 @@ mod tests {
                 _ => None,
             })
             .collect()
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_kept_solver_storage() {
+        // A clone starts with empty storage; the original keeps what its earlier steps
+        // filled (workspaces, compiled problems, normal equations). Both go on alike, bit for
+        // bit, through the window's shrinks.
+        let mut kept = backend(4, true, Retire::Anchored);
+        for k in 0..6 {
+            step(&mut kept, k);
+            kept.shrink();
+            kept.covariances(Scope::All);
+        }
+        let mut fresh = kept.clone();
+        for k in 6..14 {
+            let (a, b) = (step(&mut kept, k), step(&mut fresh, k));
+            assert_eq!(a, b, "step {k}");
+            assert_eq!(kept.shrink(), fresh.shrink(), "step {k}");
+            assert_eq!(kept.states, fresh.states, "step {k}");
+            for scope in [Scope::All, Scope::Latest] {
+                assert_eq!(
+                    kept.covariances(scope),
+                    fresh.covariances(scope),
+                    "step {k}"
+                );
+            }
+            fresh = fresh.clone();
+        }
     }
 
     #[test]

@@ -7,7 +7,7 @@
 
 use super::factors::{Factor, Key, LinearizationPoints, States};
 use super::normal_equations::NormalEquations;
-use super::problem::Problem;
+use super::problem::{CompileStorage, Problem};
 use std::collections::BTreeSet;
 
 /// Position of every free state in the stacked tangent vector.
@@ -79,14 +79,29 @@ impl std::ops::Index<&Key> for KeyOffsets {
 
 /// The pose ids and the landmark ids that `factors` touch, each sorted and without repeats.
 pub(crate) fn touched_ids(factors: &[&Factor]) -> (Vec<usize>, Vec<usize>) {
+    let (mut poses, mut landmarks) = (Vec::new(), Vec::new());
+    touched_ids_into(factors, &mut poses, &mut landmarks, &mut Vec::new());
+    (poses, landmarks)
+}
+
+/// [`touched_ids`] into `poses` and `landmarks` (their contents replaced), with `seen` as the
+/// sort's table: all three are refilled in their storage.
+pub(crate) fn touched_ids_into(
+    factors: &[&Factor],
+    poses: &mut Vec<usize>,
+    landmarks: &mut Vec<usize>,
+    seen: &mut Vec<bool>,
+) {
     // One id each per observation, and room for every key of the other factors.
     let others: usize = factors
         .iter()
         .filter(|f| !matches!(f, Factor::Observation(_)))
         .map(|f| f.key_iter().count())
         .sum();
-    let mut poses: Vec<usize> = Vec::with_capacity(factors.len() + others);
-    let mut landmarks: Vec<usize> = Vec::with_capacity(factors.len() + others);
+    poses.clear();
+    poses.reserve(factors.len() + others);
+    landmarks.clear();
+    landmarks.reserve(factors.len() + others);
     for f in factors {
         match f {
             // The common case, without the allocation of `keys()`.
@@ -104,15 +119,14 @@ pub(crate) fn touched_ids(factors: &[&Factor]) -> (Vec<usize>, Vec<usize>) {
             }
         }
     }
-    sort_unique(&mut poses);
-    sort_unique(&mut landmarks);
-    (poses, landmarks)
+    sort_unique(poses, seen);
+    sort_unique(landmarks, seen);
 }
 
 /// Sorts `ids` and removes repeats. A window's ids are few distinct values repeated many
 /// times (each pose in every observation it makes) within a narrow range: there marking
-/// them in a table over the range is linear, where a sort is not.
-fn sort_unique(ids: &mut Vec<usize>) {
+/// them in a table over the range (`seen`, refilled) is linear, where a sort is not.
+fn sort_unique(ids: &mut Vec<usize>, seen: &mut Vec<bool>) {
     let (Some(&lo), Some(&hi)) = (ids.iter().min(), ids.iter().max()) else {
         return;
     };
@@ -122,7 +136,8 @@ fn sort_unique(ids: &mut Vec<usize>) {
         ids.dedup();
         return;
     }
-    let mut seen = vec![false; span];
+    seen.clear();
+    seen.resize(span, false);
     for &id in ids.iter() {
         seen[id - lo] = true;
     }
@@ -223,9 +238,28 @@ pub fn normal_equations_fej(
     ordering: &Ordering,
     points: &LinearizationPoints,
 ) -> NormalEquations {
-    let (problem, values) = Problem::with_ordering(states, factors, ordering, points);
+    normal_equations_fej_in(
+        states,
+        factors,
+        ordering,
+        points,
+        &mut CompileStorage::default(),
+    )
+}
+
+/// [`normal_equations_fej`] with the problem compiled in `storage` (see [`CompileStorage`]).
+pub fn normal_equations_fej_in(
+    states: &States,
+    factors: &[&Factor],
+    ordering: &Ordering,
+    points: &LinearizationPoints,
+    storage: &mut CompileStorage,
+) -> NormalEquations {
+    let (problem, values) = Problem::with_ordering_in(states, factors, ordering, points, storage);
     let mut ne = problem.new_normal_equations();
     problem.normal_equations(&values, &mut ne);
+    problem.recycle(storage);
+    storage.recycle_values(values);
     ne
 }
 
@@ -260,6 +294,8 @@ mod tests {
 
     #[test]
     fn sort_unique_equals_sort_and_dedup_on_narrow_and_wide_ranges() {
+        // One table through every case, left dirty at the start, as a kept one is.
+        let mut seen = vec![true; 3];
         for ids in [
             vec![7, 3, 3, 9, 7, 4, 3],
             vec![1_000_000, 2, 2, 500, 1_000_000],
@@ -271,7 +307,7 @@ mod tests {
             expected.sort_unstable();
             expected.dedup();
             let mut got = ids;
-            sort_unique(&mut got);
+            sort_unique(&mut got, &mut seen);
             assert_eq!(got, expected);
         }
     }

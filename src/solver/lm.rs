@@ -19,8 +19,9 @@
 //! or after a maximum number of iterations.
 
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
+use super::linearize::Ordering;
 use super::normal_equations::{NormalEquations, Workspace};
-use super::problem::{Problem, Values};
+use super::problem::{CompileStorage, Problem, Values};
 use crate::config::LmConfig;
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -263,13 +264,14 @@ pub fn levenberg_marquardt_fej(
         cfg,
         points,
         &mut Workspace::default(),
+        &mut CompileStorage::default(),
     )
 }
 
-/// [`levenberg_marquardt_fej`] with its factorisations and solves in `ws`, which a caller
-/// keeps from one solve to the next (a window's from step to step): a system of the shape
-/// of the last one is factorised in its storage. The result does not depend on what `ws`
-/// held.
+/// [`levenberg_marquardt_fej`] with its factorisations and solves in `ws` and its compiled
+/// problem in `compile`, which a caller keeps from one solve to the next (a window's from
+/// step to step): a problem like the last one is compiled, and a system of the last one's
+/// shape factorised, in their storage. The result does not depend on what either held.
 pub fn levenberg_marquardt_fej_in(
     states: &mut States,
     factors: &[&Factor],
@@ -277,8 +279,11 @@ pub fn levenberg_marquardt_fej_in(
     cfg: &LmConfig,
     points: &LinearizationPoints,
     ws: &mut Workspace,
+    compile: &mut CompileStorage,
 ) -> SolveReport {
-    let (problem, mut values) = Problem::new(states, factors, fixed, points);
+    let ordering = Ordering::new(factors, fixed);
+    let (problem, mut values) =
+        Problem::with_ordering_in(states, factors, &ordering, points, compile);
     let mut objective = FactorObjective {
         problem: &problem,
         ne: problem.new_normal_equations(),
@@ -287,6 +292,8 @@ pub fn levenberg_marquardt_fej_in(
     let m = minimise(&mut objective, &mut values, cfg);
     problem.write_back(&values, states);
     let by_kind = problem.chi2_by_kind(&values);
+    problem.recycle(compile);
+    compile.recycle_values(values);
     SolveReport {
         chi2_before: m.chi2_before,
         chi2_after: by_kind.values().sum(),

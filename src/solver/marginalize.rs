@@ -16,7 +16,8 @@
 //! [`square_root`]), and `H_p` itself is kept as the prior's information.
 
 use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
-use super::linearize::{normal_equations_fej, Ordering};
+use super::linearize::{normal_equations_fej_in, Ordering};
+use super::problem::CompileStorage;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use std::collections::BTreeSet;
 
@@ -73,6 +74,23 @@ pub fn marginalize_fej(
     remove: &BTreeSet<Key>,
     points: &LinearizationPoints,
 ) -> Option<LinearPrior> {
+    marginalize_fej_in(
+        states,
+        factors,
+        remove,
+        points,
+        &mut CompileStorage::default(),
+    )
+}
+
+/// [`marginalize_fej`] with its problem compiled in `storage` (see [`CompileStorage`]).
+pub fn marginalize_fej_in(
+    states: &States,
+    factors: &[&Factor],
+    remove: &BTreeSet<Key>,
+    points: &LinearizationPoints,
+    storage: &mut CompileStorage,
+) -> Option<LinearPrior> {
     // The kept keys, sorted and distinct.
     let mut keep: Vec<Key> = Vec::with_capacity(factors.iter().map(|f| f.key_iter().count()).sum());
     keep.extend(
@@ -87,7 +105,7 @@ pub fn marginalize_fej(
         return None;
     }
     let ordering = Ordering::from_keys(remove.iter().chain(keep.iter()).copied(), factors);
-    let ne = normal_equations_fej(states, factors, &ordering, points);
+    let ne = normal_equations_fej_in(states, factors, &ordering, points, storage);
     let h = ne.to_dense();
     let g = ne.gradient().clone();
     let nm: usize = remove.iter().map(|k| k.dim()).sum();

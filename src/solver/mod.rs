@@ -23,9 +23,10 @@ pub use factors::{
     ObservationFactor, OdometryFactor, PosePriorFactor, States,
 };
 pub use kernels::{Kernels, Linearizer, RepeatedSolve};
-pub use linearize::{normal_equations_fej, Ordering};
+pub use linearize::{normal_equations_fej, normal_equations_fej_in, Ordering};
 pub use lm::{
     levenberg_marquardt, levenberg_marquardt_fej_in, minimise, Objective, SolveReport, Stop,
 };
-pub use marginalize::marginalize_fej;
+pub use marginalize::{marginalize_fej, marginalize_fej_in};
 pub use normal_equations::{NormalEquations, Workspace, DAMPING_FLOOR};
+pub use problem::CompileStorage;

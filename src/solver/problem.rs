@@ -15,7 +15,7 @@ use super::factors::{
     Factor, FactorKind, Key, LinearPrior, LinearizationPoints, ObservationFactor, OdometryFactor,
     PosePriorFactor, States,
 };
-use super::linearize::{touched_ids, Ordering};
+use super::linearize::{touched_ids_into, Ordering};
 use super::normal_equations::NormalEquations;
 use crate::geometry::{Heading, Pose2};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
@@ -83,8 +83,10 @@ impl Clone for Values {
 }
 
 impl Values {
-    fn new(poses: Vec<Pose2>, landmarks: Vec<Vector2<f64>>) -> Self {
-        let headings = poses.iter().map(|p| Heading::of(p.theta)).collect();
+    /// The values `poses` and `landmarks`, with their headings in `headings`' storage.
+    fn new_in(poses: Vec<Pose2>, landmarks: Vec<Vector2<f64>>, mut headings: Vec<Heading>) -> Self {
+        headings.clear();
+        headings.extend(poses.iter().map(|p| Heading::of(p.theta)));
         Self {
             poses,
             landmarks,
@@ -101,21 +103,17 @@ struct SlotIndex {
 }
 
 impl SlotIndex {
-    fn new(ids: &[usize]) -> Self {
+    /// The index of `ids`, its table (if any) in `table`'s storage.
+    fn new_in(ids: &[usize], mut table: Vec<usize>) -> Self {
+        table.clear();
         let (Some(&first), Some(&last)) = (ids.first(), ids.last()) else {
-            return Self {
-                first: 0,
-                table: Vec::new(),
-            };
+            return Self { first: 0, table };
         };
         let span = last - first + 1;
         if span > 4 * ids.len() + 64 {
-            return Self {
-                first,
-                table: Vec::new(),
-            };
+            return Self { first, table };
         }
-        let mut table = vec![usize::MAX; span];
+        table.resize(span, usize::MAX);
         for (slot, &id) in ids.iter().enumerate() {
             table[id - first] = slot;
         }
@@ -170,6 +168,46 @@ struct LinearScratch {
     at: Vec<(usize, usize, usize)>,
 }
 
+/// The storage of a compiled problem and of its values, kept by a caller from one compile
+/// to the next (a window's from step to step; [`Problem::recycle`] hands it back), so that
+/// compiling a problem like the last one refills its slot tables, offsets, first-estimate
+/// points, cross lists, values and the linear prior's vectors in place. Only the factor
+/// list, which borrows the factors, is made anew. Nothing a compile computes depends on
+/// what the storage held.
+#[derive(Default)]
+pub struct CompileStorage {
+    pose_keys: Vec<usize>,
+    landmark_keys: Vec<usize>,
+    seen: Vec<bool>,
+    pose_table: Vec<usize>,
+    landmark_table: Vec<usize>,
+    pose_offsets: Vec<Option<usize>>,
+    landmark_offsets: Vec<Option<usize>>,
+    pose_points: Vec<Option<(Pose2, Heading)>>,
+    landmark_points: Vec<Option<Vector2<f64>>>,
+    free: Vec<Slot>,
+    observers: Vec<usize>,
+    cross_lists: Vec<(usize, std::ops::Range<usize>)>,
+    start: Vec<usize>,
+    count: Vec<usize>,
+    scratch: LinearScratch,
+    values: Option<Values>,
+}
+
+impl CompileStorage {
+    /// Takes back the values a compile handed out, for the next compile to refill.
+    pub fn recycle_values(&mut self, values: Values) {
+        self.values = Some(values);
+    }
+}
+
+/// `v` emptied, keeping its storage.
+fn emptied<T>(v: &mut Vec<T>) -> Vec<T> {
+    let mut v = std::mem::take(v);
+    v.clear();
+    v
+}
+
 impl<'a> Problem<'a> {
     /// Compiles `factors` at `states`, holding `fixed`, with first-estimate Jacobians at
     /// `points`; returns the problem and the states' values in its slots.
@@ -190,41 +228,73 @@ impl<'a> Problem<'a> {
         ordering: &Ordering,
         points: &LinearizationPoints,
     ) -> (Self, Values) {
+        Self::with_ordering_in(
+            states,
+            factors,
+            ordering,
+            points,
+            &mut CompileStorage::default(),
+        )
+    }
+
+    /// [`Problem::with_ordering`] in `storage` (see [`CompileStorage`]).
+    pub fn with_ordering_in(
+        states: &States,
+        factors: &[&'a Factor],
+        ordering: &Ordering,
+        points: &LinearizationPoints,
+        storage: &mut CompileStorage,
+    ) -> (Self, Values) {
         // Slots: the keys the factors touch, sorted; found through [`SlotIndex`].
-        let (pose_keys, landmark_keys) = touched_ids(factors);
-        let pose_index = SlotIndex::new(&pose_keys);
-        let landmark_index = SlotIndex::new(&landmark_keys);
+        let mut pose_keys = emptied(&mut storage.pose_keys);
+        let mut landmark_keys = emptied(&mut storage.landmark_keys);
+        touched_ids_into(
+            factors,
+            &mut pose_keys,
+            &mut landmark_keys,
+            &mut storage.seen,
+        );
+        let pose_index = SlotIndex::new_in(&pose_keys, std::mem::take(&mut storage.pose_table));
+        let landmark_index =
+            SlotIndex::new_in(&landmark_keys, std::mem::take(&mut storage.landmark_table));
         let pose_slot = |id: usize| pose_index.slot(&pose_keys, id);
         let landmark_slot = |id: usize| landmark_index.slot(&landmark_keys, id);
-        let values = Values::new(
-            pose_keys.iter().map(|&k| states.pose(k)).collect(),
-            landmark_keys.iter().map(|&k| states.landmark(k)).collect(),
+        let values = {
+            let (mut poses, mut landmarks, headings) = match storage.values.take() {
+                Some(v) => (v.poses, v.landmarks, v.headings),
+                None => Default::default(),
+            };
+            poses.clear();
+            poses.extend(pose_keys.iter().map(|&k| states.pose(k)));
+            landmarks.clear();
+            landmarks.extend(landmark_keys.iter().map(|&k| states.landmark(k)));
+            Values::new_in(poses, landmarks, headings)
+        };
+        let mut pose_offsets = emptied(&mut storage.pose_offsets);
+        pose_offsets.extend(
+            pose_keys
+                .iter()
+                .map(|&k| ordering.offsets.get(&Key::Pose(k)).copied()),
         );
-        let pose_offsets: Vec<Option<usize>> = pose_keys
-            .iter()
-            .map(|&k| ordering.offsets.get(&Key::Pose(k)).copied())
-            .collect();
-        let landmark_offsets: Vec<Option<usize>> = landmark_keys
-            .iter()
-            .map(|&k| ordering.offsets.get(&Key::Landmark(k)).copied())
-            .collect();
-        let pose_points = pose_keys
-            .iter()
-            .map(|&k| {
-                points.get(&Key::Pose(k)).map(|v| {
-                    let p = Pose2::new(v[0], v[1], v[2]);
-                    (p, Heading::of(p.theta))
-                })
+        let mut landmark_offsets = emptied(&mut storage.landmark_offsets);
+        landmark_offsets.extend(
+            landmark_keys
+                .iter()
+                .map(|&k| ordering.offsets.get(&Key::Landmark(k)).copied()),
+        );
+        let mut pose_points = emptied(&mut storage.pose_points);
+        pose_points.extend(pose_keys.iter().map(|&k| {
+            points.get(&Key::Pose(k)).map(|v| {
+                let p = Pose2::new(v[0], v[1], v[2]);
+                (p, Heading::of(p.theta))
             })
-            .collect();
-        let landmark_points = landmark_keys
-            .iter()
-            .map(|&k| {
-                points
-                    .get(&Key::Landmark(k))
-                    .map(|v| Vector2::new(v[0], v[1]))
-            })
-            .collect();
+        }));
+        let mut landmark_points = emptied(&mut storage.landmark_points);
+        landmark_points.extend(landmark_keys.iter().map(|&k| {
+            points
+                .get(&Key::Landmark(k))
+                .map(|v| Vector2::new(v[0], v[1]))
+        }));
         let slot = |k: &Key| match *k {
             Key::Pose(p) => Slot::Pose(pose_slot(p)),
             Key::Landmark(l) => Slot::Landmark(landmark_slot(l)),
@@ -234,7 +304,8 @@ impl<'a> Problem<'a> {
         // landmark's list lives in one array, in a segment as long as its observations (the
         // most observers it can have).
         let eliminates = |lo: usize| ordering.structured && lo >= ordering.pose_dim;
-        let mut start = vec![0usize; landmark_keys.len() + 1];
+        let mut start = emptied(&mut storage.start);
+        start.resize(landmark_keys.len() + 1, 0);
         for f in factors {
             if let Factor::Observation(o) = f {
                 start[landmark_slot(o.landmark) + 1] += 1;
@@ -243,8 +314,10 @@ impl<'a> Problem<'a> {
         for i in 0..landmark_keys.len() {
             start[i + 1] += start[i];
         }
-        let mut observers = vec![0usize; start[landmark_keys.len()]];
-        let mut count = vec![0usize; landmark_keys.len()];
+        let mut observers = emptied(&mut storage.observers);
+        observers.resize(start[landmark_keys.len()], 0);
+        let mut count = emptied(&mut storage.count);
+        count.resize(landmark_keys.len(), 0);
         let mut compiled: Vec<Compiled<'a>> = Vec::with_capacity(factors.len());
         for f in factors {
             compiled.push(match f {
@@ -288,12 +361,19 @@ impl<'a> Problem<'a> {
                 },
             });
         }
-        let free = ordering.offsets.keys().map(slot).collect();
-        let mut cross_lists = Vec::with_capacity(landmark_offsets.len());
+        let mut free = emptied(&mut storage.free);
+        free.extend(ordering.offsets.keys().map(slot));
+        let mut cross_lists = emptied(&mut storage.cross_lists);
+        cross_lists.reserve(landmark_offsets.len());
         cross_lists.extend(landmark_offsets.iter().enumerate().filter_map(|(ls, lo)| {
             let lo = lo.filter(|&lo| eliminates(lo))?;
             Some((lo, start[ls]..start[ls] + count[ls]))
         }));
+        // The compile's own tables go back for the next one.
+        storage.start = start;
+        storage.count = count;
+        storage.pose_table = pose_index.table;
+        storage.landmark_table = landmark_index.table;
         (
             Self {
                 dim: ordering.dim,
@@ -301,7 +381,7 @@ impl<'a> Problem<'a> {
                 structured: ordering.structured,
                 observers,
                 cross_lists,
-                scratch: RefCell::default(),
+                scratch: RefCell::new(std::mem::take(&mut storage.scratch)),
                 factors: compiled,
                 pose_keys,
                 landmark_keys,
@@ -313,6 +393,20 @@ impl<'a> Problem<'a> {
             },
             values,
         )
+    }
+
+    /// Hands this problem's storage back to `storage` for the next compile.
+    pub fn recycle(self, storage: &mut CompileStorage) {
+        storage.pose_keys = self.pose_keys;
+        storage.landmark_keys = self.landmark_keys;
+        storage.pose_offsets = self.pose_offsets;
+        storage.landmark_offsets = self.landmark_offsets;
+        storage.pose_points = self.pose_points;
+        storage.landmark_points = self.landmark_points;
+        storage.free = self.free;
+        storage.observers = self.observers;
+        storage.cross_lists = self.cross_lists;
+        storage.scratch = self.scratch.into_inner();
     }
 
     /// `v` with `n` entries (their values to be overwritten).
