@@ -258,8 +258,7 @@ pub fn normal_equations_fej_in(
     let (problem, values) = Problem::with_ordering_in(states, factors, ordering, points, storage);
     let mut ne = problem.new_normal_equations();
     problem.normal_equations(&values, &mut ne);
-    problem.recycle(storage);
-    storage.recycle_values(values);
+    problem.recycle(values, storage);
     ne
 }
 

@@ -19,7 +19,6 @@
 //! or after a maximum number of iterations.
 
 use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
-use super::linearize::Ordering;
 use super::normal_equations::{NormalEquations, Workspace};
 use super::problem::{CompileStorage, Problem, Values};
 use crate::config::LmConfig;
@@ -281,9 +280,7 @@ pub fn levenberg_marquardt_fej_in(
     ws: &mut Workspace,
     compile: &mut CompileStorage,
 ) -> SolveReport {
-    let ordering = Ordering::new(factors, fixed);
-    let (problem, mut values) =
-        Problem::with_ordering_in(states, factors, &ordering, points, compile);
+    let (problem, mut values) = Problem::new_in(states, factors, fixed, points, compile);
     let mut objective = FactorObjective {
         problem: &problem,
         ne: problem.new_normal_equations(),
@@ -292,8 +289,7 @@ pub fn levenberg_marquardt_fej_in(
     let m = minimise(&mut objective, &mut values, cfg);
     problem.write_back(&values, states);
     let by_kind = problem.chi2_by_kind(&values);
-    problem.recycle(compile);
-    compile.recycle_values(values);
+    problem.recycle(values, compile);
     SolveReport {
         chi2_before: m.chi2_before,
         chi2_after: by_kind.values().sum(),

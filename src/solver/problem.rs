@@ -137,6 +137,15 @@ pub struct Problem<'a> {
     pose_dim: usize,
     structured: bool,
     factors: Vec<Compiled<'a>>,
+    t: Tables,
+    /// The vectors a linear prior's evaluation fills, kept across LM iterations.
+    scratch: RefCell<LinearScratch>,
+}
+
+/// A compiled problem's slots, offsets and cross lists (what [`CompileStorage`] keeps for
+/// the next compile).
+#[derive(Default)]
+struct Tables {
     pose_keys: Vec<usize>,
     landmark_keys: Vec<usize>,
     /// Offset of each slot in the normal equations (`None`: fixed).
@@ -152,8 +161,6 @@ pub struct Problem<'a> {
     observers: Vec<usize>,
     /// Each eliminated landmark's offset and the range of its observers in `observers`.
     cross_lists: Vec<(usize, std::ops::Range<usize>)>,
-    /// The vectors a linear prior's evaluation fills, kept across LM iterations.
-    scratch: RefCell<LinearScratch>,
 }
 
 /// What evaluating a linear prior fills: `x ⊟ x_lin`, its residual `r₀ + J δ` (as long as
@@ -176,36 +183,16 @@ struct LinearScratch {
 /// what the storage held.
 #[derive(Default)]
 pub struct CompileStorage {
-    pose_keys: Vec<usize>,
-    landmark_keys: Vec<usize>,
+    tables: Tables,
+    scratch: LinearScratch,
+    values: Option<Values>,
+    /// The compile's own: the sort's and the slot indices' tables, the cross lists' starts
+    /// and counts.
     seen: Vec<bool>,
     pose_table: Vec<usize>,
     landmark_table: Vec<usize>,
-    pose_offsets: Vec<Option<usize>>,
-    landmark_offsets: Vec<Option<usize>>,
-    pose_points: Vec<Option<(Pose2, Heading)>>,
-    landmark_points: Vec<Option<Vector2<f64>>>,
-    free: Vec<Slot>,
-    observers: Vec<usize>,
-    cross_lists: Vec<(usize, std::ops::Range<usize>)>,
     start: Vec<usize>,
     count: Vec<usize>,
-    scratch: LinearScratch,
-    values: Option<Values>,
-}
-
-impl CompileStorage {
-    /// Takes back the values a compile handed out, for the next compile to refill.
-    pub fn recycle_values(&mut self, values: Values) {
-        self.values = Some(values);
-    }
-}
-
-/// `v` emptied, keeping its storage.
-fn emptied<T>(v: &mut Vec<T>) -> Vec<T> {
-    let mut v = std::mem::take(v);
-    v.clear();
-    v
 }
 
 impl<'a> Problem<'a> {
@@ -217,27 +204,28 @@ impl<'a> Problem<'a> {
         fixed: &BTreeSet<Key>,
         points: &LinearizationPoints,
     ) -> (Self, Values) {
-        let ordering = Ordering::new(factors, fixed);
-        Self::with_ordering(states, factors, &ordering, points)
-    }
-
-    /// As [`Problem::new`] with a given ordering (its keys are the free states).
-    pub fn with_ordering(
-        states: &States,
-        factors: &[&'a Factor],
-        ordering: &Ordering,
-        points: &LinearizationPoints,
-    ) -> (Self, Values) {
-        Self::with_ordering_in(
+        Self::new_in(
             states,
             factors,
-            ordering,
+            fixed,
             points,
             &mut CompileStorage::default(),
         )
     }
 
-    /// [`Problem::with_ordering`] in `storage` (see [`CompileStorage`]).
+    /// [`Problem::new`] in `storage` (see [`CompileStorage`]).
+    pub fn new_in(
+        states: &States,
+        factors: &[&'a Factor],
+        fixed: &BTreeSet<Key>,
+        points: &LinearizationPoints,
+        storage: &mut CompileStorage,
+    ) -> (Self, Values) {
+        let ordering = Ordering::new(factors, fixed);
+        Self::with_ordering_in(states, factors, &ordering, points, storage)
+    }
+
+    /// As [`Problem::new_in`] with a given ordering (its keys are the free states).
     pub fn with_ordering_in(
         states: &States,
         factors: &[&'a Factor],
@@ -245,9 +233,19 @@ impl<'a> Problem<'a> {
         points: &LinearizationPoints,
         storage: &mut CompileStorage,
     ) -> (Self, Values) {
+        // Every table is refilled (cleared first) in the storage of the last compile's.
+        let Tables {
+            mut pose_keys,
+            mut landmark_keys,
+            mut pose_offsets,
+            mut landmark_offsets,
+            mut pose_points,
+            mut landmark_points,
+            mut free,
+            mut observers,
+            mut cross_lists,
+        } = std::mem::take(&mut storage.tables);
         // Slots: the keys the factors touch, sorted; found through [`SlotIndex`].
-        let mut pose_keys = emptied(&mut storage.pose_keys);
-        let mut landmark_keys = emptied(&mut storage.landmark_keys);
         touched_ids_into(
             factors,
             &mut pose_keys,
@@ -270,26 +268,26 @@ impl<'a> Problem<'a> {
             landmarks.extend(landmark_keys.iter().map(|&k| states.landmark(k)));
             Values::new_in(poses, landmarks, headings)
         };
-        let mut pose_offsets = emptied(&mut storage.pose_offsets);
+        pose_offsets.clear();
         pose_offsets.extend(
             pose_keys
                 .iter()
                 .map(|&k| ordering.offsets.get(&Key::Pose(k)).copied()),
         );
-        let mut landmark_offsets = emptied(&mut storage.landmark_offsets);
+        landmark_offsets.clear();
         landmark_offsets.extend(
             landmark_keys
                 .iter()
                 .map(|&k| ordering.offsets.get(&Key::Landmark(k)).copied()),
         );
-        let mut pose_points = emptied(&mut storage.pose_points);
+        pose_points.clear();
         pose_points.extend(pose_keys.iter().map(|&k| {
             points.get(&Key::Pose(k)).map(|v| {
                 let p = Pose2::new(v[0], v[1], v[2]);
                 (p, Heading::of(p.theta))
             })
         }));
-        let mut landmark_points = emptied(&mut storage.landmark_points);
+        landmark_points.clear();
         landmark_points.extend(landmark_keys.iter().map(|&k| {
             points
                 .get(&Key::Landmark(k))
@@ -304,7 +302,8 @@ impl<'a> Problem<'a> {
         // landmark's list lives in one array, in a segment as long as its observations (the
         // most observers it can have).
         let eliminates = |lo: usize| ordering.structured && lo >= ordering.pose_dim;
-        let mut start = emptied(&mut storage.start);
+        let mut start = std::mem::take(&mut storage.start);
+        start.clear();
         start.resize(landmark_keys.len() + 1, 0);
         for f in factors {
             if let Factor::Observation(o) = f {
@@ -314,9 +313,10 @@ impl<'a> Problem<'a> {
         for i in 0..landmark_keys.len() {
             start[i + 1] += start[i];
         }
-        let mut observers = emptied(&mut storage.observers);
+        observers.clear();
         observers.resize(start[landmark_keys.len()], 0);
-        let mut count = emptied(&mut storage.count);
+        let mut count = std::mem::take(&mut storage.count);
+        count.clear();
         count.resize(landmark_keys.len(), 0);
         let mut compiled: Vec<Compiled<'a>> = Vec::with_capacity(factors.len());
         for f in factors {
@@ -361,9 +361,9 @@ impl<'a> Problem<'a> {
                 },
             });
         }
-        let mut free = emptied(&mut storage.free);
+        free.clear();
         free.extend(ordering.offsets.keys().map(slot));
-        let mut cross_lists = emptied(&mut storage.cross_lists);
+        cross_lists.clear();
         cross_lists.reserve(landmark_offsets.len());
         cross_lists.extend(landmark_offsets.iter().enumerate().filter_map(|(ls, lo)| {
             let lo = lo.filter(|&lo| eliminates(lo))?;
@@ -379,34 +379,30 @@ impl<'a> Problem<'a> {
                 dim: ordering.dim,
                 pose_dim: ordering.pose_dim,
                 structured: ordering.structured,
-                observers,
-                cross_lists,
-                scratch: RefCell::new(std::mem::take(&mut storage.scratch)),
                 factors: compiled,
-                pose_keys,
-                landmark_keys,
-                pose_offsets,
-                landmark_offsets,
-                pose_points,
-                landmark_points,
-                free,
+                t: Tables {
+                    pose_keys,
+                    landmark_keys,
+                    pose_offsets,
+                    landmark_offsets,
+                    pose_points,
+                    landmark_points,
+                    free,
+                    observers,
+                    cross_lists,
+                },
+                scratch: RefCell::new(std::mem::take(&mut storage.scratch)),
             },
             values,
         )
     }
 
-    /// Hands this problem's storage back to `storage` for the next compile.
-    pub fn recycle(self, storage: &mut CompileStorage) {
-        storage.pose_keys = self.pose_keys;
-        storage.landmark_keys = self.landmark_keys;
-        storage.pose_offsets = self.pose_offsets;
-        storage.landmark_offsets = self.landmark_offsets;
-        storage.pose_points = self.pose_points;
-        storage.landmark_points = self.landmark_points;
-        storage.free = self.free;
-        storage.observers = self.observers;
-        storage.cross_lists = self.cross_lists;
+    /// Hands this problem's storage and the `values` it handed out back to `storage`, for
+    /// the next compile to refill.
+    pub fn recycle(self, values: Values, storage: &mut CompileStorage) {
+        storage.tables = self.t;
         storage.scratch = self.scratch.into_inner();
+        storage.values = Some(values);
     }
 
     /// `v` with `n` entries (their values to be overwritten).
@@ -499,7 +495,8 @@ impl<'a> Problem<'a> {
     /// Accumulates `H` and `g` at `v` into `ne` (cleared first).
     pub fn normal_equations(&self, v: &Values, ne: &mut NormalEquations) {
         ne.clear();
-        let jp = |slot: usize, current: &Pose2| self.pose_points[slot].map_or(*current, |(p, _)| p);
+        let jp =
+            |slot: usize, current: &Pose2| self.t.pose_points[slot].map_or(*current, |(p, _)| p);
         for c in &self.factors {
             match c {
                 Compiled::Observation {
@@ -509,25 +506,26 @@ impl<'a> Problem<'a> {
                     iso,
                     cross,
                 } => {
-                    let po = self.pose_offsets[*pose];
-                    let lo = self.landmark_offsets[*landmark];
+                    let po = self.t.pose_offsets[*pose];
+                    let lo = self.t.landmark_offsets[*landmark];
                     if po.is_none() && lo.is_none() {
                         continue;
                     }
                     let (p, l) = (&v.poses[*pose], &v.landmarks[*landmark]);
                     let r = f.residual_with(p, v.headings[*pose], l, *iso);
-                    let (at, heading) = self.pose_points[*pose].unwrap_or((*p, v.headings[*pose]));
+                    let (at, heading) =
+                        self.t.pose_points[*pose].unwrap_or((*p, v.headings[*pose]));
                     let (j_pose, j_lm) = f.jacobians_with(
                         &at,
                         heading,
-                        &self.landmark_points[*landmark].unwrap_or(*l),
+                        &self.t.landmark_points[*landmark].unwrap_or(*l),
                         *iso,
                     );
                     ne.add_observation_at(po, lo, *cross, &j_pose, &j_lm, &r);
                 }
                 Compiled::Odometry { f, from, to } => {
-                    let oa = self.pose_offsets[*from];
-                    let ob = self.pose_offsets[*to];
+                    let oa = self.t.pose_offsets[*from];
+                    let ob = self.t.pose_offsets[*to];
                     if oa.is_none() && ob.is_none() {
                         continue;
                     }
@@ -537,7 +535,7 @@ impl<'a> Problem<'a> {
                     ne.add_pose_pair(oa, ob, &ja, &jb, &r);
                 }
                 Compiled::PosePrior { f, pose } => {
-                    let Some(o) = self.pose_offsets[*pose] else {
+                    let Some(o) = self.t.pose_offsets[*pose] else {
                         continue;
                     };
                     // The wrap in ⊟ has unit derivative away from ±π.
@@ -549,8 +547,8 @@ impl<'a> Problem<'a> {
                 }
                 Compiled::Linear { f, slots } => {
                     let offset = |s: &Slot| match *s {
-                        Slot::Pose(p) => self.pose_offsets[p],
-                        Slot::Landmark(l) => self.landmark_offsets[l],
+                        Slot::Pose(p) => self.t.pose_offsets[p],
+                        Slot::Landmark(l) => self.t.landmark_offsets[l],
                     };
                     let mut scratch = self.scratch.borrow_mut();
                     let LinearScratch {
@@ -602,10 +600,10 @@ impl<'a> Problem<'a> {
 
     /// `v ⊞ δ` over the free states.
     pub fn retract(&self, v: &mut Values, delta: &[f64]) {
-        for slot in &self.free {
+        for slot in &self.t.free {
             match *slot {
                 Slot::Pose(p) => {
-                    let Some(o) = self.pose_offsets[p] else {
+                    let Some(o) = self.t.pose_offsets[p] else {
                         continue;
                     };
                     v.poses[p] =
@@ -613,7 +611,7 @@ impl<'a> Problem<'a> {
                     v.headings[p] = Heading::of(v.poses[p].theta);
                 }
                 Slot::Landmark(l) => {
-                    let Some(o) = self.landmark_offsets[l] else {
+                    let Some(o) = self.t.landmark_offsets[l] else {
                         continue;
                     };
                     v.landmarks[l] += Vector2::new(delta[o], delta[o + 1]);
@@ -624,7 +622,8 @@ impl<'a> Problem<'a> {
 
     /// Norm of the free states' values, in key order.
     pub fn state_norm(&self, v: &Values) -> f64 {
-        self.free
+        self.t
+            .free
             .iter()
             .map(|s| match *s {
                 Slot::Pose(p) => v.poses[p].to_vector().norm_squared(),
@@ -636,12 +635,12 @@ impl<'a> Problem<'a> {
 
     /// Writes `v` back into `states`.
     pub fn write_back(&self, v: &Values, states: &mut States) {
-        for (k, p) in self.pose_keys.iter().zip(&v.poses) {
+        for (k, p) in self.t.pose_keys.iter().zip(&v.poses) {
             if let Some(x) = states.poses.get_mut(k) {
                 *x = *p;
             }
         }
-        for (k, l) in self.landmark_keys.iter().zip(&v.landmarks) {
+        for (k, l) in self.t.landmark_keys.iter().zip(&v.landmarks) {
             if let Some(x) = states.landmarks.get_mut(k) {
                 *x = *l;
             }
@@ -670,9 +669,9 @@ impl<'a> Problem<'a> {
                 })
                 .sum(),
         );
-        ne.reserve_cross(self.cross_lists.iter().map(|(_, r)| r.len()).sum());
-        for (lo, range) in &self.cross_lists {
-            ne.lay_out_cross(*lo, &self.observers[range.clone()]);
+        ne.reserve_cross(self.t.cross_lists.iter().map(|(_, r)| r.len()).sum());
+        for (lo, range) in &self.t.cross_lists {
+            ne.lay_out_cross(*lo, &self.t.observers[range.clone()]);
         }
         ne
     }
