@@ -43,17 +43,30 @@ fn main() {
         }
         let (source, _) = swslam::load_source(&mut e, true).unwrap();
         let v = e.variant(variant).unwrap();
-        let mut estimator = swslam::Estimator::new(&e.config, &v);
         let n = source.steps.len();
         let warm = n / 2;
-        for s in &source.steps[..warm] {
-            std::hint::black_box(estimator.step(s));
-        }
-        let before = ALLOCATIONS.load(Ordering::Relaxed);
-        for s in &source.steps[warm..] {
-            std::hint::black_box(estimator.step(s));
-        }
-        let per_step = (ALLOCATIONS.load(Ordering::Relaxed) - before) as f64 / (n - warm) as f64;
-        println!("{file} {variant}: {per_step:.1} allocations per step over steps {warm}..{n}");
+        // Per step over the second half of the run, into one snapshot kept for the run: with
+        // the latest pose's covariance only (what `swslam bench` times), and with the
+        // window's (what a recorded run computes).
+        let per_step = |detail: swslam::Detail| {
+            let mut estimator = swslam::Estimator::new(&e.config, &v);
+            let mut snapshot = swslam::Snapshot::default();
+            for s in &source.steps[..warm] {
+                estimator.step_into(s, detail, &mut snapshot);
+            }
+            let before = ALLOCATIONS.load(Ordering::Relaxed);
+            for s in &source.steps[warm..] {
+                estimator.step_into(s, detail, &mut snapshot);
+                std::hint::black_box(&snapshot);
+            }
+            (ALLOCATIONS.load(Ordering::Relaxed) - before) as f64 / (n - warm) as f64
+        };
+        let (latest, window) = (
+            per_step(swslam::Detail::Latest),
+            per_step(swslam::Detail::Window),
+        );
+        println!(
+            "{file} {variant}: {latest:.1} allocations per step with the latest pose's covariance, {window:.1} with the window's, over steps {warm}..{n}"
+        );
     }
 }

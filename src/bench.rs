@@ -1,8 +1,9 @@
 //! `swslam bench`: what a step costs, measured the way a user pays for it.
 //!
 //! Every number is wall-clock time of one estimator step as an online user runs it
-//! ([`Estimator::step_with`] with [`Detail::Latest`]: front-end, back-end solve,
-//! marginalisation, the latest pose's covariance and the snapshot), on this machine, in
+//! ([`Estimator::step_into`] with [`Detail::Latest`]: front-end, back-end solve,
+//! marginalisation, the latest pose's covariance and the snapshot, refilled in one kept for
+//! the run), on this machine, in
 //! this process, with the source prepared beforehand. The window's other covariances (for a
 //! recording's ellipses and the landmark NEES) are not in it.
 //! Three measurements:
@@ -16,7 +17,7 @@
 
 use crate::config::{Experiment, Mode, Variant};
 use crate::error::{Error, Result};
-use crate::estimator::{Detail, Estimator};
+use crate::estimator::{Detail, Estimator, Snapshot};
 use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
 use crate::runner::{run_variant, Observer};
 use crate::step::Source;
@@ -50,9 +51,11 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
     let mut iterations = Vec::with_capacity(n);
     let before = resident_bytes().unwrap_or(0);
     let mut rss_growth = Vec::new();
+    // One snapshot for the run, refilled every step, as a real-time consumer would keep.
+    let mut snapshot = Snapshot::default();
     for (k, step) in sim.steps.iter().enumerate() {
         let t = Instant::now();
-        let snapshot = estimator.step_with(step, Detail::Latest);
+        estimator.step_into(step, Detail::Latest, &mut snapshot);
         seconds.push(t.elapsed().as_secs_f64());
         let report = snapshot.backend.as_ref().or(snapshot.frontend.as_ref());
         iterations.push(report.map_or(0, |r| r.iterations));

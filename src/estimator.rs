@@ -6,7 +6,7 @@
 
 use crate::backend::{Backend, BackendSettings, Horizon, Observability, Removal, Retire, Scope};
 use crate::config::{self, Config, LmConfig, Mode, Variant};
-use crate::frontend::{Frontend, FrontendSettings};
+use crate::frontend::{Frontend, FrontendSettings, Track};
 use crate::geometry::Pose2;
 use crate::solver::SolveReport;
 use crate::step::{Observation, Step};
@@ -15,7 +15,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::time::Instant;
 
 /// A pose in the window with its marginal covariance (when it is not fixed).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseEstimate {
     pub step: usize,
     pub pose: Pose2,
@@ -23,7 +23,7 @@ pub struct PoseEstimate {
 }
 
 /// A landmark in the window with its marginal covariance (when computed).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LandmarkEstimate {
     pub id: u32,
     pub position: Vector2<f64>,
@@ -110,6 +110,32 @@ pub struct Snapshot {
     pub observability: Option<Observability>,
 }
 
+/// Before the first step: no estimate, empty lists.
+impl Default for Snapshot {
+    fn default() -> Self {
+        Self {
+            step: 0,
+            time: 0.0,
+            truth: None,
+            estimate: Pose2::new(0.0, 0.0, 0.0),
+            covariance: None,
+            window_poses: Vec::new(),
+            window_landmarks: Vec::new(),
+            map_landmarks: None,
+            loop_closures: None,
+            tracked: Vec::new(),
+            observations: Vec::new(),
+            sensor: crate::geometry::SensorModel::default(),
+            tracking_lost: false,
+            frontend: None,
+            backend: None,
+            events: Vec::new(),
+            timing: Timing::default(),
+            observability: None,
+        }
+    }
+}
+
 fn to_retire(r: config::Retire) -> Retire {
     match r {
         config::Retire::Anchored => Retire::Anchored,
@@ -134,6 +160,11 @@ pub struct Estimator {
     sensor: crate::geometry::SensorModel,
     latest_map: BTreeMap<u32, Vector2<f64>>,
     loop_closures: usize,
+    /// The front-end's result of the current step, refilled every step.
+    track: Track,
+    /// The window's landmark estimates with the order they came in, refilled when a
+    /// snapshot's lists are made.
+    found: Vec<(LandmarkEstimate, usize)>,
 }
 
 impl Estimator {
@@ -193,6 +224,8 @@ impl Estimator {
             sensor,
             latest_map: BTreeMap::new(),
             loop_closures: 0,
+            track: Track::default(),
+            found: Vec::new(),
         }
     }
 
@@ -230,69 +263,84 @@ impl Estimator {
 
     /// One step, with the covariances `detail` asks for.
     pub fn step_with(&mut self, step: &Step, detail: Detail) -> Snapshot {
-        let mut events = Vec::new();
+        let mut snapshot = Snapshot::default();
+        self.step_into(step, detail, &mut snapshot);
+        snapshot
+    }
+
+    /// [`Self::step_with`] into `out`, whose lists are refilled in their storage: a caller
+    /// that keeps one snapshot for its run allocates none per step once they have grown.
+    pub fn step_into(&mut self, step: &Step, detail: Detail, out: &mut Snapshot) {
+        out.events.clear();
         let mut timing = Timing::default();
 
         let t = Instant::now();
-        let mut track = match self.last {
-            None => self.frontend.start(self.initial, &step.observations),
+        let track = &mut self.track;
+        match self.last {
+            None => self
+                .frontend
+                .start_into(self.initial, &step.observations, track),
             Some(previous) => {
                 let predicted = step.odometry.map_or(previous, |u| previous.compose(&u));
-                self.frontend.track(predicted, &step.observations)
+                self.frontend
+                    .track_into(predicted, &step.observations, track)
             }
         };
         timing.frontend_ms = ms(t);
         if track.lost {
-            events.push(Event::TrackingLost {
+            out.events.push(Event::TrackingLost {
                 tracked: track.tracked.len(),
             });
         }
         if let Some(r) = track.report.as_ref().filter(|r| r.stop.is_failure()) {
-            events.push(Event::SolveFailed {
+            out.events.push(Event::SolveFailed {
                 stage: "frontend",
                 reason: format!("{:?}", r.stop),
             });
         }
 
-        let mut snapshot = Snapshot {
-            step: step.index,
-            time: step.time,
-            truth: step.truth,
-            estimate: track.pose,
-            covariance: track.covariance,
-            window_poses: Vec::new(),
-            window_landmarks: Vec::new(),
-            map_landmarks: None,
-            loop_closures: None,
-            tracked: std::mem::take(&mut track.tracked),
-            observations: step.observations.clone(),
-            sensor: self.sensor,
-            tracking_lost: track.lost,
-            frontend: track.report.take(),
-            backend: None,
-            events,
-            timing,
-            observability: None,
-        };
+        out.step = step.index;
+        out.time = step.time;
+        out.truth = step.truth;
+        out.estimate = track.pose;
+        out.covariance = track.covariance;
+        out.window_poses.clear();
+        out.window_landmarks.clear();
+        // The map's list, refilled below if the variant keeps a map.
+        let mut map_landmarks = out.map_landmarks.take().unwrap_or_default();
+        map_landmarks.clear();
+        out.loop_closures = None;
+        // The track's list becomes the snapshot's, the snapshot's old one the next track's.
+        std::mem::swap(&mut out.tracked, &mut track.tracked);
+        out.observations.clear();
+        out.observations.extend_from_slice(&step.observations);
+        out.sensor = self.sensor;
+        out.tracking_lost = track.lost;
+        out.frontend = track.report.take();
+        out.backend = None;
+        out.timing = timing;
+        out.observability = None;
 
         let Some(backend) = self.backend.as_mut() else {
             self.trajectory.push((step.index, track.pose));
             self.last = Some(track.pose);
-            snapshot.window_poses.push(PoseEstimate {
+            out.window_poses.push(PoseEstimate {
                 step: step.index,
                 pose: track.pose,
                 covariance: track.covariance,
             });
-            snapshot.window_landmarks = track
-                .observed
-                .iter()
-                .map(|&(id, position)| LandmarkEstimate {
-                    id,
-                    position,
-                    covariance: None,
-                })
-                .collect();
-            return snapshot;
+            out.window_landmarks
+                .extend(
+                    track
+                        .observed
+                        .iter()
+                        .map(|&(id, position)| LandmarkEstimate {
+                            id,
+                            position,
+                            covariance: None,
+                        }),
+                );
+            return;
         };
 
         let t = Instant::now();
@@ -304,16 +352,15 @@ impl Estimator {
             &track.initialised,
         );
         self.loop_closures += closures.len();
-        snapshot.loop_closures = Some(self.loop_closures);
-        snapshot
-            .events
+        out.loop_closures = Some(self.loop_closures);
+        out.events
             .extend(closures.into_iter().map(|c| Event::LoopClosure {
                 landmark: c.landmark,
                 unseen_steps: c.unseen_steps,
             }));
         let report = backend.solve();
         if report.stop.is_failure() {
-            snapshot.events.push(Event::SolveFailed {
+            out.events.push(Event::SolveFailed {
                 stage: "backend",
                 reason: format!("{:?}", report.stop),
             });
@@ -323,11 +370,11 @@ impl Estimator {
         let (latest_step, latest) = backend.latest().expect("a pose was just added");
         let removal = backend.shrink();
         self.frontend.set_map(backend.landmark_map());
-        snapshot.timing.backend_ms = ms(t);
-        snapshot.observability = backend.observability();
+        out.timing.backend_ms = ms(t);
+        out.observability = backend.observability();
         if let Some(r) = removal {
             let prior = r.prior_dim > 0;
-            snapshot.events.push(if prior {
+            out.events.push(if prior {
                 Event::Marginalized(r)
             } else {
                 Event::Dropped(r)
@@ -341,7 +388,7 @@ impl Estimator {
             Detail::Window if full => Scope::LatestAndItsLandmarks,
             Detail::Window => Scope::All,
         });
-        snapshot.timing.covariance_ms = ms(t);
+        out.timing.covariance_ms = ms(t);
 
         let states = backend.states();
         let first_shown = if full {
@@ -349,59 +396,67 @@ impl Estimator {
         } else {
             0
         };
-        snapshot.window_poses = states
-            .poses
-            .range(first_shown..)
-            .map(|(&k, &pose)| PoseEstimate {
-                step: k,
-                pose,
-                covariance: cov.poses.get(&k).copied().flatten(),
-            })
-            .collect();
+        out.window_poses
+            .extend(
+                states
+                    .poses
+                    .range(first_shown..)
+                    .map(|(&k, &pose)| PoseEstimate {
+                        step: k,
+                        pose,
+                        covariance: cov.poses.get(&k).copied().flatten(),
+                    }),
+            );
         let keeps_map = self.variant.mode.keeps_map();
-        // By landmark ID; a later state of an ID replaces an earlier one.
-        let estimates = |ids: &mut dyn Iterator<Item = usize>| -> Vec<LandmarkEstimate> {
-            // At its final size at once: the ids' upper bound.
-            let mut found: Vec<LandmarkEstimate> =
-                Vec::with_capacity(ids.size_hint().1.unwrap_or(0));
-            found.extend(ids.filter_map(|s| {
-                backend.landmark_info(s).map(|info| LandmarkEstimate {
-                    id: info.id,
-                    position: states.landmark(s),
-                    covariance: cov.landmarks.get(&s).copied().flatten(),
+        let found = &mut self.found;
+        // By landmark ID into `into`; a later state of an ID replaces an earlier one.
+        let mut estimates = |ids: &mut dyn Iterator<Item = usize>,
+                             into: &mut Vec<LandmarkEstimate>| {
+            found.clear();
+            found.extend(
+                ids.filter_map(|s| {
+                    backend.landmark_info(s).map(|info| LandmarkEstimate {
+                        id: info.id,
+                        position: states.landmark(s),
+                        covariance: cov.landmarks.get(&s).copied().flatten(),
+                    })
                 })
-            }));
-            // Stable: the states of one ID stay in the order they came.
-            found.sort_by_key(|e| e.id);
-            let mut out: Vec<LandmarkEstimate> = Vec::with_capacity(found.len());
-            for e in found {
-                match out.last_mut() {
+                .enumerate()
+                .map(|(order, e)| (e, order)),
+            );
+            // The states of one ID in the order they came: by ID, then by that order.
+            found.sort_unstable_by_key(|(e, order)| (e.id, *order));
+            for &(e, _) in found.iter() {
+                match into.last_mut() {
                     Some(last) if last.id == e.id => *last = e,
-                    _ => out.push(e),
+                    _ => into.push(e),
                 }
             }
-            out
         };
         if full || keeps_map {
-            let poses: BTreeSet<usize> = snapshot.window_poses.iter().map(|p| p.step).collect();
+            let poses: BTreeSet<usize> = out.window_poses.iter().map(|p| p.step).collect();
             let shown = backend.landmarks_observed_by(&poses);
-            snapshot.window_landmarks = estimates(&mut shown.iter().copied());
+            estimates(&mut shown.iter().copied(), &mut out.window_landmarks);
             if keeps_map {
-                snapshot.map_landmarks = Some(estimates(
+                estimates(
                     &mut states
                         .landmarks
                         .keys()
                         .copied()
                         .filter(|s| !shown.contains(s)),
-                ));
+                    &mut map_landmarks,
+                );
+                out.map_landmarks = Some(map_landmarks);
             }
         } else {
-            snapshot.window_landmarks = estimates(&mut states.landmarks.keys().copied());
+            estimates(
+                &mut states.landmarks.keys().copied(),
+                &mut out.window_landmarks,
+            );
         }
-        snapshot.estimate = latest;
-        snapshot.covariance = cov.poses.get(&latest_step).copied().flatten();
-        snapshot.backend = Some(report);
+        out.estimate = latest;
+        out.covariance = cov.poses.get(&latest_step).copied().flatten();
+        out.backend = Some(report);
         self.last = Some(latest);
-        snapshot
     }
 }

@@ -16,7 +16,8 @@ use crate::config::LmConfig;
 use crate::geometry::{Heading, Pose2, SensorModel};
 use crate::id_map::IdMap;
 use crate::solver::{
-    minimise, FactorKind, Objective, ObservationFactor, SolveReport, DAMPING_FLOOR,
+    minimise_in, Chi2ByKind, FactorKind, LmScratch, Objective, ObservationFactor, SolveReport,
+    DAMPING_FLOOR,
 };
 use crate::step::Observation;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
@@ -31,7 +32,8 @@ pub struct FrontendSettings {
     pub lm: LmConfig,
 }
 
-/// Result of tracking one frame.
+/// Result of tracking one frame. [`Frontend::track_into`] refills one in place, so that a
+/// caller that keeps it allocates nothing per frame once its lists have grown.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Track {
     pub pose: Pose2,
@@ -48,6 +50,20 @@ pub struct Track {
     /// Every observation's landmark with its map position after this frame, in observation
     /// order.
     pub observed: Vec<(u32, Vector2<f64>)>,
+}
+
+impl Default for Track {
+    fn default() -> Self {
+        Self {
+            pose: Pose2::new(0.0, 0.0, 0.0),
+            covariance: None,
+            tracked: Vec::new(),
+            lost: false,
+            report: None,
+            initialised: BTreeMap::new(),
+            observed: Vec::new(),
+        }
+    }
 }
 
 /// What the front-end knows of one landmark ID.
@@ -124,12 +140,30 @@ impl Frontend {
     }
 
     /// Registers a frame whose pose is known (the initial pose): no tracking.
+    #[cfg(test)]
     pub fn start(&mut self, pose: Pose2, observations: &[Observation]) -> Track {
-        self.finish(pose, None, Vec::new(), false, None, observations)
+        let mut out = Track::default();
+        self.start_into(pose, observations, &mut out);
+        out
+    }
+
+    /// Registers a frame whose pose is known (the initial pose), into `out` (refilled in its
+    /// storage): no tracking.
+    pub fn start_into(&mut self, pose: Pose2, observations: &[Observation], out: &mut Track) {
+        out.tracked.clear();
+        self.finish(pose, None, false, None, observations, out);
     }
 
     /// Tracks a frame from the predicted pose.
+    #[cfg(test)]
     pub fn track(&mut self, predicted: Pose2, observations: &[Observation]) -> Track {
+        let mut out = Track::default();
+        self.track_into(predicted, observations, &mut out);
+        out
+    }
+
+    /// Tracks a frame from the predicted pose, into `out` (refilled in its storage).
+    pub fn track_into(&mut self, predicted: Pose2, observations: &[Observation], out: &mut Track) {
         // Usable landmarks (seen by the previous frame and in the map) with their map
         // positions and how often they were seen, looked up once; the longest-tracked first,
         // ties by ID (the key is unique, so the order is total).
@@ -159,11 +193,12 @@ impl Frontend {
             &mut scratch.rest,
             &mut scratch.picked,
         );
-        let tracked: Vec<(u32, Vector2<f64>)> =
-            scratch.picked.iter().map(|c| (c.id, c.position)).collect();
+        out.tracked.clear();
+        out.tracked
+            .extend(scratch.picked.iter().map(|c| (c.id, c.position)));
         if scratch.picked.len() < self.settings.min_tracked {
             self.scratch = scratch;
-            return self.finish(predicted, None, tracked, true, None, observations);
+            return self.finish(predicted, None, true, None, observations, out);
         }
 
         let mut pairs = std::mem::take(&mut scratch.pairs);
@@ -184,12 +219,12 @@ impl Frontend {
             g: Vector3::zeros(),
         };
         let mut pose = predicted;
-        let m = minimise(&mut tracking, &mut pose, &self.settings.lm);
+        let m = minimise_in(&mut tracking, &mut pose, &self.settings.lm, &mut scratch.lm);
         let chi2 = tracking.chi2(&pose);
         let report = SolveReport {
             chi2_before: m.chi2_before,
             chi2_after: chi2,
-            chi2_by_kind: [(FactorKind::Observation, chi2)].into_iter().collect(),
+            chi2_by_kind: Chi2ByKind::of(FactorKind::Observation, chi2),
             iterations: m.iterations,
             stop: m.stop,
         };
@@ -203,24 +238,31 @@ impl Frontend {
         scratch.pairs = tracking.pairs;
         self.scratch = scratch;
         match covariance {
-            None => self.finish(predicted, None, tracked, true, Some(report), observations),
+            None => self.finish(predicted, None, true, Some(report), observations, out),
             Some(covariance) => {
-                self.finish(pose, covariance, tracked, false, Some(report), observations)
+                self.finish(pose, covariance, false, Some(report), observations, out)
             }
         }
     }
 
+    /// Registers the frame at `pose` into `out` (whose `tracked` is filled): its
+    /// observations' landmarks, initialising those the map lacks.
     fn finish(
         &mut self,
         pose: Pose2,
         covariance: Option<Matrix3<f64>>,
-        tracked: Vec<(u32, Vector2<f64>)>,
         lost: bool,
         report: Option<SolveReport>,
         observations: &[Observation],
-    ) -> Track {
-        let mut initialised = BTreeMap::new();
-        let mut observed = Vec::with_capacity(observations.len());
+        out: &mut Track,
+    ) {
+        let Track {
+            initialised,
+            observed,
+            ..
+        } = out;
+        initialised.clear();
+        observed.clear();
         let (frame, epoch) = (self.frames, self.epoch);
         for o in observations {
             let k = self
@@ -237,15 +279,10 @@ impl Frontend {
             observed.push((o.id, k.position));
         }
         self.frames += 1;
-        Track {
-            pose,
-            covariance,
-            tracked,
-            lost,
-            report,
-            initialised,
-            observed,
-        }
+        out.pose = pose;
+        out.covariance = covariance;
+        out.lost = lost;
+        out.report = report;
     }
 }
 
@@ -266,6 +303,7 @@ struct Scratch {
     rest: Vec<(Candidate, f64)>,
     picked: Vec<Candidate>,
     pairs: Vec<(ObservationFactor, Vector2<f64>)>,
+    lm: LmScratch<Pose2>,
 }
 
 /// Picks `n` of `candidates` (ordered by preference) that are spread out, into `picked`: the

@@ -142,7 +142,7 @@ pub use runner::{
     MOST_STEPS_LOST,
 };
 pub use sim::simulate;
-pub use solver::{FactorKind, SolveReport, Stop};
+pub use solver::{Chi2ByKind, FactorKind, SolveReport, Stop};
 #[doc(hidden)]
 pub use solver::{Kernels, Linearizer, NormalEquations, RepeatedSolve};
 pub use stats::anees_bounds;

@@ -6,7 +6,7 @@
 
 use crate::config::{Config, Experiment, Mode, Variant};
 use crate::error::{Error, Result};
-use crate::estimator::{Estimator, Snapshot};
+use crate::estimator::{Detail, Estimator, Snapshot};
 use crate::geometry::Pose2;
 use crate::metrics::{Accumulator, LandmarkTruth, RunSummary, StepMetrics};
 use crate::sim::simulate;
@@ -184,8 +184,10 @@ fn drive<E>(
     let truth_map: LandmarkTruth = sim.landmarks.iter().map(|l| (l.id, l.position)).collect();
     // Whether a pose NEES stood on more than the gauge prior of the known first pose.
     let mut estimated_nees = false;
+    // One snapshot for the run, refilled every step.
+    let mut snapshot = Snapshot::default();
     for step in &sim.steps {
-        let snapshot = estimator.step(step);
+        estimator.step_into(step, Detail::Window, &mut snapshot);
         let m = StepMetrics::of(&snapshot, &truth_map);
         estimated_nees |= snapshot.step > 0 && m.pose_nees.is_some();
         acc.push(&snapshot, &m);

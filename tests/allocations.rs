@@ -81,3 +81,36 @@ fn an_lm_iteration_of_the_window_allocates_nothing() {
         a6 as i64 - a1 as i64
     );
 }
+
+#[test]
+fn a_front_end_step_allocates_only_when_the_map_or_the_trajectory_grows() {
+    // The front-end alone, into one kept snapshot: a step allocates only for a landmark ID
+    // it has not seen (the map grows) or when the run's trajectory outgrows its storage
+    // (at a power of two).
+    let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
+    e.config.motion.steps = 400;
+    let (source, _) = swslam::load_source(&mut e, true).unwrap();
+    let v = e.variant("frontend_only").unwrap();
+    let mut estimator = swslam::Estimator::new(&e.config, &v);
+    let mut snapshot = swslam::Snapshot::default();
+    let mut seen = std::collections::BTreeSet::new();
+    let (mut quiet, mut growing) = (0, 0);
+    for (k, step) in source.steps.iter().enumerate() {
+        let new_id = step.observations.iter().any(|o| !seen.contains(&o.id));
+        seen.extend(step.observations.iter().map(|o| o.id));
+        let ((), a) =
+            allocations_of(|| estimator.step_into(step, swslam::Detail::Latest, &mut snapshot));
+        // The first steps fill the kept lists; the trajectory holds k + 1 poses after step k.
+        if k < 10 || new_id || (k + 1).is_power_of_two() || k.is_power_of_two() {
+            growing += 1;
+            continue;
+        }
+        quiet += 1;
+        assert_eq!(a, 0, "step {k} allocated {a} times");
+    }
+    assert!(
+        quiet > growing,
+        "most steps neither grow the map nor the trajectory: {quiet} of {}",
+        quiet + growing
+    );
+}

@@ -262,3 +262,47 @@ fn an_iteration_budget_caps_the_back_end_and_one_iteration_tracks_the_converged_
     assert!((ratio - 1.0).abs() < 0.01, "online RMSE ratio {ratio}");
     assert!(one.mean_pose_nees.is_finite());
 }
+
+/// A snapshot with its wall-clock timings zeroed: what two runs of the same step share.
+fn untimed(mut s: Snapshot) -> Snapshot {
+    s.timing = swslam::Timing::default();
+    s
+}
+
+#[test]
+fn a_kept_snapshot_refilled_every_step_equals_a_new_one_every_step() {
+    // Refilling reuses the lists of the step before: nothing of it may show in the next
+    // (a map list where the variant keeps none, an event, a landmark the window dropped).
+    // window_map on a longer run also marginalises and closes loops.
+    let e = experiment(120);
+    let sim = simulate(&e.config);
+    for mode in [
+        Mode::FrontendOnly,
+        Mode::WindowNoPrior,
+        Mode::WindowPrior,
+        Mode::WindowMap,
+        Mode::FullBatch,
+    ] {
+        let v = variant(mode, 10);
+        for detail in [swslam::Detail::Window, swslam::Detail::Latest] {
+            let mut fresh = swslam::Estimator::new(&e.config, &v);
+            let mut kept = swslam::Estimator::new(&e.config, &v);
+            let mut snapshot = Snapshot::default();
+            let mut events = 0;
+            for step in &sim.steps {
+                let new = untimed(fresh.step_with(step, detail));
+                kept.step_into(step, detail, &mut snapshot);
+                events += new.events.len();
+                assert_eq!(
+                    untimed(snapshot.clone()),
+                    new,
+                    "{mode:?} {detail:?}, step {}",
+                    step.index
+                );
+            }
+            if mode != Mode::FullBatch && mode != Mode::FrontendOnly {
+                assert!(events > 0, "{mode:?}: the window logged its shrinks");
+            }
+        }
+    }
+}

@@ -191,7 +191,7 @@ impl Block {
         if let Some(r) = s.backend.as_ref().or(s.frontend.as_ref()) {
             scalar("residual/before", r.chi2_before.sqrt());
             scalar("residual/after", r.chi2_after.sqrt());
-            let kind = |k| r.chi2_by_kind.get(&k).copied().unwrap_or(0.0);
+            let kind = |k| r.chi2_by_kind.get(k);
             scalar("residual/observation", kind(FactorKind::Observation));
             scalar(
                 "residual/prior",

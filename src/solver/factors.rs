@@ -158,6 +158,50 @@ pub enum FactorKind {
     Prior,
 }
 
+impl FactorKind {
+    /// Every kind, in order.
+    pub const ALL: [FactorKind; 4] = [
+        FactorKind::Observation,
+        FactorKind::Odometry,
+        FactorKind::Gauge,
+        FactorKind::Prior,
+    ];
+}
+
+/// χ² by factor kind: one sum per kind, zero for a kind without factors. A fixed array, so
+/// that a solve's report holds it without an allocation.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Chi2ByKind([f64; 4]);
+
+impl Chi2ByKind {
+    /// `chi2` for `kind` alone.
+    pub fn of(kind: FactorKind, chi2: f64) -> Self {
+        let mut out = Self::default();
+        out.add(kind, chi2);
+        out
+    }
+
+    /// The χ² of `kind`'s factors.
+    pub fn get(&self, kind: FactorKind) -> f64 {
+        self.0[kind as usize]
+    }
+
+    /// Adds `chi2` to `kind`'s sum.
+    pub fn add(&mut self, kind: FactorKind, chi2: f64) {
+        self.0[kind as usize] += chi2;
+    }
+
+    /// Every kind with its χ², in the kinds' order.
+    pub fn iter(&self) -> impl Iterator<Item = (FactorKind, f64)> + '_ {
+        FactorKind::ALL.into_iter().map(|k| (k, self.get(k)))
+    }
+
+    /// The sum over the kinds, in their order.
+    pub fn total(&self) -> f64 {
+        self.0.iter().sum()
+    }
+}
+
 /// A landmark measured from a pose: `r = S (h(p, l) ⊟ z)` with the sensor model's `h`
 /// (x/y in the sensor frame, or range and bearing).
 #[derive(Debug, Clone, PartialEq)]

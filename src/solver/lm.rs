@@ -18,11 +18,11 @@
 //! near the solution the cost cannot follow it), when the step is small against the state,
 //! or after a maximum number of iterations.
 
-use super::factors::{Factor, FactorKind, Key, LinearizationPoints, States};
+use super::factors::{Chi2ByKind, Factor, Key, LinearizationPoints, States};
 use super::normal_equations::{NormalEquations, Workspace};
 use super::problem::{CompileStorage, Problem, Values};
 use crate::config::LmConfig;
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 
 /// Why a solve ended.
 #[derive(Debug, Clone, PartialEq)]
@@ -53,7 +53,7 @@ pub struct SolveReport {
     /// χ² at the end.
     pub chi2_after: f64,
     /// χ² at the end, by factor kind.
-    pub chi2_by_kind: BTreeMap<FactorKind, f64>,
+    pub chi2_by_kind: Chi2ByKind,
     /// Linear solves performed.
     pub iterations: usize,
     pub stop: Stop,
@@ -96,12 +96,43 @@ pub struct Minimised {
     pub chi2_before: f64,
 }
 
+/// What [`minimise`] writes on every iteration besides the values: the trial values and the
+/// step. A caller that keeps it from one solve to the next saves their allocations; the
+/// result does not depend on what it held.
+#[derive(Debug, Clone)]
+pub struct LmScratch<V> {
+    candidate: Option<V>,
+    delta: Vec<f64>,
+}
+
+impl<V> Default for LmScratch<V> {
+    fn default() -> Self {
+        Self {
+            candidate: None,
+            delta: Vec::new(),
+        }
+    }
+}
+
 /// Minimises `objective` from `values`, in place, with Nielsen's damping rule. The objective
 /// is left linearised at the values of its last solve, not necessarily at the result.
+#[cfg(test)]
 pub fn minimise<O: Objective>(
     objective: &mut O,
     values: &mut O::Values,
     cfg: &LmConfig,
+) -> Minimised {
+    minimise_in(objective, values, cfg, &mut LmScratch::default())
+}
+
+/// Minimises `objective` from `values`, in place, with Nielsen's damping rule, with the trial
+/// values and the step in `scratch`'s storage. The objective is left linearised at the values
+/// of its last solve, not necessarily at the result.
+pub fn minimise_in<O: Objective>(
+    objective: &mut O,
+    values: &mut O::Values,
+    cfg: &LmConfig,
+    scratch: &mut LmScratch<O::Values>,
 ) -> Minimised {
     let chi2_before = objective.chi2(values);
     let done = |iterations, stop| Minimised {
@@ -116,15 +147,21 @@ pub fn minimise<O: Objective>(
         return done(0, Stop::Failed("the initial cost is not finite".into()));
     }
     objective.linearize(values);
-    let mut candidate = values.clone();
+    let candidate = match &mut scratch.candidate {
+        Some(c) => {
+            c.clone_from(values);
+            c
+        }
+        empty => empty.insert(values.clone()),
+    };
+    let delta = &mut scratch.delta;
     let mut cost = 0.5 * chi2_before;
     let mut mu = cfg.initial_damping;
     let mut nu = 2.0;
     let mut iterations = 0;
-    let mut delta = Vec::new();
     while iterations < cfg.max_iterations {
         iterations += 1;
-        let Some(predicted) = objective.solve_damped(mu, &mut delta) else {
+        let Some(predicted) = objective.solve_damped(mu, delta) else {
             mu *= nu;
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
@@ -140,8 +177,8 @@ pub fn minimise<O: Objective>(
         if step_norm <= cfg.step_tolerance * (x_norm + cfg.step_tolerance) {
             return done(iterations, Stop::StepConverged);
         }
-        objective.retract(values, &delta, &mut candidate);
-        let new_cost = 0.5 * objective.chi2(&candidate);
+        objective.retract(values, delta, candidate);
+        let new_cost = 0.5 * objective.chi2(candidate);
         let rho = if predicted > 0.0 {
             (cost - new_cost) / predicted
         } else {
@@ -149,7 +186,7 @@ pub fn minimise<O: Objective>(
         };
         if new_cost.is_finite() && rho > 0.0 {
             let decrease = cost - new_cost;
-            std::mem::swap(values, &mut candidate);
+            std::mem::swap(values, candidate);
             cost = new_cost;
             mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
             nu = 2.0;
@@ -286,13 +323,13 @@ pub fn levenberg_marquardt_fej_in(
         ne: problem.new_normal_equations(),
         ws,
     };
-    let m = minimise(&mut objective, &mut values, cfg);
+    let m = minimise_in(&mut objective, &mut values, cfg, compile.lm_scratch());
     problem.write_back(&values, states);
     let by_kind = problem.chi2_by_kind(&values);
     problem.recycle(values, compile);
     SolveReport {
         chi2_before: m.chi2_before,
-        chi2_after: by_kind.values().sum(),
+        chi2_after: by_kind.total(),
         chi2_by_kind: by_kind,
         iterations: m.iterations,
         stop: m.stop,

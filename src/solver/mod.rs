@@ -19,13 +19,14 @@ mod normal_equations;
 mod problem;
 
 pub use factors::{
-    diagonal_sqrt_info3, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,
+    diagonal_sqrt_info3, Chi2ByKind, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,
     ObservationFactor, OdometryFactor, PosePriorFactor, States,
 };
 pub use kernels::{Kernels, Linearizer, RepeatedSolve};
 pub use linearize::{normal_equations_fej, normal_equations_fej_in, Ordering};
 pub use lm::{
-    levenberg_marquardt, levenberg_marquardt_fej_in, minimise, Objective, SolveReport, Stop,
+    levenberg_marquardt, levenberg_marquardt_fej_in, minimise_in, LmScratch, Objective,
+    SolveReport, Stop,
 };
 pub use marginalize::{marginalize_fej, marginalize_fej_in};
 pub use normal_equations::{NormalEquations, Workspace, DAMPING_FLOOR};

@@ -12,15 +12,16 @@
 //! decisions as one on the maps.
 
 use super::factors::{
-    Factor, FactorKind, Key, LinearPrior, LinearizationPoints, ObservationFactor, OdometryFactor,
-    PosePriorFactor, States,
+    Chi2ByKind, Factor, FactorKind, Key, LinearPrior, LinearizationPoints, ObservationFactor,
+    OdometryFactor, PosePriorFactor, States,
 };
 use super::linearize::{touched_ids_into, Ordering};
+use super::lm::LmScratch;
 use super::normal_equations::NormalEquations;
 use crate::geometry::{Heading, Pose2};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 use std::cell::RefCell;
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 
 /// A state's place in the arrays.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -186,6 +187,8 @@ pub struct CompileStorage {
     tables: Tables,
     scratch: LinearScratch,
     values: Option<Values>,
+    /// The LM's trial values and step, for the solve of the compiled problem.
+    lm: LmScratch<Values>,
     /// The compile's own: the sort's and the slot indices' tables, the cross lists' starts
     /// and counts.
     seen: Vec<bool>,
@@ -193,6 +196,13 @@ pub struct CompileStorage {
     landmark_table: Vec<usize>,
     start: Vec<usize>,
     count: Vec<usize>,
+}
+
+impl CompileStorage {
+    /// The LM's storage for a solve of the problem compiled here.
+    pub(crate) fn lm_scratch(&mut self) -> &mut LmScratch<Values> {
+        &mut self.lm
+    }
 }
 
 impl<'a> Problem<'a> {
@@ -478,8 +488,8 @@ impl<'a> Problem<'a> {
     }
 
     /// χ² by factor kind at `v`.
-    pub fn chi2_by_kind(&self, v: &Values) -> BTreeMap<FactorKind, f64> {
-        let mut out = BTreeMap::new();
+    pub fn chi2_by_kind(&self, v: &Values) -> Chi2ByKind {
+        let mut out = Chi2ByKind::default();
         for c in &self.factors {
             let kind = match c {
                 Compiled::Observation { .. } => FactorKind::Observation,
@@ -487,7 +497,7 @@ impl<'a> Problem<'a> {
                 Compiled::PosePrior { .. } => FactorKind::Gauge,
                 Compiled::Linear { .. } => FactorKind::Prior,
             };
-            *out.entry(kind).or_insert(0.0) += self.factor_chi2(c, v);
+            out.add(kind, self.factor_chi2(c, v));
         }
         out
     }
