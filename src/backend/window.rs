@@ -676,7 +676,11 @@ impl Backend {
     pub fn covariances(&self, scope: Scope) -> Covariances {
         let all = scope == Scope::All;
         let factors = self.factors();
-        let ordering = Ordering::new(&factors, &self.fixed);
+        let ordering = Ordering::new_in(
+            &factors,
+            &self.fixed,
+            self.covariance_compile.0.borrow_mut().ordering(),
+        );
         let mut wanted: Vec<Key> = Vec::new();
         if all {
             wanted.extend(self.states.poses.keys().map(|&k| Key::Pose(k)));
@@ -796,6 +800,7 @@ impl Backend {
                 }
             }
         }
+        ordering.recycle(self.covariance_compile.0.borrow_mut().ordering());
         out
     }
 }

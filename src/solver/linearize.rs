@@ -33,6 +33,21 @@ pub struct KeyOffsets {
     entries: Vec<(Key, usize)>,
 }
 
+/// The storage an ordering is made in, kept by a caller from one ordering to the next
+/// ([`Ordering::new_in`], [`Ordering::recycle`]): the touched ids, the keys and their
+/// partition, the coupled landmarks and the offsets. Nothing an ordering holds depends on
+/// what the storage held.
+#[derive(Debug, Clone, Default)]
+pub struct OrderingStorage {
+    poses: Vec<usize>,
+    landmarks: Vec<usize>,
+    seen: Vec<bool>,
+    keys: Vec<Key>,
+    rest: Vec<Key>,
+    coupled: Vec<Key>,
+    pub(crate) entries: Vec<(Key, usize)>,
+}
+
 impl KeyOffsets {
     /// From distinct keys with their offsets, in any order.
     fn new(mut entries: Vec<(Key, usize)>) -> Self {
@@ -77,15 +92,9 @@ impl std::ops::Index<&Key> for KeyOffsets {
     }
 }
 
-/// The pose ids and the landmark ids that `factors` touch, each sorted and without repeats.
-pub(crate) fn touched_ids(factors: &[&Factor]) -> (Vec<usize>, Vec<usize>) {
-    let (mut poses, mut landmarks) = (Vec::new(), Vec::new());
-    touched_ids_into(factors, &mut poses, &mut landmarks, &mut Vec::new());
-    (poses, landmarks)
-}
-
-/// [`touched_ids`] into `poses` and `landmarks` (their contents replaced), with `seen` as the
-/// sort's table: all three are refilled in their storage.
+/// The pose ids and the landmark ids that `factors` touch, each sorted and without repeats,
+/// into `poses` and `landmarks` (their contents replaced), with `seen` as the sort's table:
+/// all three are refilled in their storage.
 pub(crate) fn touched_ids_into(
     factors: &[&Factor],
     poses: &mut Vec<usize>,
@@ -154,41 +163,86 @@ impl Ordering {
     /// Free keys touched by `factors`: poses, landmarks that a non-observation factor (a
     /// prior) touches, other landmarks, each in key order.
     pub fn new(factors: &[&Factor], fixed: &BTreeSet<Key>) -> Self {
-        let (poses, landmarks) = touched_ids(factors);
+        Self::new_in(factors, fixed, &mut OrderingStorage::default())
+    }
+
+    /// [`Ordering::new`] in `storage` (the offsets in those of the ordering last recycled
+    /// into it).
+    pub fn new_in(
+        factors: &[&Factor],
+        fixed: &BTreeSet<Key>,
+        storage: &mut OrderingStorage,
+    ) -> Self {
+        let OrderingStorage {
+            poses,
+            landmarks,
+            seen,
+            keys,
+            rest,
+            coupled,
+            entries,
+        } = storage;
+        touched_ids_into(factors, poses, landmarks, seen);
         // Key order: every pose, then every landmark, each by id.
-        let mut keys: Vec<Key> = poses
-            .into_iter()
-            .map(Key::Pose)
-            .chain(landmarks.into_iter().map(Key::Landmark))
-            .collect();
+        keys.clear();
+        keys.extend(
+            poses
+                .iter()
+                .map(|&p| Key::Pose(p))
+                .chain(landmarks.iter().map(|&l| Key::Landmark(l))),
+        );
         if !fixed.is_empty() {
             keys.retain(|k| !fixed.contains(k));
         }
-        let coupled: BTreeSet<Key> = factors
-            .iter()
-            .filter(|f| !matches!(f, Factor::Observation(_) | Factor::Odometry(_)))
-            .flat_map(|f| f.key_iter())
-            .filter(|k| matches!(k, Key::Landmark(_)))
-            .collect();
+        coupled.clear();
+        coupled.extend(
+            factors
+                .iter()
+                .filter(|f| !matches!(f, Factor::Observation(_) | Factor::Odometry(_)))
+                .flat_map(|f| f.key_iter())
+                .filter(|k| matches!(k, Key::Landmark(_))),
+        );
+        coupled.sort_unstable();
+        coupled.dedup();
         if coupled.is_empty() {
-            return Self::from_keys(keys, factors);
+            return Self::from_keys_in(keys.iter().copied(), factors, std::mem::take(entries));
         }
-        // Coupled landmarks join the poses in the reduced system.
-        let (mut lead, rest): (Vec<Key>, Vec<Key>) = keys
-            .into_iter()
-            .partition(|k| matches!(k, Key::Pose(_)) || coupled.contains(k));
-        let reduced: usize = lead.iter().map(|k| k.dim()).sum();
-        lead.extend(rest);
-        let mut ordering = Self::from_keys(lead, factors);
+        // Coupled landmarks join the poses in the reduced system, each part in key order.
+        rest.clear();
+        rest.extend(
+            keys.iter()
+                .copied()
+                .filter(|k| !(matches!(k, Key::Pose(_)) || coupled.binary_search(k).is_ok())),
+        );
+        keys.retain(|k| matches!(k, Key::Pose(_)) || coupled.binary_search(k).is_ok());
+        let reduced: usize = keys.iter().map(|k| k.dim()).sum();
+        let lead = keys.iter().chain(rest.iter()).copied();
+        let mut ordering = Self::from_keys_in(lead, factors, std::mem::take(entries));
         ordering.pose_dim = reduced;
         ordering.structured = true;
         ordering
     }
 
+    /// Gives the ordering's storage back to `storage`, for the next [`Ordering::new_in`].
+    pub fn recycle(self, storage: &mut OrderingStorage) {
+        storage.entries = self.offsets.entries;
+    }
+
     /// The given keys in the given order.
+    #[cfg(test)]
     pub fn from_keys(keys: impl IntoIterator<Item = Key>, factors: &[&Factor]) -> Self {
+        Self::from_keys_in(keys, factors, Vec::new())
+    }
+
+    /// [`Ordering::from_keys`] with the offsets in `offsets`' storage (its contents replaced).
+    pub fn from_keys_in(
+        keys: impl IntoIterator<Item = Key>,
+        factors: &[&Factor],
+        mut offsets: Vec<(Key, usize)>,
+    ) -> Self {
         let keys = keys.into_iter();
-        let mut offsets = Vec::with_capacity(keys.size_hint().0);
+        offsets.clear();
+        offsets.reserve(keys.size_hint().0);
         let mut dim = 0;
         let mut pose_dim = 0;
         let mut in_prefix = true;

@@ -104,12 +104,15 @@ pub fn marginalize_fej_in(
     if keep.is_empty() {
         return None;
     }
-    let ordering = Ordering::from_keys(remove.iter().chain(keep.iter()).copied(), factors);
+    let entries = std::mem::take(&mut storage.ordering().entries);
+    let ordering =
+        Ordering::from_keys_in(remove.iter().chain(keep.iter()).copied(), factors, entries);
     let ne = normal_equations_fej_in(states, factors, &ordering, points, storage);
     let h = ne.to_dense();
     let g = ne.gradient().clone();
     let nm: usize = remove.iter().map(|k| k.dim()).sum();
     let nr = ordering.dim - nm;
+    ordering.recycle(storage.ordering());
 
     let hmm = h.view((0, 0), (nm, nm)).into_owned();
     let hrm = h.view((nm, 0), (nr, nm)).into_owned();

@@ -15,7 +15,7 @@ use super::factors::{
     Chi2ByKind, Factor, FactorKind, Key, LinearPrior, LinearizationPoints, ObservationFactor,
     OdometryFactor, PosePriorFactor, States,
 };
-use super::linearize::{touched_ids_into, Ordering};
+use super::linearize::{touched_ids_into, Ordering, OrderingStorage};
 use super::lm::LmScratch;
 use super::normal_equations::NormalEquations;
 use crate::geometry::{Heading, Pose2};
@@ -189,6 +189,8 @@ pub struct CompileStorage {
     values: Option<Values>,
     /// The LM's trial values and step, for the solve of the compiled problem.
     lm: LmScratch<Values>,
+    /// The ordering's, for the orderings made with this storage.
+    ordering: OrderingStorage,
     /// The compile's own: the sort's and the slot indices' tables, the cross lists' starts
     /// and counts.
     seen: Vec<bool>,
@@ -202,6 +204,11 @@ impl CompileStorage {
     /// The LM's storage for a solve of the problem compiled here.
     pub(crate) fn lm_scratch(&mut self) -> &mut LmScratch<Values> {
         &mut self.lm
+    }
+
+    /// The storage of the orderings made for the problems compiled here.
+    pub(crate) fn ordering(&mut self) -> &mut OrderingStorage {
+        &mut self.ordering
     }
 }
 
@@ -231,8 +238,10 @@ impl<'a> Problem<'a> {
         points: &LinearizationPoints,
         storage: &mut CompileStorage,
     ) -> (Self, Values) {
-        let ordering = Ordering::new(factors, fixed);
-        Self::with_ordering_in(states, factors, &ordering, points, storage)
+        let ordering = Ordering::new_in(factors, fixed, &mut storage.ordering);
+        let compiled = Self::with_ordering_in(states, factors, &ordering, points, storage);
+        ordering.recycle(&mut storage.ordering);
+        compiled
     }
 
     /// As [`Problem::new_in`] with a given ordering (its keys are the free states).
