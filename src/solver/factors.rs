@@ -367,14 +367,20 @@ impl LinearPrior {
 
     /// Stacked `x ⊟ x_lin` over the prior's keys.
     pub fn delta(&self, states: &States) -> DVector<f64> {
-        let mut d = DVector::zeros(self.dim());
+        let mut d = DVector::zeros(0);
+        self.delta_into(states, &mut d);
+        d
+    }
+
+    /// [`Self::delta`] into `d` (in its storage when it is of the prior's dimension).
+    pub fn delta_into(&self, states: &States, d: &mut DVector<f64>) {
+        super::normal_equations::reshape_vector(d, self.dim());
         let mut off = 0;
         for (key, x0) in self.keys.iter().zip(&self.x_lin) {
             let n = key.dim();
             states.difference_into(*key, x0, &mut d.as_mut_slice()[off..off + n]);
             off += n;
         }
-        d
     }
 }
 

@@ -17,9 +17,34 @@
 
 use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
 use super::linearize::{normal_equations_fej_in, Ordering};
+use super::normal_equations::{reshape, reshape_vector};
 use super::problem::CompileStorage;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use std::collections::BTreeSet;
+
+/// The dense matrices and vectors a marginalisation computes in, kept with its compile
+/// storage ([`CompileStorage`]) so that each marginalisation refills the last one's: `H`,
+/// its removed and cross blocks, `H_mm⁻¹` and its factor, the products of the Schur
+/// complement, the square root's work, and the prior's shift.
+#[derive(Debug, Clone, Default)]
+pub struct MarginalScratch {
+    h: DMatrix<f64>,
+    hmm: DMatrix<f64>,
+    hrm: DMatrix<f64>,
+    hmr: DMatrix<f64>,
+    hmm_inv: DMatrix<f64>,
+    factor: DMatrix<f64>,
+    /// `H_rm H_mm⁻¹`.
+    t: DMatrix<f64>,
+    product: DMatrix<f64>,
+    tg: DVector<f64>,
+    gp: DVector<f64>,
+    a: DMatrix<f64>,
+    perm: Vec<usize>,
+    delta: DVector<f64>,
+    shift: DVector<f64>,
+    hd: DVector<f64>,
+}
 
 /// Eigenvalues below this fraction of the largest are treated as zero.
 const RELATIVE_EIGEN_THRESHOLD: f64 = 1e-12;
@@ -32,12 +57,23 @@ const CHOLESKY_RELATIVE_PIVOT: f64 = 1e-9;
 /// this fraction of the largest diagonal entry (the eigenvalue threshold's counterpart).
 const RELATIVE_PIVOT_THRESHOLD: f64 = 1e-12;
 
-/// Pseudo-inverse of a symmetric positive semi-definite matrix: the inverse from its
+/// Pseudo-inverse of a symmetric positive semi-definite `h` into `out`: the inverse from its
 /// Cholesky factor when it is clearly of full rank (see [`CHOLESKY_RELATIVE_PIVOT`]), else
 /// from its eigendecomposition with the eigenvalues below a relative threshold dropped.
-fn pseudo_inverse(h: &DMatrix<f64>) -> DMatrix<f64> {
-    if let Some(chol) = positive_definite_cholesky(h) {
-        return chol.inverse();
+/// `factor` is the Cholesky factor's storage; in the first case both are refilled in their
+/// storage (the eigendecomposition allocates).
+fn pseudo_inverse_into(h: &DMatrix<f64>, out: &mut DMatrix<f64>, factor: &mut DMatrix<f64>) {
+    let n = h.nrows();
+    reshape(factor, n, n);
+    factor.copy_from(h);
+    let matrix = std::mem::replace(factor, DMatrix::zeros(0, 0));
+    if let Some(chol) = positive_definite_cholesky(matrix) {
+        // The inverse as the factorisation's own: the identity solved in place.
+        reshape(out, n, n);
+        out.fill_with_identity();
+        chol.solve_mut(out);
+        *factor = chol.unpack_dirty();
+        return;
     }
     let eig = SymmetricEigen::new(h.clone());
     let max = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
@@ -48,7 +84,7 @@ fn pseudo_inverse(h: &DMatrix<f64>) -> DMatrix<f64> {
             0.0
         }
     });
-    &eig.eigenvectors * DMatrix::from_diagonal(&inv) * eig.eigenvectors.transpose()
+    *out = &eig.eigenvectors * DMatrix::from_diagonal(&inv) * eig.eigenvectors.transpose();
 }
 
 #[cfg(test)]
@@ -108,22 +144,42 @@ pub fn marginalize_fej_in(
     let ordering =
         Ordering::from_keys_in(remove.iter().chain(keep.iter()).copied(), factors, entries);
     let ne = normal_equations_fej_in(states, factors, &ordering, points, storage);
-    let h = ne.to_dense();
-    let g = ne.gradient().clone();
     let nm: usize = remove.iter().map(|k| k.dim()).sum();
     let nr = ordering.dim - nm;
     ordering.recycle(storage.ordering());
+    let m = storage.marginal();
+    ne.to_dense_into(&mut m.h);
+    let g = ne.gradient();
 
-    let hmm = h.view((0, 0), (nm, nm)).into_owned();
-    let hrm = h.view((nm, 0), (nr, nm)).into_owned();
-    let hrr = h.view((nm, nm), (nr, nr)).into_owned();
-    let hmm_inv = pseudo_inverse(&hmm);
-    let hp = &hrr - &hrm * &hmm_inv * hrm.transpose();
-    let hp = 0.5 * (&hp + hp.transpose());
+    // H_p = H_rr − H_rm H_mm⁻¹ H_mr, symmetrised.
+    let mut hp = m.h.view((nm, nm), (nr, nr)).into_owned();
+    reshape(&mut m.hmm, nm, nm);
+    m.hmm.copy_from(&m.h.view((0, 0), (nm, nm)));
+    reshape(&mut m.hrm, nr, nm);
+    m.hrm.copy_from(&m.h.view((nm, 0), (nr, nm)));
+    pseudo_inverse_into(&m.hmm, &mut m.hmm_inv, &mut m.factor);
+    reshape(&mut m.t, nr, nm);
+    m.t.gemm(1.0, &m.hrm, &m.hmm_inv, 0.0);
+    reshape(&mut m.hmr, nm, nr);
+    m.hrm.transpose_to(&mut m.hmr);
+    reshape(&mut m.product, nr, nr);
+    m.product.gemm(1.0, &m.t, &m.hmr, 0.0);
+    hp -= &m.product;
+    for c in 0..nr {
+        for r in c..nr {
+            let v = 0.5 * (hp[(r, c)] + hp[(c, r)]);
+            hp[(r, c)] = v;
+            hp[(c, r)] = v;
+        }
+    }
     // g_p = g_r − H_rm H_mm⁻¹ g_m  (= −b_p)
-    let gp = g.rows(nm, nr) - &hrm * &hmm_inv * g.rows(0, nm);
+    reshape_vector(&mut m.tg, nr);
+    m.tg.gemm(1.0, &m.t, &g.rows(0, nm), 0.0);
+    reshape_vector(&mut m.gp, nr);
+    m.gp.copy_from(&g.rows(nm, nr));
+    m.gp -= &m.tg;
 
-    let (jacobian, r0) = square_root(&hp, &gp)?;
+    let (jacobian, r0) = square_root_in(&hp, &m.gp, &mut m.a, &mut m.perm)?;
     let keys = keep;
     let x_lin = keys
         .iter()
@@ -136,11 +192,14 @@ pub fn marginalize_fej_in(
         r0,
         information: None,
     };
-    let delta = prior.delta(states);
-    let shift = &prior.jacobian * &delta;
-    prior.r0 -= shift;
+    prior.delta_into(states, &mut m.delta);
+    reshape_vector(&mut m.shift, prior.r0.len());
+    m.shift.gemm(1.0, &prior.jacobian, &m.delta, 0.0);
+    prior.r0 -= &m.shift;
     // Around x_lin the gradient is Jᵀr₀ = g_p − H_p (x ⊟ x_lin).
-    let g0 = &gp - &hp * &delta;
+    reshape_vector(&mut m.hd, nr);
+    m.hd.gemm(1.0, &hp, &m.delta, 0.0);
+    let g0 = &m.gp - &m.hd;
     prior.information = Some((hp, g0));
     Some(prior)
 }
@@ -149,9 +208,9 @@ pub fn marginalize_fej_in(
 /// [`CHOLESKY_RELATIVE_PIVOT`] times its largest diagonal entry: a pivot is at least the
 /// smallest eigenvalue, so such an `h` is of full rank in every direction an
 /// eigendecomposition would keep. `None` otherwise.
-fn positive_definite_cholesky(h: &DMatrix<f64>) -> Option<nalgebra::Cholesky<f64, nalgebra::Dyn>> {
+fn positive_definite_cholesky(h: DMatrix<f64>) -> Option<nalgebra::Cholesky<f64, nalgebra::Dyn>> {
     let max_diagonal = h.diagonal().iter().cloned().fold(0.0, f64::max);
-    let chol = nalgebra::Cholesky::new(h.clone())?;
+    let chol = nalgebra::Cholesky::new(h)?;
     let smallest_pivot = chol
         .l_dirty()
         .diagonal()
@@ -171,15 +230,28 @@ fn positive_definite_cholesky(h: &DMatrix<f64>) -> Option<nalgebra::Cholesky<f64
 /// the largest diagonal entry (the rest of `H_p` is then zero to rounding): it reveals the
 /// rank as an eigendecomposition would, at a tenth of its cost. With `k` pivots taken,
 /// `J = Lᵀ P` (`k × n`) and `r₀` solves `L₁₁ r₀ = (P g_p)₁..k`.
+#[cfg(test)]
 fn square_root(hp: &DMatrix<f64>, gp: &DVector<f64>) -> Option<(DMatrix<f64>, DVector<f64>)> {
+    square_root_in(hp, gp, &mut DMatrix::zeros(0, 0), &mut Vec::new())
+}
+
+/// [`square_root`] with its work matrix in `a` and the pivots in `perm` (both refilled).
+fn square_root_in(
+    hp: &DMatrix<f64>,
+    gp: &DVector<f64>,
+    a: &mut DMatrix<f64>,
+    perm: &mut Vec<usize>,
+) -> Option<(DMatrix<f64>, DVector<f64>)> {
     let n = hp.nrows();
     let max_diagonal = hp.diagonal().iter().cloned().fold(0.0, f64::max);
     if !(max_diagonal > 0.0 && max_diagonal.is_finite()) {
         return None;
     }
     let threshold = RELATIVE_PIVOT_THRESHOLD * max_diagonal;
-    let mut a = hp.clone();
-    let mut perm: Vec<usize> = (0..n).collect();
+    reshape(a, n, n);
+    a.copy_from(hp);
+    perm.clear();
+    perm.extend(0..n);
     let mut rank = n;
     for j in 0..n {
         let (p, pivot) = (j..n)

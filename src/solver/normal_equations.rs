@@ -91,6 +91,30 @@ fn add_dense<const R: usize, const C: usize>(
     }
 }
 
+/// Gives `m` the shape `rows × cols`, in its storage when that is large enough (the contents
+/// are then not kept: every caller overwrites them).
+pub(crate) fn reshape(m: &mut DMatrix<f64>, rows: usize, cols: usize) {
+    if m.shape() == (rows, cols) {
+        return;
+    }
+    let mut data: Vec<f64> = std::mem::replace(m, DMatrix::zeros(0, 0)).data.into();
+    data.clear();
+    data.resize(rows * cols, 0.0);
+    *m = DMatrix::from_vec(rows, cols, data);
+}
+
+/// Gives `v` the length `n`, in its storage when that is large enough (the contents are then
+/// not kept).
+pub(crate) fn reshape_vector(v: &mut DVector<f64>, n: usize) {
+    if v.len() == n {
+        return;
+    }
+    let mut data: Vec<f64> = std::mem::replace(v, DVector::zeros(0)).data.into();
+    data.clear();
+    data.resize(n, 0.0);
+    *v = DVector::from_vec(data);
+}
+
 /// Lower-triangle triplets of the whole `H`, for problems without landmark structure.
 #[derive(Clone, Default)]
 struct General {
@@ -539,7 +563,15 @@ impl NormalEquations {
 
     /// `H` as a dense matrix (for small problems and tests).
     pub fn to_dense(&self) -> DMatrix<f64> {
-        let mut h = DMatrix::zeros(self.dim, self.dim);
+        let mut h = DMatrix::zeros(0, 0);
+        self.to_dense_into(&mut h);
+        h
+    }
+
+    /// [`Self::to_dense`] into `h` (in its storage when it is of `H`'s size).
+    pub fn to_dense_into(&self, h: &mut DMatrix<f64>) {
+        reshape(h, self.dim, self.dim);
+        h.fill(0.0);
         let pd = self.pose_dim;
         match &self.storage {
             Storage::Schur {
@@ -566,7 +598,6 @@ impl NormalEquations {
                 }
             }
         }
-        h
     }
 
     /// The damping scale `D`: the diagonal of `H`, floored so that a state without

@@ -17,6 +17,7 @@ use super::factors::{
 };
 use super::linearize::{touched_ids_into, Ordering, OrderingStorage};
 use super::lm::LmScratch;
+use super::marginalize::MarginalScratch;
 use super::normal_equations::NormalEquations;
 use crate::geometry::{Heading, Pose2};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
@@ -191,6 +192,8 @@ pub struct CompileStorage {
     lm: LmScratch<Values>,
     /// The ordering's, for the orderings made with this storage.
     ordering: OrderingStorage,
+    /// A marginalisation's dense algebra, for the marginalisations compiled here.
+    marginal: MarginalScratch,
     /// The compile's own: the sort's and the slot indices' tables, the cross lists' starts
     /// and counts.
     seen: Vec<bool>,
@@ -204,6 +207,11 @@ impl CompileStorage {
     /// The LM's storage for a solve of the problem compiled here.
     pub(crate) fn lm_scratch(&mut self) -> &mut LmScratch<Values> {
         &mut self.lm
+    }
+
+    /// The dense storage of the marginalisations compiled here.
+    pub(crate) fn marginal(&mut self) -> &mut MarginalScratch {
+        &mut self.marginal
     }
 
     /// The storage of the orderings made for the problems compiled here.
