@@ -4,7 +4,9 @@
 //! [`Estimator::step`] consumes a [`Step`] and returns a [`Snapshot`]: a plain description of
 //! the estimate that the recorder and the metrics read.
 
-use crate::backend::{Backend, BackendSettings, Horizon, Observability, Removal, Retire, Scope};
+use crate::backend::{
+    Backend, BackendSettings, Covariances, Horizon, Observability, Removal, Retire, Scope,
+};
 use crate::config::{self, Config, LmConfig, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings, Track};
 use crate::geometry::Pose2;
@@ -165,6 +167,8 @@ pub struct Estimator {
     /// The window's landmark estimates with the order they came in, refilled when a
     /// snapshot's lists are made.
     found: Vec<(LandmarkEstimate, usize)>,
+    /// The back-end's covariances of the current step, refilled every step.
+    covariances: Covariances,
 }
 
 impl Estimator {
@@ -226,6 +230,7 @@ impl Estimator {
             loop_closures: 0,
             track: Track::default(),
             found: Vec::new(),
+            covariances: Covariances::default(),
         }
     }
 
@@ -383,11 +388,13 @@ impl Estimator {
 
         let t = Instant::now();
         let full = matches!(self.variant.mode, Mode::FullBatch);
-        let cov = backend.covariances(match detail {
+        let scope = match detail {
             Detail::Latest => Scope::Latest,
             Detail::Window if full => Scope::LatestAndItsLandmarks,
             Detail::Window => Scope::All,
-        });
+        };
+        backend.covariances_into(scope, &mut self.covariances);
+        let cov = &self.covariances;
         out.timing.covariance_ms = ms(t);
 
         let states = backend.states();

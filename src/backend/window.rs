@@ -128,8 +128,71 @@ pub enum Scope {
 /// Marginal covariances at the last solution. `None` marks a fixed state.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Covariances {
-    pub poses: BTreeMap<usize, Option<Matrix3<f64>>>,
-    pub landmarks: BTreeMap<usize, Option<Matrix2<f64>>>,
+    pub poses: Blocks<Matrix3<f64>>,
+    pub landmarks: Blocks<Matrix2<f64>>,
+}
+
+/// Covariance blocks by state id, in id order: a sorted list, refilled in its storage (an
+/// ordered map would allocate its nodes anew at every step).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Blocks<M> {
+    entries: Vec<(usize, Option<M>)>,
+}
+
+impl<M> Default for Blocks<M> {
+    fn default() -> Self {
+        Self {
+            entries: Vec::new(),
+        }
+    }
+}
+
+impl<M> Blocks<M> {
+    fn clear(&mut self) {
+        self.entries.clear();
+    }
+
+    /// Sets the block of `id` (appended when `id` is above every id held, as the callers'
+    /// ids come in order).
+    fn insert(&mut self, id: usize, block: Option<M>) {
+        match self.entries.last() {
+            Some(&(last, _)) if last >= id => match self.position(id) {
+                Ok(i) => self.entries[i].1 = block,
+                Err(i) => self.entries.insert(i, (id, block)),
+            },
+            _ => self.entries.push((id, block)),
+        }
+    }
+
+    fn position(&self, id: usize) -> Result<usize, usize> {
+        self.entries.binary_search_by_key(&id, |e| e.0)
+    }
+
+    /// The block of `id`: `None` if `id` was not asked for, `Some(None)` if it has none.
+    pub fn get(&self, id: &usize) -> Option<&Option<M>> {
+        self.position(*id).ok().map(|i| &self.entries[i].1)
+    }
+
+    pub fn get_mut(&mut self, id: &usize) -> Option<&mut Option<M>> {
+        self.position(*id).ok().map(|i| &mut self.entries[i].1)
+    }
+}
+
+impl<M> std::ops::Index<&usize> for Blocks<M> {
+    type Output = Option<M>;
+
+    fn index(&self, id: &usize) -> &Option<M> {
+        self.get(id).expect("the state's covariance was asked for")
+    }
+}
+
+/// What [`Backend::covariances_into`] lists on its way, kept from step to step.
+#[derive(Debug, Default)]
+struct CovarianceLists {
+    wanted: Vec<Key>,
+    free: Vec<Key>,
+    ranges: Vec<(usize, usize)>,
+    blocks: Vec<[f64; 9]>,
 }
 
 #[derive(Debug, Clone)]
@@ -167,6 +230,7 @@ pub struct Backend {
     solve_compile: Kept<CompileStorage>,
     marginal_compile: Kept<CompileStorage>,
     covariance_compile: Kept<CompileStorage>,
+    covariance_lists: Kept<CovarianceLists>,
 }
 
 /// Solver storage kept across steps ([`Workspace`], [`CompileStorage`]). It is storage
@@ -222,6 +286,7 @@ impl Backend {
             solve_compile: Kept::default(),
             marginal_compile: Kept::default(),
             covariance_compile: Kept::default(),
+            covariance_lists: Kept::default(),
         }
     }
 
@@ -673,15 +738,32 @@ impl Backend {
 
     /// Marginal covariances from the information matrix of the current problem (prior
     /// included) at the current estimate, of the states `scope` names.
+    #[cfg(test)]
     pub fn covariances(&self, scope: Scope) -> Covariances {
+        let mut out = Covariances::default();
+        self.covariances_into(scope, &mut out);
+        out
+    }
+
+    /// Marginal covariances from the information matrix of the current problem (prior
+    /// included) at the current estimate, of the states `scope` names, into `out` (refilled
+    /// in its storage).
+    pub fn covariances_into(&self, scope: Scope, out: &mut Covariances) {
         let all = scope == Scope::All;
+        let mut lists = self.covariance_lists.0.borrow_mut();
+        let CovarianceLists {
+            wanted,
+            free,
+            ranges,
+            blocks,
+        } = &mut *lists;
+        wanted.clear();
         let factors = self.factors();
         let ordering = Ordering::new_in(
             &factors,
             &self.fixed,
             self.covariance_compile.0.borrow_mut().ordering(),
         );
-        let mut wanted: Vec<Key> = Vec::new();
         if all {
             wanted.extend(self.states.poses.keys().map(|&k| Key::Pose(k)));
             wanted.extend(self.states.landmarks.keys().map(|&k| Key::Landmark(k)));
@@ -699,17 +781,15 @@ impl Backend {
                 .collect();
             wanted.extend(seen.into_iter().map(Key::Landmark));
         }
-        let mut free: Vec<Key> = Vec::with_capacity(wanted.len());
+        free.clear();
         free.extend(
             wanted
                 .iter()
                 .copied()
                 .filter(|k| ordering.offsets.contains_key(k)),
         );
-        let ranges: Vec<(usize, usize)> = free
-            .iter()
-            .map(|k| (ordering.offsets[k], k.dim()))
-            .collect();
+        ranges.clear();
+        ranges.extend(free.iter().map(|k| (ordering.offsets[k], k.dim())));
         let ne = (!ranges.is_empty()).then(|| {
             normal_equations_fej_in(
                 &self.states,
@@ -720,8 +800,9 @@ impl Backend {
             )
         });
         // Every wanted state, `None` until its block is found.
-        let mut out = Covariances::default();
-        for &k in &wanted {
+        out.poses.clear();
+        out.landmarks.clear();
+        for &k in wanted.iter() {
             match k {
                 Key::Pose(p) => {
                     out.poses.insert(p, None);
@@ -733,11 +814,11 @@ impl Backend {
         }
         // The free states' blocks as computed (column by column, in a fixed array each),
         // kept only if every one is finite, and then symmetrised.
-        let mut blocks: Vec<[f64; 9]> = Vec::with_capacity(free.len());
+        blocks.clear();
         let solved = match &ne {
             None => true,
             Some(ne) => ne.covariance_blocks_each_in(
-                &ranges,
+                ranges,
                 &mut self.covariance_workspace.0.borrow_mut(),
                 |_, b| {
                     let mut flat = [0.0; 9];
@@ -750,7 +831,7 @@ impl Backend {
             ),
         };
         if solved && blocks.iter().all(|b| b.iter().all(|v| v.is_finite())) {
-            for (k, b) in free.iter().zip(&blocks) {
+            for (k, b) in free.iter().zip(blocks.iter()) {
                 let n = k.dim();
                 let at = |i: usize, j: usize| 0.5 * (b[i + n * j] + b[j + n * i]);
                 match *k {
@@ -801,7 +882,6 @@ impl Backend {
             }
         }
         ordering.recycle(self.covariance_compile.0.borrow_mut().ordering());
-        out
     }
 }
 

@@ -331,17 +331,23 @@ impl Cholesky {
     /// Solves for every column of `b`.
     pub(super) fn solve(&self, b: &DMatrix<f64>) -> DMatrix<f64> {
         let mut x = b.clone();
-        let rhs = faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), b.nrows(), b.ncols());
+        self.solve_matrix(&mut x);
+        x
+    }
+
+    /// Solves for the columns of `x` in place.
+    pub(super) fn solve_matrix(&self, x: &mut DMatrix<f64>) {
+        let (rows, cols) = x.shape();
+        let rhs = faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), rows, cols);
         match self {
             Cholesky::Dense(d) => d.solve_in_place(rhs),
             Cholesky::Envelope(e) => {
-                for c in 0..b.ncols() {
+                for c in 0..cols {
                     e.solve_in_place(x.column_mut(c).as_mut_slice());
                 }
             }
             Cholesky::Sparse(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
         }
-        x
     }
 
     /// Solves for one right-hand side in place.

@@ -208,6 +208,11 @@ pub struct Workspace {
     b: Vec<f64>,
     rhs: Vec<f64>,
     delta: Vec<f64>,
+    /// A covariance's needed blocks of the reduced system, where each starts among the
+    /// columns, and the columns of `S⁻¹` (solved in place).
+    needed: Vec<(usize, usize)>,
+    starts: Vec<usize>,
+    columns: DMatrix<f64>,
 }
 
 impl Workspace {
@@ -889,7 +894,14 @@ impl NormalEquations {
         if !self.factorize_in(0.0, ws) {
             return false;
         }
-        let Some(f) = &ws.factorization else {
+        let Workspace {
+            factorization: Some(f),
+            needed,
+            starts,
+            columns,
+            ..
+        } = ws
+        else {
             return false;
         };
         let pd = self.pose_dim;
@@ -903,12 +915,7 @@ impl NormalEquations {
                 // Blocks of the reduced system whose columns of S⁻¹ are needed, by offset and
                 // size: the requested ones, and the observers of requested landmarks.
                 let observers = |o: usize| landmarks[(o - pd) / 2].cross(laid);
-                let mut needed: Vec<(usize, usize)> = Vec::with_capacity(
-                    ranges
-                        .iter()
-                        .map(|&(o, _)| if o < pd { 1 } else { observers(o).len() })
-                        .sum(),
-                );
+                needed.clear();
                 for &(o, n) in ranges {
                     if o < pd {
                         needed.push((o, n));
@@ -920,9 +927,9 @@ impl NormalEquations {
                 needed.dedup();
                 // Column of S⁻¹'s extract where each needed block starts, by the block's
                 // offset (`needed` is sorted by it).
-                let mut starts: Vec<usize> = Vec::with_capacity(needed.len());
+                starts.clear();
                 let mut width = 0;
-                for &(_, n) in &needed {
+                for &(_, n) in needed.iter() {
                     starts.push(width);
                     width += n;
                 }
@@ -931,18 +938,23 @@ impl NormalEquations {
                     debug_assert_eq!(needed[i].0, a, "a needed block");
                     starts[i]
                 };
-                // Columns of S⁻¹ for the needed blocks: S X = E.
+                // Columns of S⁻¹ for the needed blocks: S X = E, solved in place.
                 let sinv = match reduced {
                     Some(c) if !needed.is_empty() => {
-                        let mut e = DMatrix::zeros(pd, width);
-                        for &(a, n) in &needed {
+                        reshape(columns, pd, width);
+                        columns.fill(0.0);
+                        for &(a, n) in needed.iter() {
                             for k in 0..n {
-                                e[(a + k, col(a) + k)] = 1.0;
+                                columns[(a + k, col(a) + k)] = 1.0;
                             }
                         }
-                        c.solve(&e)
+                        c.solve_matrix(columns);
+                        &*columns
                     }
-                    _ => DMatrix::zeros(pd, 0),
+                    _ => {
+                        reshape(columns, pd, 0);
+                        &*columns
+                    }
                 };
                 for (i, &(o, n)) in ranges.iter().enumerate() {
                     if o < pd {
