@@ -560,7 +560,14 @@ impl Backend {
                 Some(Factor::Linear(p)) => p.dim(),
                 _ => 0,
             };
-            self.prior = new_prior;
+            // The replaced prior's storage becomes the next one's.
+            if let Some(Factor::Linear(old)) = std::mem::replace(&mut self.prior, new_prior) {
+                self.marginal_compile
+                    .0
+                    .borrow_mut()
+                    .marginal()
+                    .recycle_prior(old);
+            }
             // Only FEJ reads them ([`fej_points`]).
             match (&self.prior, self.settings.horizon) {
                 (Some(Factor::Linear(p)), Horizon::Window { fej: true, .. }) => {

@@ -44,6 +44,59 @@ pub struct MarginalScratch {
     delta: DVector<f64>,
     shift: DVector<f64>,
     hd: DVector<f64>,
+    /// The storage of the prior last replaced ([`MarginalScratch::recycle_prior`]), for the
+    /// next one: its keys' list, its points' list (empty) and the points by size, its square
+    /// root and its information.
+    keys: Vec<Key>,
+    x_lin: Vec<DVector<f64>>,
+    points: [Vec<DVector<f64>>; 2],
+    jacobian: DMatrix<f64>,
+    r0: DVector<f64>,
+    hp: DMatrix<f64>,
+    g0: DVector<f64>,
+}
+
+impl MarginalScratch {
+    /// Keeps the storage of `prior`, which a new one replaces, for the next marginalisation's
+    /// prior.
+    pub(crate) fn recycle_prior(&mut self, prior: LinearPrior) {
+        let LinearPrior {
+            keys,
+            mut x_lin,
+            jacobian,
+            r0,
+            information,
+        } = prior;
+        self.keys = keys;
+        for x in x_lin.drain(..) {
+            if let Some(pool) = self.points.get_mut(x.len().wrapping_sub(2)) {
+                pool.push(x);
+            }
+        }
+        self.x_lin = x_lin;
+        self.jacobian = jacobian;
+        self.r0 = r0;
+        if let Some((hp, g0)) = information {
+            self.hp = hp;
+            self.g0 = g0;
+        }
+    }
+
+    /// A state's value as [`States::value`] gives it, in a kept vector of its size.
+    fn point(&mut self, states: &States, points: &LinearizationPoints, k: Key) -> DVector<f64> {
+        let n = k.dim();
+        let mut x = self.points[n - 2]
+            .pop()
+            .unwrap_or_else(|| DVector::zeros(n));
+        match points.get(&k) {
+            Some(p) => x.copy_from(p),
+            None => match k {
+                Key::Pose(p) => x.copy_from(&states.pose(p).to_vector()),
+                Key::Landmark(l) => x.copy_from(&states.landmark(l)),
+            },
+        }
+        x
+    }
 }
 
 /// Eigenvalues below this fraction of the largest are treated as zero.
@@ -128,7 +181,8 @@ pub fn marginalize_fej_in(
     storage: &mut CompileStorage,
 ) -> Option<LinearPrior> {
     // The kept keys, sorted and distinct.
-    let mut keep: Vec<Key> = Vec::with_capacity(factors.iter().map(|f| f.key_iter().count()).sum());
+    let mut keep = std::mem::take(&mut storage.marginal().keys);
+    keep.clear();
     keep.extend(
         factors
             .iter()
@@ -152,7 +206,9 @@ pub fn marginalize_fej_in(
     let g = ne.gradient();
 
     // H_p = H_rr − H_rm H_mm⁻¹ H_mr, symmetrised.
-    let mut hp = m.h.view((nm, nm), (nr, nr)).into_owned();
+    let mut hp = std::mem::take(&mut m.hp);
+    reshape(&mut hp, nr, nr);
+    hp.copy_from(&m.h.view((nm, nm), (nr, nr)));
     reshape(&mut m.hmm, nm, nm);
     m.hmm.copy_from(&m.h.view((0, 0), (nm, nm)));
     reshape(&mut m.hrm, nr, nm);
@@ -179,12 +235,21 @@ pub fn marginalize_fej_in(
     m.gp.copy_from(&g.rows(nm, nr));
     m.gp -= &m.tg;
 
-    let (jacobian, r0) = square_root_in(&hp, &m.gp, &mut m.a, &mut m.perm)?;
+    let (jacobian, r0) = square_root_in(
+        &hp,
+        &m.gp,
+        &mut m.a,
+        &mut m.perm,
+        std::mem::take(&mut m.jacobian),
+        std::mem::take(&mut m.r0),
+    )?;
     let keys = keep;
-    let x_lin = keys
-        .iter()
-        .map(|&k| points.get(&k).cloned().unwrap_or_else(|| states.value(k)))
-        .collect();
+    let mut x_lin = std::mem::take(&mut m.x_lin);
+    x_lin.clear();
+    for &k in &keys {
+        let x = m.point(states, points, k);
+        x_lin.push(x);
+    }
     let mut prior = LinearPrior {
         keys,
         x_lin,
@@ -199,7 +264,10 @@ pub fn marginalize_fej_in(
     // Around x_lin the gradient is Jᵀr₀ = g_p − H_p (x ⊟ x_lin).
     reshape_vector(&mut m.hd, nr);
     m.hd.gemm(1.0, &hp, &m.delta, 0.0);
-    let g0 = &m.gp - &m.hd;
+    let mut g0 = std::mem::take(&mut m.g0);
+    reshape_vector(&mut g0, nr);
+    g0.copy_from(&m.gp);
+    g0 -= &m.hd;
     prior.information = Some((hp, g0));
     Some(prior)
 }
@@ -232,15 +300,25 @@ fn positive_definite_cholesky(h: DMatrix<f64>) -> Option<nalgebra::Cholesky<f64,
 /// `J = Lᵀ P` (`k × n`) and `r₀` solves `L₁₁ r₀ = (P g_p)₁..k`.
 #[cfg(test)]
 fn square_root(hp: &DMatrix<f64>, gp: &DVector<f64>) -> Option<(DMatrix<f64>, DVector<f64>)> {
-    square_root_in(hp, gp, &mut DMatrix::zeros(0, 0), &mut Vec::new())
+    square_root_in(
+        hp,
+        gp,
+        &mut DMatrix::zeros(0, 0),
+        &mut Vec::new(),
+        DMatrix::zeros(0, 0),
+        DVector::zeros(0),
+    )
 }
 
-/// [`square_root`] with its work matrix in `a` and the pivots in `perm` (both refilled).
+/// [`square_root`] with its work matrix in `a` and the pivots in `perm` (both refilled), and
+/// `J` and `r₀` in the storage of `jacobian` and `r0`.
 fn square_root_in(
     hp: &DMatrix<f64>,
     gp: &DVector<f64>,
     a: &mut DMatrix<f64>,
     perm: &mut Vec<usize>,
+    mut jacobian: DMatrix<f64>,
+    mut r0: DVector<f64>,
 ) -> Option<(DMatrix<f64>, DVector<f64>)> {
     let n = hp.nrows();
     let max_diagonal = hp.diagonal().iter().cloned().fold(0.0, f64::max);
@@ -283,13 +361,15 @@ fn square_root_in(
     if rank == 0 {
         return None;
     }
-    let mut jacobian = DMatrix::zeros(rank, n);
+    reshape(&mut jacobian, rank, n);
+    jacobian.fill(0.0);
     for (i, &col) in perm.iter().enumerate() {
         for r in 0..rank.min(i + 1) {
             jacobian[(r, col)] = a[(i, r)];
         }
     }
-    let mut r0 = DVector::zeros(rank);
+    reshape_vector(&mut r0, rank);
+    r0.fill(0.0);
     for i in 0..rank {
         let mut sum = gp[perm[i]];
         for k in 0..i {
