@@ -965,28 +965,35 @@ mod tests {
     #[test]
     fn results_do_not_depend_on_the_kept_solver_storage() {
         // A clone starts with empty storage; the original keeps what its earlier steps
-        // filled (workspaces, compiled problems, normal equations). Both go on alike, bit for
-        // bit, through the window's shrinks.
-        let mut kept = backend(4, true, Retire::Anchored);
-        for k in 0..6 {
-            step(&mut kept, k);
-            kept.shrink();
-            kept.covariances(Scope::All);
-        }
-        let mut fresh = kept.clone();
-        for k in 6..14 {
-            let (a, b) = (step(&mut kept, k), step(&mut fresh, k));
-            assert_eq!(a, b, "step {k}");
-            assert_eq!(kept.shrink(), fresh.shrink(), "step {k}");
-            assert_eq!(kept.states, fresh.states, "step {k}");
-            for scope in [Scope::All, Scope::Latest] {
-                assert_eq!(
-                    kept.covariances(scope),
-                    fresh.covariances(scope),
-                    "step {k}"
-                );
+        // filled (workspaces, compiled problems, normal equations, the replaced priors).
+        // Both go on alike, bit for bit, through the window's shrinks, with first-estimate
+        // Jacobians (the prior's points from the last prior) and without (from the states).
+        for fej in [true, false] {
+            let mut kept = backend(4, true, Retire::Anchored);
+            if let Horizon::Window { fej: f, .. } = &mut kept.settings.horizon {
+                *f = fej;
             }
-            fresh = fresh.clone();
+            for k in 0..6 {
+                step(&mut kept, k);
+                kept.shrink();
+                kept.covariances(Scope::All);
+            }
+            let mut fresh = kept.clone();
+            for k in 6..14 {
+                let (a, b) = (step(&mut kept, k), step(&mut fresh, k));
+                assert_eq!(a, b, "fej {fej}, step {k}");
+                assert_eq!(kept.shrink(), fresh.shrink(), "fej {fej}, step {k}");
+                assert_eq!(kept.states, fresh.states, "fej {fej}, step {k}");
+                assert_eq!(kept.prior, fresh.prior, "fej {fej}, step {k}");
+                for scope in [Scope::All, Scope::Latest] {
+                    assert_eq!(
+                        kept.covariances(scope),
+                        fresh.covariances(scope),
+                        "fej {fej}, step {k}"
+                    );
+                }
+                fresh = fresh.clone();
+            }
         }
     }
 
