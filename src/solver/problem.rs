@@ -18,7 +18,7 @@ use super::factors::{
 use super::linearize::{touched_ids_into, Ordering, OrderingStorage};
 use super::lm::LmScratch;
 use super::marginalize::MarginalScratch;
-use super::normal_equations::NormalEquations;
+use super::normal_equations::{reshape_vector, NormalEquations};
 use crate::geometry::{Heading, Pose2};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 use std::cell::RefCell;
@@ -53,7 +53,8 @@ enum Compiled<'a> {
     },
     Linear {
         f: &'a LinearPrior,
-        slots: Vec<Slot>,
+        /// Its keys' slots, in [`Tables::linear_slots`].
+        slots: std::ops::Range<usize>,
     },
 }
 
@@ -163,6 +164,8 @@ struct Tables {
     observers: Vec<usize>,
     /// Each eliminated landmark's offset and the range of its observers in `observers`.
     cross_lists: Vec<(usize, std::ops::Range<usize>)>,
+    /// The slots of the linear priors' keys, one prior after another.
+    linear_slots: Vec<Slot>,
 }
 
 /// What evaluating a linear prior fills: `x ⊟ x_lin`, its residual `r₀ + J δ` (as long as
@@ -271,7 +274,9 @@ impl<'a> Problem<'a> {
             mut free,
             mut observers,
             mut cross_lists,
+            mut linear_slots,
         } = std::mem::take(&mut storage.tables);
+        linear_slots.clear();
         // Slots: the keys the factors touch, sorted; found through [`SlotIndex`].
         touched_ids_into(
             factors,
@@ -382,10 +387,14 @@ impl<'a> Problem<'a> {
                     f: p,
                     pose: pose_slot(p.pose),
                 },
-                Factor::Linear(p) => Compiled::Linear {
-                    f: p,
-                    slots: p.keys.iter().map(slot).collect(),
-                },
+                Factor::Linear(p) => {
+                    let first = linear_slots.len();
+                    linear_slots.extend(p.keys.iter().map(slot));
+                    Compiled::Linear {
+                        f: p,
+                        slots: first..linear_slots.len(),
+                    }
+                }
             });
         }
         free.clear();
@@ -417,6 +426,7 @@ impl<'a> Problem<'a> {
                     free,
                     observers,
                     cross_lists,
+                    linear_slots,
                 },
                 scratch: RefCell::new(std::mem::take(&mut storage.scratch)),
             },
@@ -433,10 +443,10 @@ impl<'a> Problem<'a> {
     }
 
     /// `v` with `n` entries (their values to be overwritten).
+    /// Gives `v` the length `n`: zeros when its length changes (in its storage when that is
+    /// large enough), else as it was.
     fn resize(v: &mut DVector<f64>, n: usize) {
-        if v.len() != n {
-            *v = DVector::zeros(n);
-        }
+        reshape_vector(v, n);
     }
 
     /// `x ⊟ x_lin` of a linear prior at `v`, into `d`.
@@ -485,6 +495,7 @@ impl<'a> Problem<'a> {
                 DVector::from_column_slice(r.as_slice()).norm_squared()
             }
             Compiled::Linear { f, slots } => {
+                let slots = &self.t.linear_slots[slots.clone()];
                 let mut scratch = self.scratch.borrow_mut();
                 let LinearScratch {
                     delta, residual, ..
@@ -573,6 +584,7 @@ impl<'a> Problem<'a> {
                     ne.add_hessian_block(o, o, &(j.transpose() * &j));
                 }
                 Compiled::Linear { f, slots } => {
+                    let slots = &self.t.linear_slots[slots.clone()];
                     let offset = |s: &Slot| match *s {
                         Slot::Pose(p) => self.t.pose_offsets[p],
                         Slot::Landmark(l) => self.t.landmark_offsets[l],
