@@ -221,11 +221,14 @@ pub fn marginalize_fej_in(
     reshape(&mut m.product, nr, nr);
     m.product.gemm(1.0, &m.t, &m.hmr, 0.0);
     hp -= &m.product;
+    // Each pair of mirrored entries to their mean (on the diagonal an entry with itself).
+    let h = hp.as_mut_slice();
     for c in 0..nr {
         for r in c..nr {
-            let v = 0.5 * (hp[(r, c)] + hp[(c, r)]);
-            hp[(r, c)] = v;
-            hp[(c, r)] = v;
+            let (lower, upper) = (r + c * nr, c + r * nr);
+            let v = 0.5 * (h[lower] + h[upper]);
+            h[lower] = v;
+            h[upper] = v;
         }
     }
     // g_p = g_r − H_rm H_mm⁻¹ g_m  (= −b_p)

@@ -91,26 +91,26 @@ fn add_dense<const R: usize, const C: usize>(
     }
 }
 
-/// Gives `m` the shape `rows × cols`, in its storage when that is large enough (the contents
-/// are then not kept: every caller overwrites them).
+/// Gives `m` the shape `rows × cols`, in its storage when that is large enough. The contents
+/// are then not meaningful (what was there, zeros beyond it): every caller overwrites them.
 pub(crate) fn reshape(m: &mut DMatrix<f64>, rows: usize, cols: usize) {
     if m.shape() == (rows, cols) {
         return;
     }
     let mut data: Vec<f64> = std::mem::replace(m, DMatrix::zeros(0, 0)).data.into();
-    data.clear();
+    data.truncate(rows * cols);
     data.resize(rows * cols, 0.0);
     *m = DMatrix::from_vec(rows, cols, data);
 }
 
-/// Gives `v` the length `n`, in its storage when that is large enough (the contents are then
-/// not kept).
+/// Gives `v` the length `n`, in its storage when that is large enough. The contents are then
+/// not meaningful (what was there, zeros beyond it): every caller overwrites them.
 pub(crate) fn reshape_vector(v: &mut DVector<f64>, n: usize) {
     if v.len() == n {
         return;
     }
     let mut data: Vec<f64> = std::mem::replace(v, DVector::zeros(0)).data.into();
-    data.clear();
+    data.truncate(n);
     data.resize(n, 0.0);
     *v = DVector::from_vec(data);
 }

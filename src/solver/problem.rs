@@ -443,8 +443,8 @@ impl<'a> Problem<'a> {
     }
 
     /// `v` with `n` entries (their values to be overwritten).
-    /// Gives `v` the length `n`: zeros when its length changes (in its storage when that is
-    /// large enough), else as it was.
+    /// Gives `v` the length `n`, in its storage when that is large enough (every caller
+    /// overwrites it).
     fn resize(v: &mut DVector<f64>, n: usize) {
         reshape_vector(v, n);
     }
