@@ -264,7 +264,7 @@ mod tests {
 
     #[test]
     fn nees_of_a_known_gaussian_averages_to_its_dimension() {
-        use crate::estimator::{LandmarkEstimate, Snapshot, Timing};
+        use crate::estimator::{LandmarkEstimate, Snapshot};
         use nalgebra::{Matrix2, Matrix3, Vector3};
         use rand::SeedableRng;
         use rand_distr::{Distribution, StandardNormal};
@@ -282,29 +282,16 @@ mod tests {
             let e3 = l3 * Vector3::new(draw(), draw(), draw());
             let e2 = l2 * Vector2::new(draw(), draw());
             let snapshot = Snapshot {
-                step: 0,
-                time: 0.0,
                 truth: Some(truth),
                 // Heading wraps across ±π here: the NEES must use the wrapped error.
                 estimate: truth.boxplus(&e3),
                 covariance: Some(cov3),
-                window_poses: Vec::new(),
                 window_landmarks: vec![LandmarkEstimate {
                     id: 4,
                     position: landmarks[&4] + e2,
                     covariance: Some(cov2),
                 }],
-                map_landmarks: None,
-                loop_closures: None,
-                tracked: Vec::new(),
-                observations: Vec::new(),
-                sensor: crate::geometry::SensorModel::Xy,
-                tracking_lost: false,
-                frontend: None,
-                backend: None,
-                events: Vec::new(),
-                timing: Timing::default(),
-                observability: None,
+                ..Snapshot::default()
             };
             let m = StepMetrics::of(&snapshot, &landmarks);
             pose_sum += m.pose_nees.unwrap();

@@ -122,9 +122,16 @@ impl States {
 
     /// The value of a state as a flat vector (pose: x, y, θ; landmark: x, y).
     pub fn value(&self, key: Key) -> DVector<f64> {
+        let mut x = DVector::zeros(key.dim());
+        self.value_into(key, &mut x);
+        x
+    }
+
+    /// [`Self::value`] into `x` (`key.dim()` long).
+    pub fn value_into(&self, key: Key, x: &mut DVector<f64>) {
         match key {
-            Key::Pose(k) => DVector::from_column_slice(self.pose(k).to_vector().as_slice()),
-            Key::Landmark(k) => DVector::from_column_slice(self.landmark(k).as_slice()),
+            Key::Pose(k) => x.copy_from(&self.pose(k).to_vector()),
+            Key::Landmark(k) => x.copy_from(&self.landmark(k)),
         }
     }
 
@@ -158,16 +165,6 @@ pub enum FactorKind {
     Prior,
 }
 
-impl FactorKind {
-    /// Every kind, in order.
-    pub const ALL: [FactorKind; 4] = [
-        FactorKind::Observation,
-        FactorKind::Odometry,
-        FactorKind::Gauge,
-        FactorKind::Prior,
-    ];
-}
-
 /// χ² by factor kind: one sum per kind, zero for a kind without factors. A fixed array, so
 /// that a solve's report holds it without an allocation.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -189,11 +186,6 @@ impl Chi2ByKind {
     /// Adds `chi2` to `kind`'s sum.
     pub fn add(&mut self, kind: FactorKind, chi2: f64) {
         self.0[kind as usize] += chi2;
-    }
-
-    /// Every kind with its χ², in the kinds' order.
-    pub fn iter(&self) -> impl Iterator<Item = (FactorKind, f64)> + '_ {
-        FactorKind::ALL.into_iter().map(|k| (k, self.get(k)))
     }
 
     /// The sum over the kinds, in their order.

@@ -62,7 +62,7 @@ pub struct SolveReport {
 /// What Levenberg–Marquardt needs of a least-squares problem: its χ², its normal equations
 /// at the current values, their damped solution, and how a step moves the values. The factor
 /// graphs of the back-ends ([`Problem`]) and the front-end's single pose implement it; both
-/// are minimised by the one loop in [`minimise`].
+/// are minimised by the one loop in [`minimise_in`].
 pub trait Objective {
     /// The unknowns' values.
     type Values: Clone;
@@ -89,14 +89,14 @@ pub trait Objective {
     fn state_norm(&self, v: &Self::Values) -> f64;
 }
 
-/// Outcome of [`minimise`]: iterations, why it stopped, χ² before.
+/// Outcome of [`minimise_in`]: iterations, why it stopped, χ² before.
 pub struct Minimised {
     pub iterations: usize,
     pub stop: Stop,
     pub chi2_before: f64,
 }
 
-/// What [`minimise`] writes on every iteration besides the values: the trial values and the
+/// What [`minimise_in`] writes on every iteration besides the values: the trial values and the
 /// step. A caller that keeps it from one solve to the next saves their allocations; the
 /// result does not depend on what it held.
 #[derive(Debug, Clone)]

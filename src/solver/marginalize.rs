@@ -90,10 +90,7 @@ impl MarginalScratch {
             .unwrap_or_else(|| DVector::zeros(n));
         match points.get(&k) {
             Some(p) => x.copy_from(p),
-            None => match k {
-                Key::Pose(p) => x.copy_from(&states.pose(p).to_vector()),
-                Key::Landmark(l) => x.copy_from(&states.landmark(l)),
-            },
+            None => states.value_into(k, &mut x),
         }
         x
     }
