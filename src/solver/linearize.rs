@@ -39,8 +39,9 @@ pub struct KeyOffsets {
 /// what the storage held.
 #[derive(Debug, Clone, Default)]
 pub struct OrderingStorage {
-    poses: Vec<usize>,
-    landmarks: Vec<usize>,
+    /// The ids the factors touch, as [`touched_ids_into`] gives them.
+    pub(crate) poses: Vec<usize>,
+    pub(crate) landmarks: Vec<usize>,
     seen: Vec<bool>,
     keys: Vec<Key>,
     rest: Vec<Key>,

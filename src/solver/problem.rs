@@ -250,7 +250,13 @@ impl<'a> Problem<'a> {
         storage: &mut CompileStorage,
     ) -> (Self, Values) {
         let ordering = Ordering::new_in(factors, fixed, &mut storage.ordering);
-        let compiled = Self::with_ordering_in(states, factors, &ordering, points, storage);
+        // The ordering has just sorted the ids these factors touch: they are the slots' keys.
+        std::mem::swap(&mut storage.tables.pose_keys, &mut storage.ordering.poses);
+        std::mem::swap(
+            &mut storage.tables.landmark_keys,
+            &mut storage.ordering.landmarks,
+        );
+        let compiled = Self::compile_in(states, factors, &ordering, points, storage, true);
         ordering.recycle(&mut storage.ordering);
         compiled
     }
@@ -262,6 +268,19 @@ impl<'a> Problem<'a> {
         ordering: &Ordering,
         points: &LinearizationPoints,
         storage: &mut CompileStorage,
+    ) -> (Self, Values) {
+        Self::compile_in(states, factors, ordering, points, storage, false)
+    }
+
+    /// [`Problem::with_ordering_in`]; with `touched`, the storage's slot keys already hold
+    /// the ids `factors` touch ([`touched_ids_into`]'s).
+    fn compile_in(
+        states: &States,
+        factors: &[&'a Factor],
+        ordering: &Ordering,
+        points: &LinearizationPoints,
+        storage: &mut CompileStorage,
+        touched: bool,
     ) -> (Self, Values) {
         // Every table is refilled (cleared first) in the storage of the last compile's.
         let Tables {
@@ -278,12 +297,14 @@ impl<'a> Problem<'a> {
         } = std::mem::take(&mut storage.tables);
         linear_slots.clear();
         // Slots: the keys the factors touch, sorted; found through [`SlotIndex`].
-        touched_ids_into(
-            factors,
-            &mut pose_keys,
-            &mut landmark_keys,
-            &mut storage.seen,
-        );
+        if !touched {
+            touched_ids_into(
+                factors,
+                &mut pose_keys,
+                &mut landmark_keys,
+                &mut storage.seen,
+            );
+        }
         let pose_index = SlotIndex::new_in(&pose_keys, std::mem::take(&mut storage.pose_table));
         let landmark_index =
             SlotIndex::new_in(&landmark_keys, std::mem::take(&mut storage.landmark_table));
