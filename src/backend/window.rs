@@ -822,21 +822,25 @@ impl Backend {
         // The free states' blocks as computed (column by column, in a fixed array each),
         // kept only if every one is finite, and then symmetrised.
         blocks.clear();
+        let mut ws = self.covariance_workspace.0.borrow_mut();
+        // The solve's symbolic analysis, which the covariance of a problem the shrink left as
+        // it was (the full batch's) reuses; another pattern replaces it, and the next solve's
+        // problem has another pattern anyway.
+        let mut solve_ws = self.solve_workspace.0.borrow_mut();
+        solve_ws.move_cache_to(&mut ws);
         let solved = match &ne {
             None => true,
-            Some(ne) => ne.covariance_blocks_each_in(
-                ranges,
-                &mut self.covariance_workspace.0.borrow_mut(),
-                |_, b| {
-                    let mut flat = [0.0; 9];
-                    flat[..b.len()]
-                        .iter_mut()
-                        .zip(b.iter())
-                        .for_each(|(f, v)| *f = *v);
-                    blocks.push(flat);
-                },
-            ),
+            Some(ne) => ne.covariance_blocks_each_in(ranges, &mut ws, |_, b| {
+                let mut flat = [0.0; 9];
+                flat[..b.len()]
+                    .iter_mut()
+                    .zip(b.iter())
+                    .for_each(|(f, v)| *f = *v);
+                blocks.push(flat);
+            }),
         };
+        ws.move_cache_to(&mut solve_ws);
+        drop((ws, solve_ws));
         if solved && blocks.iter().all(|b| b.iter().all(|v| v.is_finite())) {
             for (k, b) in free.iter().zip(blocks.iter()) {
                 let n = k.dim();

@@ -225,6 +225,12 @@ impl Workspace {
     pub fn damping(&self) -> &[f64] {
         &self.damp
     }
+
+    /// Moves the sparse pattern's symbolic analysis to `other`, which drops its own: two
+    /// workspaces that factorise systems of one pattern in turn analyse it once.
+    pub fn move_cache_to(&mut self, other: &mut Workspace) {
+        other.cache = std::mem::take(&mut self.cache);
+    }
 }
 
 impl NormalEquations {
