@@ -134,7 +134,8 @@ impl Dense {
                 )),
             },
         };
-        // The upper triangle is zero (new, or cleared after the last factorisation).
+        // Only the lower triangle: the factorisation and both triangular solves read no
+        // other (the upper holds what an earlier factorisation left there).
         d.l.copy_from_triangular_lower(faer::MatRef::from_column_major_slice(m.as_slice(), n, n));
         let factored = llt::factor::cholesky_in_place(
             d.l.as_mut(),
@@ -144,11 +145,6 @@ impl Dense {
             Default::default(),
         );
         factored.ok()?;
-        for j in 1..n {
-            for i in 0..j {
-                d.l[(i, j)] = 0.0;
-            }
-        }
         Some(d)
     }
 
@@ -184,18 +180,33 @@ impl Envelope {
     /// First non-zero column of each row of the lower triangle of `m` (the row itself when
     /// there is none). Read column by column, as `m` is stored: the first column with a
     /// non-zero in row `i` is its first non-zero.
+    #[cfg(test)]
     fn profile(m: &DMatrix<f64>, first: &mut Vec<usize>) {
+        Self::profile_below(m, first, f64::INFINITY);
+    }
+
+    /// [`Self::profile`] if the envelope's area `Σ (i − first[i] + 1)` is below `limit`
+    /// (true); false as soon as the columns read so far show that it is not (`first` is then
+    /// partial), so that a dense matrix is told after its first columns.
+    fn profile_below(m: &DMatrix<f64>, first: &mut Vec<usize>, limit: f64) -> bool {
         let n = m.nrows();
-        // `first[i] == i`: no non-zero found in row `i` yet.
+        // `first[i] == i`: no non-zero found in row `i` yet. Each row adds at least 1 to the
+        // area, and `i − j` more once its first non-zero is found in column `j`.
         first.clear();
         first.extend(0..n);
+        let mut area = n;
         for (j, col) in m.as_slice().chunks_exact(n.max(1)).enumerate() {
             for (i, (f, &v)) in first.iter_mut().zip(col).enumerate().skip(j + 1) {
                 if *f == i && v != 0.0 {
                     *f = j;
+                    area += i - j;
                 }
             }
+            if area as f64 >= limit {
+                return false;
+            }
         }
+        (area as f64) < limit
     }
 
     /// Factorises `m` (lower triangle read) within `first`, in `l` and `start` (their
@@ -287,12 +298,10 @@ impl Cholesky {
             }
             _ => (Vec::new(), Vec::new(), Vec::new(), None),
         };
-        if n > 24 {
-            Envelope::profile(m, &mut first);
-            let area: usize = first.iter().enumerate().map(|(i, f)| i - f + 1).sum();
-            if (area as f64) < ENVELOPE_SHARE * (n * (n + 1) / 2) as f64 {
-                return Envelope::factor(m, first, l, start).map(Cholesky::Envelope);
-            }
+        if n > 24
+            && Envelope::profile_below(m, &mut first, ENVELOPE_SHARE * (n * (n + 1) / 2) as f64)
+        {
+            return Envelope::factor(m, first, l, start).map(Cholesky::Envelope);
         }
         Dense::factor(m, dense, first).map(Cholesky::Dense)
     }
@@ -412,6 +421,54 @@ mod tests {
         Envelope::profile(&m, &mut first);
         assert_eq!(first, expected);
         assert_eq!(expected[17], 17);
+    }
+
+    #[test]
+    fn the_profile_stopped_early_decides_as_the_whole_one() {
+        // Banded matrices with far entries in more and more rows: areas on both sides of
+        // the limit, and at it.
+        for far in 0..12 {
+            let n = 48;
+            let mut m = banded(n);
+            for i in 0..far {
+                m[(n - 1 - 3 * i, i)] = 0.25;
+            }
+            let mut whole = Vec::new();
+            Envelope::profile(&m, &mut whole);
+            let area: usize = whole.iter().enumerate().map(|(i, f)| i - f + 1).sum();
+            for limit in [area - 1, area, area + 1] {
+                let mut first = vec![3; 5];
+                let below = Envelope::profile_below(&m, &mut first, limit as f64);
+                assert_eq!(below, area < limit, "{far} far entries, limit {limit}");
+                if below {
+                    assert_eq!(first, whole);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_dense_factor_in_kept_storage_solves_as_a_new_one_bit_for_bit() {
+        // Dense (no envelope), and junk in the upper triangles: only the lower are read.
+        let dense = |s: f64| {
+            DMatrix::from_fn(40, 40, |i, j| {
+                if i == j {
+                    20.0 + s
+                } else if j > i {
+                    f64::NAN
+                } else {
+                    (s + (i * 3 + j) as f64 * 0.17).sin()
+                }
+            })
+        };
+        let b = DMatrix::from_fn(40, 2, |i, j| ((i + 5 * j) as f64 * 0.4).cos());
+        let kept = Cholesky::dense(&dense(1.0)).unwrap();
+        assert!(matches!(kept, Cholesky::Dense(_)));
+        let again = Cholesky::dense_reusing(&dense(2.0), Some(kept)).unwrap();
+        let new = Cholesky::dense(&dense(2.0)).unwrap();
+        let (x, y) = (again.solve(&b), new.solve(&b));
+        assert!(x.iter().all(|v| v.is_finite()));
+        assert_eq!(x, y);
     }
 
     #[test]
