@@ -178,6 +178,9 @@ pub struct NormalEquations {
     pose_dim: usize,
     storage: Storage,
     gradient: DVector<f64>,
+    /// Every value is zero (new, or cleared, and nothing added since): then a clear has
+    /// nothing to do. Each method that adds to `H` or `g` resets it.
+    zeroed: bool,
 }
 
 /// `(H + μI)` factorised: the reduced pose system and the inverted landmark blocks, or the
@@ -255,11 +258,15 @@ impl NormalEquations {
             pose_dim,
             storage,
             gradient: DVector::zeros(dim),
+            zeroed: true,
         }
     }
 
     /// Zeroes `H` and `g`, keeping the storage for the next linearisation.
     pub fn clear(&mut self) {
+        if std::mem::replace(&mut self.zeroed, true) {
+            return;
+        }
         self.gradient.as_mut_slice().fill(0.0);
         match &mut self.storage {
             Storage::Schur {
@@ -297,6 +304,7 @@ impl NormalEquations {
     }
 
     pub fn add_gradient(&mut self, offset: usize, g: &[f64]) {
+        self.zeroed = false;
         for (i, v) in g.iter().enumerate() {
             self.gradient[offset + i] += v;
         }
@@ -311,6 +319,7 @@ impl NormalEquations {
     /// Adds `block` (rows at offset `row`, columns at offset `col`) and its transpose at the
     /// mirrored place; a diagonal block (`row == col`) is added once.
     pub fn add_hessian_block(&mut self, row: usize, col: usize, block: &DMatrix<f64>) {
+        self.zeroed = false;
         let pd = self.pose_dim;
         match &mut self.storage {
             Storage::General(g) => {
@@ -361,6 +370,7 @@ impl NormalEquations {
         h: &DMatrix<f64>,
         g: &DVector<f64>,
     ) {
+        self.zeroed = false;
         let pd = self.pose_dim;
         for &(o, p, n) in at {
             self.add_gradient(o, &g.as_slice()[p..p + n]);
@@ -450,6 +460,7 @@ impl NormalEquations {
         jl: &Matrix2<f64>,
         r: &Vector2<f64>,
     ) {
+        self.zeroed = false;
         let pd = self.pose_dim;
         if let Storage::Schur {
             poses,
@@ -527,6 +538,7 @@ impl NormalEquations {
         jb: &Matrix3<f64>,
         r: &Vector3<f64>,
     ) {
+        self.zeroed = false;
         let blocks = [a.map(|o| (o, ja)), b.map(|o| (o, jb))];
         for (x, &(oa, ja)) in blocks.iter().flatten().enumerate() {
             let g = ja.transpose() * r;
@@ -1103,6 +1115,50 @@ mod tests {
         }
         assert_relative_eq!(*ne.gradient(), grad, epsilon = 1e-12);
         (ne, dense)
+    }
+
+    #[test]
+    fn a_clear_after_each_kind_of_addition_leaves_zeros() {
+        // A new system is zero and its first clear does nothing; after any addition a clear
+        // zeroes again. Each adder on its own, on both storages.
+        for structured in [true, false] {
+            let (pd, dim) = (6, 10);
+            let adders: [&dyn Fn(&mut NormalEquations); 6] = [
+                &|ne| ne.add_gradient(pd, &[1.0, 2.0]),
+                &|ne| ne.add_hessian_block(0, 3, &DMatrix::from_element(3, 3, 1.0)),
+                &|ne| {
+                    let h = DMatrix::from_element(3, 3, 1.0);
+                    ne.add_information(&[(3, 0, 3)], &h, &DVector::from_element(3, 1.0))
+                },
+                &|ne| {
+                    let (jp, jl) = (nalgebra::Matrix2x3::repeat(1.0), Matrix2::identity());
+                    ne.add_observation_at(Some(3), Some(pd), None, &jp, &jl, &Vector2::repeat(1.0))
+                },
+                &|ne| {
+                    let j = Matrix3::identity();
+                    ne.add_pose_pair(Some(0), Some(3), &j, &j, &Vector3::repeat(1.0))
+                },
+                &|ne| {
+                    ne.add_observation(
+                        Some(0),
+                        Some(pd + 2),
+                        &nalgebra::Matrix2x3::repeat(1.0),
+                        &Matrix2::identity(),
+                        &Vector2::repeat(1.0),
+                    )
+                },
+            ];
+            for (k, add) in adders.iter().enumerate() {
+                let mut ne = NormalEquations::new(dim, pd, structured);
+                ne.clear();
+                add(&mut ne);
+                let before = ne.to_dense().abs().sum() + ne.gradient().abs().sum();
+                assert!(before > 0.0, "adder {k} added nothing");
+                ne.clear();
+                assert_eq!(ne.to_dense(), DMatrix::zeros(dim, dim), "adder {k}");
+                assert_eq!(*ne.gradient(), DVector::zeros(dim), "adder {k}");
+            }
+        }
     }
 
     #[test]
