@@ -233,12 +233,13 @@ impl Envelope {
             for j in fi..i {
                 let fj = first[j].max(fi);
                 let row_j = &done[start[j]..start[j + 1]];
-                let lj = |k: usize| row_j[k - first[j]];
+                // Columns `fj..j` of rows `i` and `j`, in order.
+                let (a, b) = (&row_i[fj - fi..j - fi], &row_j[fj - first[j]..j - first[j]]);
                 let mut sum = m[(i, j)];
-                for k in fj..j {
-                    sum -= row_i[k - fi] * lj(k);
+                for (x, y) in a.iter().zip(b) {
+                    sum -= x * y;
                 }
-                row_i[j - fi] = sum / lj(j);
+                row_i[j - fi] = sum / row_j[j - first[j]];
             }
             let mut d = m[(i, i)];
             for &x in &row_i[..i - fi] {
@@ -262,18 +263,20 @@ impl Envelope {
         let n = self.first.len();
         for i in 0..n {
             let (row, fi) = (self.row(i), self.first[i]);
+            let (below, at) = row.split_at(i - fi);
             let mut sum = b[i];
-            for k in fi..i {
-                sum -= row[k - fi] * b[k];
+            for (l, x) in below.iter().zip(&b[fi..i]) {
+                sum -= l * x;
             }
-            b[i] = sum / row[i - fi];
+            b[i] = sum / at[0];
         }
         for i in (0..n).rev() {
             let (row, fi) = (self.row(i), self.first[i]);
-            b[i] /= row[i - fi];
+            let (below, at) = row.split_at(i - fi);
+            b[i] /= at[0];
             let xi = b[i];
-            for k in fi..i {
-                b[k] -= row[k - fi] * xi;
+            for (x, l) in b[fi..i].iter_mut().zip(below) {
+                *x -= l * xi;
             }
         }
     }
