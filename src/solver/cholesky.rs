@@ -177,17 +177,18 @@ pub(super) struct Envelope {
 }
 
 impl Envelope {
-    /// First non-zero column of each row of the lower triangle of `m` (the row itself when
-    /// there is none). Read column by column, as `m` is stored: the first column with a
-    /// non-zero in row `i` is its first non-zero.
+    /// The whole profile, whatever its area.
     #[cfg(test)]
     fn profile(m: &DMatrix<f64>, first: &mut Vec<usize>) {
         Self::profile_below(m, first, f64::INFINITY);
     }
 
-    /// [`Self::profile`] if the envelope's area `Σ (i − first[i] + 1)` is below `limit`
-    /// (true); false as soon as the columns read so far show that it is not (`first` is then
-    /// partial), so that a dense matrix is told after its first columns.
+    /// First non-zero column of each row of the lower triangle of `m` (the row itself when
+    /// there is none), if the envelope's area `Σ (i − first[i] + 1)` is below `limit` (true).
+    /// Read column by column, as `m` is stored: the first column with a non-zero in row `i`
+    /// is its first non-zero. False as soon as the columns read so far show that the area is
+    /// not below `limit` (`first` is then partial), so that a dense matrix is told after its
+    /// first columns.
     fn profile_below(m: &DMatrix<f64>, first: &mut Vec<usize>, limit: f64) -> bool {
         let n = m.nrows();
         // `first[i] == i`: no non-zero found in row `i` yet. Each row adds at least 1 to the
