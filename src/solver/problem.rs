@@ -463,16 +463,9 @@ impl<'a> Problem<'a> {
         storage.values = Some(values);
     }
 
-    /// `v` with `n` entries (their values to be overwritten).
-    /// Gives `v` the length `n`, in its storage when that is large enough (every caller
-    /// overwrites it).
-    fn resize(v: &mut DVector<f64>, n: usize) {
-        reshape_vector(v, n);
-    }
-
     /// `x ⊟ x_lin` of a linear prior at `v`, into `d`.
     fn linear_delta(f: &LinearPrior, slots: &[Slot], v: &Values, d: &mut DVector<f64>) {
-        Self::resize(d, f.dim());
+        reshape_vector(d, f.dim());
         let mut o = 0;
         for (slot, x0) in slots.iter().zip(&f.x_lin) {
             match *slot {
@@ -523,7 +516,7 @@ impl<'a> Problem<'a> {
                 } = &mut *scratch;
                 Self::linear_delta(f, slots, v, delta);
                 // r₀ + J δ, summed as r₀ᵢ + (J δ)ᵢ.
-                Self::resize(residual, f.r0.len());
+                reshape_vector(residual, f.r0.len());
                 f.jacobian.mul_to(delta, residual);
                 *residual += &f.r0;
                 residual.norm_squared()
@@ -620,7 +613,7 @@ impl<'a> Problem<'a> {
                     Self::linear_delta(f, slots, v, delta);
                     if let Some((h, g0)) = &f.information {
                         // A prior that keeps its information: H as it is, g = H δ + Jᵀr₀.
-                        Self::resize(gradient, h.nrows());
+                        reshape_vector(gradient, h.nrows());
                         h.mul_to(delta, gradient);
                         *gradient += g0;
                         let g = &*gradient;
