@@ -114,3 +114,32 @@ fn a_front_end_step_allocates_only_when_the_map_or_the_trajectory_grows() {
         quiet + growing
     );
 }
+
+#[test]
+fn a_window_step_allocates_only_for_what_the_step_adds() {
+    // The reference window into one kept snapshot, once full: the solve, the shrink and the
+    // covariance refill the last step's storage (normal equations, compiled problems, factor
+    // lists, the shrink's lists). What is left is what the step adds or hands out: the new
+    // pose's and landmarks' entries in the ordered maps, the prior's new point, the removal
+    // event's list, the marginalisation's two matrix products (their packing buffers) and a
+    // new landmark's entry in the front-end's. 7.2 per step when this was written; 31.4 before.
+    let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
+    e.config.motion.steps = 100;
+    let (source, _) = swslam::load_source(&mut e, true).unwrap();
+    let v = e.variant("window_prior").unwrap();
+    let mut estimator = swslam::Estimator::new(&e.config, &v);
+    let mut snapshot = swslam::Snapshot::default();
+    let mut total = 0;
+    for (k, step) in source.steps.iter().enumerate() {
+        let ((), a) =
+            allocations_of(|| estimator.step_into(step, swslam::Detail::Latest, &mut snapshot));
+        if k >= 50 {
+            total += a;
+        }
+    }
+    let per_step = total as f64 / 50.0;
+    assert!(
+        per_step <= 8.0,
+        "{per_step} allocations per full-window step (7.2 expected)"
+    );
+}

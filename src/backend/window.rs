@@ -21,12 +21,12 @@ use super::map_prior::MapPrior;
 use super::observability::{observability, Observability};
 use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
-use crate::solver::CompileStorage;
 use crate::solver::{
     diagonal_sqrt_info3, levenberg_marquardt_fej_in, marginalize_fej, marginalize_fej_in,
     normal_equations_fej_in, Factor, Kernels, Key, LinearizationPoints, ObservationFactor,
     OdometryFactor, Ordering, PosePriorFactor, SolveReport, States, Workspace,
 };
+use crate::solver::{recycled, CompileStorage};
 use crate::step::Observation;
 use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
 use std::borrow::Cow;
@@ -231,6 +231,19 @@ pub struct Backend {
     marginal_compile: Kept<CompileStorage>,
     covariance_compile: Kept<CompileStorage>,
     covariance_lists: Kept<CovarianceLists>,
+    /// The storage of the factor lists the solve, the marginalisations and the covariance
+    /// borrow (empty between them).
+    factor_list: Kept<Vec<&'static Factor>>,
+    shrink_lists: Kept<ShrinkLists>,
+}
+
+/// A shrink's lists, kept from step to step: the landmarks the oldest pose anchors, the
+/// keys that leave, and the anchored landmarks' other observers.
+#[derive(Default)]
+struct ShrinkLists {
+    anchored: Vec<usize>,
+    removed: Vec<Key>,
+    observer: Vec<(usize, usize)>,
 }
 
 /// Solver storage kept across steps ([`Workspace`], [`CompileStorage`]). It is storage
@@ -287,6 +300,8 @@ impl Backend {
             marginal_compile: Kept::default(),
             covariance_compile: Kept::default(),
             covariance_lists: Kept::default(),
+            factor_list: Kept::default(),
+            shrink_lists: Kept::default(),
         }
     }
 
@@ -329,11 +344,19 @@ impl Backend {
     }
 
     fn factors(&self) -> Vec<&Factor> {
-        self.observations
-            .iter()
-            .chain(self.gauge.iter())
-            .chain(self.prior.iter())
-            .collect()
+        self.factors_in(Vec::new())
+    }
+
+    /// [`Self::factors`] in the storage of `list` (whose elements are dropped).
+    fn factors_in<'s>(&'s self, list: Vec<&'static Factor>) -> Vec<&'s Factor> {
+        let mut list: Vec<&Factor> = recycled(list);
+        list.extend(
+            self.observations
+                .iter()
+                .chain(self.gauge.iter())
+                .chain(self.prior.iter()),
+        );
+        list
     }
 
     /// Adds pose `step` with its initial estimate and all its observations. Landmark IDs
@@ -450,12 +473,13 @@ impl Backend {
         self.refresh_map_marginal();
         let points = fej_points(self.settings.horizon, &self.prior_points, &self.map_prior);
         // The factors borrowed field by field, so that the states can be borrowed mutably.
-        let refs: Vec<&Factor> = self
-            .observations
-            .iter()
-            .chain(self.gauge.iter())
-            .chain(self.prior.iter())
-            .collect();
+        let mut refs: Vec<&Factor> = recycled(self.factor_list.0.take());
+        refs.extend(
+            self.observations
+                .iter()
+                .chain(self.gauge.iter())
+                .chain(self.prior.iter()),
+        );
         let report = levenberg_marquardt_fej_in(
             &mut self.states,
             &refs,
@@ -465,6 +489,7 @@ impl Backend {
             &mut self.solve_workspace.0.borrow_mut(),
             &mut self.solve_compile.0.borrow_mut(),
         );
+        *self.factor_list.0.borrow_mut() = recycled(refs);
         if let (Horizon::MapWindow { .. }, Some(Factor::Linear(p))) =
             (self.settings.horizon, &self.prior)
         {
@@ -495,37 +520,51 @@ impl Backend {
             return None;
         }
         let (&oldest, &oldest_pose) = self.states.poses.iter().next()?;
-        let mut anchored: Vec<usize> = self
-            .info
-            .iter()
-            .filter(|(s, i)| i.anchor == oldest && self.states.landmarks.contains_key(s))
-            .map(|(&s, _)| s)
-            .collect();
+        let mut lists = std::mem::take(&mut *self.shrink_lists.0.borrow_mut());
+        let ShrinkLists {
+            anchored,
+            removed,
+            observer,
+        } = &mut lists;
+        anchored.clear();
+        anchored.extend(
+            self.info
+                .iter()
+                .filter(|(s, i)| i.anchor == oldest && self.states.landmarks.contains_key(s))
+                .map(|(&s, _)| s),
+        );
         if retire == Retire::Unobserved {
-            // Oldest remaining observer of each anchored landmark.
-            let mut observer: BTreeMap<usize, usize> = BTreeMap::new();
-            for f in &self.observations {
-                if let Factor::Observation(o) = f {
-                    if o.pose != oldest {
-                        let e = observer.entry(o.landmark).or_insert(o.pose);
-                        *e = (*e).min(o.pose);
-                    }
+            // Oldest remaining observer of each anchored landmark (`anchored` is sorted):
+            // the first of its (landmark, pose) pairs once they are sorted.
+            observer.clear();
+            observer.extend(self.observations.iter().filter_map(|f| match f {
+                Factor::Observation(o)
+                    if o.pose != oldest && anchored.binary_search(&o.landmark).is_ok() =>
+                {
+                    Some((o.landmark, o.pose))
                 }
-            }
-            anchored.retain(|s| match observer.get(s) {
-                Some(&pose) => {
-                    if let Some(i) = self.info.get_mut(s) {
-                        i.anchor = pose;
+                _ => None,
+            }));
+            observer.sort_unstable();
+            observer.dedup_by_key(|&mut (landmark, _)| landmark);
+            anchored.retain(|s| {
+                match observer.binary_search_by_key(s, |&(landmark, _)| landmark) {
+                    Ok(at) => {
+                        if let Some(i) = self.info.get_mut(s) {
+                            i.anchor = observer[at].1;
+                        }
+                        false
                     }
-                    false
+                    Err(_) => true,
                 }
-                None => true,
             });
         }
-        let mut remove: BTreeSet<Key> = anchored.iter().map(|&s| Key::Landmark(s)).collect();
-        remove.insert(Key::Pose(oldest));
-        // Searched once per factor: a slice, not the set's tree.
-        let removed: Vec<Key> = remove.iter().copied().collect();
+        // What leaves, sorted (a pose's key before a landmark's) and searched once per
+        // factor.
+        removed.clear();
+        removed.push(Key::Pose(oldest));
+        removed.extend(anchored.iter().map(|&s| Key::Landmark(s)));
+        let removed = &*removed;
         let touches = |f: &Factor| removed.iter().any(|&k| f.touches(k));
 
         let mut prior_dim = 0;
@@ -533,7 +572,8 @@ impl Backend {
             // The real prior, and for the observability diagnostic the same marginalisation
             // without the gauge: one expression, so that both are made the same way.
             let marginalise = |with_gauge: bool| {
-                let mut touching: Vec<&Factor> = Vec::with_capacity(self.observations.len() + 2);
+                let mut touching: Vec<&Factor> = recycled(self.factor_list.0.take());
+                touching.reserve(self.observations.len() + 2);
                 touching.extend(self.observations.iter().filter(|f| touches(f)));
                 if with_gauge {
                     touching.extend(self.gauge.iter().filter(|f| touches(f)));
@@ -541,14 +581,15 @@ impl Backend {
                 } else {
                     touching.extend(self.gauge_free_prior.iter());
                 }
-                marginalize_fej_in(
+                let prior = marginalize_fej_in(
                     &self.states,
                     &touching,
-                    &remove,
+                    removed,
                     &self.fej_points(),
                     &mut self.marginal_compile.0.borrow_mut(),
-                )
-                .map(Factor::Linear)
+                );
+                *self.factor_list.0.borrow_mut() = recycled(touching);
+                prior.map(Factor::Linear)
             };
             let gauge_free = self
                 .settings
@@ -593,13 +634,14 @@ impl Backend {
         self.states.poses.remove(&oldest);
         self.retired.push((oldest, oldest_pose));
         let mut ids = Vec::with_capacity(anchored.len());
-        for s in anchored {
-            self.states.landmarks.remove(&s);
-            if let Some(info) = self.info.remove(&s) {
+        for s in anchored.iter() {
+            self.states.landmarks.remove(s);
+            if let Some(info) = self.info.remove(s) {
                 self.active.remove(&info.id);
                 ids.push(info.id);
             }
         }
+        *self.shrink_lists.0.borrow_mut() = lists;
         if !prior {
             self.fixed.clear();
             if let Some(&first) = self.states.poses.keys().next() {
@@ -765,7 +807,7 @@ impl Backend {
             blocks,
         } = &mut *lists;
         wanted.clear();
-        let factors = self.factors();
+        let factors = self.factors_in(self.factor_list.0.take());
         let ordering = Ordering::new_in(
             &factors,
             &self.fixed,
@@ -892,7 +934,12 @@ impl Backend {
                 }
             }
         }
-        ordering.recycle(self.covariance_compile.0.borrow_mut().ordering());
+        let mut compile = self.covariance_compile.0.borrow_mut();
+        ordering.recycle(compile.ordering());
+        if let Some(ne) = ne {
+            compile.keep_normal_equations(ne);
+        }
+        *self.factor_list.0.borrow_mut() = recycled(factors);
     }
 }
 
@@ -971,9 +1018,14 @@ mod tests {
         // A clone starts with empty storage; the original keeps what its earlier steps
         // filled (workspaces, compiled problems, normal equations, the replaced priors).
         // Both go on alike, bit for bit, through the window's shrinks, with first-estimate
-        // Jacobians (the prior's points from the last prior) and without (from the states).
-        for fej in [true, false] {
-            let mut kept = backend(4, true, Retire::Anchored);
+        // Jacobians (the prior's points from the last prior) and without (from the states),
+        // and without a prior, retiring landmarks no remaining pose observes.
+        for (fej, prior, retire) in [
+            (true, true, Retire::Anchored),
+            (false, true, Retire::Anchored),
+            (false, false, Retire::Unobserved),
+        ] {
+            let mut kept = backend(4, prior, retire);
             if let Horizon::Window { fej: f, .. } = &mut kept.settings.horizon {
                 *f = fej;
             }

@@ -311,7 +311,7 @@ pub fn normal_equations_fej_in(
     storage: &mut CompileStorage,
 ) -> NormalEquations {
     let (problem, values) = Problem::with_ordering_in(states, factors, ordering, points, storage);
-    let mut ne = problem.new_normal_equations();
+    let mut ne = problem.new_normal_equations_in(storage.take_normal_equations());
     problem.normal_equations(&values, &mut ne);
     problem.recycle(values, storage);
     ne

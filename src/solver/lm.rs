@@ -320,10 +320,11 @@ pub fn levenberg_marquardt_fej_in(
     let (problem, mut values) = Problem::new_in(states, factors, fixed, points, compile);
     let mut objective = FactorObjective {
         problem: &problem,
-        ne: problem.new_normal_equations(),
+        ne: problem.new_normal_equations_in(compile.take_normal_equations()),
         ws,
     };
     let m = minimise_in(&mut objective, &mut values, cfg, compile.lm_scratch());
+    compile.keep_normal_equations(objective.ne);
     problem.write_back(&values, states);
     let by_kind = problem.chi2_by_kind(&values);
     problem.recycle(values, compile);

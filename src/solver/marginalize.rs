@@ -160,23 +160,29 @@ pub fn marginalize_fej(
     remove: &BTreeSet<Key>,
     points: &LinearizationPoints,
 ) -> Option<LinearPrior> {
+    let remove: Vec<Key> = remove.iter().copied().collect();
     marginalize_fej_in(
         states,
         factors,
-        remove,
+        &remove,
         points,
         &mut CompileStorage::default(),
     )
 }
 
-/// [`marginalize_fej`] with its problem compiled in `storage` (see [`CompileStorage`]).
+/// [`marginalize_fej`] with `remove` a sorted list of distinct keys and its problem
+/// compiled in `storage` (see [`CompileStorage`]).
 pub fn marginalize_fej_in(
     states: &States,
     factors: &[&Factor],
-    remove: &BTreeSet<Key>,
+    remove: &[Key],
     points: &LinearizationPoints,
     storage: &mut CompileStorage,
 ) -> Option<LinearPrior> {
+    debug_assert!(
+        remove.windows(2).all(|w| w[0] < w[1]),
+        "sorted and distinct"
+    );
     // The kept keys, sorted and distinct.
     let mut keep = std::mem::take(&mut storage.marginal().keys);
     keep.clear();
@@ -184,7 +190,7 @@ pub fn marginalize_fej_in(
         factors
             .iter()
             .flat_map(|f| f.key_iter())
-            .filter(|k| !remove.contains(k)),
+            .filter(|k| remove.binary_search(k).is_err()),
     );
     keep.sort_unstable();
     keep.dedup();
@@ -269,7 +275,13 @@ pub fn marginalize_fej_in(
     g0.copy_from(&m.gp);
     g0 -= &m.hd;
     prior.information = Some((hp, g0));
+    storage.keep_normal_equations(ne);
     Some(prior)
+}
+
+/// The diagonal of a square `m`, in order (read in place: `DMatrix::diagonal` copies it).
+fn diagonal(m: &DMatrix<f64>) -> impl Iterator<Item = f64> + '_ {
+    (0..m.nrows()).map(|i| m[(i, i)])
 }
 
 /// The Cholesky factorisation of a symmetric `h` when every squared pivot is above
@@ -277,12 +289,9 @@ pub fn marginalize_fej_in(
 /// smallest eigenvalue, so such an `h` is of full rank in every direction an
 /// eigendecomposition would keep. `None` otherwise.
 fn positive_definite_cholesky(h: DMatrix<f64>) -> Option<nalgebra::Cholesky<f64, nalgebra::Dyn>> {
-    let max_diagonal = h.diagonal().iter().cloned().fold(0.0, f64::max);
+    let max_diagonal = diagonal(&h).fold(0.0, f64::max);
     let chol = nalgebra::Cholesky::new(h)?;
-    let smallest_pivot = chol
-        .l_dirty()
-        .diagonal()
-        .iter()
+    let smallest_pivot = diagonal(chol.l_dirty())
         .map(|d| d * d)
         .fold(f64::INFINITY, f64::min);
     (smallest_pivot > CHOLESKY_RELATIVE_PIVOT * max_diagonal).then_some(chol)
@@ -321,7 +330,7 @@ fn square_root_in(
     mut r0: DVector<f64>,
 ) -> Option<(DMatrix<f64>, DVector<f64>)> {
     let n = hp.nrows();
-    let max_diagonal = hp.diagonal().iter().cloned().fold(0.0, f64::max);
+    let max_diagonal = diagonal(hp).fold(0.0, f64::max);
     if !(max_diagonal > 0.0 && max_diagonal.is_finite()) {
         return None;
     }

@@ -30,4 +30,4 @@ pub use lm::{
 };
 pub use marginalize::{marginalize_fej, marginalize_fej_in};
 pub use normal_equations::{NormalEquations, Workspace, DAMPING_FLOOR};
-pub use problem::CompileStorage;
+pub use problem::{recycled, CompileStorage};

@@ -262,6 +262,66 @@ impl NormalEquations {
         }
     }
 
+    /// [`Self::new`] in the storage of `old` (normal equations no longer needed): what it
+    /// holds is zeroed or replaced, so the result is the same as a new one's.
+    pub fn new_in(dim: usize, pose_dim: usize, structured: bool, old: Self) -> Self {
+        debug_assert!(!structured || (dim - pose_dim).is_multiple_of(2));
+        let Self {
+            storage,
+            mut gradient,
+            ..
+        } = old;
+        let schur = structured && pose_dim <= DENSE_MAX_DIM;
+        let storage = match storage {
+            Storage::Schur {
+                mut poses,
+                mut landmarks,
+                mut laid,
+            } if schur => {
+                reshape(&mut poses, pose_dim, pose_dim);
+                poses.as_mut_slice().fill(0.0);
+                landmarks.truncate((dim - pose_dim) / 2);
+                for l in &mut landmarks {
+                    l.hll = Matrix2::zeros();
+                    l.g = Vector2::zeros();
+                    l.cross = match std::mem::replace(
+                        &mut l.cross,
+                        CrossBlocks::Laid { start: 0, len: 0 },
+                    ) {
+                        CrossBlocks::Kept(mut own) | CrossBlocks::Dynamic(mut own) => {
+                            own.clear();
+                            CrossBlocks::Dynamic(own)
+                        }
+                        CrossBlocks::Laid { .. } => CrossBlocks::Dynamic(Vec::new()),
+                    };
+                }
+                landmarks.resize((dim - pose_dim) / 2, LandmarkBlock::default());
+                laid.clear();
+                Storage::Schur {
+                    poses,
+                    landmarks,
+                    laid,
+                }
+            }
+            Storage::General(mut g) if !schur => {
+                g.triplets.clear();
+                g.diag.clear();
+                g.diag.resize(dim, 0.0);
+                Storage::General(g)
+            }
+            _ => return Self::new(dim, pose_dim, structured),
+        };
+        reshape_vector(&mut gradient, dim);
+        gradient.as_mut_slice().fill(0.0);
+        Self {
+            dim,
+            pose_dim,
+            storage,
+            gradient,
+            zeroed: true,
+        }
+    }
+
     /// Zeroes `H` and `g`, keeping the storage for the next linearisation.
     pub fn clear(&mut self) {
         if std::mem::replace(&mut self.zeroed, true) {
@@ -1052,9 +1112,22 @@ mod tests {
     /// A random SPD system of `poses` poses and `landmarks` landmarks, each landmark seen by
     /// a few poses, plus pose–pose links; returned with its dense matrix.
     fn system(poses: usize, landmarks: usize, structured: bool) -> (NormalEquations, DMatrix<f64>) {
+        system_in(poses, landmarks, structured, None)
+    }
+
+    /// [`system`] in the storage of `old` normal equations, when given.
+    fn system_in(
+        poses: usize,
+        landmarks: usize,
+        structured: bool,
+        old: Option<NormalEquations>,
+    ) -> (NormalEquations, DMatrix<f64>) {
         let pd = 3 * poses;
         let dim = pd + 2 * landmarks;
-        let mut ne = NormalEquations::new(dim, pd, structured);
+        let mut ne = match old {
+            Some(old) => NormalEquations::new_in(dim, pd, structured, old),
+            None => NormalEquations::new(dim, pd, structured),
+        };
         let mut dense = DMatrix::zeros(dim, dim);
         let mut grad = DVector::zeros(dim);
         let mut k = 0usize;
@@ -1183,6 +1256,42 @@ mod tests {
                 assert!(ne.solve_damped_in(mu, &mut ws));
                 assert_eq!(ws.delta(), fresh.as_slice(), "mu {mu}, dim {}", ne.dim);
             }
+        }
+    }
+
+    #[test]
+    fn normal_equations_in_kept_storage_are_new_ones_bit_for_bit() {
+        // One storage through systems of both storages and of growing and shrinking sizes,
+        // as a window's compile storage keeps it from step to step: each system equals one
+        // made new, entry for entry, and solves the same, bit for bit.
+        let mut kept: Option<NormalEquations> = None;
+        for (p, l, s) in [
+            (5, 7, true),
+            (20, 40, true),
+            (6, 9, true),
+            (30, 25, false),
+            (20, 41, true),
+            (4, 3, false),
+            (4, 3, true),
+        ] {
+            let (fresh, dense) = system(p, l, s);
+            let (ne, _) = system_in(p, l, s, kept.take());
+            assert_eq!(
+                ne.to_dense(),
+                fresh.to_dense(),
+                "{p} poses, {l} landmarks, {s}"
+            );
+            assert_relative_eq!(ne.to_dense(), dense, epsilon = 1e-12);
+            assert_eq!(ne.gradient(), fresh.gradient());
+            for mu in [1e-3, 0.0] {
+                let mut cache = SymbolicCache::default();
+                assert_eq!(
+                    ne.solve_damped(mu, &mut cache),
+                    fresh.solve_damped(mu, &mut SymbolicCache::default()),
+                    "{p} poses, {l} landmarks, {s}, mu {mu}"
+                );
+            }
+            kept = Some(ne);
         }
     }
 

@@ -132,6 +132,14 @@ impl SlotIndex {
     }
 }
 
+/// An empty vector in the storage of `v`, whose elements are dropped, for elements of
+/// another type of the same size and alignment (in practice: the same type borrowing for
+/// another lifetime). The collect runs in place, so a list that borrows what one step
+/// holds is refilled in the storage of the last step's without allocating.
+pub fn recycled<T, U>(v: Vec<T>) -> Vec<U> {
+    v.into_iter().filter_map(|_| None).collect()
+}
+
 /// A factor list over contiguous states, with the normal equations' layout.
 pub struct Problem<'a> {
     /// The normal equations' layout: dimension, reduced dimension, and whether the landmarks
@@ -197,6 +205,10 @@ pub struct CompileStorage {
     ordering: OrderingStorage,
     /// A marginalisation's dense algebra, for the marginalisations compiled here.
     marginal: MarginalScratch,
+    /// The last normal equations of a problem compiled here, once their user is done.
+    normal_equations: Option<NormalEquations>,
+    /// The storage of the last compiled factor list (empty: its factors are gone).
+    compiled: Vec<Compiled<'static>>,
     /// The compile's own: the sort's and the slot indices' tables, the cross lists' starts
     /// and counts.
     seen: Vec<bool>,
@@ -207,6 +219,17 @@ pub struct CompileStorage {
 }
 
 impl CompileStorage {
+    /// The normal equations last handed back ([`Self::keep_normal_equations`]), for the next
+    /// ones to be made in their storage.
+    pub(crate) fn take_normal_equations(&mut self) -> Option<NormalEquations> {
+        self.normal_equations.take()
+    }
+
+    /// Keeps `ne`, which its user no longer needs, for the next normal equations made here.
+    pub fn keep_normal_equations(&mut self, ne: NormalEquations) {
+        self.normal_equations = Some(ne);
+    }
+
     /// The LM's storage for a solve of the problem compiled here.
     pub(crate) fn lm_scratch(&mut self) -> &mut LmScratch<Values> {
         &mut self.lm
@@ -371,7 +394,8 @@ impl<'a> Problem<'a> {
         let mut count = std::mem::take(&mut storage.count);
         count.clear();
         count.resize(landmark_keys.len(), 0);
-        let mut compiled: Vec<Compiled<'a>> = Vec::with_capacity(factors.len());
+        let mut compiled: Vec<Compiled<'a>> = recycled(std::mem::take(&mut storage.compiled));
+        compiled.reserve(factors.len());
         for f in factors {
             compiled.push(match f {
                 Factor::Observation(o) => {
@@ -460,6 +484,7 @@ impl<'a> Problem<'a> {
     pub fn recycle(self, values: Values, storage: &mut CompileStorage) {
         storage.tables = self.t;
         storage.scratch = self.scratch.into_inner();
+        storage.compiled = recycled(self.factors);
         storage.values = Some(values);
     }
 
@@ -708,7 +733,16 @@ impl<'a> Problem<'a> {
     /// Fresh normal equations with this problem's layout, the cross blocks of every
     /// eliminated landmark laid out.
     pub fn new_normal_equations(&self) -> NormalEquations {
-        let mut ne = NormalEquations::new(self.dim, self.pose_dim, self.structured);
+        self.new_normal_equations_in(None)
+    }
+
+    /// [`Self::new_normal_equations`] in the storage of `old`, when there are any (see
+    /// [`NormalEquations::new_in`]): the same system as new ones.
+    pub fn new_normal_equations_in(&self, old: Option<NormalEquations>) -> NormalEquations {
+        let mut ne = match old {
+            Some(old) => NormalEquations::new_in(self.dim, self.pose_dim, self.structured, old),
+            None => NormalEquations::new(self.dim, self.pose_dim, self.structured),
+        };
         // At most the lower triangle of each factor's blocks, for a system kept as entries.
         let entries = |n: usize| n * (n + 1) / 2;
         ne.reserve_entries(
@@ -727,5 +761,26 @@ impl<'a> Problem<'a> {
             ne.lay_out_cross(*lo, &self.t.observers[range.clone()]);
         }
         ne
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_recycled_list_keeps_its_storage() {
+        // A list of borrows refilled for another lifetime in the storage of the last one:
+        // what the window's factor lists and compiled problems rely on to allocate nothing.
+        let values = [1u64, 2, 3];
+        let mut list: Vec<&u64> = Vec::with_capacity(64);
+        list.extend(values.iter());
+        let (at, capacity) = (list.as_ptr() as usize, list.capacity());
+        let other = [4u64];
+        let mut again: Vec<&u64> = recycled(list);
+        assert!(again.is_empty());
+        assert_eq!((again.as_ptr() as usize, again.capacity()), (at, capacity));
+        again.extend(other.iter());
+        assert_eq!(again, [&4]);
     }
 }
