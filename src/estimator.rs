@@ -276,6 +276,17 @@ impl Estimator {
     /// [`Self::step_with`] into `out`, whose lists are refilled in their storage: a caller
     /// that keeps one snapshot for its run allocates none per step once they have grown.
     pub fn step_into(&mut self, step: &Step, detail: Detail, out: &mut Snapshot) {
+        // The last removal's ID list holds this step's.
+        let spare_ids = out
+            .events
+            .iter_mut()
+            .find_map(|e| match e {
+                Event::Marginalized(r) | Event::Dropped(r) => {
+                    Some(std::mem::take(&mut r.landmarks))
+                }
+                _ => None,
+            })
+            .unwrap_or_default();
         out.events.clear();
         let mut timing = Timing::default();
 
@@ -373,7 +384,7 @@ impl Estimator {
         // Every landmark's last back-end estimate, kept after it leaves the window.
         self.latest_map.extend(backend.landmark_map());
         let (latest_step, latest) = backend.latest().expect("a pose was just added");
-        let removal = backend.shrink();
+        let removal = backend.shrink_into(spare_ids);
         self.frontend.set_map(backend.landmark_map());
         out.timing.backend_ms = ms(t);
         out.observability = backend.observability();

@@ -19,6 +19,7 @@ use crate::solver::{
     minimise_in, Chi2ByKind, FactorKind, LmScratch, Objective, ObservationFactor, SolveReport,
     DAMPING_FLOOR,
 };
+use crate::sorted_map::SortedMap;
 use crate::step::Observation;
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 use std::collections::BTreeMap;
@@ -46,7 +47,7 @@ pub struct Track {
     /// The tracking solve, when one ran.
     pub report: Option<SolveReport>,
     /// Landmarks initialised at this frame.
-    pub initialised: BTreeMap<u32, Vector2<f64>>,
+    pub initialised: SortedMap<u32, Vector2<f64>>,
     /// Every observation's landmark with its map position after this frame, in observation
     /// order.
     pub observed: Vec<(u32, Vector2<f64>)>,
@@ -60,7 +61,7 @@ impl Default for Track {
             tracked: Vec::new(),
             lost: false,
             report: None,
-            initialised: BTreeMap::new(),
+            initialised: SortedMap::new(),
             observed: Vec::new(),
         }
     }

@@ -162,6 +162,7 @@ impl SensorModel {
     }
 
     /// [`Self::measure`] with the heading's sine and cosine given.
+    #[inline]
     pub fn measure_with(
         self,
         pose: &Pose2,
@@ -185,6 +186,7 @@ impl SensorModel {
     }
 
     /// [`Self::jacobians`] with the heading's sine and cosine given.
+    #[inline]
     pub fn jacobians_with(
         self,
         pose: &Pose2,

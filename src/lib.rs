@@ -103,6 +103,7 @@ mod record;
 mod runner;
 mod sim;
 mod solver;
+mod sorted_map;
 mod stats;
 mod step;
 #[cfg(feature = "record")]

@@ -116,13 +116,14 @@ fn a_front_end_step_allocates_only_when_the_map_or_the_trajectory_grows() {
 }
 
 #[test]
-fn a_window_step_allocates_only_for_what_the_step_adds() {
+fn a_window_step_allocates_only_in_the_marginalisations_products() {
     // The reference window into one kept snapshot, once full: the solve, the shrink and the
     // covariance refill the last step's storage (normal equations, compiled problems, factor
-    // lists, the shrink's lists). What is left is what the step adds or hands out: the new
-    // pose's and landmarks' entries in the ordered maps, the prior's new point, the removal
-    // event's list, the marginalisation's two matrix products (their packing buffers) and a
-    // new landmark's entry in the front-end's. 7.2 per step when this was written; 31.4 before.
+    // lists, the shrink's lists, the states and the landmarks' bookkeeping in sorted vectors,
+    // the prior's points, the removal event's list). What is left is inside the
+    // marginalisation's two matrix products, whose packing buffers `matrixmultiply` allocates
+    // on each call: 2.1 per step when this was written (31.4 before the session that kept
+    // the rest).
     let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
     e.config.motion.steps = 100;
     let (source, _) = swslam::load_source(&mut e, true).unwrap();
@@ -139,7 +140,7 @@ fn a_window_step_allocates_only_for_what_the_step_adds() {
     }
     let per_step = total as f64 / 50.0;
     assert!(
-        per_step <= 8.0,
-        "{per_step} allocations per full-window step (7.2 expected)"
+        per_step <= 2.5,
+        "{per_step} allocations per full-window step (2.1 expected)"
     );
 }

@@ -27,11 +27,12 @@ use crate::solver::{
     OdometryFactor, Ordering, PosePriorFactor, SolveReport, States, Workspace,
 };
 use crate::solver::{recycled, CompileStorage};
+use crate::sorted_map::SortedMap;
 use crate::step::Observation;
-use nalgebra::{DMatrix, Matrix2, Matrix3, Vector2, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2, Vector3};
 use std::borrow::Cow;
 use std::cell::RefCell;
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 
 /// How the back-end bounds its problem.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -199,8 +200,8 @@ struct CovarianceLists {
 pub struct Backend {
     settings: BackendSettings,
     states: States,
-    info: BTreeMap<usize, LandmarkInfo>,
-    active: BTreeMap<u32, usize>,
+    info: SortedMap<usize, LandmarkInfo>,
+    active: SortedMap<u32, usize>,
     next_landmark: usize,
     observations: Vec<Factor>,
     gauge: Option<Factor>,
@@ -211,7 +212,7 @@ pub struct Backend {
     /// over the states the window touches.
     map_prior: MapPrior,
     /// Last step each landmark state was observed.
-    last_seen: BTreeMap<usize, usize>,
+    last_seen: SortedMap<usize, usize>,
     /// With [`BackendSettings::observability`]: the prior as it would be without the gauge
     /// (in information form, for the map-keeping window too), made by the same
     /// marginalisations at the same linearisation points as the real one.
@@ -238,12 +239,14 @@ pub struct Backend {
 }
 
 /// A shrink's lists, kept from step to step: the landmarks the oldest pose anchors, the
-/// keys that leave, and the anchored landmarks' other observers.
+/// keys that leave, the anchored landmarks' other observers, and the first-estimate points
+/// of keys that left the prior, for those that join it.
 #[derive(Default)]
 struct ShrinkLists {
     anchored: Vec<usize>,
     removed: Vec<Key>,
     observer: Vec<(usize, usize)>,
+    spare: Vec<DVector<f64>>,
 }
 
 /// Solver storage kept across steps ([`Workspace`], [`CompileStorage`]). It is storage
@@ -282,8 +285,8 @@ impl Backend {
         Self {
             settings,
             states: States::default(),
-            info: BTreeMap::new(),
-            active: BTreeMap::new(),
+            info: SortedMap::new(),
+            active: SortedMap::new(),
             next_landmark: 0,
             observations: Vec::new(),
             gauge: None,
@@ -291,7 +294,7 @@ impl Backend {
             fixed: BTreeSet::new(),
             retired: Vec::new(),
             map_prior: MapPrior::default(),
-            last_seen: BTreeMap::new(),
+            last_seen: SortedMap::new(),
             gauge_free_prior: None,
             prior_points: LinearizationPoints::new(),
             solve_workspace: Kept::default(),
@@ -369,7 +372,7 @@ impl Backend {
         pose: Pose2,
         observations: &[Observation],
         odometry: Option<(Vector3<f64>, Option<Matrix3<f64>>)>,
-        new_landmarks: &BTreeMap<u32, Vector2<f64>>,
+        new_landmarks: &SortedMap<u32, Vector2<f64>>,
     ) -> Vec<LoopClosure> {
         let mut closures = Vec::new();
         if let (Some((z, sqrt)), Some(sigma), Some((prev, _))) =
@@ -501,7 +504,14 @@ impl Backend {
 
     /// If the window holds more than `W` poses, removes the oldest with the landmarks it
     /// anchors (marginalised or dropped, as configured).
+    #[cfg(test)]
     pub fn shrink(&mut self) -> Option<Removal> {
+        self.shrink_into(Vec::new())
+    }
+
+    /// [`Self::shrink`], the removal's list of landmark IDs in the storage of `ids` (a
+    /// removal's that its user is done with).
+    pub fn shrink_into(&mut self, mut ids: Vec<u32>) -> Option<Removal> {
         let (size, prior, retire) = match self.settings.horizon {
             Horizon::Full => return None,
             Horizon::MapWindow {
@@ -525,6 +535,7 @@ impl Backend {
             anchored,
             removed,
             observer,
+            spare,
         } = &mut lists;
         anchored.clear();
         anchored.extend(
@@ -615,13 +626,30 @@ impl Backend {
                     // The new prior keeps the points of the keys it shares with the old one
                     // (it was linearised there), so the map is updated, not rebuilt. Its keys
                     // are sorted.
+                    // The points of the keys that leave hold those of the keys that join.
                     debug_assert!(p.keys.is_sorted());
-                    self.prior_points
-                        .retain(|k, _| p.keys.binary_search(k).is_ok());
+                    self.prior_points.retain(|k, x| {
+                        let kept = p.keys.binary_search(k).is_ok();
+                        if !kept {
+                            spare.push(std::mem::replace(x, DVector::zeros(0)));
+                        }
+                        kept
+                    });
                     for (k, x) in p.keys.iter().zip(&p.x_lin) {
-                        let kept = self.prior_points.entry(*k).or_insert_with(|| x.clone());
+                        let kept = self.prior_points.get_or_insert_with(*k, || {
+                            match spare.iter().position(|s| s.len() == x.len()) {
+                                Some(i) => {
+                                    let mut s = spare.swap_remove(i);
+                                    s.copy_from(x);
+                                    s
+                                }
+                                None => x.clone(),
+                            }
+                        });
                         debug_assert_eq!(kept, x, "a kept key keeps its point");
                     }
+                    // At most what one step's keys need.
+                    spare.truncate(p.keys.len());
                 }
                 _ => self.prior_points.clear(),
             }
@@ -633,7 +661,8 @@ impl Backend {
         }
         self.states.poses.remove(&oldest);
         self.retired.push((oldest, oldest_pose));
-        let mut ids = Vec::with_capacity(anchored.len());
+        ids.clear();
+        ids.reserve(anchored.len());
         for s in anchored.iter() {
             self.states.landmarks.remove(s);
             if let Some(info) = self.info.remove(s) {
@@ -999,7 +1028,7 @@ mod tests {
     /// Adds pose `k` (initialised at a perturbed truth) and solves.
     fn step(b: &mut Backend, k: usize) -> SolveReport {
         let guess = truth(k).boxplus(&Vector3::new(0.05, -0.03, 0.02));
-        b.add_pose(k, guess, &observations(k), None, &BTreeMap::new());
+        b.add_pose(k, guess, &observations(k), None, &SortedMap::new());
         b.solve()
     }
 
@@ -1116,7 +1145,7 @@ mod tests {
                 z: observe(&truth(4), &landmark(id)),
             }],
             None,
-            &BTreeMap::new(),
+            &SortedMap::new(),
         );
         assert_eq!(b.active[&id], before);
     }
@@ -1241,7 +1270,7 @@ mod tests {
                     z: observe(&truth(9), &landmark(id)),
                 }],
                 None,
-                &BTreeMap::new(),
+                &SortedMap::new(),
             );
             let after = b.active[&id];
             if keeps {

@@ -5,8 +5,8 @@
 //! `χ² = Σ ‖rᵢ‖²` with no further weighting.
 
 use crate::geometry::{Heading, Pose2, SensorModel};
+use crate::sorted_map::SortedMap;
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2, Vector3};
-use std::collections::BTreeMap;
 
 /// A state variable: a pose (by step index) or a landmark (by state id).
 ///
@@ -31,12 +31,12 @@ impl Key {
 /// The values of all states of a problem.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct States {
-    pub poses: BTreeMap<usize, Pose2>,
-    pub landmarks: BTreeMap<usize, Vector2<f64>>,
+    pub poses: SortedMap<usize, Pose2>,
+    pub landmarks: SortedMap<usize, Vector2<f64>>,
 }
 
 /// Linearisation points that Jacobians must use instead of the current values.
-pub type LinearizationPoints = BTreeMap<Key, DVector<f64>>;
+pub type LinearizationPoints = SortedMap<Key, DVector<f64>>;
 
 impl States {
     /// Only the given keys' states.
