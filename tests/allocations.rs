@@ -55,6 +55,16 @@ fn window(steps: usize) -> swslam::Kernels {
     estimator.kernels().expect("a back-end variant")
 }
 
+/// `seed.toml`'s first `steps` steps and an estimator of its `variant`.
+fn reference_run(variant: &str, steps: usize) -> (swslam::Source, swslam::Estimator) {
+    let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
+    e.config.motion.steps = steps;
+    let (source, _) = swslam::load_source(&mut e, true).unwrap();
+    let v = e.variant(variant).unwrap();
+    let estimator = swslam::Estimator::new(&e.config, &v);
+    (source, estimator)
+}
+
 #[test]
 fn an_lm_iteration_of_the_window_allocates_nothing() {
     let k = window(60);
@@ -87,11 +97,7 @@ fn a_front_end_step_allocates_only_when_the_map_or_the_trajectory_grows() {
     // The front-end alone, into one kept snapshot: a step allocates only for a landmark ID
     // it has not seen (the map grows) or when the run's trajectory outgrows its storage
     // (at a power of two).
-    let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
-    e.config.motion.steps = 400;
-    let (source, _) = swslam::load_source(&mut e, true).unwrap();
-    let v = e.variant("frontend_only").unwrap();
-    let mut estimator = swslam::Estimator::new(&e.config, &v);
+    let (source, mut estimator) = reference_run("frontend_only", 400);
     let mut snapshot = swslam::Snapshot::default();
     let mut seen = std::collections::BTreeSet::new();
     let (mut quiet, mut growing) = (0, 0);
@@ -116,31 +122,29 @@ fn a_front_end_step_allocates_only_when_the_map_or_the_trajectory_grows() {
 }
 
 #[test]
-fn a_window_step_allocates_only_in_the_marginalisations_products() {
-    // The reference window into one kept snapshot, once full: the solve, the shrink and the
-    // covariance refill the last step's storage (normal equations, compiled problems, factor
-    // lists, the shrink's lists, the states and the landmarks' bookkeeping in sorted vectors,
-    // the prior's points, the removal event's list). What is left is inside the
-    // marginalisation's two matrix products, whose packing buffers `matrixmultiply` allocates
-    // on each call: 2.1 per step when this was written (31.4 before the session that kept
-    // the rest).
-    let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
-    e.config.motion.steps = 100;
-    let (source, _) = swslam::load_source(&mut e, true).unwrap();
-    let v = e.variant("window_prior").unwrap();
-    let mut estimator = swslam::Estimator::new(&e.config, &v);
+fn a_full_window_step_allocates_nothing_but_to_grow_its_storage() {
+    // The reference window into one kept snapshot, over steps 100..300 (full since step 20).
+    // The solve, the shrink and the covariance refill the last step's storage: normal
+    // equations, compiled problems, factor lists, the shrink's lists, the states and the
+    // landmarks' bookkeeping in sorted vectors, the prior's points, the removal event's list
+    // and the marginalisation's matrix products. What allocates is storage growing to a new
+    // largest size: when this was written, 5 allocations in the 200 steps, each when the
+    // prior first held that many landmarks (31.4 per step before the session that kept the
+    // rest).
+    let (source, mut estimator) = reference_run("window_prior", 300);
     let mut snapshot = swslam::Snapshot::default();
-    let mut total = 0;
+    let (mut total, mut quiet) = (0, 0);
     for (k, step) in source.steps.iter().enumerate() {
         let ((), a) =
             allocations_of(|| estimator.step_into(step, swslam::Detail::Latest, &mut snapshot));
-        if k >= 50 {
+        if k >= 100 {
             total += a;
+            quiet += usize::from(a == 0);
         }
     }
-    let per_step = total as f64 / 50.0;
     assert!(
-        per_step <= 2.5,
-        "{per_step} allocations per full-window step (2.1 expected)"
+        total <= 10 && quiet >= 190,
+        "{total} allocations over 200 full-window steps, {quiet} steps without any (5 and 195 \
+         expected)"
     );
 }

@@ -238,6 +238,10 @@ pub struct Backend {
     shrink_lists: Kept<ShrinkLists>,
 }
 
+/// At most this many first-estimate points of keys that left the prior are kept for keys
+/// that join it (a prior's keys come and go with the landmarks the window sees).
+const SPARE_POINTS: usize = 512;
+
 /// A shrink's lists, kept from step to step: the landmarks the oldest pose anchors, the
 /// keys that leave, the anchored landmarks' other observers, and the first-estimate points
 /// of keys that left the prior, for those that join it.
@@ -648,10 +652,16 @@ impl Backend {
                         });
                         debug_assert_eq!(kept, x, "a kept key keeps its point");
                     }
-                    // At most what one step's keys need.
-                    spare.truncate(p.keys.len());
+                    spare.truncate(SPARE_POINTS);
                 }
-                _ => self.prior_points.clear(),
+                _ => {
+                    // Kept for the next prior's points (a prior made again after none).
+                    self.prior_points.retain(|_, x| {
+                        spare.push(std::mem::replace(x, DVector::zeros(0)));
+                        false
+                    });
+                    spare.truncate(SPARE_POINTS);
+                }
             }
             self.gauge_free_prior = gauge_free;
         }

@@ -111,6 +111,9 @@ pub(super) struct Dense {
     scratch: MemBuffer,
     /// The storage of the matrix's envelope profile, kept for the next factorisation.
     profile: Vec<usize>,
+    /// The storage of an envelope factor's rows and row starts, kept for the next
+    /// factorisation in case it is an envelope one.
+    envelope: (Vec<f64>, Vec<usize>),
 }
 
 impl Dense {
@@ -118,14 +121,25 @@ impl Dense {
         faer::get_global_parallelism()
     }
 
-    /// Factorises `m` (lower triangle read) in `previous`'s storage when it has `m`'s size.
-    fn factor(m: &DMatrix<f64>, previous: Option<Dense>, profile: Vec<usize>) -> Option<Self> {
+    /// Factorises `m` (lower triangle read) in `previous`'s storage when it has `m`'s size;
+    /// `profile` and `envelope` are kept storage (see the fields).
+    fn factor(
+        m: &DMatrix<f64>,
+        previous: Option<Dense>,
+        profile: Vec<usize>,
+        envelope: (Vec<f64>, Vec<usize>),
+    ) -> Option<Self> {
         let n = m.nrows();
         let par = Self::parallelism();
         let mut d = match previous {
-            Some(d) if d.l.nrows() == n => Dense { profile, ..d },
+            Some(d) if d.l.nrows() == n => Dense {
+                profile,
+                envelope,
+                ..d
+            },
             _ => Dense {
                 profile,
+                envelope,
                 l: Mat::zeros(n, n),
                 scratch: MemBuffer::new(llt::factor::cholesky_in_place_scratch::<f64>(
                     n,
@@ -174,6 +188,9 @@ pub(super) struct Envelope {
     l: Vec<f64>,
     first: Vec<usize>,
     start: Vec<usize>,
+    /// The storage of a dense factor, kept for the next factorisation in case it is a
+    /// dense one.
+    dense: Option<Dense>,
 }
 
 impl Envelope {
@@ -251,7 +268,12 @@ impl Envelope {
             }
             row_i[i - fi] = d.sqrt();
         }
-        Some(Self { l, first, start })
+        Some(Self {
+            l,
+            first,
+            start,
+            dense: None,
+        })
     }
 
     /// Row `i` of the factor, columns `first[i]..=i`.
@@ -294,20 +316,26 @@ impl Cholesky {
     /// where it fits: refactorising a system of unchanged shape allocates nothing.
     pub(super) fn dense_reusing(m: &DMatrix<f64>, previous: Option<Cholesky>) -> Option<Self> {
         let n = m.nrows();
+        // The storage of both kinds of factor goes on with whichever is made, so that a
+        // system that changes between them allocates neither again.
         let (mut first, l, start, dense) = match previous {
-            Some(Cholesky::Envelope(e)) => (e.first, e.l, e.start, None),
+            Some(Cholesky::Envelope(e)) => (e.first, e.l, e.start, e.dense),
             Some(Cholesky::Dense(mut d)) => {
                 let first = std::mem::take(&mut d.profile);
-                (first, Vec::new(), Vec::new(), Some(d))
+                let (l, start) = std::mem::take(&mut d.envelope);
+                (first, l, start, Some(d))
             }
             _ => (Vec::new(), Vec::new(), Vec::new(), None),
         };
         if n > 24
             && Envelope::profile_below(m, &mut first, ENVELOPE_SHARE * (n * (n + 1) / 2) as f64)
         {
-            return Envelope::factor(m, first, l, start).map(Cholesky::Envelope);
+            return Envelope::factor(m, first, l, start).map(|mut e| {
+                e.dense = dense;
+                Cholesky::Envelope(e)
+            });
         }
-        Dense::factor(m, dense, first).map(Cholesky::Dense)
+        Dense::factor(m, dense, first, (l, start)).map(Cholesky::Dense)
     }
 
     /// Sparse factorisation from lower-triangle triplets (duplicates summed) plus `diagonal`

@@ -19,6 +19,7 @@ use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
 use super::linearize::{normal_equations_fej_in, Ordering};
 use super::normal_equations::{reshape, reshape_vector};
 use super::problem::CompileStorage;
+use super::product::product_into;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use std::collections::BTreeSet;
 
@@ -217,12 +218,10 @@ pub fn marginalize_fej_in(
     reshape(&mut m.hrm, nr, nm);
     m.hrm.copy_from(&m.h.view((nm, 0), (nr, nm)));
     pseudo_inverse_into(&m.hmm, &mut m.hmm_inv, &mut m.factor);
-    reshape(&mut m.t, nr, nm);
-    m.t.gemm(1.0, &m.hrm, &m.hmm_inv, 0.0);
+    product_into(&mut m.t, &m.hrm, &m.hmm_inv);
     reshape(&mut m.hmr, nm, nr);
     m.hrm.transpose_to(&mut m.hmr);
-    reshape(&mut m.product, nr, nr);
-    m.product.gemm(1.0, &m.t, &m.hmr, 0.0);
+    product_into(&mut m.product, &m.t, &m.hmr);
     hp -= &m.product;
     // Each pair of mirrored entries to their mean (on the diagonal an entry with itself).
     let h = hp.as_mut_slice();

@@ -17,6 +17,7 @@ mod lm;
 mod marginalize;
 mod normal_equations;
 mod problem;
+mod product;
 
 pub use factors::{
     diagonal_sqrt_info3, Chi2ByKind, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,

@@ -181,6 +181,9 @@ pub struct NormalEquations {
     /// Every value is zero (new, or cleared, and nothing added since): then a clear has
     /// nothing to do. Each method that adds to `H` or `g` resets it.
     zeroed: bool,
+    /// The other kind of storage than `storage`'s, from normal equations made earlier in
+    /// this storage ([`Self::new_in`]); no part of the system.
+    spare: Option<Storage>,
 }
 
 /// `(H + μI)` factorised: the reduced pose system and the inverted landmark blocks, or the
@@ -259,6 +262,7 @@ impl NormalEquations {
             storage,
             gradient: DVector::zeros(dim),
             zeroed: true,
+            spare: None,
         }
     }
 
@@ -269,9 +273,18 @@ impl NormalEquations {
         let Self {
             storage,
             mut gradient,
+            spare,
             ..
         } = old;
         let schur = structured && pose_dim <= DENSE_MAX_DIM;
+        let is_schur = |s: &Storage| matches!(s, Storage::Schur { .. });
+        // The storage of the kind wanted, the other kind's kept as the spare: systems that
+        // change between the two then allocate neither again.
+        let (storage, spare) = match spare {
+            _ if is_schur(&storage) == schur => (storage, spare),
+            Some(other) if is_schur(&other) == schur => (other, Some(storage)),
+            _ => (Self::new(dim, pose_dim, structured).storage, Some(storage)),
+        };
         let storage = match storage {
             Storage::Schur {
                 mut poses,
@@ -309,7 +322,7 @@ impl NormalEquations {
                 g.diag.resize(dim, 0.0);
                 Storage::General(g)
             }
-            _ => return Self::new(dim, pose_dim, structured),
+            _ => unreachable!("the storage was chosen by its kind"),
         };
         reshape_vector(&mut gradient, dim);
         gradient.as_mut_slice().fill(0.0);
@@ -319,6 +332,7 @@ impl NormalEquations {
             storage,
             gradient,
             zeroed: true,
+            spare,
         }
     }
 

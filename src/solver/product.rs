@@ -1,0 +1,175 @@
+//! A dense matrix product into kept storage that rounds as nalgebra's does.
+//!
+//! `C = A B` through nalgebra's `gemm` allocates when the matrices are large enough for
+//! nalgebra to hand them to `matrixmultiply`, which makes its packing buffers on each call.
+//! The marginalisation multiplies two such products per step. [`product_into`] computes the
+//! same numbers without allocating: every entry is the sum of the same products in the same
+//! order, each rounded as the path nalgebra takes would round it.
+//!
+//! - Small matrices (a dimension of at most five): nalgebra's own loop, column by column, each
+//!   entry starting from its first product and adding the next ones in turn.
+//! - Larger ones, on x86-64: `matrixmultiply`'s kernels, which accumulate each entry from
+//!   zero over the inner dimension in order, with a fused multiply-add where the processor
+//!   has one (its AVX-512 and AVX2 kernels) and a multiply and an add where it has not.
+//! - Anything else (another architecture, an inner dimension beyond one of `matrixmultiply`'s
+//!   blocks): nalgebra's `gemm` itself.
+//!
+//! A unit test compares the two, bit for bit, over shapes on both sides of each threshold.
+
+use nalgebra::DMatrix;
+
+/// nalgebra hands a product to `matrixmultiply` when every dimension exceeds this.
+const SMALL_DIM: usize = 5;
+
+/// `matrixmultiply`'s block of the inner dimension for `f64`: within it, an entry is
+/// accumulated in one pass.
+const INNER_BLOCK: usize = 256;
+
+/// `c = a b`, in `c`'s storage when it has the shape already, with the rounding of
+/// `c.gemm(1.0, a, b, 0.0)`.
+pub(crate) fn product_into(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>) {
+    let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
+    assert_eq!(k, b.nrows(), "a product of matching shapes");
+    super::normal_equations::reshape(c, m, n);
+    if k == 0 {
+        c.fill(0.0);
+        return;
+    }
+    if m > SMALL_DIM && n > SMALL_DIM && k > SMALL_DIM {
+        match kernel().filter(|_| k <= INNER_BLOCK) {
+            Some(Kernel::Fused) => {
+                // SAFETY: `kernel` found the fused multiply-add instructions this function
+                // is compiled with.
+                unsafe { accumulate_fused(c, a, b) }
+            }
+            Some(Kernel::Separate) => accumulate(c, a, b, true),
+            None => c.gemm(1.0, a, b, 0.0),
+        }
+    } else {
+        accumulate(c, a, b, false);
+    }
+}
+
+/// How `matrixmultiply` accumulates an entry on this processor.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+enum Kernel {
+    /// A fused multiply-add per product (its AVX-512 and FMA/AVX2 kernels).
+    Fused,
+    /// A multiply, then an add (its AVX and fallback kernels).
+    Separate,
+}
+
+#[cfg(target_arch = "x86_64")]
+fn kernel() -> Option<Kernel> {
+    if std::arch::is_x86_feature_detected!("avx512f")
+        || (std::arch::is_x86_feature_detected!("fma")
+            && std::arch::is_x86_feature_detected!("avx2"))
+    {
+        Some(Kernel::Fused)
+    } else {
+        Some(Kernel::Separate)
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn kernel() -> Option<Kernel> {
+    None
+}
+
+/// Each entry of `c = a b` as a running sum over the inner dimension, a multiply and then an
+/// add: from zero (`from_zero`, `matrixmultiply`'s way) or from the first product
+/// (nalgebra's).
+fn accumulate(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>, from_zero: bool) {
+    let (m, k) = a.shape();
+    let a = a.as_slice();
+    for (j, column) in c.as_mut_slice().chunks_exact_mut(m.max(1)).enumerate() {
+        let first = &a[..m];
+        let b0 = b[(0, j)];
+        if from_zero {
+            for (e, x) in column.iter_mut().zip(first) {
+                *e = x * b0 + 0.0;
+            }
+        } else {
+            for (e, x) in column.iter_mut().zip(first) {
+                *e = x * b0;
+            }
+        }
+        for p in 1..k {
+            let bp = b[(p, j)];
+            for (e, x) in column.iter_mut().zip(&a[p * m..(p + 1) * m]) {
+                *e += x * bp;
+            }
+        }
+    }
+}
+
+/// [`accumulate`] from zero with a fused multiply-add per product.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "fma")]
+fn accumulate_fused(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>) {
+    let (m, k) = a.shape();
+    let a = a.as_slice();
+    for (j, column) in c.as_mut_slice().chunks_exact_mut(m.max(1)).enumerate() {
+        column.fill(0.0);
+        for p in 0..k {
+            let bp = b[(p, j)];
+            for (e, x) in column.iter_mut().zip(&a[p * m..(p + 1) * m]) {
+                *e = x.mul_add(bp, *e);
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn accumulate_fused(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>) {
+    c.gemm(1.0, a, b, 0.0);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn matrix(rows: usize, cols: usize, seed: f64) -> DMatrix<f64> {
+        DMatrix::from_fn(rows, cols, |i, j| {
+            ((i * 31 + j * 17) as f64 * 0.37 + seed).sin() * 10f64.powi((i + 2 * j) as i32 % 7 - 3)
+        })
+    }
+
+    #[test]
+    fn the_product_rounds_as_nalgebras_bit_for_bit() {
+        // Shapes on both sides of nalgebra's threshold in each dimension, and larger ones
+        // than one kernel tile, into storage of another shape and of the same one.
+        let mut c = DMatrix::zeros(3, 3);
+        for &(m, k, n) in &[
+            (1, 1, 1),
+            (5, 5, 5),
+            (6, 5, 6),
+            (6, 6, 6),
+            (60, 7, 7),
+            (60, 7, 60),
+            (63, 9, 63),
+            (7, 3, 40),
+            (9, 6, 17),
+            (130, 11, 66),
+            (4, 20, 30),
+            (8, 300, 9),
+        ] {
+            for seed in [0.1, 2.3] {
+                let (a, b) = (matrix(m, k, seed), matrix(k, n, seed + 1.0));
+                let mut expected = DMatrix::zeros(m, n);
+                expected.gemm(1.0, &a, &b, 0.0);
+                product_into(&mut c, &a, &b);
+                assert_eq!(c.shape(), (m, n));
+                let same = c
+                    .iter()
+                    .zip(expected.iter())
+                    .all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(
+                    same,
+                    "{m} × {k} by {k} × {n}, seed {seed}, kernel {:?}",
+                    kernel()
+                );
+            }
+        }
+    }
+}
