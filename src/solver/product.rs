@@ -61,13 +61,15 @@ enum Kernel {
 
 #[cfg(target_arch = "x86_64")]
 fn kernel() -> Option<Kernel> {
-    if std::arch::is_x86_feature_detected!("avx512f")
-        || (std::arch::is_x86_feature_detected!("fma")
-            && std::arch::is_x86_feature_detected!("avx2"))
-    {
-        Some(Kernel::Fused)
-    } else {
-        Some(Kernel::Separate)
+    use std::arch::is_x86_feature_detected as has;
+    let fma = has!("fma");
+    match (has!("avx512f"), fma && has!("avx2")) {
+        // Its AVX-512 kernel fuses with AVX-512's own instructions; the scalar fused
+        // multiply-add this code uses needs the FMA extension (every such processor has it).
+        (true, _) if fma => Some(Kernel::Fused),
+        (true, _) => None,
+        (false, true) => Some(Kernel::Fused),
+        (false, false) => Some(Kernel::Separate),
     }
 }
 
