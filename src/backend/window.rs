@@ -270,6 +270,20 @@ impl<T> std::fmt::Debug for Kept<T> {
     }
 }
 
+/// The window's factors (observations and odometry, the gauge, the prior) in the storage of
+/// `list` (whose elements are dropped), from the backend's fields (so that its states can be
+/// borrowed mutably alongside).
+fn factor_list<'s>(
+    list: Vec<&'static Factor>,
+    observations: &'s [Factor],
+    gauge: &'s Option<Factor>,
+    prior: &'s Option<Factor>,
+) -> Vec<&'s Factor> {
+    let mut list: Vec<&Factor> = recycled(list);
+    list.extend(observations.iter().chain(gauge.iter()).chain(prior.iter()));
+    list
+}
+
 /// The linearisation points that Jacobians must use (with FEJ: the prior's), from the
 /// backend's fields (so that its states can be borrowed mutably alongside).
 fn fej_points<'s>(
@@ -356,14 +370,7 @@ impl Backend {
 
     /// [`Self::factors`] in the storage of `list` (whose elements are dropped).
     fn factors_in<'s>(&'s self, list: Vec<&'static Factor>) -> Vec<&'s Factor> {
-        let mut list: Vec<&Factor> = recycled(list);
-        list.extend(
-            self.observations
-                .iter()
-                .chain(self.gauge.iter())
-                .chain(self.prior.iter()),
-        );
-        list
+        factor_list(list, &self.observations, &self.gauge, &self.prior)
     }
 
     /// Adds pose `step` with its initial estimate and all its observations. Landmark IDs
@@ -480,12 +487,11 @@ impl Backend {
         self.refresh_map_marginal();
         let points = fej_points(self.settings.horizon, &self.prior_points, &self.map_prior);
         // The factors borrowed field by field, so that the states can be borrowed mutably.
-        let mut refs: Vec<&Factor> = recycled(self.factor_list.0.take());
-        refs.extend(
-            self.observations
-                .iter()
-                .chain(self.gauge.iter())
-                .chain(self.prior.iter()),
+        let refs = factor_list(
+            self.factor_list.0.take(),
+            &self.observations,
+            &self.gauge,
+            &self.prior,
         );
         let report = levenberg_marquardt_fej_in(
             &mut self.states,
@@ -624,45 +630,37 @@ impl Backend {
                     .marginal()
                     .recycle_prior(old);
             }
-            // Only FEJ reads them ([`fej_points`]).
-            match (&self.prior, self.settings.horizon) {
-                (Some(Factor::Linear(p)), Horizon::Window { fej: true, .. }) => {
-                    // The new prior keeps the points of the keys it shares with the old one
-                    // (it was linearised there), so the map is updated, not rebuilt. Its keys
-                    // are sorted.
-                    // The points of the keys that leave hold those of the keys that join.
-                    debug_assert!(p.keys.is_sorted());
-                    self.prior_points.retain(|k, x| {
-                        let kept = p.keys.binary_search(k).is_ok();
-                        if !kept {
-                            spare.push(std::mem::replace(x, DVector::zeros(0)));
+            // Only FEJ reads them ([`fej_points`]). The new prior keeps the points of the
+            // keys it shares with the old one (it was linearised there), so the map is
+            // updated, not rebuilt; the points of the keys that leave hold those of the keys
+            // that join (and without such a prior, those of the next one's).
+            let prior = match (&self.prior, self.settings.horizon) {
+                (Some(Factor::Linear(p)), Horizon::Window { fej: true, .. }) => Some(p),
+                _ => None,
+            };
+            let keys = prior.map_or(&[][..], |p| &p.keys);
+            debug_assert!(keys.is_sorted());
+            self.prior_points.retain(|k, x| {
+                let kept = keys.binary_search(k).is_ok();
+                if !kept {
+                    spare.push(std::mem::replace(x, DVector::zeros(0)));
+                }
+                kept
+            });
+            for (k, x) in prior.iter().flat_map(|p| p.keys.iter().zip(&p.x_lin)) {
+                let kept = self.prior_points.get_or_insert_with(*k, || {
+                    match spare.iter().position(|s| s.len() == x.len()) {
+                        Some(i) => {
+                            let mut s = spare.swap_remove(i);
+                            s.copy_from(x);
+                            s
                         }
-                        kept
-                    });
-                    for (k, x) in p.keys.iter().zip(&p.x_lin) {
-                        let kept = self.prior_points.get_or_insert_with(*k, || {
-                            match spare.iter().position(|s| s.len() == x.len()) {
-                                Some(i) => {
-                                    let mut s = spare.swap_remove(i);
-                                    s.copy_from(x);
-                                    s
-                                }
-                                None => x.clone(),
-                            }
-                        });
-                        debug_assert_eq!(kept, x, "a kept key keeps its point");
+                        None => x.clone(),
                     }
-                    spare.truncate(SPARE_POINTS);
-                }
-                _ => {
-                    // Kept for the next prior's points (a prior made again after none).
-                    self.prior_points.retain(|_, x| {
-                        spare.push(std::mem::replace(x, DVector::zeros(0)));
-                        false
-                    });
-                    spare.truncate(SPARE_POINTS);
-                }
+                });
+                debug_assert_eq!(kept, x, "a kept key keeps its point");
             }
+            spare.truncate(SPARE_POINTS);
             self.gauge_free_prior = gauge_free;
         }
         self.observations.retain(|f| !touches(f));

@@ -266,10 +266,13 @@ impl NormalEquations {
         }
     }
 
-    /// [`Self::new`] in the storage of `old` (normal equations no longer needed): what it
-    /// holds is zeroed or replaced, so the result is the same as a new one's.
-    pub fn new_in(dim: usize, pose_dim: usize, structured: bool, old: Self) -> Self {
+    /// [`Self::new`] in the storage of `old` (normal equations no longer needed), when there
+    /// are any: what it holds is zeroed or replaced, so the result is the same as a new one's.
+    pub fn new_in(dim: usize, pose_dim: usize, structured: bool, old: Option<Self>) -> Self {
         debug_assert!(!structured || (dim - pose_dim).is_multiple_of(2));
+        let Some(old) = old else {
+            return Self::new(dim, pose_dim, structured);
+        };
         let Self {
             storage,
             mut gradient,
@@ -1138,10 +1141,7 @@ mod tests {
     ) -> (NormalEquations, DMatrix<f64>) {
         let pd = 3 * poses;
         let dim = pd + 2 * landmarks;
-        let mut ne = match old {
-            Some(old) => NormalEquations::new_in(dim, pd, structured, old),
-            None => NormalEquations::new(dim, pd, structured),
-        };
+        let mut ne = NormalEquations::new_in(dim, pd, structured, old);
         let mut dense = DMatrix::zeros(dim, dim);
         let mut grad = DVector::zeros(dim);
         let mut k = 0usize;

@@ -739,10 +739,7 @@ impl<'a> Problem<'a> {
     /// [`Self::new_normal_equations`] in the storage of `old`, when there are any (see
     /// [`NormalEquations::new_in`]): the same system as new ones.
     pub fn new_normal_equations_in(&self, old: Option<NormalEquations>) -> NormalEquations {
-        let mut ne = match old {
-            Some(old) => NormalEquations::new_in(self.dim, self.pose_dim, self.structured, old),
-            None => NormalEquations::new(self.dim, self.pose_dim, self.structured),
-        };
+        let mut ne = NormalEquations::new_in(self.dim, self.pose_dim, self.structured, old);
         // At most the lower triangle of each factor's blocks, for a system kept as entries.
         let entries = |n: usize| n * (n + 1) / 2;
         ne.reserve_entries(
