@@ -31,8 +31,10 @@ fn main() {
         ("experiments/seed.toml", "frontend_only"),
         ("experiments/seed.toml", "window_prior"),
         ("experiments/seed.toml", "window_prior_it1"),
+        ("experiments/seed.toml", "window_prior_rt"),
         ("experiments/seed.toml", "window_map"),
         ("experiments/victoria_park.toml", "window_prior"),
+        ("experiments/victoria_park.toml", "window_prior_rt"),
         ("experiments/victoria_park.toml", "window_map"),
     ] {
         let mut e = swslam::Experiment::load(Path::new(file)).unwrap();

@@ -19,9 +19,10 @@ import tempfile
 HERE = os.path.dirname(os.path.abspath(__file__))
 SEED = "experiments/seed.toml"
 VP = "experiments/victoria_park.toml"
-# One back-end LM iteration per step: seed.toml defines it, Victoria Park gets it here.
+# One back-end LM iteration per step, and the same undamped with its covariances from that
+# iteration (the real-time setting): both experiment files define them.
 BUDGET = "window_prior_it1"
-BUDGET_DEF = ["--set", 'variants.define.window_prior_it1={ mode = "window_prior", max_iterations = 1 }']
+REALTIME = "window_prior_rt"
 
 
 def run(cmd):
@@ -83,13 +84,15 @@ def main():
             print(f"repeat {r + 1}/{args.repeats}", file=sys.stderr)
             add("seed window", "swslam", swslam_steps(exe, SEED, "window_prior", tmp))
             add("seed window", BUDGET, swslam_steps(exe, SEED, BUDGET, tmp))
+            add("seed window", REALTIME, swslam_steps(exe, SEED, REALTIME, tmp))
             add("seed front-end", "swslam", swslam_steps(exe, SEED, "frontend_only", tmp))
             g = gtsam(graphs["seed"], "ifls,bfls")
             for side in ("ifls", "bfls"):
                 add("seed window", side, g[side]["step_seconds"])
                 used[("seed window", side)] = g[side]["factorization"]
             add("vp window", "swslam", swslam_steps(exe, VP, "window_prior", tmp))
-            add("vp window", BUDGET, swslam_steps(exe, VP, BUDGET, tmp, BUDGET_DEF))
+            add("vp window", BUDGET, swslam_steps(exe, VP, BUDGET, tmp))
+            add("vp window", REALTIME, swslam_steps(exe, VP, REALTIME, tmp))
             add("vp map window", "swslam", swslam_steps(exe, VP, "window_map", tmp))
             g = gtsam(graphs["vp"], "ifls,bfls,lm")
             for side in ("ifls", "bfls"):
@@ -118,9 +121,11 @@ def main():
     rows = [
         ("seed.toml, window W = 20", "seed window", "swslam", "window_prior", "IncrementalFixedLagSmoother(20)", "ifls"),
         ("seed.toml, window W = 20", "seed window", BUDGET, BUDGET, "IncrementalFixedLagSmoother(20)", "ifls"),
+        ("seed.toml, window W = 20", "seed window", REALTIME, REALTIME, "IncrementalFixedLagSmoother(20)", "ifls"),
         ("seed.toml, window W = 20", "seed window", "swslam", "window_prior", "BatchFixedLagSmoother(20)", "bfls"),
         ("Victoria Park, window W = 20", "vp window", "swslam", "window_prior", "IncrementalFixedLagSmoother(20)", "ifls"),
         ("Victoria Park, window W = 20", "vp window", BUDGET, BUDGET, "IncrementalFixedLagSmoother(20)", "ifls"),
+        ("Victoria Park, window W = 20", "vp window", REALTIME, REALTIME, "IncrementalFixedLagSmoother(20)", "ifls"),
         ("Victoria Park, window W = 20", "vp window", "swslam", "window_prior", "BatchFixedLagSmoother(20)", "bfls"),
     ]
     for label, row, side, variant, peer, peer_side in rows:

@@ -7,7 +7,7 @@
 use crate::backend::{
     Backend, BackendSettings, Covariances, Horizon, Observability, Removal, Retire, Scope,
 };
-use crate::config::{self, Config, LmConfig, Mode, Variant};
+use crate::config::{self, Config, CovarianceFrom, LmConfig, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings, Track};
 use crate::geometry::Pose2;
 use crate::solver::SolveReport;
@@ -210,10 +210,14 @@ impl Estimator {
                     max_iterations: variant
                         .max_iterations
                         .unwrap_or(config.backend.lm.max_iterations),
+                    initial_damping: variant
+                        .initial_damping
+                        .unwrap_or(config.backend.lm.initial_damping),
                     ..config.backend.lm.clone()
                 },
                 loop_gap: variant.window,
                 observability: config.metrics.observability,
+                covariance_from_solve: variant.covariance == Some(CovarianceFrom::Solve),
             })
         });
         let m = &config.motion;
@@ -374,6 +378,13 @@ impl Estimator {
                 landmark: c.landmark,
                 unseen_steps: c.unseen_steps,
             }));
+        let full = matches!(self.variant.mode, Mode::FullBatch);
+        let scope = match detail {
+            Detail::Latest => Scope::Latest,
+            Detail::Window if full => Scope::LatestAndItsLandmarks,
+            Detail::Window => Scope::All,
+        };
+        backend.set_covariance_scope(scope);
         let report = backend.solve();
         if report.stop.is_failure() {
             out.events.push(Event::SolveFailed {
@@ -386,7 +397,9 @@ impl Estimator {
         let (latest_step, latest) = backend.latest().expect("a pose was just added");
         let removal = backend.shrink_into(spare_ids);
         self.frontend.set_map(backend.landmark_map());
-        out.timing.backend_ms = ms(t);
+        // What the solve spent on the covariances is the covariance's time.
+        let solve_covariance_ms = backend.solve_covariance_ms();
+        out.timing.backend_ms = ms(t) - solve_covariance_ms;
         out.observability = backend.observability();
         if let Some(r) = removal {
             let prior = r.prior_dim > 0;
@@ -398,15 +411,9 @@ impl Estimator {
         }
 
         let t = Instant::now();
-        let full = matches!(self.variant.mode, Mode::FullBatch);
-        let scope = match detail {
-            Detail::Latest => Scope::Latest,
-            Detail::Window if full => Scope::LatestAndItsLandmarks,
-            Detail::Window => Scope::All,
-        };
         backend.covariances_into(scope, &mut self.covariances);
         let cov = &self.covariances;
-        out.timing.covariance_ms = ms(t);
+        out.timing.covariance_ms = ms(t) + solve_covariance_ms;
 
         let states = backend.states();
         let first_shown = if full {

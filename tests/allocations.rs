@@ -131,20 +131,28 @@ fn a_full_window_step_allocates_nothing_but_to_grow_its_storage() {
     // largest size: when this was written, 5 allocations in the 200 steps, each when the
     // prior first held that many landmarks (31.4 per step before the session that kept the
     // rest).
-    let (source, mut estimator) = reference_run("window_prior", 300);
-    let mut snapshot = swslam::Snapshot::default();
-    let (mut total, mut quiet) = (0, 0);
-    for (k, step) in source.steps.iter().enumerate() {
-        let ((), a) =
-            allocations_of(|| estimator.step_into(step, swslam::Detail::Latest, &mut snapshot));
-        if k >= 100 {
-            total += a;
-            quiet += usize::from(a == 0);
+    // The real-time variant (its covariances from its solve, into storage of their own)
+    // likewise, both when only the latest pose's covariance is wanted and when every
+    // state's is (a recorded run's).
+    for (variant, detail) in [
+        ("window_prior", swslam::Detail::Latest),
+        ("window_prior_rt", swslam::Detail::Latest),
+        ("window_prior_rt", swslam::Detail::Window),
+    ] {
+        let (source, mut estimator) = reference_run(variant, 300);
+        let mut snapshot = swslam::Snapshot::default();
+        let (mut total, mut quiet) = (0, 0);
+        for (k, step) in source.steps.iter().enumerate() {
+            let ((), a) = allocations_of(|| estimator.step_into(step, detail, &mut snapshot));
+            if k >= 100 {
+                total += a;
+                quiet += usize::from(a == 0);
+            }
         }
+        assert!(
+            total <= 10 && quiet >= 190,
+            "{variant}, {detail:?}: {total} allocations over 200 full-window steps, {quiet} \
+             steps without any (5 and 195 expected)"
+        );
     }
-    assert!(
-        total <= 10 && quiet >= 190,
-        "{total} allocations over 200 full-window steps, {quiet} steps without any (5 and 195 \
-         expected)"
-    );
 }

@@ -52,9 +52,10 @@ const PROJECTION_SPLIT: f64 = 0.5;
 #[derive(Debug, Clone, Default)]
 pub struct MapPrior {
     keys: Vec<Key>,
-    /// Position of each key in `keys` and `x_lin`, and its offset in `mean` and `cov`.
+    /// Position of each key in `keys`, and its offset in `mean` and `cov`.
     slots: HashMap<Key, (usize, usize)>,
-    x_lin: Vec<DVector<f64>>,
+    /// Each key's first estimate `x_lin`.
+    x_lin: LinearizationPoints,
     mean: DVector<f64>,
     cov: DMatrix<f64>,
 }
@@ -79,12 +80,8 @@ impl MapPrior {
     }
 
     /// The keys' first estimates, where every factor touching them is linearised (FEJ).
-    pub fn points(&self) -> LinearizationPoints {
-        self.keys
-            .iter()
-            .copied()
-            .zip(self.x_lin.iter().cloned())
-            .collect()
+    pub fn points(&self) -> &LinearizationPoints {
+        &self.x_lin
     }
 
     fn range(&self, key: Key) -> std::ops::Range<usize> {
@@ -93,7 +90,7 @@ impl MapPrior {
     }
 
     fn x_lin_of(&self, key: Key) -> &DVector<f64> {
-        &self.x_lin[self.slots[&key].0]
+        &self.x_lin[&key]
     }
 
     /// Offsets (into `mean` and `cov`) of every dimension of `keys`, in order.
@@ -110,13 +107,14 @@ impl MapPrior {
     /// unchanged: the mean moves by the same offset). Without FEJ, priors are linearised at
     /// the current estimate.
     fn recenter(&mut self, states: &States) {
-        for (i, &k) in self.keys.iter().enumerate() {
-            let d = states.difference(k, &self.x_lin[i]);
+        for &k in &self.keys {
+            let x_lin = self.x_lin.get_mut(&k).expect("a point per key");
+            let d = states.difference(k, x_lin);
             let o = self.slots[&k].1;
             for (j, v) in d.iter().enumerate() {
                 self.mean[o + j] -= v;
             }
-            self.x_lin[i] = states.value(k);
+            *x_lin = states.value(k);
         }
     }
 
@@ -152,7 +150,7 @@ impl MapPrior {
             .iter()
             .map(|f| {
                 let keys = f.keys();
-                let js = states.restricted(&keys).with_points(&points);
+                let js = states.restricted(&keys).with_points(points);
                 let lin = f.linearize_at(states, &js);
                 Rows {
                     residual: lin.residual,
@@ -318,7 +316,7 @@ impl MapPrior {
         for &k in b_keys {
             self.slots.insert(k, (self.keys.len(), o));
             self.keys.push(k);
-            self.x_lin.push(states.value(k));
+            self.x_lin.insert(k, states.value(k));
             o += k.dim();
         }
         self.mean = mean;
@@ -339,7 +337,7 @@ impl MapPrior {
         let idx = self.indices(&kept_keys);
         self.mean = DVector::from_iterator(idx.len(), idx.iter().map(|&i| self.mean[i]));
         self.cov = DMatrix::from_fn(idx.len(), idx.len(), |i, j| self.cov[(idx[i], idx[j])]);
-        self.x_lin = kept.iter().map(|&i| self.x_lin[i].clone()).collect();
+        self.x_lin.retain(|k, _| !keys.contains(k));
         self.keys = kept_keys;
         self.slots.clear();
         let mut o = 0;
@@ -350,8 +348,10 @@ impl MapPrior {
     }
 
     /// The marginal of the prior over `keys` as a linear factor `r = J (δ − m_K)`,
-    /// `JᵀJ = Σ_KK⁻¹`; `None` if `keys` is empty or `Σ_KK` is not positive definite.
-    pub fn marginal(&self, keys: &[Key]) -> Option<LinearPrior> {
+    /// `JᵀJ = Σ_KK⁻¹`; `None` if `keys` is empty or `Σ_KK` is not positive definite. Its
+    /// first-estimate points are made in the storage of `old`'s (a marginal this one
+    /// replaces), where they have the same sizes.
+    pub fn marginal(&self, keys: &[Key], old: Option<LinearPrior>) -> Option<LinearPrior> {
         if keys.is_empty() {
             return None;
         }
@@ -361,7 +361,29 @@ impl MapPrior {
         let jacobian = l.solve_lower_triangular(&DMatrix::identity(idx.len(), idx.len()))?;
         let m = DVector::from_iterator(idx.len(), idx.iter().map(|&i| self.mean[i]));
         let r0 = -(&jacobian * m);
-        let x_lin = keys.iter().map(|&k| self.x_lin_of(k).clone()).collect();
+        // The old points by size: a pose's, a landmark's.
+        let (mut poses, mut landmarks): (Vec<_>, Vec<_>) = old
+            .map(|p| p.x_lin)
+            .unwrap_or_default()
+            .into_iter()
+            .partition(|x| x.len() == 3);
+        let x_lin = keys
+            .iter()
+            .map(|&k| {
+                let x = self.x_lin_of(k);
+                let spare = match k {
+                    Key::Pose(_) => poses.pop(),
+                    Key::Landmark(_) => landmarks.pop(),
+                };
+                match spare {
+                    Some(mut s) if s.len() == x.len() => {
+                        s.copy_from(x);
+                        s
+                    }
+                    _ => x.clone(),
+                }
+            })
+            .collect();
         Some(
             LinearPrior {
                 keys: keys.to_vec(),
@@ -400,7 +422,9 @@ impl MapPrior {
             let mut d = DVector::zeros(idx.len());
             let mut o = 0;
             for &k in known {
-                let dk = self.delta(states, k);
+                let mut dk = [0.0; 3];
+                let dk = &mut dk[..k.dim()];
+                states.difference_into(k, self.x_lin_of(k), dk);
                 for (j, x) in dk.iter().enumerate() {
                     d[o + j] = x - self.mean[idx[o + j]];
                 }
@@ -415,8 +439,9 @@ impl MapPrior {
         };
         for &u in &rest {
             let r = self.range(u);
-            let mut delta = DVector::from_iterator(r.len(), r.clone().map(|i| self.mean[i]));
+            let mut delta = [0.0; 3];
             for (a, i) in r.clone().enumerate() {
+                delta[a] = self.mean[i];
                 delta[a] += kidx
                     .iter()
                     .zip(v.iter())
@@ -424,7 +449,7 @@ impl MapPrior {
                     .sum::<f64>();
             }
             states.set_value(u, self.x_lin_of(u));
-            states.retract(u, delta.as_slice());
+            states.retract(u, &delta[..r.len()]);
         }
     }
 
@@ -646,7 +671,7 @@ mod tests {
         prior.absorb(&s, &touching(&f, Key::Pose(0)), Key::Pose(0), true);
         // The marginal over two keys reproduces their block of the covariance.
         let known = [Key::Pose(1), Key::Landmark(2)];
-        let lp = prior.marginal(&known).unwrap();
+        let lp = prior.marginal(&known, None).unwrap();
         let info = lp.jacobian.transpose() * &lp.jacobian;
         let idx = prior.indices(&known);
         let block = DMatrix::from_fn(idx.len(), idx.len(), |i, j| prior.cov[(idx[i], idx[j])]);

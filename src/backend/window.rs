@@ -23,8 +23,8 @@ use crate::config::LmConfig;
 use crate::geometry::{Pose2, SensorModel};
 use crate::solver::{
     diagonal_sqrt_info3, levenberg_marquardt_fej_in, marginalize_fej, marginalize_fej_in,
-    normal_equations_fej_in, Factor, Kernels, Key, LinearizationPoints, ObservationFactor,
-    OdometryFactor, Ordering, PosePriorFactor, SolveReport, States, Workspace,
+    normal_equations_fej_in, Factor, Kernels, Key, LastSolve, LinearizationPoints,
+    ObservationFactor, OdometryFactor, Ordering, PosePriorFactor, SolveReport, States, Workspace,
 };
 use crate::solver::{recycled, CompileStorage};
 use crate::sorted_map::SortedMap;
@@ -89,6 +89,15 @@ pub struct BackendSettings {
     /// made without the gauge (one more marginalisation per step). Off by default, so
     /// that runs that do not ask for the diagnostic cost what they did.
     pub observability: bool,
+    /// Take the marginal covariances ([`Backend::covariances_into`]) from the solve's last
+    /// linearisation, before the shrink (whose marginalisation leaves the other states'
+    /// marginals as they are), instead of relinearising the problem the shrink leaves at the
+    /// solved values (the default). With one LM iteration per step that is the information
+    /// at the values the step started from. An undamped last solve's factorisation is that
+    /// information's; a damped one's is not (a relative damping of 10⁻⁶ shrinks Victoria
+    /// Park's heading variance threefold), so its system is factorised again undamped.
+    /// Window horizons only.
+    pub covariance_from_solve: bool,
 }
 
 /// A landmark state observed again after more than [`BackendSettings::loop_gap`] steps.
@@ -196,6 +205,21 @@ struct CovarianceLists {
     blocks: Vec<[f64; 9]>,
 }
 
+/// With [`BackendSettings::covariance_from_solve`]: the covariance blocks of the states the
+/// step's [`Backend::covariances_into`] wants, from its solve's factorisation, by key in
+/// key order (each block column-major in a fixed array, as computed).
+#[derive(Debug, Clone, Default)]
+struct SolvedCovariances {
+    keys: Vec<Key>,
+    /// Each key's offset and dimension in the solve's normal equations.
+    ranges: Vec<(usize, usize)>,
+    blocks: Vec<[f64; 9]>,
+    /// The blocks are the last solve's, and every one of them is finite.
+    valid: bool,
+    /// The time the solve took to compute them [ms].
+    ms: f64,
+}
+
 #[derive(Debug, Clone)]
 pub struct Backend {
     settings: BackendSettings,
@@ -236,6 +260,10 @@ pub struct Backend {
     /// borrow (empty between them).
     factor_list: Kept<Vec<&'static Factor>>,
     shrink_lists: Kept<ShrinkLists>,
+    /// What the next [`Self::covariances_into`] will be asked for, and with
+    /// [`BackendSettings::covariance_from_solve`] its blocks from the last solve.
+    covariance_scope: Scope,
+    solved_covariances: SolvedCovariances,
 }
 
 /// At most this many first-estimate points of keys that left the prior are kept for keys
@@ -289,11 +317,11 @@ fn factor_list<'s>(
 fn fej_points<'s>(
     horizon: Horizon,
     prior_points: &'s LinearizationPoints,
-    map_prior: &MapPrior,
+    map_prior: &'s MapPrior,
 ) -> Cow<'s, LinearizationPoints> {
     match horizon {
         Horizon::Window { fej: true, .. } => Cow::Borrowed(prior_points),
-        Horizon::MapWindow { fej: true, .. } => Cow::Owned(map_prior.points()),
+        Horizon::MapWindow { fej: true, .. } => Cow::Borrowed(map_prior.points()),
         _ => Cow::Owned(LinearizationPoints::new()),
     }
 }
@@ -323,6 +351,43 @@ impl Backend {
             covariance_lists: Kept::default(),
             factor_list: Kept::default(),
             shrink_lists: Kept::default(),
+            covariance_scope: Scope::All,
+            solved_covariances: SolvedCovariances::default(),
+        }
+    }
+
+    /// The scope the step's [`Self::covariances_into`] will ask for, which a back-end that
+    /// takes its covariances from the solve ([`BackendSettings::covariance_from_solve`])
+    /// computes during [`Self::solve`] (every state's until this is called).
+    pub fn set_covariance_scope(&mut self, scope: Scope) {
+        self.covariance_scope = scope;
+    }
+
+    /// The time the last solve spent on the covariances it keeps for
+    /// [`Self::covariances_into`] [ms] (0 unless [`BackendSettings::covariance_from_solve`]).
+    pub fn solve_covariance_ms(&self) -> f64 {
+        self.solved_covariances.ms
+    }
+
+    /// The states whose covariances `scope` names, in key order, into `wanted`.
+    fn wanted_into(&self, scope: Scope, wanted: &mut Vec<Key>) {
+        wanted.clear();
+        if scope == Scope::All {
+            wanted.extend(self.states.poses.keys().map(|&k| Key::Pose(k)));
+            wanted.extend(self.states.landmarks.keys().map(|&k| Key::Landmark(k)));
+        } else if let Some((latest, _)) = self.latest() {
+            wanted.push(Key::Pose(latest));
+            if scope == Scope::LatestAndItsLandmarks {
+                let seen: BTreeSet<usize> = self
+                    .observations
+                    .iter()
+                    .filter_map(|f| match f {
+                        Factor::Observation(o) if o.pose == latest => Some(o.landmark),
+                        _ => None,
+                    })
+                    .collect();
+                wanted.extend(seen.into_iter().map(Key::Landmark));
+            }
         }
     }
 
@@ -476,7 +541,11 @@ impl Backend {
     fn refresh_map_marginal(&mut self) {
         if matches!(self.settings.horizon, Horizon::MapWindow { .. }) {
             let keys = self.map_keys_in_window();
-            self.prior = self.map_prior.marginal(&keys).map(Factor::Linear);
+            let old = match self.prior.take() {
+                Some(Factor::Linear(p)) => Some(p),
+                _ => None,
+            };
+            self.prior = self.map_prior.marginal(&keys, old).map(Factor::Linear);
         }
     }
 
@@ -493,6 +562,13 @@ impl Backend {
             &self.gauge,
             &self.prior,
         );
+        let from_solve = self.settings.covariance_from_solve;
+        let mut solved = std::mem::take(&mut self.solved_covariances);
+        solved.valid = false;
+        solved.ms = 0.0;
+        if from_solve {
+            self.wanted_into(self.covariance_scope, &mut solved.keys);
+        }
         let report = levenberg_marquardt_fej_in(
             &mut self.states,
             &refs,
@@ -501,7 +577,15 @@ impl Backend {
             &points,
             &mut self.solve_workspace.0.borrow_mut(),
             &mut self.solve_compile.0.borrow_mut(),
+            |last| {
+                if from_solve {
+                    let t = std::time::Instant::now();
+                    solved.valid = covariances_of_last_solve(last, &mut solved);
+                    solved.ms = t.elapsed().as_secs_f64() * 1e3;
+                }
+            },
         );
+        self.solved_covariances = solved;
         *self.factor_list.0.borrow_mut() = recycled(refs);
         if let (Horizon::MapWindow { .. }, Some(Factor::Linear(p))) =
             (self.settings.horizon, &self.prior)
@@ -822,6 +906,26 @@ impl Backend {
         observability(&self.states, &factors, &self.fej_points())
     }
 
+    /// [`Self::covariances_into`] from the blocks the last solve left: those of the states
+    /// `scope` names that are still in the window (`None` for a fixed one).
+    fn solved_covariances_into(&self, scope: Scope, out: &mut Covariances) {
+        let mut lists = self.covariance_lists.0.borrow_mut();
+        let wanted = &mut lists.wanted;
+        self.wanted_into(scope, wanted);
+        out.poses.clear();
+        out.landmarks.clear();
+        let solved = &self.solved_covariances;
+        for &k in wanted.iter() {
+            match solved.keys.binary_search(&k) {
+                Ok(i) => insert_block(out, k, &solved.blocks[i]),
+                Err(_) => match k {
+                    Key::Pose(p) => out.poses.insert(p, None),
+                    Key::Landmark(l) => out.landmarks.insert(l, None),
+                },
+            }
+        }
+    }
+
     /// Marginal covariances from the information matrix of the current problem (prior
     /// included) at the current estimate, of the states `scope` names.
     #[cfg(test)]
@@ -833,8 +937,16 @@ impl Backend {
 
     /// Marginal covariances from the information matrix of the current problem (prior
     /// included) at the current estimate, of the states `scope` names, into `out` (refilled
-    /// in its storage).
+    /// in its storage). With [`BackendSettings::covariance_from_solve`], those of the last
+    /// solve's factorisation, when it left one for this scope.
     pub fn covariances_into(&self, scope: Scope, out: &mut Covariances) {
+        if self.settings.covariance_from_solve
+            && self.solved_covariances.valid
+            && scope == self.covariance_scope
+        {
+            self.solved_covariances_into(scope, out);
+            return;
+        }
         let all = scope == Scope::All;
         let mut lists = self.covariance_lists.0.borrow_mut();
         let CovarianceLists {
@@ -843,30 +955,13 @@ impl Backend {
             ranges,
             blocks,
         } = &mut *lists;
-        wanted.clear();
         let factors = self.factors_in(self.factor_list.0.take());
         let ordering = Ordering::new_in(
             &factors,
             &self.fixed,
             self.covariance_compile.0.borrow_mut().ordering(),
         );
-        if all {
-            wanted.extend(self.states.poses.keys().map(|&k| Key::Pose(k)));
-            wanted.extend(self.states.landmarks.keys().map(|&k| Key::Landmark(k)));
-        } else if let Some((latest, _)) = self.latest().filter(|_| scope == Scope::Latest) {
-            wanted.push(Key::Pose(latest));
-        } else if let Some((latest, _)) = self.latest() {
-            wanted.push(Key::Pose(latest));
-            let seen: BTreeSet<usize> = self
-                .observations
-                .iter()
-                .filter_map(|f| match f {
-                    Factor::Observation(o) if o.pose == latest => Some(o.landmark),
-                    _ => None,
-                })
-                .collect();
-            wanted.extend(seen.into_iter().map(Key::Landmark));
-        }
+        self.wanted_into(scope, wanted);
         free.clear();
         free.extend(
             wanted
@@ -909,29 +1004,15 @@ impl Backend {
         solve_ws.move_cache_to(&mut ws);
         let solved = match &ne {
             None => true,
-            Some(ne) => ne.covariance_blocks_each_in(ranges, &mut ws, |_, b| {
-                let mut flat = [0.0; 9];
-                flat[..b.len()]
-                    .iter_mut()
-                    .zip(b.iter())
-                    .for_each(|(f, v)| *f = *v);
-                blocks.push(flat);
-            }),
+            Some(ne) => {
+                ne.covariance_blocks_each_in(ranges, &mut ws, |_, b| blocks.push(flat_block(b)))
+            }
         };
         ws.move_cache_to(&mut solve_ws);
         drop((ws, solve_ws));
         if solved && blocks.iter().all(|b| b.iter().all(|v| v.is_finite())) {
-            for (k, b) in free.iter().zip(blocks.iter()) {
-                let n = k.dim();
-                let at = |i: usize, j: usize| 0.5 * (b[i + n * j] + b[j + n * i]);
-                match *k {
-                    Key::Pose(p) => {
-                        out.poses.insert(p, Some(Matrix3::from_fn(at)));
-                    }
-                    Key::Landmark(l) => {
-                        out.landmarks.insert(l, Some(Matrix2::from_fn(at)));
-                    }
-                }
+            for (&k, b) in free.iter().zip(blocks.iter()) {
+                insert_block(out, k, b);
             }
         }
         if all && matches!(self.settings.horizon, Horizon::MapWindow { .. }) {
@@ -980,6 +1061,65 @@ impl Backend {
     }
 }
 
+/// A covariance block as computed, column-major in a fixed array.
+fn flat_block(b: nalgebra::DMatrixView<'_, f64>) -> [f64; 9] {
+    let mut flat = [0.0; 9];
+    flat[..b.len()]
+        .iter_mut()
+        .zip(b.iter())
+        .for_each(|(f, v)| *f = *v);
+    flat
+}
+
+/// Sets `key`'s covariance in `out` to the block `b` ([`flat_block`]), symmetrised.
+fn insert_block(out: &mut Covariances, key: Key, b: &[f64; 9]) {
+    let n = key.dim();
+    let at = |i: usize, j: usize| 0.5 * (b[i + n * j] + b[j + n * i]);
+    match key {
+        Key::Pose(p) => out.poses.insert(p, Some(Matrix3::from_fn(at))),
+        Key::Landmark(l) => out.landmarks.insert(l, Some(Matrix2::from_fn(at))),
+    }
+}
+
+/// The covariance blocks of `solved.keys` (those free in the solve; the rest are dropped
+/// from the list) from the undamped factorisation of the solve's last linearisation: the
+/// one its last iteration left if that was undamped, a new one otherwise; false if there is
+/// none or a block is not finite.
+fn covariances_of_last_solve(last: LastSolve<'_, '_>, solved: &mut SolvedCovariances) -> bool {
+    let LastSolve {
+        problem,
+        ne,
+        ws,
+        factorized_at,
+    } = last;
+    let Some(mu) = factorized_at else {
+        return false;
+    };
+    solved.keys.retain(|&k| problem.offset(k).is_some());
+    let SolvedCovariances {
+        keys,
+        ranges,
+        blocks,
+        ..
+    } = solved;
+    ranges.clear();
+    ranges.extend(
+        keys.iter()
+            .map(|&k| (problem.offset(k).expect("kept: free"), k.dim())),
+    );
+    blocks.clear();
+    let push = |_: usize, b: nalgebra::DMatrixView<'_, f64>| blocks.push(flat_block(b));
+    let ok = if mu == 0.0 {
+        ne.covariance_blocks_of_factorization(ranges, ws, push)
+    } else {
+        ne.covariance_blocks_each_in(ranges, ws, push)
+    };
+    ok && solved
+        .blocks
+        .iter()
+        .all(|b| b.iter().all(|v| v.is_finite()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1006,6 +1146,7 @@ mod tests {
             },
             loop_gap: size,
             observability: false,
+            covariance_from_solve: false,
         })
     }
 
@@ -1087,6 +1228,90 @@ mod tests {
                 }
                 fresh = fresh.clone();
             }
+        }
+    }
+
+    /// The blocks of `b` and `c` agree to `tol` relative to the largest entry, for every state
+    /// `b` has a covariance of (which `c` must have too); their number.
+    fn assert_covariances_agree(b: &Covariances, c: &Covariances, tol: f64) -> usize {
+        let mut n = 0;
+        let mut check = |x: &[f64], y: &[f64]| {
+            let scale = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for (u, v) in x.iter().zip(y) {
+                assert!((u - v).abs() <= tol * scale, "{x:?} against {y:?}");
+            }
+            n += 1;
+        };
+        for (id, block) in &b.poses.entries {
+            if let Some(m) = block {
+                check(m.as_slice(), c.poses[id].expect("a block").as_slice());
+            }
+        }
+        for (id, block) in &b.landmarks.entries {
+            if let Some(m) = block {
+                check(m.as_slice(), c.landmarks[id].expect("a block").as_slice());
+            }
+        }
+        n
+    }
+
+    #[test]
+    fn covariances_from_the_solve_are_the_undamped_information_where_it_linearised() {
+        // One LM iteration per step, undamped, its covariances from its solve. A twin that
+        // relinearises (the default) but is asked before its solve, at the values the step
+        // starts from and with the oldest pose still in, must find the same blocks: the
+        // marginalisation leaves the other states' marginals as they are. A second twin
+        // whose one iteration is damped moves elsewhere, yet its covariances are the same
+        // (its system is factorised again undamped), where its damped factorisation's
+        // would not be.
+        let mut b = backend(5, true, Retire::Anchored);
+        b.settings.covariance_from_solve = true;
+        b.settings.lm.max_iterations = 1;
+        b.settings.lm.initial_damping = 0.0;
+        for k in 0..12 {
+            b.set_covariance_scope(if k % 2 == 0 {
+                Scope::All
+            } else {
+                Scope::Latest
+            });
+            step(&mut b, k);
+            b.shrink();
+        }
+        for scope in [Scope::All, Scope::Latest] {
+            let mut damped = b.clone();
+            damped.settings.lm.initial_damping = 1e3;
+            let mut relinearised = b.clone();
+            relinearised.settings.covariance_from_solve = false;
+            let k = 12;
+            let guess = truth(k).boxplus(&Vector3::new(0.05, -0.03, 0.02));
+            relinearised.add_pose(k, guess, &observations(k), None, &SortedMap::new());
+            let before = relinearised.covariances(scope);
+            for x in [&mut b, &mut damped] {
+                x.set_covariance_scope(scope);
+                step(x, k);
+                x.shrink();
+            }
+            let (ours, theirs) = (b.covariances(scope), damped.covariances(scope));
+            assert!(b.solved_covariances.valid && damped.solved_covariances.valid);
+            assert_ne!(b.states, damped.states, "the damped step goes elsewhere");
+            let n = assert_covariances_agree(&ours, &before, 1e-9);
+            assert_eq!(assert_covariances_agree(&theirs, &before, 1e-9), n);
+            let wanted = if scope == Scope::All {
+                b.states.poses.len() + b.states.landmarks.len() - b.fixed.len()
+            } else {
+                1
+            };
+            assert_eq!(n, wanted, "every free state's block");
+            // The fallback: asked for another scope than the solve computed, the back-end
+            // relinearises.
+            let other = if scope == Scope::All {
+                Scope::Latest
+            } else {
+                Scope::All
+            };
+            let mut plain = b.clone();
+            plain.settings.covariance_from_solve = false;
+            assert_eq!(b.covariances(other), plain.covariances(other));
         }
     }
 

@@ -132,6 +132,8 @@ impl Experiment {
                 retire: def.retire.unwrap_or(def.mode.default_retire()),
                 max_landmarks: def.max_landmarks.or(backend.max_landmarks),
                 max_iterations: def.max_iterations,
+                initial_damping: def.initial_damping,
+                covariance: def.covariance,
             });
         }
         match Mode::ALL.iter().find(|m| m.name() == name) {
@@ -180,6 +182,7 @@ fn line_column(text: &str, offset: usize) -> (usize, usize) {
 mod tests {
     use super::super::SEED_TOML as SEED;
     use super::*;
+    use crate::config::CovarianceFrom;
 
     fn parse(text: &str) -> Result<Experiment> {
         Experiment::from_str(Path::new("exp/test.toml"), text)
@@ -320,6 +323,50 @@ mod tests {
             "{msg}"
         );
         let msg = err(&with("{ mode = \"frontend_only\", max_iterations = 2 }"));
+        assert!(msg.contains("no back-end"), "{msg}");
+    }
+
+    #[test]
+    fn covariances_from_the_solve_and_an_undamped_start_are_back_end_variant_settings() {
+        let with =
+            |def: &str| SEED.replacen("run = [", &format!("define.b = {def}\nrun = [\"b\", "), 1);
+        let e = parse(&with(
+            "{ mode = \"window_prior_nofej\", initial_damping = 0, covariance = \"solve\" }",
+        ))
+        .unwrap();
+        let v = e.variant("b").unwrap();
+        assert_eq!(
+            (v.initial_damping, v.covariance),
+            (Some(0.0), Some(CovarianceFrom::Solve))
+        );
+        let v = e.variant("window_prior_rt").unwrap();
+        assert_eq!(
+            (v.max_iterations, v.initial_damping, v.covariance),
+            (Some(1), Some(0.0), Some(CovarianceFrom::Solve)),
+            "the reference experiment's real-time variant"
+        );
+        for mode in ["window_map", "window_no_prior", "full_batch"] {
+            let msg = err(&with(&format!(
+                "{{ mode = \"{mode}\", covariance = \"solve\" }}"
+            )));
+            assert!(
+                msg.contains("variants.define.b.covariance") && msg.contains("with a prior"),
+                "{mode}: {msg}"
+            );
+        }
+        let e = parse(&with("{ mode = \"window_map\", covariance = \"final\" }")).unwrap();
+        assert_eq!(
+            e.variant("b").unwrap().covariance,
+            Some(CovarianceFrom::Final)
+        );
+        let msg = err(&with(
+            "{ mode = \"window_prior\", initial_damping = -1e-3 }",
+        ));
+        assert!(
+            msg.contains("variants.define.b.initial_damping") && msg.contains("0 or more"),
+            "{msg}"
+        );
+        let msg = err(&with("{ mode = \"frontend_only\", initial_damping = 1 }"));
         assert!(msg.contains("no back-end"), "{msg}");
     }
 

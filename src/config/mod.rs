@@ -407,6 +407,26 @@ pub struct VariantDef {
     /// Overrides `backend.lm.max_iterations`: a budget of LM iterations (damped solves) per
     /// step for the back-end (back-end modes only).
     pub max_iterations: Option<usize>,
+    /// Overrides `backend.lm.initial_damping` (back-end modes only; 0 or more): 0 makes the
+    /// first iteration an undamped Gauss–Newton step.
+    pub initial_damping: Option<f64>,
+    /// Where the window's marginal covariances come from (`window_prior` and
+    /// `window_prior_nofej` only; default [`CovarianceFrom::Final`]).
+    pub covariance: Option<CovarianceFrom>,
+}
+
+/// Where a window's marginal covariances (its NEES and ellipses) come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CovarianceFrom {
+    /// The problem the marginalisation leaves, relinearised at the step's solution and
+    /// factorised for the purpose.
+    Final,
+    /// The solve's last linearisation, at the values it linearised (with one iteration per
+    /// step, those the step started from), before the marginalisation, factorised undamped:
+    /// no linearisation of its own, and no factorisation either when that solve was
+    /// undamped (`initial_damping = 0` and one iteration).
+    Solve,
 }
 
 /// A variant resolved against the experiment: its name and estimator settings.
@@ -422,6 +442,13 @@ pub struct Variant {
     /// `backend.lm.max_iterations`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_iterations: Option<usize>,
+    /// The back-end's first LM damping when the variant sets its own (`None`:
+    /// `backend.lm.initial_damping`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub initial_damping: Option<f64>,
+    /// Where the covariances come from when the variant says (`None`: the final problem's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub covariance: Option<CovarianceFrom>,
 }
 
 impl Variant {
@@ -434,6 +461,8 @@ impl Variant {
             retire: mode.default_retire(),
             max_landmarks: None,
             max_iterations: None,
+            initial_damping: None,
+            covariance: None,
         }
     }
 }

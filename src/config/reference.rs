@@ -65,6 +65,8 @@ fn populated() -> Config {
                     retire: Some(Retire::Anchored),
                     max_landmarks: Some(1),
                     max_iterations: Some(1),
+                    initial_damping: Some(0.0),
+                    covariance: Some(CovarianceFrom::Solve),
                 },
             )]
             .into_iter()

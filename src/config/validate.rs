@@ -9,7 +9,9 @@
 //! [`Experiment::memory_estimate`] says what a run holds in memory, for the command line to
 //! refuse one that cannot fit.
 
-use super::{Config, Experiment, LmConfig, Mode, SensorModel, TrajectoryKind, WorldKind};
+use super::{
+    Config, CovarianceFrom, Experiment, LmConfig, Mode, SensorModel, TrajectoryKind, WorldKind,
+};
 use crate::error::Result;
 use std::ops::RangeInclusive;
 
@@ -327,6 +329,28 @@ impl Experiment {
                 return Err(self.invalid(
                     &format!("variants.define.{name}.max_iterations"),
                     "budgets the back-end's iterations; `frontend_only` has no back-end",
+                ));
+            }
+            if let Some(d) = def.initial_damping {
+                if !(d.is_finite() && d >= 0.0) {
+                    return Err(self.invalid(
+                        &format!("variants.define.{name}.initial_damping"),
+                        format!("{d} must be a finite number, 0 or more"),
+                    ));
+                }
+                if def.mode == Mode::FrontendOnly {
+                    return Err(self.invalid(
+                        &format!("variants.define.{name}.initial_damping"),
+                        "damps the back-end's iterations; `frontend_only` has no back-end",
+                    ));
+                }
+            }
+            if def.covariance == Some(CovarianceFrom::Solve)
+                && !matches!(def.mode, Mode::WindowPrior | Mode::WindowPriorNofej)
+            {
+                return Err(self.invalid(
+                    &format!("variants.define.{name}.covariance"),
+                    "only a window with a prior (`window_prior`, `window_prior_nofej`) takes its covariances from its solve",
                 ));
             }
             if def.retire.is_some() && def.mode != Mode::WindowNoPrior {

@@ -96,6 +96,10 @@ pub struct Minimised {
     pub chi2_before: f64,
 }
 
+/// The damping that follows an undamped (Gauss–Newton) step, `initial_damping = 0`, that
+/// failed or was rejected (a damping of 0 cannot grow by a factor).
+const DAMPING_AFTER_UNDAMPED: f64 = 1e-6;
+
 /// What [`minimise_in`] writes on every iteration besides the values: the trial values and the
 /// step. A caller that keeps it from one solve to the next saves their allocations; the
 /// result does not depend on what it held.
@@ -162,7 +166,7 @@ pub fn minimise_in<O: Objective>(
     while iterations < cfg.max_iterations {
         iterations += 1;
         let Some(predicted) = objective.solve_damped(mu, delta) else {
-            mu *= nu;
+            mu = grown(mu, nu);
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
                 return done(
@@ -210,7 +214,7 @@ pub fn minimise_in<O: Objective>(
             if predicted > 0.0 && predicted <= tolerance {
                 return done(iterations, Stop::CostConverged);
             }
-            mu *= nu;
+            mu = grown(mu, nu);
             nu *= 2.0;
             if !mu.is_finite() || mu > 1e30 {
                 return done(iterations, Stop::Failed("no step lowers the cost".into()));
@@ -220,11 +224,23 @@ pub fn minimise_in<O: Objective>(
     done(iterations, Stop::MaxIterations)
 }
 
+/// The damping after a failed or rejected step at `mu`.
+fn grown(mu: f64, nu: f64) -> f64 {
+    if mu > 0.0 {
+        mu * nu
+    } else {
+        DAMPING_AFTER_UNDAMPED
+    }
+}
+
 /// A compiled factor problem with its normal equations, as an [`Objective`].
 struct FactorObjective<'p, 'a, 'w> {
     problem: &'p Problem<'a>,
     ne: NormalEquations,
     ws: &'w mut Workspace,
+    /// The damping of the factorisation `ws` holds while it is one of `ne` as it stands
+    /// (`None` after a linearisation or a failed solve).
+    factorized_at: Option<f64>,
 }
 
 impl Objective for FactorObjective<'_, '_, '_> {
@@ -239,13 +255,16 @@ impl Objective for FactorObjective<'_, '_, '_> {
     }
 
     fn linearize(&mut self, v: &Values) {
+        self.factorized_at = None;
         self.problem.normal_equations(v, &mut self.ne);
     }
 
     fn solve_damped(&mut self, mu: f64, out: &mut Vec<f64>) -> Option<f64> {
+        self.factorized_at = None;
         if !self.ne.solve_damped_in(mu, self.ws) {
             return None;
         }
+        self.factorized_at = Some(mu);
         let (delta, d, g) = (self.ws.delta(), self.ws.damping(), self.ne.gradient());
         // `δ · (μ D δ − g)`, in the workspace's vectors.
         out.clear();
@@ -301,13 +320,30 @@ pub fn levenberg_marquardt_fej(
         points,
         &mut Workspace::default(),
         &mut CompileStorage::default(),
+        |_| {},
     )
+}
+
+/// What a solve leaves of its last iteration, for [`levenberg_marquardt_fej_in`]'s caller
+/// to read before the compiled problem goes back to its storage.
+pub struct LastSolve<'s, 'a> {
+    pub problem: &'s Problem<'a>,
+    /// The normal equations at the last linearisation (the values before the last step).
+    pub ne: &'s NormalEquations,
+    /// The workspace of the last damped solve, holding its factorisation.
+    pub ws: &'s mut Workspace,
+    /// The damping `μ` of that factorisation when it is one of `ne` (`None`: the solve
+    /// failed, or nothing was solved).
+    pub factorized_at: Option<f64>,
 }
 
 /// [`levenberg_marquardt_fej`] with its factorisations and solves in `ws` and its compiled
 /// problem in `compile`, which a caller keeps from one solve to the next (a window's from
 /// step to step): a problem like the last one is compiled, and a system of the last one's
 /// shape factorised, in their storage. The result does not depend on what either held.
+/// What the last iteration left ([`LastSolve`]) is handed to `then` once the values are
+/// solved.
+#[allow(clippy::too_many_arguments)]
 pub fn levenberg_marquardt_fej_in(
     states: &mut States,
     factors: &[&Factor],
@@ -316,14 +352,22 @@ pub fn levenberg_marquardt_fej_in(
     points: &LinearizationPoints,
     ws: &mut Workspace,
     compile: &mut CompileStorage,
+    then: impl FnOnce(LastSolve<'_, '_>),
 ) -> SolveReport {
     let (problem, mut values) = Problem::new_in(states, factors, fixed, points, compile);
     let mut objective = FactorObjective {
         problem: &problem,
         ne: problem.new_normal_equations_in(compile.take_normal_equations()),
         ws,
+        factorized_at: None,
     };
     let m = minimise_in(&mut objective, &mut values, cfg, compile.lm_scratch());
+    then(LastSolve {
+        problem: &problem,
+        ne: &objective.ne,
+        ws: objective.ws,
+        factorized_at: objective.factorized_at,
+    });
     compile.keep_normal_equations(objective.ne);
     problem.write_back(&values, states);
     let by_kind = problem.chi2_by_kind(&values);
@@ -529,18 +573,25 @@ mod tests {
     fn damping_grows_until_a_step_lowers_the_cost() {
         // From 5 m and 2 rad off, the undamped Gauss–Newton steps of the bearings overshoot
         // and raise the cost (seven are rejected on the way): only a larger damping gives a
-        // step that is accepted.
-        let cfg = LmConfig {
-            max_iterations: 100,
-            relative_cost_tolerance: 1e-14,
-            step_tolerance: 1e-14,
-            initial_damping: 1e-9,
-        };
-        let (report, error) = track(Pose2::new(4.0, -3.0, 2.0), &cfg);
-        assert!(!report.stop.is_failure(), "{report:?}");
-        assert!(report.stop != Stop::MaxIterations, "{report:?}");
-        assert!(report.chi2_after < 1e-12, "{report:?}");
-        assert!(error < 1e-7, "{error}");
+        // step that is accepted. Started with no damping at all, which cannot grow by a
+        // factor, a rejected step must be followed by a damped one all the same.
+        for initial_damping in [1e-9, 0.0] {
+            let cfg = LmConfig {
+                max_iterations: 100,
+                relative_cost_tolerance: 1e-14,
+                step_tolerance: 1e-14,
+                initial_damping,
+            };
+            let (report, error) = track(Pose2::new(4.0, -3.0, 2.0), &cfg);
+            assert!(!report.stop.is_failure(), "{initial_damping}: {report:?}");
+            assert!(
+                report.stop != Stop::MaxIterations,
+                "{initial_damping}: {report:?}"
+            );
+            assert!(report.chi2_after < 1e-12, "{initial_damping}: {report:?}");
+            assert!(error < 1e-7, "{initial_damping}: {error}");
+        }
+        assert_eq!(grown(0.0, 2.0), DAMPING_AFTER_UNDAMPED);
     }
 
     #[test]

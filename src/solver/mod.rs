@@ -26,7 +26,7 @@ pub use factors::{
 pub use kernels::{Kernels, Linearizer, RepeatedSolve};
 pub use linearize::{normal_equations_fej, normal_equations_fej_in, Ordering};
 pub use lm::{
-    levenberg_marquardt, levenberg_marquardt_fej_in, minimise_in, LmScratch, Objective,
+    levenberg_marquardt, levenberg_marquardt_fej_in, minimise_in, LastSolve, LmScratch, Objective,
     SolveReport, Stop,
 };
 pub use marginalize::{marginalize_fej, marginalize_fej_in};

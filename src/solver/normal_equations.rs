@@ -984,11 +984,20 @@ impl NormalEquations {
         &self,
         ranges: &[(usize, usize)],
         ws: &mut Workspace,
+        block: impl FnMut(usize, DMatrixView<'_, f64>),
+    ) -> bool {
+        self.factorize_in(0.0, ws) && self.covariance_blocks_of_factorization(ranges, ws, block)
+    }
+
+    /// [`Self::covariance_blocks_each_in`] from the factorisation `ws` holds, that of this
+    /// system's last solve (`H + μD` at the μ it was solved with), without factorising
+    /// again; false if `ws` holds none.
+    pub fn covariance_blocks_of_factorization(
+        &self,
+        ranges: &[(usize, usize)],
+        ws: &mut Workspace,
         mut block: impl FnMut(usize, DMatrixView<'_, f64>),
     ) -> bool {
-        if !self.factorize_in(0.0, ws) {
-            return false;
-        }
         let Workspace {
             factorization: Some(f),
             needed,

@@ -725,6 +725,15 @@ impl<'a> Problem<'a> {
         }
     }
 
+    /// The offset of `key` in the normal equations (`None`: fixed, or not in the problem).
+    pub fn offset(&self, key: Key) -> Option<usize> {
+        let (keys, offsets, id) = match key {
+            Key::Pose(id) => (&self.t.pose_keys, &self.t.pose_offsets, id),
+            Key::Landmark(id) => (&self.t.landmark_keys, &self.t.landmark_offsets, id),
+        };
+        keys.binary_search(&id).ok().and_then(|slot| offsets[slot])
+    }
+
     /// Dimension of the normal equations (0: nothing to optimise).
     pub fn dim(&self) -> usize {
         self.dim
