@@ -22,6 +22,7 @@ use super::factors::{Chi2ByKind, Factor, Key, LinearizationPoints, States};
 use super::normal_equations::{NormalEquations, Workspace};
 use super::problem::{CompileStorage, Problem, Values};
 use crate::config::LmConfig;
+use std::cell::Cell;
 use std::collections::BTreeSet;
 
 /// Why a solve ended.
@@ -72,6 +73,11 @@ pub trait Objective {
 
     /// `Σ ‖rᵢ‖²` at `v`.
     fn chi2(&self, v: &Self::Values) -> f64;
+
+    /// The values of the last [`Self::chi2`] are the solution's from now on (the start, or
+    /// an accepted step): an objective that keeps more of its cost than the total keeps
+    /// that one's.
+    fn keep_last_chi2(&mut self) {}
 
     /// Builds the normal equations `H`, `g` at `v`.
     fn linearize(&mut self, v: &Self::Values);
@@ -139,6 +145,7 @@ pub fn minimise_in<O: Objective>(
     scratch: &mut LmScratch<O::Values>,
 ) -> Minimised {
     let chi2_before = objective.chi2(values);
+    objective.keep_last_chi2();
     let done = |iterations, stop| Minimised {
         iterations,
         stop,
@@ -191,6 +198,7 @@ pub fn minimise_in<O: Objective>(
         if new_cost.is_finite() && rho > 0.0 {
             let decrease = cost - new_cost;
             std::mem::swap(values, candidate);
+            objective.keep_last_chi2();
             cost = new_cost;
             mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
             nu = 2.0;
@@ -241,6 +249,9 @@ struct FactorObjective<'p, 'a, 'w> {
     /// The damping of the factorisation `ws` holds while it is one of `ne` as it stands
     /// (`None` after a linearisation or a failed solve).
     factorized_at: Option<f64>,
+    /// The χ² by kind of the last [`Objective::chi2`], and of the solution's values.
+    last_by_kind: Cell<Chi2ByKind>,
+    by_kind: Chi2ByKind,
 }
 
 impl Objective for FactorObjective<'_, '_, '_> {
@@ -251,7 +262,13 @@ impl Objective for FactorObjective<'_, '_, '_> {
     }
 
     fn chi2(&self, v: &Values) -> f64 {
-        self.problem.chi2(v)
+        let (total, by_kind) = self.problem.chi2_with_kinds(v);
+        self.last_by_kind.set(by_kind);
+        total
+    }
+
+    fn keep_last_chi2(&mut self) {
+        self.by_kind = self.last_by_kind.get();
     }
 
     fn linearize(&mut self, v: &Values) {
@@ -360,8 +377,12 @@ pub fn levenberg_marquardt_fej_in(
         ne: problem.new_normal_equations_in(compile.take_normal_equations()),
         ws,
         factorized_at: None,
+        last_by_kind: Cell::default(),
+        by_kind: Chi2ByKind::default(),
     };
     let m = minimise_in(&mut objective, &mut values, cfg, compile.lm_scratch());
+    // The χ² by kind of the values it ends at, from the χ² pass that found them.
+    let by_kind = objective.by_kind;
     then(LastSolve {
         problem: &problem,
         ne: &objective.ne,
@@ -370,7 +391,6 @@ pub fn levenberg_marquardt_fej_in(
     });
     compile.keep_normal_equations(objective.ne);
     problem.write_back(&values, states);
-    let by_kind = problem.chi2_by_kind(&values);
     problem.recycle(values, compile);
     SolveReport {
         chi2_before: m.chi2_before,

@@ -348,8 +348,7 @@ fn square_root_in(
             break;
         }
         if p != j {
-            a.swap_rows(j, p);
-            a.swap_columns(j, p);
+            swap_symmetric_lower(a, j, p);
             perm.swap(j, p);
         }
         let d = pivot.sqrt();
@@ -357,11 +356,12 @@ fn square_root_in(
         for i in j + 1..n {
             a[(i, j)] /= d;
         }
-        // The trailing block minus the new column's outer product, both triangles (a later
-        // pivot swaps its rows and columns).
+        // The trailing block's lower triangle minus the new column's outer product (the
+        // upper one would hold the same values: `H_p` is exactly symmetric, and each
+        // mirrored pair is updated by the same product).
         for c in j + 1..n {
             let lc = a[(c, j)];
-            for r in j + 1..n {
+            for r in c..n {
                 a[(r, c)] -= a[(r, j)] * lc;
             }
         }
@@ -388,12 +388,52 @@ fn square_root_in(
     Some((jacobian, r0))
 }
 
+/// Swaps rows and columns `j < p` of a symmetric matrix held in its lower triangle, whose
+/// columns before `j` (the factor so far) swap their rows: every entry on or below the
+/// diagonal becomes what a full swap of rows and columns would put there.
+fn swap_symmetric_lower(a: &mut DMatrix<f64>, j: usize, p: usize) {
+    debug_assert!(j < p);
+    for k in 0..j {
+        a.swap((j, k), (p, k));
+    }
+    a.swap((j, j), (p, p));
+    for k in j + 1..p {
+        a.swap((k, j), (p, k));
+    }
+    for k in p + 1..a.nrows() {
+        a.swap((k, j), (k, p));
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::solver::linearize::{normal_equations, Ordering};
     use approx::assert_relative_eq;
     use nalgebra::Vector2;
+
+    #[test]
+    fn a_swap_in_the_lower_triangle_is_a_full_swap_of_rows_and_columns() {
+        let n = 7;
+        let a = DMatrix::from_fn(n, n, |i, j| {
+            let (i, j) = (i.max(j), i.min(j));
+            (i * 10 + j) as f64
+        });
+        for j in 0..n {
+            for p in j + 1..n {
+                let mut full = a.clone();
+                full.swap_rows(j, p);
+                full.swap_columns(j, p);
+                let mut lower = a.clone();
+                swap_symmetric_lower(&mut lower, j, p);
+                for c in 0..n {
+                    for r in c..n {
+                        assert_eq!(lower[(r, c)], full[(r, c)], "swap {j} {p} at ({r}, {c})");
+                    }
+                }
+            }
+        }
+    }
 
     /// A linear-Gaussian chain over 2-D states: random linear factors between neighbours
     /// and an anchor on the first.

@@ -554,19 +554,25 @@ impl<'a> Problem<'a> {
         self.factors.iter().map(|c| self.factor_chi2(c, v)).sum()
     }
 
-    /// χ² by factor kind at `v`.
-    pub fn chi2_by_kind(&self, v: &Values) -> Chi2ByKind {
-        let mut out = Chi2ByKind::default();
-        for c in &self.factors {
-            let kind = match c {
-                Compiled::Observation { .. } => FactorKind::Observation,
-                Compiled::Odometry { .. } => FactorKind::Odometry,
-                Compiled::PosePrior { .. } => FactorKind::Gauge,
-                Compiled::Linear { .. } => FactorKind::Prior,
-            };
-            out.add(kind, self.factor_chi2(c, v));
-        }
-        out
+    /// [`Self::chi2`] and the χ² by factor kind at `v`, from one pass over the factors.
+    pub fn chi2_with_kinds(&self, v: &Values) -> (f64, Chi2ByKind) {
+        let mut kinds = Chi2ByKind::default();
+        let total = self
+            .factors
+            .iter()
+            .map(|c| {
+                let x = self.factor_chi2(c, v);
+                let kind = match c {
+                    Compiled::Observation { .. } => FactorKind::Observation,
+                    Compiled::Odometry { .. } => FactorKind::Odometry,
+                    Compiled::PosePrior { .. } => FactorKind::Gauge,
+                    Compiled::Linear { .. } => FactorKind::Prior,
+                };
+                kinds.add(kind, x);
+                x
+            })
+            .sum();
+        (total, kinds)
     }
 
     /// Accumulates `H` and `g` at `v` into `ne` (cleared first).
