@@ -52,8 +52,8 @@ const PROJECTION_SPLIT: f64 = 0.5;
 #[derive(Debug, Clone, Default)]
 pub struct MapPrior {
     keys: Vec<Key>,
-    /// Position of each key in `keys`, and its offset in `mean` and `cov`.
-    slots: HashMap<Key, (usize, usize)>,
+    /// Each key's offset in `mean` and `cov`.
+    offsets: HashMap<Key, usize>,
     /// Each key's first estimate `x_lin`.
     x_lin: LinearizationPoints,
     mean: DVector<f64>,
@@ -72,7 +72,7 @@ impl MapPrior {
     }
 
     pub fn contains(&self, key: Key) -> bool {
-        self.slots.contains_key(&key)
+        self.offsets.contains_key(&key)
     }
 
     pub fn keys(&self) -> &[Key] {
@@ -85,7 +85,7 @@ impl MapPrior {
     }
 
     fn range(&self, key: Key) -> std::ops::Range<usize> {
-        let o = self.slots[&key].1;
+        let o = self.offsets[&key];
         o..o + key.dim()
     }
 
@@ -110,7 +110,7 @@ impl MapPrior {
         for &k in &self.keys {
             let x_lin = self.x_lin.get_mut(&k).expect("a point per key");
             let d = states.difference(k, x_lin);
-            let o = self.slots[&k].1;
+            let o = self.offsets[&k];
             for (j, v) in d.iter().enumerate() {
                 self.mean[o + j] -= v;
             }
@@ -314,7 +314,7 @@ impl MapPrior {
         mean.rows_mut(n, nb).copy_from(&mean_b);
         let mut o = n;
         for &k in b_keys {
-            self.slots.insert(k, (self.keys.len(), o));
+            self.offsets.insert(k, o);
             self.keys.push(k);
             self.x_lin.insert(k, states.value(k));
             o += k.dim();
@@ -339,10 +339,10 @@ impl MapPrior {
         self.cov = DMatrix::from_fn(idx.len(), idx.len(), |i, j| self.cov[(idx[i], idx[j])]);
         self.x_lin.retain(|k, _| !keys.contains(k));
         self.keys = kept_keys;
-        self.slots.clear();
+        self.offsets.clear();
         let mut o = 0;
-        for (i, &k) in self.keys.iter().enumerate() {
-            self.slots.insert(k, (i, o));
+        for &k in &self.keys {
+            self.offsets.insert(k, o);
             o += k.dim();
         }
     }
