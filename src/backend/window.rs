@@ -1095,7 +1095,6 @@ fn covariances_of_last_solve(last: LastSolve<'_, '_>, solved: &mut SolvedCovaria
     let Some(mu) = factorized_at else {
         return false;
     };
-    solved.keys.retain(|&k| problem.offset(k).is_some());
     let SolvedCovariances {
         keys,
         ranges,
@@ -1103,10 +1102,13 @@ fn covariances_of_last_solve(last: LastSolve<'_, '_>, solved: &mut SolvedCovaria
         ..
     } = solved;
     ranges.clear();
-    ranges.extend(
-        keys.iter()
-            .map(|&k| (problem.offset(k).expect("kept: free"), k.dim())),
-    );
+    keys.retain(|&k| match problem.offset(k) {
+        Some(o) => {
+            ranges.push((o, k.dim()));
+            true
+        }
+        None => false,
+    });
     blocks.clear();
     let push = |_: usize, b: nalgebra::DMatrixView<'_, f64>| blocks.push(flat_block(b));
     let ok = if mu == 0.0 {

@@ -174,6 +174,6 @@ impl Linearizer<'_> {
 
     /// The χ² at the values, as LM evaluates each trial step.
     pub fn chi2(&self) -> f64 {
-        self.problem.chi2(&self.values)
+        self.problem.chi2_with_kinds(&self.values).0
     }
 }

@@ -549,12 +549,8 @@ impl<'a> Problem<'a> {
         }
     }
 
-    /// χ² of all factors at `v`, summed in the factors' order.
-    pub fn chi2(&self, v: &Values) -> f64 {
-        self.factors.iter().map(|c| self.factor_chi2(c, v)).sum()
-    }
-
-    /// [`Self::chi2`] and the χ² by factor kind at `v`, from one pass over the factors.
+    /// χ² of all factors at `v`, summed in the factors' order, and the χ² by factor kind,
+    /// from one pass over the factors.
     pub fn chi2_with_kinds(&self, v: &Values) -> (f64, Chi2ByKind) {
         let mut kinds = Chi2ByKind::default();
         let total = self
