@@ -13,7 +13,7 @@ use crate::geometry::Pose2;
 use crate::solver::SolveReport;
 use crate::step::{Observation, Step};
 use nalgebra::{Matrix2, Matrix3, Vector2};
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 /// A pose in the window with its marginal covariance (when it is not fixed).
@@ -167,6 +167,12 @@ pub struct Estimator {
     /// The window's landmark estimates with the order they came in, refilled when a
     /// snapshot's lists are made.
     found: Vec<(LandmarkEstimate, usize)>,
+    /// The shown poses' steps and the landmark states they observe (sorted), refilled
+    /// likewise.
+    shown_poses: Vec<usize>,
+    shown: Vec<usize>,
+    /// The back-end's loop closures of the current step, refilled every step.
+    closures: Vec<crate::backend::LoopClosure>,
     /// The back-end's covariances of the current step, refilled every step.
     covariances: Covariances,
 }
@@ -234,6 +240,9 @@ impl Estimator {
             loop_closures: 0,
             track: Track::default(),
             found: Vec::new(),
+            shown_poses: Vec::new(),
+            shown: Vec::new(),
+            closures: Vec::new(),
             covariances: Covariances::default(),
         }
     }
@@ -364,17 +373,19 @@ impl Estimator {
         };
 
         let t = Instant::now();
-        let closures = backend.add_pose(
+        let closures = &mut self.closures;
+        backend.add_pose_into(
             step.index,
             track.pose,
             &step.observations,
             step.odometry.map(|u| (u, step.odometry_sqrt_info)),
             &track.initialised,
+            closures,
         );
         self.loop_closures += closures.len();
         out.loop_closures = Some(self.loop_closures);
         out.events
-            .extend(closures.into_iter().map(|c| Event::LoopClosure {
+            .extend(closures.iter().map(|c| Event::LoopClosure {
                 landmark: c.landmark,
                 unseen_steps: c.unseen_steps,
             }));
@@ -459,8 +470,10 @@ impl Estimator {
             }
         };
         if full || keeps_map {
-            let poses: BTreeSet<usize> = out.window_poses.iter().map(|p| p.step).collect();
-            let shown = backend.landmarks_observed_by(&poses);
+            let (poses, shown) = (&mut self.shown_poses, &mut self.shown);
+            poses.clear();
+            poses.extend(out.window_poses.iter().map(|p| p.step));
+            backend.landmarks_observed_by_into(poses, shown);
             estimates(&mut shown.iter().copied(), &mut out.window_landmarks);
             if keeps_map {
                 estimates(
@@ -468,7 +481,7 @@ impl Estimator {
                         .landmarks
                         .keys()
                         .copied()
-                        .filter(|s| !shown.contains(s)),
+                        .filter(|s| shown.binary_search(s).is_err()),
                     &mut map_landmarks,
                 );
                 out.map_landmarks = Some(map_landmarks);

@@ -40,12 +40,22 @@
 //! first seen from that pose are not carried into the prior (those landmarks stay in the
 //! window and join the prior with their next observer).
 
+use super::window::Kept;
+use crate::geometry::Pose2;
+use crate::solver::{reshape, reshape_vector, symmetrize};
 use crate::solver::{Factor, Key, LinearPrior, LinearizationPoints, States};
-use nalgebra::{DMatrix, DVector, SymmetricEigen};
+use nalgebra::{
+    Cholesky, DMatrix, DMatrixView, DVector, DVectorView, DVectorViewMut, Dyn, SymmetricEigen,
+    Vector2,
+};
 use std::collections::{BTreeSet, HashMap};
 
 /// Eigenvalues of a projection above this are taken as 1, below it as 0.
 const PROJECTION_SPLIT: f64 = 0.5;
+
+/// At most this many first-estimate points of keys that left the prior are kept for keys
+/// that join it.
+const SPARE_POINTS: usize = 64;
 
 /// The Gaussian over the marginalised past: keys, their first estimates, mean and covariance
 /// of `δ = x ⊟ x_lin`.
@@ -58,12 +68,166 @@ pub struct MapPrior {
     x_lin: LinearizationPoints,
     mean: DVector<f64>,
     cov: DMatrix<f64>,
+    /// The storage of the prior's algebra, kept from step to step (no result depends on
+    /// what it holds; a clone starts with none).
+    scratch: Kept<Scratch>,
 }
 
-/// One factor linearised: residual rows and a Jacobian block per key.
-struct Rows {
-    residual: DVector<f64>,
-    jacobians: Vec<(Key, DMatrix<f64>)>,
+/// One factor linearised: its number of residual rows, where its residual starts in
+/// [`Scratch::values`], and its Jacobian blocks' range in [`Scratch::blocks`].
+#[derive(Debug, Clone)]
+struct Row {
+    n: usize,
+    residual: usize,
+    blocks: std::ops::Range<usize>,
+}
+
+/// What the prior's algebra computes in, refilled in place: the linearised factors (each
+/// Jacobian block column-major in `values`, by key and offset), the keys and column
+/// offsets of the stacked system `(c, J_A, J_B)`, index lists, and the matrices and vectors
+/// of the update, the marginal, the conditional mean and the posterior blocks.
+#[derive(Debug, Default)]
+struct Scratch {
+    rows: Vec<Row>,
+    blocks: Vec<(Key, usize)>,
+    values: Vec<f64>,
+    a_keys: Vec<Key>,
+    b_keys: Vec<Key>,
+    a_at: HashMap<Key, usize>,
+    b_at: HashMap<Key, usize>,
+    c: DVector<f64>,
+    ja: DMatrix<f64>,
+    jb: DMatrix<f64>,
+    /// Offsets of the touched prior keys' dimensions, of the null space's eigenvectors,
+    /// of a key list's dimensions.
+    cols: Vec<usize>,
+    null: Vec<usize>,
+    idx: Vec<usize>,
+    /// Per dimension of the prior: whether it belongs to a known key.
+    known: Vec<bool>,
+    rest: Vec<Key>,
+    /// First-estimate points of keys that left the prior, and those of an old marginal by
+    /// size (a pose's, a landmark's).
+    spare: Vec<DVector<f64>>,
+    pose_points: Vec<DVector<f64>>,
+    landmark_points: Vec<DVector<f64>>,
+    // The update's matrices (names as in `update`).
+    jbt: DMatrix<f64>,
+    hbb: DMatrix<f64>,
+    hbb_inv: DMatrix<f64>,
+    jb_inv: DMatrix<f64>,
+    projection: DMatrix<f64>,
+    q2: DMatrix<f64>,
+    q2t: DMatrix<f64>,
+    jp: DMatrix<f64>,
+    jpt: DMatrix<f64>,
+    cp: DVector<f64>,
+    sigma_nc: DMatrix<f64>,
+    w: DMatrix<f64>,
+    w_c: DMatrix<f64>,
+    s: DMatrix<f64>,
+    m_c: DVector<f64>,
+    innovation: DVector<f64>,
+    wt: DMatrix<f64>,
+    wws: DMatrix<f64>,
+    gain: DMatrix<f64>,
+    g_cols: DMatrix<f64>,
+    g_cols_t: DMatrix<f64>,
+    g0: DVector<f64>,
+    mean_b: DVector<f64>,
+    sigma_cn: DMatrix<f64>,
+    cov_ba: DMatrix<f64>,
+    cov_ba_c: DMatrix<f64>,
+    cov_bb: DMatrix<f64>,
+    cov_next: DMatrix<f64>,
+    mean_next: DVector<f64>,
+    vec_n: DVector<f64>,
+    vec_r: DVector<f64>,
+    // The marginal's, the conditional mean's and the posterior blocks'.
+    skk: DMatrix<f64>,
+    d: DVector<f64>,
+    suu: DMatrix<f64>,
+    sku: DMatrix<f64>,
+    t: DMatrix<f64>,
+    skut: DMatrix<f64>,
+    tt: DMatrix<f64>,
+    tp: DMatrix<f64>,
+    prod: DMatrix<f64>,
+}
+
+/// `a` transposed into `out` (in its storage when that is large enough).
+fn transpose_into(a: &DMatrix<f64>, out: &mut DMatrix<f64>) {
+    reshape(out, a.ncols(), a.nrows());
+    a.transpose_to(out);
+}
+
+/// `out = a b`, the same sums as `a * b`, in `out`'s storage when that is large enough.
+fn product_into(a: &DMatrix<f64>, b: &DMatrix<f64>, out: &mut DMatrix<f64>) {
+    reshape(out, a.nrows(), b.ncols());
+    out.gemm(1.0, a, b, 0.0);
+}
+
+/// `out = a v`, the same sums as `a * v`.
+fn product_vector_into(a: &DMatrix<f64>, v: &DVector<f64>, out: &mut DVector<f64>) {
+    reshape_vector(out, a.nrows());
+    out.gemv(1.0, a, v, 0.0);
+}
+
+/// `m ← I + m`.
+fn add_identity(m: &mut DMatrix<f64>) {
+    for i in 0..m.nrows() {
+        m[(i, i)] += 1.0;
+    }
+}
+
+/// `m ← I − m`, each entry as `I_ij − m_ij`.
+fn identity_minus(m: &mut DMatrix<f64>) {
+    for j in 0..m.ncols() {
+        for i in 0..m.nrows() {
+            let e = if i == j { 1.0 } else { 0.0 };
+            m[(i, j)] = e - m[(i, j)];
+        }
+    }
+}
+
+/// `out ← a[rows, cols]`.
+fn gather(a: &DMatrix<f64>, rows: &[usize], cols: &[usize], out: &mut DMatrix<f64>) {
+    reshape(out, rows.len(), cols.len());
+    for (j, &c) in cols.iter().enumerate() {
+        for (i, &r) in rows.iter().enumerate() {
+            out[(i, j)] = a[(r, c)];
+        }
+    }
+}
+
+/// `out ← a[.., cols]` / `a[rows, ..]` with every row / column.
+fn gather_columns(a: &DMatrix<f64>, cols: &[usize], out: &mut DMatrix<f64>) {
+    reshape(out, a.nrows(), cols.len());
+    for (j, &c) in cols.iter().enumerate() {
+        out.column_mut(j).copy_from(&a.column(c));
+    }
+}
+
+fn gather_rows(a: &DMatrix<f64>, rows: &[usize], out: &mut DMatrix<f64>) {
+    reshape(out, rows.len(), a.ncols());
+    for j in 0..a.ncols() {
+        for (i, &r) in rows.iter().enumerate() {
+            out[(i, j)] = a[(r, j)];
+        }
+    }
+}
+
+fn gather_vector(v: &DVector<f64>, rows: &[usize], out: &mut DVector<f64>) {
+    reshape_vector(out, rows.len());
+    for (i, &r) in rows.iter().enumerate() {
+        out[i] = v[r];
+    }
+}
+
+/// The Cholesky factor of `m`, made in its storage; `m` is left empty. Give the storage
+/// back with [`Cholesky::unpack_dirty`].
+fn cholesky_of(m: &mut DMatrix<f64>) -> Option<Cholesky<f64, Dyn>> {
+    Cholesky::new(std::mem::replace(m, DMatrix::zeros(0, 0)))
 }
 
 impl MapPrior {
@@ -94,11 +258,21 @@ impl MapPrior {
     }
 
     /// Offsets (into `mean` and `cov`) of every dimension of `keys`, in order.
+    #[cfg(test)]
     fn indices(&self, keys: &[Key]) -> Vec<usize> {
-        keys.iter().flat_map(|&k| self.range(k)).collect()
+        let mut out = Vec::new();
+        self.indices_into(keys, &mut out);
+        out
+    }
+
+    /// The offsets of [`Self::indices`], into `out`.
+    fn indices_into(&self, keys: &[Key], out: &mut Vec<usize>) {
+        out.clear();
+        out.extend(keys.iter().flat_map(|&k| self.range(k)));
     }
 
     /// `x ⊟ x_lin` of `key` at `states`.
+    #[cfg(test)]
     fn delta(&self, states: &States, key: Key) -> DVector<f64> {
         states.difference(key, self.x_lin_of(key))
     }
@@ -109,12 +283,14 @@ impl MapPrior {
     fn recenter(&mut self, states: &States) {
         for &k in &self.keys {
             let x_lin = self.x_lin.get_mut(&k).expect("a point per key");
-            let d = states.difference(k, x_lin);
+            let mut d = [0.0; 3];
+            let d = &mut d[..k.dim()];
+            states.difference_into(k, x_lin, d);
             let o = self.offsets[&k];
             for (j, v) in d.iter().enumerate() {
                 self.mean[o + j] -= v;
             }
-            *x_lin = states.value(k);
+            states.value_into(k, x_lin);
         }
     }
 
@@ -126,219 +302,371 @@ impl MapPrior {
         if !fej {
             self.recenter(states);
         }
-        let mut rows = self.linearise(states, factors);
-        let mut b_keys = self.new_keys(&rows);
-        if !self.determined(&rows, &b_keys) {
+        let mut scratch = std::mem::take(self.scratch.0.get_mut());
+        let s = &mut scratch;
+        self.linearise(states, factors, s);
+        self.new_keys(s);
+        if !self.determined(s) {
             // Observations of landmarks new to the prior cannot be placed: keep the update
             // of what is known and leave those landmarks to their next observer.
+            let Scratch { rows, blocks, .. } = &mut *s;
             rows.retain(|r| {
-                !r.jacobians
+                !blocks[r.blocks.clone()]
                     .iter()
                     .any(|(k, _)| matches!(k, Key::Landmark(_)) && !self.contains(*k))
             });
-            b_keys = self.new_keys(&rows);
+            self.new_keys(s);
         }
-        self.update(states, &rows, &b_keys);
-        self.remove(&[remove].into_iter().collect());
+        self.update(states, s);
+        *self.scratch.0.get_mut() = scratch;
+        self.remove_where(|k| k == remove);
     }
 
-    /// Residual rows of `factors`: residuals at `states`, Jacobians at the prior's first
-    /// estimates for its keys (the current values after [`Self::recenter`]).
-    fn linearise(&self, states: &States, factors: &[&Factor]) -> Vec<Rows> {
+    /// The rows of `factors` into `s`: residuals at `states`, Jacobians at the prior's first
+    /// estimates for its keys (the current values after [`Self::recenter`]), as
+    /// [`Factor::linearize_at`] computes them.
+    fn linearise(&self, states: &States, factors: &[&Factor], s: &mut Scratch) {
         let points = self.points();
-        factors
-            .iter()
-            .map(|f| {
-                let keys = f.keys();
-                let js = states.restricted(&keys).with_points(points);
-                let lin = f.linearize_at(states, &js);
-                Rows {
-                    residual: lin.residual,
-                    jacobians: lin.jacobians,
+        let Scratch {
+            rows,
+            blocks,
+            values,
+            ..
+        } = s;
+        rows.clear();
+        blocks.clear();
+        values.clear();
+        let pose_at = |p: usize| match points.get(&Key::Pose(p)) {
+            Some(v) => Pose2::new(v[0], v[1], v[2]),
+            None => states.pose(p),
+        };
+        let landmark_at = |l: usize| match points.get(&Key::Landmark(l)) {
+            Some(v) => Vector2::new(v[0], v[1]),
+            None => states.landmark(l),
+        };
+        for f in factors {
+            let residual = values.len();
+            let first = blocks.len();
+            let mut block = |key: Key, j: &[f64], values: &mut Vec<f64>| {
+                blocks.push((key, values.len()));
+                values.extend_from_slice(j);
+            };
+            let n = match f {
+                Factor::Observation(o) => {
+                    let r = o.residual_at(&states.pose(o.pose), &states.landmark(o.landmark));
+                    values.extend_from_slice(r.as_slice());
+                    let (jp, jl) = o.jacobians_at(&pose_at(o.pose), &landmark_at(o.landmark));
+                    block(Key::Pose(o.pose), jp.as_slice(), values);
+                    block(Key::Landmark(o.landmark), jl.as_slice(), values);
+                    2
                 }
-            })
-            .collect()
+                Factor::Odometry(o) => {
+                    let r = o.residual_at(&states.pose(o.from), &states.pose(o.to));
+                    values.extend_from_slice(r.as_slice());
+                    let (ja, jb) = o.whitened_jacobians_at(&pose_at(o.from), &pose_at(o.to));
+                    block(Key::Pose(o.from), ja.as_slice(), values);
+                    block(Key::Pose(o.to), jb.as_slice(), values);
+                    3
+                }
+                Factor::PosePrior(p) => {
+                    let r = p.sqrt_info * states.pose(p.pose).boxminus(&p.mean);
+                    values.extend_from_slice(r.as_slice());
+                    // The wrap in ⊟ has unit derivative away from ±π.
+                    block(Key::Pose(p.pose), p.sqrt_info.as_slice(), values);
+                    3
+                }
+                Factor::Linear(_) => {
+                    // Not among the factors a pose's marginalisation sees (observations,
+                    // odometry, the gauge); linearised the general way.
+                    let keys = f.keys();
+                    let js = states.restricted(&keys).with_points(points);
+                    let lin = f.linearize_at(states, &js);
+                    values.extend_from_slice(lin.residual.as_slice());
+                    for (k, j) in &lin.jacobians {
+                        block(*k, j.as_slice(), values);
+                    }
+                    lin.residual.len()
+                }
+            };
+            rows.push(Row {
+                n,
+                residual,
+                blocks: first..blocks.len(),
+            });
+        }
     }
 
-    /// The keys of `rows` not in the prior, in first-seen order.
-    fn new_keys(&self, rows: &[Rows]) -> Vec<Key> {
-        let mut seen = BTreeSet::new();
-        let mut out = Vec::new();
-        for r in rows {
-            for (k, _) in &r.jacobians {
-                if !self.contains(*k) && seen.insert(*k) {
-                    out.push(*k);
+    /// The keys of the rows not in the prior, in first-seen order, into `s.b_keys`.
+    fn new_keys(&self, s: &mut Scratch) {
+        s.b_keys.clear();
+        for r in &s.rows {
+            for (k, _) in &s.blocks[r.blocks.clone()] {
+                if !self.contains(*k) && !s.b_keys.contains(k) {
+                    s.b_keys.push(*k);
                 }
             }
         }
-        out
     }
 
-    /// Stacks `rows` into `(c, J_A, J_B)`: `c` the residual at `δ = 0` (the residual at the
-    /// current values minus `J_A δ_A`), `J_A` over the prior keys in `a_keys`, `J_B` over
-    /// `b_keys`.
-    fn stack(
-        &self,
-        states: &States,
-        rows: &[Rows],
-        a_keys: &[Key],
-        b_keys: &[Key],
-    ) -> (DVector<f64>, DMatrix<f64>, DMatrix<f64>) {
-        let column = |keys: &[Key]| {
-            let mut at = HashMap::new();
+    /// Stacks the rows into `(c, J_A, J_B)`: `c` the residual at `δ = 0` (the residual at the
+    /// current values minus `J_A δ_A`), `J_A` over the prior keys in `s.a_keys`, `J_B` over
+    /// `s.b_keys`. Without `states`, `J_A` is empty.
+    fn stack(&self, states: Option<&States>, s: &mut Scratch) {
+        let Scratch {
+            rows,
+            blocks,
+            values,
+            a_keys,
+            b_keys,
+            a_at,
+            b_at,
+            c,
+            ja,
+            jb,
+            ..
+        } = s;
+        let column = |keys: &[Key], at: &mut HashMap<Key, usize>| {
+            at.clear();
             let mut n = 0;
             for &k in keys {
                 at.insert(k, n);
                 n += k.dim();
             }
-            (at, n)
+            n
         };
-        let (a_at, na) = column(a_keys);
-        let (b_at, nb) = column(b_keys);
-        let m: usize = rows.iter().map(|r| r.residual.len()).sum();
-        let mut c = DVector::zeros(m);
-        let mut ja = DMatrix::zeros(m, na);
-        let mut jb = DMatrix::zeros(m, nb);
+        let na = if states.is_some() {
+            column(a_keys, a_at)
+        } else {
+            a_at.clear();
+            0
+        };
+        let nb = column(b_keys, b_at);
+        let m: usize = rows.iter().map(|r| r.n).sum();
+        reshape_vector(c, m);
+        reshape(ja, m, na);
+        ja.fill(0.0);
+        reshape(jb, m, nb);
+        jb.fill(0.0);
         let mut row = 0;
-        for r in rows {
-            let n = r.residual.len();
-            c.rows_mut(row, n).copy_from(&r.residual);
-            for (k, j) in &r.jacobians {
-                if let Some(&o) = a_at.get(k) {
-                    ja.view_mut((row, o), (n, k.dim())).copy_from(j);
-                    let shift = j * self.delta(states, *k);
-                    let mut rows_c = c.rows_mut(row, n);
-                    rows_c -= shift;
-                } else if let Some(&o) = b_at.get(k) {
-                    jb.view_mut((row, o), (n, k.dim())).copy_from(j);
+        for r in rows.iter() {
+            let n = r.n;
+            c.rows_mut(row, n)
+                .copy_from_slice(&values[r.residual..r.residual + n]);
+            for &(k, at) in &blocks[r.blocks.clone()] {
+                let d = k.dim();
+                let j = DMatrixView::from_slice(&values[at..at + n * d], n, d);
+                if let Some(&o) = a_at.get(&k) {
+                    ja.view_mut((row, o), (n, d)).copy_from(&j);
+                    let states = states.expect("J_A is stacked with the states");
+                    let mut delta = [0.0; 3];
+                    states.difference_into(k, self.x_lin_of(k), &mut delta[..d]);
+                    let mut shift = [0.0; 3];
+                    DVectorViewMut::from_slice(&mut shift[..n], n).gemv(
+                        1.0,
+                        &j,
+                        &DVectorView::from_slice(&delta[..d], d),
+                        0.0,
+                    );
+                    for (i, v) in shift[..n].iter().enumerate() {
+                        c[row + i] -= v;
+                    }
+                } else if let Some(&o) = b_at.get(&k) {
+                    jb.view_mut((row, o), (n, d)).copy_from(&j);
                 }
             }
             row += n;
         }
-        (c, ja, jb)
     }
 
-    /// Whether `rows` determine every key in `b_keys` (`H_BB = J_BᵀJ_B` invertible).
-    fn determined(&self, rows: &[Rows], b_keys: &[Key]) -> bool {
-        if b_keys.is_empty() {
+    /// Whether the rows determine every key in `s.b_keys` (`H_BB = J_BᵀJ_B` invertible).
+    fn determined(&self, s: &mut Scratch) -> bool {
+        if s.b_keys.is_empty() {
             return true;
         }
-        let (_, _, jb) = self.stack(&States::default(), rows, &[], b_keys);
-        let eig = SymmetricEigen::new(jb.transpose() * &jb);
-        let max = eig.eigenvalues.amax();
-        max > 0.0 && eig.eigenvalues.min() > 1e-12 * max
+        self.stack(None, s);
+        transpose_into(&s.jb, &mut s.jbt);
+        product_into(&s.jbt, &s.jb, &mut s.hbb);
+        let eigenvalues = s.hbb.symmetric_eigenvalues();
+        let max = eigenvalues.amax();
+        max > 0.0 && eigenvalues.min() > 1e-12 * max
     }
 
-    /// The exact posterior of the prior's keys and the new keys given `rows`.
-    fn update(&mut self, states: &States, rows: &[Rows], b_keys: &[Key]) {
-        // The prior keys the rows touch, in the prior's order.
-        let touched: BTreeSet<Key> = rows
-            .iter()
-            .flat_map(|r| r.jacobians.iter().map(|(k, _)| *k))
-            .filter(|k| self.contains(*k))
-            .collect();
-        let a_keys: Vec<Key> = self
-            .keys
-            .iter()
-            .copied()
-            .filter(|k| touched.contains(k))
-            .collect();
-        let (c, ja, jb) = self.stack(states, rows, &a_keys, b_keys);
-        let m = c.len();
+    /// The exact posterior of the prior's keys and the new keys given the rows.
+    fn update(&mut self, states: &States, s: &mut Scratch) {
+        // The prior keys the rows touch, in the prior's order (that of their offsets).
+        s.a_keys.clear();
+        for r in &s.rows {
+            for (k, _) in &s.blocks[r.blocks.clone()] {
+                if self.contains(*k) && !s.a_keys.contains(k) {
+                    s.a_keys.push(*k);
+                }
+            }
+        }
+        s.a_keys.sort_unstable_by_key(|k| self.offsets[k]);
+        self.stack(Some(states), s);
+        let m = s.c.len();
         if m == 0 {
             // Nothing measured (a pose that saw nothing, without odometry): nothing to absorb.
             return;
         }
-        let nb = jb.ncols();
+        let nb = s.jb.ncols();
         // H_BB⁻¹ and the projection onto the left null space of J_B.
-        let hbb_inv = if nb > 0 {
-            let h = jb.transpose() * &jb;
-            match h.cholesky() {
-                Some(ch) => Some(ch.inverse()),
-                None => return,
-            }
+        if nb > 0 {
+            transpose_into(&s.jb, &mut s.jbt);
+            product_into(&s.jbt, &s.jb, &mut s.hbb);
+            let Some(ch) = cholesky_of(&mut s.hbb) else {
+                return;
+            };
+            reshape(&mut s.hbb_inv, nb, nb);
+            s.hbb_inv.fill_with_identity();
+            ch.solve_mut(&mut s.hbb_inv);
+            s.hbb = ch.unpack_dirty();
+            product_into(&s.jb, &s.hbb_inv, &mut s.jb_inv);
+            product_into(&s.jb_inv, &s.jbt, &mut s.projection);
+            identity_minus(&mut s.projection);
         } else {
-            None
-        };
-        let projection = match &hbb_inv {
-            Some(inv) => DMatrix::identity(m, m) - &jb * inv * jb.transpose(),
-            None => DMatrix::identity(m, m),
-        };
-        let eig = SymmetricEigen::new(0.5 * (&projection + projection.transpose()));
-        let null: Vec<usize> = (0..m)
-            .filter(|&i| eig.eigenvalues[i] > PROJECTION_SPLIT)
-            .collect();
+            reshape(&mut s.projection, m, m);
+            s.projection.fill_with_identity();
+        }
+        symmetrize(&mut s.projection);
+        let eig = SymmetricEigen::new(std::mem::replace(&mut s.projection, DMatrix::zeros(0, 0)));
+        s.null.clear();
+        s.null
+            .extend((0..m).filter(|&i| eig.eigenvalues[i] > PROJECTION_SPLIT));
 
         // A | F: a Kalman update with the projected rows.
-        let cols = self.indices(&a_keys);
-        if !null.is_empty() && !cols.is_empty() {
-            let q2 = DMatrix::from_fn(m, null.len(), |i, j| eig.eigenvectors[(i, null[j])]);
-            let jp = q2.transpose() * &ja; // r' × |cols|
-            let cp = q2.transpose() * &c;
-            let n = self.dim();
-            let sigma_nc = DMatrix::from_fn(n, cols.len(), |i, j| self.cov[(i, cols[j])]);
-            let w = &sigma_nc * jp.transpose(); // n × r'
-            let w_c = DMatrix::from_fn(cols.len(), w.ncols(), |i, j| w[(cols[i], j)]);
-            let s = DMatrix::identity(jp.nrows(), jp.nrows()) + &jp * w_c;
-            if let Some(ch) = s.cholesky() {
-                let m_c = DVector::from_iterator(cols.len(), cols.iter().map(|&i| self.mean[i]));
-                let innovation = -(cp + &jp * m_c);
-                self.mean += &w * ch.solve(&innovation);
-                let ws = ch.solve(&w.transpose()); // S⁻¹ Wᵀ
-                self.cov -= &w * ws;
-                self.cov = 0.5 * (&self.cov + self.cov.transpose());
+        self.indices_into(&s.a_keys, &mut s.cols);
+        if !s.null.is_empty() && !s.cols.is_empty() {
+            let r = s.null.len();
+            gather_columns(&eig.eigenvectors, &s.null, &mut s.q2);
+            transpose_into(&s.q2, &mut s.q2t);
+            product_into(&s.q2t, &s.ja, &mut s.jp); // r' × |cols|
+            product_vector_into(&s.q2t, &s.c, &mut s.cp);
+            gather_columns(&self.cov, &s.cols, &mut s.sigma_nc);
+            transpose_into(&s.jp, &mut s.jpt);
+            product_into(&s.sigma_nc, &s.jpt, &mut s.w); // n × r'
+            gather_rows(&s.w, &s.cols, &mut s.w_c);
+            product_into(&s.jp, &s.w_c, &mut s.s);
+            add_identity(&mut s.s);
+            if let Some(ch) = cholesky_of(&mut s.s) {
+                gather_vector(&self.mean, &s.cols, &mut s.m_c);
+                product_vector_into(&s.jp, &s.m_c, &mut s.vec_r);
+                reshape_vector(&mut s.innovation, r);
+                for i in 0..r {
+                    s.innovation[i] = -(s.cp[i] + s.vec_r[i]);
+                }
+                ch.solve_mut(&mut s.innovation);
+                product_vector_into(&s.w, &s.innovation, &mut s.vec_n);
+                self.mean += &s.vec_n;
+                transpose_into(&s.w, &mut s.wt);
+                ch.solve_mut(&mut s.wt); // S⁻¹ Wᵀ
+                product_into(&s.w, &s.wt, &mut s.wws);
+                self.cov -= &s.wws;
+                symmetrize(&mut self.cov);
+                s.s = ch.unpack_dirty();
             }
         }
+        s.projection = eig.eigenvectors;
 
         // B | A: append the new keys.
-        let Some(hbb_inv) = hbb_inv else {
+        if nb == 0 {
             return;
-        };
+        }
         let n = self.dim();
-        let g_cols = -(&hbb_inv * jb.transpose() * &ja); // nb × |cols|
-        let g0 = -(&hbb_inv * jb.transpose() * &c);
-        let m_c = DVector::from_iterator(cols.len(), cols.iter().map(|&i| self.mean[i]));
-        let mean_b = &g_cols * m_c + g0;
-        let sigma_cn = DMatrix::from_fn(cols.len(), n, |i, j| self.cov[(cols[i], j)]);
-        let cov_ba = &g_cols * &sigma_cn; // nb × n
-        let cov_ba_c = DMatrix::from_fn(nb, cols.len(), |i, j| cov_ba[(i, cols[j])]);
-        let cov_bb = &cov_ba_c * g_cols.transpose() + &hbb_inv;
-        let mut cov = DMatrix::zeros(n + nb, n + nb);
+        let nc = s.cols.len();
+        product_into(&s.hbb_inv, &s.jbt, &mut s.gain); // H_BB⁻¹ J_Bᵀ
+        product_into(&s.gain, &s.ja, &mut s.g_cols); // nb × |cols|
+        s.g_cols.neg_mut();
+        product_vector_into(&s.gain, &s.c, &mut s.g0);
+        s.g0.neg_mut();
+        gather_vector(&self.mean, &s.cols, &mut s.m_c);
+        product_vector_into(&s.g_cols, &s.m_c, &mut s.mean_b);
+        s.mean_b += &s.g0;
+        gather_rows(&self.cov, &s.cols, &mut s.sigma_cn);
+        product_into(&s.g_cols, &s.sigma_cn, &mut s.cov_ba); // nb × n
+        reshape(&mut s.cov_ba_c, nb, nc);
+        for (j, &c) in s.cols.iter().enumerate() {
+            s.cov_ba_c.column_mut(j).copy_from(&s.cov_ba.column(c));
+        }
+        transpose_into(&s.g_cols, &mut s.g_cols_t);
+        product_into(&s.cov_ba_c, &s.g_cols_t, &mut s.cov_bb);
+        s.cov_bb += &s.hbb_inv;
+        symmetrize(&mut s.cov_bb);
+        let cov = &mut s.cov_next;
+        reshape(cov, n + nb, n + nb);
         cov.view_mut((0, 0), (n, n)).copy_from(&self.cov);
-        cov.view_mut((n, 0), (nb, n)).copy_from(&cov_ba);
-        cov.view_mut((0, n), (n, nb)).copy_from(&cov_ba.transpose());
-        cov.view_mut((n, n), (nb, nb))
-            .copy_from(&(0.5 * (&cov_bb + cov_bb.transpose())));
-        let mut mean = DVector::zeros(n + nb);
+        cov.view_mut((n, 0), (nb, n)).copy_from(&s.cov_ba);
+        cov.view_mut((0, n), (n, nb)).tr_copy_from(&s.cov_ba);
+        cov.view_mut((n, n), (nb, nb)).copy_from(&s.cov_bb);
+        let mean = &mut s.mean_next;
+        reshape_vector(mean, n + nb);
         mean.rows_mut(0, n).copy_from(&self.mean);
-        mean.rows_mut(n, nb).copy_from(&mean_b);
+        mean.rows_mut(n, nb).copy_from(&s.mean_b);
         let mut o = n;
-        for &k in b_keys {
+        for &k in &s.b_keys {
             self.offsets.insert(k, o);
             self.keys.push(k);
-            self.x_lin.insert(k, states.value(k));
+            let mut x = match s.spare.pop() {
+                Some(x) if x.len() == k.dim() => x,
+                _ => DVector::zeros(k.dim()),
+            };
+            states.value_into(k, &mut x);
+            self.x_lin.insert(k, x);
             o += k.dim();
         }
-        self.mean = mean;
-        self.cov = cov;
+        std::mem::swap(&mut self.mean, &mut s.mean_next);
+        std::mem::swap(&mut self.cov, &mut s.cov_next);
     }
 
     /// Marginalises `keys` out of the prior: their rows and columns are dropped (the
     /// Gaussian's marginal over the rest is exact, so their information about the rest is
     /// kept).
     pub fn remove(&mut self, keys: &BTreeSet<Key>) {
-        if !keys.iter().any(|k| self.contains(*k)) {
+        self.remove_where(|k| keys.contains(&k));
+    }
+
+    /// [`Self::remove`] of the keys for which `gone` holds, in the prior's storage.
+    fn remove_where(&mut self, gone: impl Fn(Key) -> bool) {
+        if !self.keys.iter().any(|&k| gone(k)) {
             return;
         }
-        let kept: Vec<usize> = (0..self.keys.len())
-            .filter(|&i| !keys.contains(&self.keys[i]))
-            .collect();
-        let kept_keys: Vec<Key> = kept.iter().map(|&i| self.keys[i]).collect();
-        let idx = self.indices(&kept_keys);
-        self.mean = DVector::from_iterator(idx.len(), idx.iter().map(|&i| self.mean[i]));
-        self.cov = DMatrix::from_fn(idx.len(), idx.len(), |i, j| self.cov[(idx[i], idx[j])]);
-        self.x_lin.retain(|k, _| !keys.contains(k));
-        self.keys = kept_keys;
+        let s = self.scratch.0.get_mut();
+        // The kept dimensions, in order: each entry moves to a position at or before its
+        // own, and after every entry already moved, so the move is in place.
+        s.idx.clear();
+        for &k in &self.keys {
+            if !gone(k) {
+                let o = self.offsets[&k];
+                s.idx.extend(o..o + k.dim());
+            }
+        }
+        let (n, kept) = (self.mean.len(), s.idx.len());
+        let mut cov: Vec<f64> = std::mem::replace(&mut self.cov, DMatrix::zeros(0, 0))
+            .data
+            .into();
+        for (j, &cj) in s.idx.iter().enumerate() {
+            for (i, &ci) in s.idx.iter().enumerate() {
+                cov[j * kept + i] = cov[cj * n + ci];
+            }
+        }
+        cov.truncate(kept * kept);
+        self.cov = DMatrix::from_vec(kept, kept, cov);
+        let mut mean: Vec<f64> = std::mem::replace(&mut self.mean, DVector::zeros(0))
+            .data
+            .into();
+        for (i, &ci) in s.idx.iter().enumerate() {
+            mean[i] = mean[ci];
+        }
+        mean.truncate(kept);
+        self.mean = DVector::from_vec(mean);
+        for &k in self.keys.iter().filter(|&&k| gone(k)) {
+            if let Some(x) = self.x_lin.remove(&k) {
+                if s.spare.len() < SPARE_POINTS {
+                    s.spare.push(x);
+                }
+            }
+        }
+        self.keys.retain(|&k| !gone(k));
         self.offsets.clear();
         let mut o = 0;
         for &k in &self.keys {
@@ -348,96 +676,113 @@ impl MapPrior {
     }
 
     /// The marginal of the prior over `keys` as a linear factor `r = J (δ − m_K)`,
-    /// `JᵀJ = Σ_KK⁻¹`; `None` if `keys` is empty or `Σ_KK` is not positive definite. Its
-    /// first-estimate points are made in the storage of `old`'s (a marginal this one
-    /// replaces), where they have the same sizes.
+    /// `JᵀJ = Σ_KK⁻¹`; `None` if `keys` is empty or `Σ_KK` is not positive definite. It is
+    /// made in the storage of `old` (a marginal this one replaces).
     pub fn marginal(&self, keys: &[Key], old: Option<LinearPrior>) -> Option<LinearPrior> {
         if keys.is_empty() {
             return None;
         }
-        let idx = self.indices(keys);
-        let s = DMatrix::from_fn(idx.len(), idx.len(), |i, j| self.cov[(idx[i], idx[j])]);
-        let l = s.cholesky()?.l();
-        let jacobian = l.solve_lower_triangular(&DMatrix::identity(idx.len(), idx.len()))?;
-        let m = DVector::from_iterator(idx.len(), idx.iter().map(|&i| self.mean[i]));
-        let r0 = -(&jacobian * m);
-        // The old points by size: a pose's, a landmark's.
-        let (mut poses, mut landmarks): (Vec<_>, Vec<_>) = old
-            .map(|p| p.x_lin)
-            .unwrap_or_default()
-            .into_iter()
-            .partition(|x| x.len() == 3);
-        let x_lin = keys
-            .iter()
-            .map(|&k| {
-                let x = self.x_lin_of(k);
-                let spare = match k {
-                    Key::Pose(_) => poses.pop(),
-                    Key::Landmark(_) => landmarks.pop(),
-                };
-                match spare {
-                    Some(mut s) if s.len() == x.len() => {
-                        s.copy_from(x);
-                        s
-                    }
-                    _ => x.clone(),
-                }
-            })
-            .collect();
-        Some(
-            LinearPrior {
-                keys: keys.to_vec(),
-                x_lin,
-                jacobian,
-                r0,
-                information: None,
+        let mut scratch = self.scratch.0.borrow_mut();
+        let s = &mut *scratch;
+        self.indices_into(keys, &mut s.idx);
+        let n = s.idx.len();
+        gather(&self.cov, &s.idx, &s.idx, &mut s.skk);
+        let ch = cholesky_of(&mut s.skk)?;
+        let (mut old_keys, old_points, mut jacobian, mut r0, information) = match old {
+            Some(p) => (p.keys, p.x_lin, p.jacobian, p.r0, p.information),
+            None => Default::default(),
+        };
+        // J = L⁻¹.
+        reshape(&mut jacobian, n, n);
+        jacobian.fill_with_identity();
+        let solved = ch.l_dirty().solve_lower_triangular_mut(&mut jacobian);
+        s.skk = ch.unpack_dirty();
+        if !solved {
+            return None;
+        }
+        gather_vector(&self.mean, &s.idx, &mut s.d);
+        product_vector_into(&jacobian, &s.d, &mut r0);
+        r0.neg_mut();
+        // The points in the storage of the old ones, by size: a pose's, a landmark's.
+        let mut x_lin = old_points;
+        for x in x_lin.drain(..) {
+            match x.len() {
+                3 => s.pose_points.push(x),
+                _ => s.landmark_points.push(x),
             }
-            .with_information(),
-        )
+        }
+        x_lin.extend(keys.iter().map(|&k| {
+            let x = self.x_lin_of(k);
+            let spare = match k {
+                Key::Pose(_) => s.pose_points.pop(),
+                Key::Landmark(_) => s.landmark_points.pop(),
+            };
+            match spare {
+                Some(mut s) if s.len() == x.len() => {
+                    s.copy_from(x);
+                    s
+                }
+                _ => x.clone(),
+            }
+        }));
+        s.pose_points.truncate(SPARE_POINTS);
+        s.landmark_points.truncate(SPARE_POINTS);
+        old_keys.clear();
+        old_keys.extend_from_slice(keys);
+        let mut prior = LinearPrior {
+            keys: old_keys,
+            x_lin,
+            jacobian,
+            r0,
+            information,
+        };
+        prior.keep_information(&mut s.jbt);
+        Some(prior)
     }
 
     /// Sets the prior's keys outside `known` to their mean given the current values of
     /// `known`: `δ_U = m_U + Σ_UK Σ_KK⁻¹ (δ_K − m_K)`. The window's solve moves `known`;
     /// the rest of the map follows through its correlations.
     pub fn condition(&self, known: &[Key], states: &mut States) {
-        let rest: Vec<Key> = {
-            let k: BTreeSet<Key> = known.iter().copied().collect();
+        let mut scratch = self.scratch.0.borrow_mut();
+        let s = &mut *scratch;
+        s.known.clear();
+        s.known.resize(self.dim(), false);
+        for &k in known {
+            s.known[self.offsets[&k]] = true;
+        }
+        s.rest.clear();
+        s.rest.extend(
             self.keys
                 .iter()
                 .copied()
-                .filter(|x| !k.contains(x))
-                .collect()
-        };
-        if rest.is_empty() {
+                .filter(|k| !s.known[self.offsets[k]]),
+        );
+        if s.rest.is_empty() {
             return;
         }
-        let v = if known.is_empty() {
-            DVector::zeros(0)
-        } else {
-            let idx = self.indices(known);
-            let s = DMatrix::from_fn(idx.len(), idx.len(), |i, j| self.cov[(idx[i], idx[j])]);
-            let Some(ch) = s.cholesky() else {
+        self.indices_into(known, &mut s.idx);
+        reshape_vector(&mut s.d, s.idx.len());
+        if !known.is_empty() {
+            gather(&self.cov, &s.idx, &s.idx, &mut s.skk);
+            let Some(ch) = cholesky_of(&mut s.skk) else {
                 return;
             };
-            let mut d = DVector::zeros(idx.len());
             let mut o = 0;
             for &k in known {
                 let mut dk = [0.0; 3];
                 let dk = &mut dk[..k.dim()];
                 states.difference_into(k, self.x_lin_of(k), dk);
                 for (j, x) in dk.iter().enumerate() {
-                    d[o + j] = x - self.mean[idx[o + j]];
+                    s.d[o + j] = x - self.mean[s.idx[o + j]];
                 }
                 o += k.dim();
             }
-            ch.solve(&d)
-        };
-        let kidx = if known.is_empty() {
-            Vec::new()
-        } else {
-            self.indices(known)
-        };
-        for &u in &rest {
+            ch.solve_mut(&mut s.d);
+            s.skk = ch.unpack_dirty();
+        }
+        let (kidx, v) = (&s.idx, &s.d);
+        for &u in &s.rest {
             let r = self.range(u);
             let mut delta = [0.0; 3];
             for (a, i) in r.clone().enumerate() {
@@ -453,35 +798,55 @@ impl MapPrior {
         }
     }
 
-    /// Covariances of the prior's keys outside `known` after the window's solve, which knows
-    /// `known` with covariance `p_known`: `Σ_UU − Σ_UK Σ_KK⁻¹ Σ_KU + T P_K Tᵀ`,
-    /// `T = Σ_UK Σ_KK⁻¹`. Blocks per key of `of`.
-    pub fn posterior_blocks(
+    /// Covariances of the prior's keys `of` (outside `known`) after the window's solve,
+    /// which knows `known` with covariance `p_known`: `Σ_UU − Σ_UK Σ_KK⁻¹ Σ_KU + T P_K Tᵀ`,
+    /// `T = Σ_UK Σ_KK⁻¹`. Each key's block is handed to `block` as it is computed; false
+    /// (and no block) if `Σ_KK` is not positive definite.
+    pub fn posterior_blocks_each(
         &self,
         known: &[Key],
         p_known: &DMatrix<f64>,
         of: &[Key],
-    ) -> Option<Vec<DMatrix<f64>>> {
-        let kidx = self.indices(known);
-        let chol = if kidx.is_empty() {
+        mut block: impl FnMut(Key, &DMatrix<f64>),
+    ) -> bool {
+        let mut scratch = self.scratch.0.borrow_mut();
+        let s = &mut *scratch;
+        self.indices_into(known, &mut s.idx);
+        let chol = if s.idx.is_empty() {
             None
         } else {
-            let s = DMatrix::from_fn(kidx.len(), kidx.len(), |i, j| self.cov[(kidx[i], kidx[j])]);
-            Some(s.cholesky()?)
+            gather(&self.cov, &s.idx, &s.idx, &mut s.skk);
+            match cholesky_of(&mut s.skk) {
+                Some(ch) => Some(ch),
+                None => return false,
+            }
         };
-        of.iter()
-            .map(|&u| {
-                let r: Vec<usize> = self.range(u).collect();
-                let suu = DMatrix::from_fn(r.len(), r.len(), |i, j| self.cov[(r[i], r[j])]);
-                let Some(ch) = &chol else {
-                    return Some(suu);
-                };
-                let sku = DMatrix::from_fn(kidx.len(), r.len(), |i, j| self.cov[(kidx[i], r[j])]);
-                let t = ch.solve(&sku); // Σ_KK⁻¹ Σ_KU
-                let out = suu - sku.transpose() * &t + t.transpose() * p_known * &t;
-                Some(0.5 * (&out + out.transpose()))
-            })
-            .collect()
+        for &u in of {
+            s.cols.clear();
+            s.cols.extend(self.range(u));
+            gather(&self.cov, &s.cols, &s.cols, &mut s.suu);
+            let Some(ch) = &chol else {
+                block(u, &s.suu);
+                continue;
+            };
+            gather(&self.cov, &s.idx, &s.cols, &mut s.sku);
+            reshape(&mut s.t, s.sku.nrows(), s.sku.ncols());
+            s.t.copy_from(&s.sku);
+            ch.solve_mut(&mut s.t); // Σ_KK⁻¹ Σ_KU
+            transpose_into(&s.sku, &mut s.skut);
+            product_into(&s.skut, &s.t, &mut s.prod);
+            s.suu -= &s.prod;
+            transpose_into(&s.t, &mut s.tt);
+            product_into(&s.tt, p_known, &mut s.tp);
+            product_into(&s.tp, &s.t, &mut s.prod);
+            s.suu += &s.prod;
+            symmetrize(&mut s.suu);
+            block(u, &s.suu);
+        }
+        if let Some(ch) = chol {
+            s.skk = ch.unpack_dirty();
+        }
+        true
     }
 
     /// The prior's information matrix and gradient at `δ = 0` over its keys (for tests:

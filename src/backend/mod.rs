@@ -7,4 +7,6 @@ mod observability;
 mod window;
 
 pub use observability::Observability;
-pub use window::{Backend, BackendSettings, Covariances, Horizon, Removal, Retire, Scope};
+pub use window::{
+    Backend, BackendSettings, Covariances, Horizon, LoopClosure, Removal, Retire, Scope,
+};

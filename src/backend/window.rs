@@ -26,7 +26,7 @@ use crate::solver::{
     normal_equations_fej_in, Factor, Kernels, Key, LastSolve, LinearizationPoints,
     ObservationFactor, OdometryFactor, Ordering, PosePriorFactor, SolveReport, States, Workspace,
 };
-use crate::solver::{recycled, CompileStorage};
+use crate::solver::{recycled, reshape, CompileStorage};
 use crate::sorted_map::SortedMap;
 use crate::step::Observation;
 use nalgebra::{DMatrix, DVector, Matrix2, Matrix3, Vector2, Vector3};
@@ -203,6 +203,11 @@ struct CovarianceLists {
     free: Vec<Key>,
     ranges: Vec<(usize, usize)>,
     blocks: Vec<[f64; 9]>,
+    /// A map-keeping window's: the dimensions of the states its prior shares with the
+    /// window, their covariance after the solve, and the map's landmarks outside it.
+    dims: Vec<usize>,
+    p_known: DMatrix<f64>,
+    map: Vec<Key>,
 }
 
 /// With [`BackendSettings::covariance_from_solve`]: the covariance blocks of the states the
@@ -256,6 +261,9 @@ pub struct Backend {
     marginal_compile: Kept<CompileStorage>,
     covariance_compile: Kept<CompileStorage>,
     covariance_lists: Kept<CovarianceLists>,
+    /// A map-keeping window's lists of the keys its factors touch and of the map prior's
+    /// keys among them.
+    map_key_lists: Kept<(Vec<Key>, Vec<Key>)>,
     /// The storage of the factor lists the solve, the marginalisations and the covariance
     /// borrow (empty between them).
     factor_list: Kept<Vec<&'static Factor>>,
@@ -284,7 +292,7 @@ struct ShrinkLists {
 /// Solver storage kept across steps ([`Workspace`], [`CompileStorage`]). It is storage
 /// only: a clone starts with an empty one, and no result depends on what it holds.
 #[derive(Default)]
-struct Kept<T>(RefCell<T>);
+pub(super) struct Kept<T>(pub(super) RefCell<T>);
 
 impl<T: Default> Clone for Kept<T> {
     fn clone(&self) -> Self {
@@ -349,6 +357,7 @@ impl Backend {
             marginal_compile: Kept::default(),
             covariance_compile: Kept::default(),
             covariance_lists: Kept::default(),
+            map_key_lists: Kept::default(),
             factor_list: Kept::default(),
             shrink_lists: Kept::default(),
             covariance_scope: Scope::All,
@@ -411,15 +420,17 @@ impl Backend {
         self.info.get(&state).copied()
     }
 
-    /// Landmark states observed by any of `poses`.
-    pub fn landmarks_observed_by(&self, poses: &BTreeSet<usize>) -> BTreeSet<usize> {
-        self.observations
-            .iter()
-            .filter_map(|f| match f {
-                Factor::Observation(o) if poses.contains(&o.pose) => Some(o.landmark),
-                _ => None,
-            })
-            .collect()
+    /// The landmark states observed by any of `poses` (sorted), sorted and each once, into
+    /// `out`.
+    pub fn landmarks_observed_by_into(&self, poses: &[usize], out: &mut Vec<usize>) {
+        debug_assert!(poses.is_sorted(), "the poses are sorted");
+        out.clear();
+        out.extend(self.observations.iter().filter_map(|f| match f {
+            Factor::Observation(o) if poses.binary_search(&o.pose).is_ok() => Some(o.landmark),
+            _ => None,
+        }));
+        out.sort_unstable();
+        out.dedup();
     }
 
     /// Every pose's last estimate: those that left the window, then the window.
@@ -442,6 +453,7 @@ impl Backend {
     /// without a state get one, initialised from `new_landmarks` (the front-end's map).
     /// The first pose is anchored by the gauge prior at `pose`. Returns the loop closures:
     /// states observed again after more than `loop_gap` steps unseen.
+    #[cfg(test)]
     pub fn add_pose(
         &mut self,
         step: usize,
@@ -451,6 +463,28 @@ impl Backend {
         new_landmarks: &SortedMap<u32, Vector2<f64>>,
     ) -> Vec<LoopClosure> {
         let mut closures = Vec::new();
+        self.add_pose_into(
+            step,
+            pose,
+            observations,
+            odometry,
+            new_landmarks,
+            &mut closures,
+        );
+        closures
+    }
+
+    /// [`Self::add_pose`], the loop closures into `closures` (refilled in its storage).
+    pub fn add_pose_into(
+        &mut self,
+        step: usize,
+        pose: Pose2,
+        observations: &[Observation],
+        odometry: Option<(Vector3<f64>, Option<Matrix3<f64>>)>,
+        new_landmarks: &SortedMap<u32, Vector2<f64>>,
+        closures: &mut Vec<LoopClosure>,
+    ) {
+        closures.clear();
         if let (Some((z, sqrt)), Some(sigma), Some((prev, _))) =
             (odometry, self.settings.odometry_sigma, self.latest())
         {
@@ -511,7 +545,6 @@ impl Backend {
                     model,
                 }));
         }
-        closures
     }
 
     /// The linearisation points that Jacobians must use (with FEJ: the prior's).
@@ -519,33 +552,40 @@ impl Backend {
         fej_points(self.settings.horizon, &self.prior_points, &self.map_prior)
     }
 
-    /// The map prior's keys that the window's factors touch: its marginal over them is the
-    /// window's prior.
-    fn map_keys_in_window(&self) -> Vec<Key> {
-        let touched: BTreeSet<Key> = self
-            .observations
-            .iter()
-            .chain(self.gauge.iter())
-            .flat_map(|f| f.key_iter())
-            .collect();
-        self.map_prior
-            .keys()
-            .iter()
-            .copied()
-            .filter(|k| touched.contains(k))
-            .collect()
+    /// The map prior's keys that the window's factors touch, in the prior's order, into
+    /// `out` (`touched`: storage): its marginal over them is the window's prior.
+    fn map_keys_in_window_into(&self, touched: &mut Vec<Key>, out: &mut Vec<Key>) {
+        touched.clear();
+        touched.extend(
+            self.observations
+                .iter()
+                .chain(self.gauge.iter())
+                .flat_map(|f| f.key_iter()),
+        );
+        touched.sort_unstable();
+        touched.dedup();
+        out.clear();
+        out.extend(
+            self.map_prior
+                .keys()
+                .iter()
+                .copied()
+                .filter(|k| touched.binary_search(k).is_ok()),
+        );
     }
 
     /// For a map-keeping window: the window's prior, the map prior's marginal over the states
     /// the window touches.
     fn refresh_map_marginal(&mut self) {
         if matches!(self.settings.horizon, Horizon::MapWindow { .. }) {
-            let keys = self.map_keys_in_window();
+            let mut lists = self.map_key_lists.0.borrow_mut();
+            let (touched, keys) = &mut *lists;
+            self.map_keys_in_window_into(touched, keys);
             let old = match self.prior.take() {
                 Some(Factor::Linear(p)) => Some(p),
                 _ => None,
             };
-            self.prior = self.map_prior.marginal(&keys, old).map(Factor::Linear);
+            self.prior = self.map_prior.marginal(keys, old).map(Factor::Linear);
         }
     }
 
@@ -590,8 +630,7 @@ impl Backend {
         if let (Horizon::MapWindow { .. }, Some(Factor::Linear(p))) =
             (self.settings.horizon, &self.prior)
         {
-            let known = p.keys.clone();
-            self.map_prior.condition(&known, &mut self.states);
+            self.map_prior.condition(&p.keys, &mut self.states);
         }
         report
     }
@@ -612,7 +651,7 @@ impl Backend {
                 size,
                 fej,
                 max_landmarks,
-            } => return self.shrink_keeping_the_map(size, fej, max_landmarks),
+            } => return self.shrink_keeping_the_map(size, fej, max_landmarks, ids),
             Horizon::Window {
                 size,
                 prior,
@@ -802,24 +841,26 @@ impl Backend {
     /// [`Self::shrink`] for a map-keeping window: the oldest pose is marginalised into the
     /// map prior with every factor touching it; its landmarks stay. Then, beyond
     /// `max_landmarks`, the landmarks unseen longest (and observed by no window pose) are
-    /// marginalised too.
+    /// marginalised too. The removal's list of landmark IDs is made in the storage of `ids`.
     fn shrink_keeping_the_map(
         &mut self,
         size: usize,
         fej: bool,
         max_landmarks: Option<usize>,
+        mut ids: Vec<u32>,
     ) -> Option<Removal> {
         if self.states.poses.len() <= size {
             return None;
         }
         let (&oldest, &oldest_pose) = self.states.poses.iter().next()?;
         let key = Key::Pose(oldest);
-        let touching: Vec<&Factor> = self
-            .observations
-            .iter()
-            .chain(self.gauge.iter())
-            .filter(|f| f.touches(key))
-            .collect();
+        let mut touching: Vec<&Factor> = recycled(self.factor_list.0.take());
+        touching.extend(
+            self.observations
+                .iter()
+                .chain(self.gauge.iter())
+                .filter(|f| f.touches(key)),
+        );
         if self.settings.observability {
             // The same marginalisation without the gauge, in information form, at the
             // points the map prior linearises at.
@@ -835,13 +876,14 @@ impl Backend {
                     .map(Factor::Linear);
         }
         self.map_prior.absorb(&self.states, &touching, key, fej);
+        *self.factor_list.0.borrow_mut() = recycled(touching);
         self.observations.retain(|f| !f.touches(key));
         if self.gauge.as_ref().is_some_and(|g| g.touches(key)) {
             self.gauge = None;
         }
         self.states.poses.remove(&oldest);
         self.retired.push((oldest, oldest_pose));
-        let mut ids = Vec::new();
+        ids.clear();
         if let Some(max) = max_landmarks {
             let in_window: BTreeSet<usize> = self
                 .observations
@@ -954,6 +996,9 @@ impl Backend {
             free,
             ranges,
             blocks,
+            dims,
+            p_known,
+            map,
         } = &mut *lists;
         let factors = self.factors_in(self.factor_list.0.take());
         let ordering = Ordering::new_in(
@@ -1008,6 +1053,29 @@ impl Backend {
                 ne.covariance_blocks_each_in(ranges, &mut ws, |_, b| blocks.push(flat_block(b)))
             }
         };
+        // A map-keeping window's map outside the window: the prior's covariance given what
+        // the window's solve knows about the states it shares with the prior, whose
+        // covariance comes from the same factorisation.
+        let map_prior_keys: &[Key] = match &self.prior {
+            Some(Factor::Linear(p)) => &p.keys,
+            _ => &[],
+        };
+        let map_known = all && matches!(self.settings.horizon, Horizon::MapWindow { .. }) && {
+            dims.clear();
+            dims.extend(map_prior_keys.iter().flat_map(|k| {
+                let o = ordering.offsets.get(k).copied().unwrap_or(0);
+                o..o + k.dim()
+            }));
+            match &ne {
+                Some(ne) if !dims.is_empty() => {
+                    ne.covariance_columns_of_factorization(dims, &mut ws, p_known)
+                }
+                _ => {
+                    reshape(p_known, 0, 0);
+                    true
+                }
+            }
+        };
         ws.move_cache_to(&mut solve_ws);
         drop((ws, solve_ws));
         if solved && blocks.iter().all(|b| b.iter().all(|v| v.is_finite())) {
@@ -1015,42 +1083,24 @@ impl Backend {
                 insert_block(out, k, b);
             }
         }
-        if all && matches!(self.settings.horizon, Horizon::MapWindow { .. }) {
-            // The map outside the window: the prior's covariance given what the window's
-            // solve knows about the states it shares with the prior.
-            let known: Vec<Key> = match &self.prior {
-                Some(Factor::Linear(p)) => p.keys.clone(),
-                _ => Vec::new(),
-            };
-            let dims: Vec<usize> = known
-                .iter()
-                .flat_map(|k| {
-                    let o = ordering.offsets.get(k).copied().unwrap_or(0);
-                    o..o + k.dim()
-                })
-                .collect();
-            let p_known = match &ne {
-                Some(ne) if !dims.is_empty() => ne.covariance_columns(&dims),
-                _ => Some(DMatrix::zeros(0, 0)),
-            };
-            let map: Vec<Key> = self
-                .map_prior
-                .keys()
-                .iter()
-                .copied()
-                .filter(|k| matches!(k, Key::Landmark(_)) && !ordering.offsets.contains_key(k))
-                .collect();
-            if let Some(blocks) =
-                p_known.and_then(|p| self.map_prior.posterior_blocks(&known, &p, &map))
-            {
-                for (k, b) in map.into_iter().zip(blocks) {
+        if map_known {
+            map.clear();
+            map.extend(
+                self.map_prior
+                    .keys()
+                    .iter()
+                    .copied()
+                    .filter(|k| matches!(k, Key::Landmark(_)) && !ordering.offsets.contains_key(k)),
+            );
+            self.map_prior
+                .posterior_blocks_each(map_prior_keys, p_known, map, |k, b| {
                     // Only the wanted ones (all of them when the map's blocks are wanted).
-                    let Key::Landmark(l) = k else { continue };
-                    if let Some(slot) = out.landmarks.get_mut(&l) {
-                        *slot = Some(Matrix2::from_fn(|i, j| b[(i, j)]));
+                    if let Key::Landmark(l) = k {
+                        if let Some(slot) = out.landmarks.get_mut(&l) {
+                            *slot = Some(Matrix2::from_fn(|i, j| b[(i, j)]));
+                        }
                     }
-                }
-            }
+                });
         }
         let mut compile = self.covariance_compile.0.borrow_mut();
         ordering.recycle(compile.ordering());

@@ -6,7 +6,7 @@
 //! of one problem): the values are scattered straight into their compressed-column slots and
 //! only the numeric factorisation is repeated.
 
-use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt;
 use faer::linalg::solvers::SolveCore;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
@@ -109,6 +109,8 @@ pub(super) enum Cholesky {
 pub(super) struct Dense {
     l: Mat<f64>,
     scratch: MemBuffer,
+    /// What `scratch` was made for.
+    scratch_need: StackReq,
     /// The storage of the matrix's envelope profile, kept for the next factorisation.
     profile: Vec<usize>,
     /// The storage of an envelope factor's rows and row starts, kept for the next
@@ -131,21 +133,36 @@ impl Dense {
     ) -> Option<Self> {
         let n = m.nrows();
         let par = Self::parallelism();
+        let need = llt::factor::cholesky_in_place_scratch::<f64>(n, par, Default::default());
         let mut d = match previous {
             Some(d) if d.l.nrows() == n => Dense {
                 profile,
                 envelope,
                 ..d
             },
-            _ => Dense {
+            // Another size: the factor in the old one's storage where it fits (faer keeps
+            // every column aligned whatever the capacity), the scratch memory where it is
+            // large enough.
+            Some(mut d) => {
+                d.l.resize_with(n, n, |_, _| 0.0);
+                if d.scratch_need.size_bytes() < need.size_bytes()
+                    || d.scratch_need.align_bytes() < need.align_bytes()
+                {
+                    d.scratch = MemBuffer::new(need);
+                    d.scratch_need = need;
+                }
+                Dense {
+                    profile,
+                    envelope,
+                    ..d
+                }
+            }
+            None => Dense {
                 profile,
                 envelope,
                 l: Mat::zeros(n, n),
-                scratch: MemBuffer::new(llt::factor::cholesky_in_place_scratch::<f64>(
-                    n,
-                    par,
-                    Default::default(),
-                )),
+                scratch: MemBuffer::new(need),
+                scratch_need: need,
             },
         };
         // Only the lower triangle: the factorisation and both triangular solves read no

@@ -342,15 +342,20 @@ pub struct LinearPrior {
 }
 
 impl LinearPrior {
-    /// Keeps `(JᵀJ, Jᵀr₀)` for the normal equations.
-    pub fn with_information(mut self) -> Self {
-        if self.information.is_some() {
-            return self;
-        }
-        let jt = self.jacobian.transpose();
-        let h = &jt * &self.jacobian;
-        self.information = Some((0.5 * (&h + h.transpose()), jt * &self.r0));
-        self
+    /// Computes `(JᵀJ, Jᵀr₀)` for the normal equations, in the storage of those it held
+    /// (`jt`: storage for `Jᵀ`).
+    pub fn keep_information(&mut self, jt: &mut DMatrix<f64>) {
+        use super::normal_equations::{reshape, reshape_vector, symmetrize};
+        let (mut h, mut g) = self.information.take().unwrap_or_default();
+        let j = &self.jacobian;
+        reshape(jt, j.ncols(), j.nrows());
+        j.transpose_to(jt);
+        reshape(&mut h, j.ncols(), j.ncols());
+        h.gemm(1.0, jt, j, 0.0);
+        symmetrize(&mut h);
+        reshape_vector(&mut g, j.ncols());
+        g.gemv(1.0, jt, &self.r0, 0.0);
+        self.information = Some((h, g));
     }
 
     pub fn dim(&self) -> usize {

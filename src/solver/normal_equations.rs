@@ -115,6 +115,19 @@ pub(crate) fn reshape_vector(v: &mut DVector<f64>, n: usize) {
     *v = DVector::from_vec(data);
 }
 
+/// `m ← ½ (m + mᵀ)` in place, the same numbers as the expression: each pair's one sum (a
+/// sum does not depend on the order of its terms), the diagonal as it is (`½ (a + a) = a`).
+pub(crate) fn symmetrize(m: &mut DMatrix<f64>) {
+    let n = m.nrows();
+    for j in 0..n {
+        for i in 0..j {
+            let v = 0.5 * (m[(i, j)] + m[(j, i)]);
+            m[(i, j)] = v;
+            m[(j, i)] = v;
+        }
+    }
+}
+
 /// Lower-triangle triplets of the whole `H`, for problems without landmark structure.
 #[derive(Clone, Default)]
 struct General {
@@ -813,11 +826,8 @@ impl NormalEquations {
         if pd == 0 {
             return true;
         }
-        if s.shape() == poses.shape() {
-            s.copy_from(poses);
-        } else {
-            s.clone_from(poses);
-        }
+        reshape(s, poses.nrows(), poses.ncols());
+        s.copy_from(poses);
         for (l, ai) in landmarks.iter().zip(inv.iter()) {
             // Only the lower triangle: the Cholesky reads no more.
             let cross = l.cross(laid);
@@ -931,23 +941,41 @@ impl NormalEquations {
     }
 
     /// The block of `H⁻¹` over the dimensions `dims` (in that order, rows and columns), from
-    /// one solve per dimension; `None` if `H` is singular.
-    pub fn covariance_columns(&self, dims: &[usize]) -> Option<DMatrix<f64>> {
-        let f = self.factorize(0.0, &mut SymbolicCache::default())?;
-        let mut out = DMatrix::zeros(dims.len(), dims.len());
-        let mut e = vec![0.0; self.dim];
-        let (mut rhs, mut x) = (Vec::new(), Vec::new());
+    /// one solve per dimension with the factorisation `ws` holds (that of `H` itself, as
+    /// [`Self::covariance_blocks_each_in`] leaves it), symmetrised, into `out`; false if `ws`
+    /// holds none or an entry is not finite.
+    pub fn covariance_columns_of_factorization(
+        &self,
+        dims: &[usize],
+        ws: &mut Workspace,
+        out: &mut DMatrix<f64>,
+    ) -> bool {
+        let Workspace {
+            factorization: Some(f),
+            b: e,
+            rhs,
+            delta: x,
+            ..
+        } = ws
+        else {
+            return false;
+        };
+        reshape(out, dims.len(), dims.len());
+        e.clear();
+        e.resize(self.dim, 0.0);
         for (c, &d) in dims.iter().enumerate() {
             e[d] = 1.0;
-            self.solve_with(&f, &e, &mut rhs, &mut x);
+            self.solve_with(f, e, rhs, x);
             e[d] = 0.0;
             for (r, &i) in dims.iter().enumerate() {
                 out[(r, c)] = x[i];
             }
         }
-        out.iter()
-            .all(|v| v.is_finite())
-            .then(|| 0.5 * (&out + out.transpose()))
+        if !out.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        symmetrize(out);
+        true
     }
 
     /// Diagonal blocks of `H⁻¹` for the given `(offset, size)` ranges, symmetrised; `None`
