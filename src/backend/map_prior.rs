@@ -161,10 +161,10 @@ fn transpose_into(a: &DMatrix<f64>, out: &mut DMatrix<f64>) {
     a.transpose_to(out);
 }
 
-/// `out = a b`, the same sums as `a * b`, in `out`'s storage when that is large enough.
+/// `out = a b`, the same numbers as `a * b` (nalgebra's rounding), without allocating
+/// ([`crate::solver::product_into`]).
 fn product_into(a: &DMatrix<f64>, b: &DMatrix<f64>, out: &mut DMatrix<f64>) {
-    reshape(out, a.nrows(), b.ncols());
-    out.gemm(1.0, a, b, 0.0);
+    crate::solver::product_into(out, a, b);
 }
 
 /// `out = a v`, the same sums as `a * v`.
@@ -172,6 +172,58 @@ fn product_vector_into(a: &DMatrix<f64>, v: &DVector<f64>, out: &mut DVector<f64
     reshape_vector(out, a.nrows());
     out.gemv(1.0, a, v, 0.0);
 }
+
+/// The smallest eigenvalue and the largest absolute one of the symmetric `m`, by cyclic
+/// Jacobi rotations in place (`m` is left holding them on its diagonal). Accurate to a few
+/// rounding errors of `m`'s norm: what deciding a ratio of 10⁻¹² needs.
+fn eigenvalue_range(m: &mut DMatrix<f64>) -> (f64, f64) {
+    let n = m.nrows();
+    for _ in 0..JACOBI_SWEEPS {
+        let (mut off, mut all) = (0.0, 0.0);
+        for j in 0..n {
+            for i in 0..n {
+                let v = m[(i, j)] * m[(i, j)];
+                all += v;
+                if i != j {
+                    off += v;
+                }
+            }
+        }
+        if off <= f64::EPSILON * f64::EPSILON * all {
+            break;
+        }
+        for p in 0..n {
+            for q in p + 1..n {
+                let apq = m[(p, q)];
+                if apq == 0.0 {
+                    continue;
+                }
+                // The rotation that zeroes m[p, q]: t = tan φ, the root of
+                // t² + 2θt − 1 = 0 of smaller magnitude.
+                let theta = (m[(q, q)] - m[(p, p)]) / (2.0 * apq);
+                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for k in 0..n {
+                    let (kp, kq) = (m[(k, p)], m[(k, q)]);
+                    m[(k, p)] = c * kp - s * kq;
+                    m[(k, q)] = s * kp + c * kq;
+                }
+                for k in 0..n {
+                    let (pk, qk) = (m[(p, k)], m[(q, k)]);
+                    m[(p, k)] = c * pk - s * qk;
+                    m[(q, k)] = s * pk + c * qk;
+                }
+            }
+        }
+    }
+    let d = m.diagonal();
+    (d.min(), d.amax())
+}
+
+/// Enough sweeps of [`eigenvalue_range`] for any matrix here (convergence is quadratic:
+/// a few sweeps in practice).
+const JACOBI_SWEEPS: usize = 50;
 
 /// `m ← I + m`.
 fn add_identity(m: &mut DMatrix<f64>) {
@@ -486,9 +538,8 @@ impl MapPrior {
         self.stack(None, s);
         transpose_into(&s.jb, &mut s.jbt);
         product_into(&s.jbt, &s.jb, &mut s.hbb);
-        let eigenvalues = s.hbb.symmetric_eigenvalues();
-        let max = eigenvalues.amax();
-        max > 0.0 && eigenvalues.min() > 1e-12 * max
+        let (min, max) = eigenvalue_range(&mut s.hbb);
+        max > 0.0 && min > 1e-12 * max
     }
 
     /// The exact posterior of the prior's keys and the new keys given the rows.
@@ -932,6 +983,31 @@ mod tests {
         }
         let idx: Vec<usize> = keep.iter().flat_map(|k| at[k]..at[k] + k.dim()).collect();
         DMatrix::from_fn(idx.len(), idx.len(), |i, j| h[(idx[i], idx[j])])
+    }
+
+    #[test]
+    fn the_eigenvalue_range_is_that_of_the_full_decomposition() {
+        // Symmetric matrices of the sizes a marginalisation's new keys make, one of them
+        // positive semi-definite with a null direction (J_BᵀJ_B of a rank-deficient J_B).
+        for n in [1, 2, 3, 5, 8, 13] {
+            let a = DMatrix::from_fn(n + 2, n, |i, j| ((i * 7 + j * 3) % 11) as f64 - 4.5);
+            let spd = a.transpose() * &a;
+            let mut deficient = a.clone();
+            if n > 1 {
+                let c = deficient.column(0) * 2.0 - deficient.column(1) * 0.5;
+                deficient.set_column(n - 1, &c);
+            }
+            let psd = deficient.transpose() * &deficient;
+            let indefinite = DMatrix::from_fn(n, n, |i, j| ((i + j) % 5) as f64 - 2.0);
+            for m in [spd, psd, indefinite] {
+                let e = m.symmetric_eigenvalues();
+                let mut w = m.clone();
+                let (min, max) = eigenvalue_range(&mut w);
+                let scale = e.amax().max(1.0);
+                assert!((min - e.min()).abs() < 1e-12 * scale, "{min} {}", e.min());
+                assert!((max - e.amax()).abs() < 1e-12 * scale, "{max} {}", e.amax());
+            }
+        }
     }
 
     #[test]

@@ -350,8 +350,8 @@ impl LinearPrior {
         let j = &self.jacobian;
         reshape(jt, j.ncols(), j.nrows());
         j.transpose_to(jt);
-        reshape(&mut h, j.ncols(), j.ncols());
-        h.gemm(1.0, jt, j, 0.0);
+        // The same numbers as `gemm`, without allocating.
+        super::product::product_into(&mut h, jt, j);
         symmetrize(&mut h);
         reshape_vector(&mut g, j.ncols());
         g.gemv(1.0, jt, &self.r0, 0.0);

@@ -33,3 +33,4 @@ pub use marginalize::{marginalize_fej, marginalize_fej_in};
 pub(crate) use normal_equations::{reshape, reshape_vector, symmetrize};
 pub use normal_equations::{NormalEquations, Workspace, DAMPING_FLOOR};
 pub use problem::{recycled, CompileStorage};
+pub(crate) use product::product_into;
