@@ -217,8 +217,11 @@ fn eigenvalue_range(m: &mut DMatrix<f64>) -> (f64, f64) {
             }
         }
     }
-    let d = m.diagonal();
-    (d.min(), d.amax())
+    (0..n)
+        .map(|i| m[(i, i)])
+        .fold((f64::INFINITY, 0.0), |(min, max), v| {
+            (min.min(v), max.max(v.abs()))
+        })
 }
 
 /// Enough sweeps of [`eigenvalue_range`] for any matrix here (convergence is quadratic:

@@ -108,6 +108,8 @@ pub(super) enum Cholesky {
 /// calls as faer's `Llt`, so the same factor to the last bit.
 pub(super) struct Dense {
     l: Mat<f64>,
+    /// The largest size `l` has room for.
+    capacity: usize,
     scratch: MemBuffer,
     /// What `scratch` was made for.
     scratch_need: StackReq,
@@ -142,8 +144,25 @@ impl Dense {
             },
             // Another size: the factor in the old one's storage where it fits (faer keeps
             // every column aligned whatever the capacity), the scratch memory where it is
-            // large enough.
+            // large enough; beyond them, both for half as much again, so that a system that
+            // grows step by step (a map-keeping window's) does not allocate on every step.
             Some(mut d) => {
+                if n > d.capacity {
+                    let capacity = n + n / 2;
+                    d.l.reserve(capacity, capacity);
+                    d.capacity = capacity;
+                    let more = llt::factor::cholesky_in_place_scratch::<f64>(
+                        capacity,
+                        par,
+                        Default::default(),
+                    );
+                    if d.scratch_need.size_bytes() < more.size_bytes()
+                        || d.scratch_need.align_bytes() < more.align_bytes()
+                    {
+                        d.scratch = MemBuffer::new(more);
+                        d.scratch_need = more;
+                    }
+                }
                 d.l.resize_with(n, n, |_, _| 0.0);
                 if d.scratch_need.size_bytes() < need.size_bytes()
                     || d.scratch_need.align_bytes() < need.align_bytes()
@@ -161,6 +180,7 @@ impl Dense {
                 profile,
                 envelope,
                 l: Mat::zeros(n, n),
+                capacity: n,
                 scratch: MemBuffer::new(need),
                 scratch_need: need,
             },
