@@ -162,7 +162,7 @@ fn a_map_keeping_window_step_allocates_only_in_its_eigendecomposition_and_to_gro
     // `seed.toml`'s window_map over its steps 50..100 (the window full since step 20), every
     // state's covariance wanted (a recorded run's). Its map prior's algebra, the window's
     // marginal over the map, the map's conditional mean and posterior blocks refill kept
-    // storage; when this was written, 11.4 allocations per step were left: 7.4 in nalgebra's
+    // storage; when this was written, 11.5 allocations per step were left: 7.4 in nalgebra's
     // eigendecomposition of a marginalisation's projection, the rest storage growing to a
     // new largest size as the map does (1954.2 per step before that session).
     let (source, mut estimator) = reference_run("window_map", 100);
@@ -178,6 +178,6 @@ fn a_map_keeping_window_step_allocates_only_in_its_eigendecomposition_and_to_gro
     let per_step = total as f64 / 50.0;
     assert!(
         per_step <= 13.0,
-        "window_map allocated {per_step:.1} times per full-window step (11.4 expected)"
+        "window_map allocated {per_step:.1} times per full-window step (11.5 expected)"
     );
 }

@@ -53,8 +53,8 @@ use std::collections::{BTreeSet, HashMap};
 /// Eigenvalues of a projection above this are taken as 1, below it as 0.
 const PROJECTION_SPLIT: f64 = 0.5;
 
-/// At most this many first-estimate points of keys that left the prior are kept for keys
-/// that join it.
+/// At most this many spare first-estimate points of each size are kept for keys that join
+/// the prior or a marginal.
 const SPARE_POINTS: usize = 64;
 
 /// The Gaussian over the marginalised past: keys, their first estimates, mean and covariance
@@ -106,9 +106,8 @@ struct Scratch {
     /// Per dimension of the prior: whether it belongs to a known key.
     known: Vec<bool>,
     rest: Vec<Key>,
-    /// First-estimate points of keys that left the prior, and those of an old marginal by
-    /// size (a pose's, a landmark's).
-    spare: Vec<DVector<f64>>,
+    /// First-estimate points no key holds any more (of keys that left the prior, of an old
+    /// marginal), by size: a pose's, a landmark's ([`Scratch::take_point`]).
     pose_points: Vec<DVector<f64>>,
     landmark_points: Vec<DVector<f64>>,
     // The update's matrices (names as in `update`).
@@ -153,6 +152,34 @@ struct Scratch {
     tt: DMatrix<f64>,
     tp: DMatrix<f64>,
     prod: DMatrix<f64>,
+}
+
+impl Scratch {
+    /// Storage for `key`'s point: a spare point of its size, or a new one (the values are
+    /// not meaningful: the caller sets them).
+    fn take_point(&mut self, key: Key) -> DVector<f64> {
+        let spare = match key {
+            Key::Pose(_) => self.pose_points.pop(),
+            Key::Landmark(_) => self.landmark_points.pop(),
+        };
+        spare
+            .filter(|x| x.len() == key.dim())
+            .unwrap_or_else(|| DVector::zeros(key.dim()))
+    }
+
+    /// Keeps `x`, a point no key holds any more, for [`Self::take_point`].
+    fn spare(&mut self, x: DVector<f64>) {
+        match x.len() {
+            3 => self.pose_points.push(x),
+            _ => self.landmark_points.push(x),
+        }
+    }
+
+    /// Keeps at most [`SPARE_POINTS`] spare points of each size.
+    fn trim_points(&mut self) {
+        self.pose_points.truncate(SPARE_POINTS);
+        self.landmark_points.truncate(SPARE_POINTS);
+    }
 }
 
 /// `a` transposed into `out` (in its storage when that is large enough).
@@ -255,7 +282,7 @@ fn gather(a: &DMatrix<f64>, rows: &[usize], cols: &[usize], out: &mut DMatrix<f6
     }
 }
 
-/// `out ← a[.., cols]` / `a[rows, ..]` with every row / column.
+/// `out ← a[.., cols]`.
 fn gather_columns(a: &DMatrix<f64>, cols: &[usize], out: &mut DMatrix<f64>) {
     reshape(out, a.nrows(), cols.len());
     for (j, &c) in cols.iter().enumerate() {
@@ -263,6 +290,7 @@ fn gather_columns(a: &DMatrix<f64>, cols: &[usize], out: &mut DMatrix<f64>) {
     }
 }
 
+/// `out ← a[rows, ..]`.
 fn gather_rows(a: &DMatrix<f64>, rows: &[usize], out: &mut DMatrix<f64>) {
     reshape(out, rows.len(), a.ncols());
     for j in 0..a.ncols() {
@@ -272,6 +300,7 @@ fn gather_rows(a: &DMatrix<f64>, rows: &[usize], out: &mut DMatrix<f64>) {
     }
 }
 
+/// `out ← v[rows]`.
 fn gather_vector(v: &DVector<f64>, rows: &[usize], out: &mut DVector<f64>) {
     reshape_vector(out, rows.len());
     for (i, &r) in rows.iter().enumerate() {
@@ -627,7 +656,6 @@ impl MapPrior {
             return;
         }
         let n = self.dim();
-        let nc = s.cols.len();
         product_into(&s.hbb_inv, &s.jbt, &mut s.gain); // H_BB⁻¹ J_Bᵀ
         product_into(&s.gain, &s.ja, &mut s.g_cols); // nb × |cols|
         s.g_cols.neg_mut();
@@ -638,10 +666,7 @@ impl MapPrior {
         s.mean_b += &s.g0;
         gather_rows(&self.cov, &s.cols, &mut s.sigma_cn);
         product_into(&s.g_cols, &s.sigma_cn, &mut s.cov_ba); // nb × n
-        reshape(&mut s.cov_ba_c, nb, nc);
-        for (j, &c) in s.cols.iter().enumerate() {
-            s.cov_ba_c.column_mut(j).copy_from(&s.cov_ba.column(c));
-        }
+        gather_columns(&s.cov_ba, &s.cols, &mut s.cov_ba_c);
         transpose_into(&s.g_cols, &mut s.g_cols_t);
         product_into(&s.cov_ba_c, &s.g_cols_t, &mut s.cov_bb);
         s.cov_bb += &s.hbb_inv;
@@ -657,13 +682,11 @@ impl MapPrior {
         mean.rows_mut(0, n).copy_from(&self.mean);
         mean.rows_mut(n, nb).copy_from(&s.mean_b);
         let mut o = n;
-        for &k in &s.b_keys {
+        for i in 0..s.b_keys.len() {
+            let k = s.b_keys[i];
             self.offsets.insert(k, o);
             self.keys.push(k);
-            let mut x = match s.spare.pop() {
-                Some(x) if x.len() == k.dim() => x,
-                _ => DVector::zeros(k.dim()),
-            };
+            let mut x = s.take_point(k);
             states.value_into(k, &mut x);
             self.x_lin.insert(k, x);
             o += k.dim();
@@ -715,11 +738,10 @@ impl MapPrior {
         self.mean = DVector::from_vec(mean);
         for &k in self.keys.iter().filter(|&&k| gone(k)) {
             if let Some(x) = self.x_lin.remove(&k) {
-                if s.spare.len() < SPARE_POINTS {
-                    s.spare.push(x);
-                }
+                s.spare(x);
             }
         }
+        s.trim_points();
         self.keys.retain(|&k| !gone(k));
         self.offsets.clear();
         let mut o = 0;
@@ -757,30 +779,17 @@ impl MapPrior {
         gather_vector(&self.mean, &s.idx, &mut s.d);
         product_vector_into(&jacobian, &s.d, &mut r0);
         r0.neg_mut();
-        // The points in the storage of the old ones, by size: a pose's, a landmark's.
+        // The points in the storage of the old ones.
         let mut x_lin = old_points;
         for x in x_lin.drain(..) {
-            match x.len() {
-                3 => s.pose_points.push(x),
-                _ => s.landmark_points.push(x),
-            }
+            s.spare(x);
         }
         x_lin.extend(keys.iter().map(|&k| {
-            let x = self.x_lin_of(k);
-            let spare = match k {
-                Key::Pose(_) => s.pose_points.pop(),
-                Key::Landmark(_) => s.landmark_points.pop(),
-            };
-            match spare {
-                Some(mut s) if s.len() == x.len() => {
-                    s.copy_from(x);
-                    s
-                }
-                _ => x.clone(),
-            }
+            let mut x = s.take_point(k);
+            x.copy_from(self.x_lin_of(k));
+            x
         }));
-        s.pose_points.truncate(SPARE_POINTS);
-        s.landmark_points.truncate(SPARE_POINTS);
+        s.trim_points();
         old_keys.clear();
         old_keys.extend_from_slice(keys);
         let mut prior = LinearPrior {

@@ -148,27 +148,19 @@ impl Dense {
             // grows step by step (a map-keeping window's) does not allocate on every step.
             Some(mut d) => {
                 if n > d.capacity {
-                    let capacity = n + n / 2;
-                    d.l.reserve(capacity, capacity);
-                    d.capacity = capacity;
-                    let more = llt::factor::cholesky_in_place_scratch::<f64>(
-                        capacity,
-                        par,
-                        Default::default(),
-                    );
-                    if d.scratch_need.size_bytes() < more.size_bytes()
-                        || d.scratch_need.align_bytes() < more.align_bytes()
-                    {
-                        d.scratch = MemBuffer::new(more);
-                        d.scratch_need = more;
-                    }
+                    d.capacity = n + n / 2;
+                    d.l.reserve(d.capacity, d.capacity);
                 }
                 d.l.resize_with(n, n, |_, _| 0.0);
-                if d.scratch_need.size_bytes() < need.size_bytes()
-                    || d.scratch_need.align_bytes() < need.align_bytes()
-                {
-                    d.scratch = MemBuffer::new(need);
-                    d.scratch_need = need;
+                let room = llt::factor::cholesky_in_place_scratch::<f64>(
+                    d.capacity,
+                    par,
+                    Default::default(),
+                );
+                let want = d.scratch_need.or(need).or(room);
+                if want != d.scratch_need {
+                    d.scratch = MemBuffer::new(want);
+                    d.scratch_need = want;
                 }
                 Dense {
                     profile,
