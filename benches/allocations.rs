@@ -27,20 +27,28 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn main() {
-    for (file, variant) in [
-        ("experiments/seed.toml", "frontend_only"),
-        ("experiments/seed.toml", "window_prior"),
-        ("experiments/seed.toml", "window_prior_it1"),
-        ("experiments/seed.toml", "window_prior_rt"),
-        ("experiments/seed.toml", "window_map"),
-        ("experiments/victoria_park.toml", "window_prior"),
-        ("experiments/victoria_park.toml", "window_prior_rt"),
-        ("experiments/victoria_park.toml", "window_map"),
+    // (experiment, variant, steps): the second half of each run is measured.
+    for (file, variant, steps) in [
+        ("experiments/seed.toml", "frontend_only", None),
+        ("experiments/seed.toml", "window_prior", None),
+        ("experiments/seed.toml", "window_prior_it1", None),
+        ("experiments/seed.toml", "window_prior_rt", None),
+        ("experiments/seed.toml", "window_map", None),
+        // Once every landmark it sees has joined its map prior (about step 85).
+        ("experiments/seed.toml", "window_map", Some(200)),
+        ("experiments/victoria_park.toml", "window_prior", Some(2000)),
+        (
+            "experiments/victoria_park.toml",
+            "window_prior_rt",
+            Some(2000),
+        ),
+        ("experiments/victoria_park.toml", "window_map", Some(2000)),
     ] {
         let mut e = swslam::Experiment::load(Path::new(file)).unwrap();
-        if file.contains("victoria") {
-            if let Some(d) = e.config.dataset.as_mut() {
-                d.max_steps = Some(2000);
+        if let Some(n) = steps {
+            match e.config.dataset.as_mut() {
+                Some(d) => d.max_steps = Some(n),
+                None => e.config.motion.steps = n,
             }
         }
         let (source, _) = swslam::load_source(&mut e, true).unwrap();

@@ -158,26 +158,34 @@ fn a_full_window_step_allocates_nothing_but_to_grow_its_storage() {
 }
 
 #[test]
-fn a_map_keeping_window_step_allocates_only_in_its_eigendecomposition_and_to_grow() {
-    // `seed.toml`'s window_map over its steps 50..100 (the window full since step 20), every
-    // state's covariance wanted (a recorded run's). Its map prior's algebra, the window's
-    // marginal over the map, the map's conditional mean and posterior blocks refill kept
-    // storage; when this was written, 11.5 allocations per step were left: 7.4 in nalgebra's
-    // eigendecomposition of a marginalisation's projection, the rest storage growing to a
-    // new largest size as the map does (1954.2 per step before that session).
-    let (source, mut estimator) = reference_run("window_map", 100);
+fn a_map_keeping_window_allocates_only_while_its_map_grows() {
+    // `seed.toml`'s window_map over 200 steps, every state's covariance wanted (a recorded
+    // run's). The circle closes its first loop at about step 63, and by about step 85 every
+    // landmark it sees has joined the map prior. Until then each step allocates as the map
+    // grows: first-estimate points of the landmarks that join the prior and the window's
+    // marginal over it, and storage growing to a new largest size (6.1 per step over steps
+    // 50..100 when this was written; 1954.2 before the map prior's algebra kept its storage,
+    // 11.5 while a marginalisation's projection took an eigendecomposition). Afterwards a
+    // step allocates nothing (1 allocation in steps 100..200 when this was written).
+    let (source, mut estimator) = reference_run("window_map", 200);
     let mut snapshot = swslam::Snapshot::default();
-    let mut total = 0;
+    let (mut growing, mut grown) = (0, 0);
     for (k, step) in source.steps.iter().enumerate() {
         let ((), a) =
             allocations_of(|| estimator.step_into(step, swslam::Detail::Window, &mut snapshot));
-        if k >= 50 {
-            total += a;
+        match k {
+            50..100 => growing += a,
+            100.. => grown += a,
+            _ => {}
         }
     }
-    let per_step = total as f64 / 50.0;
+    let per_step = growing as f64 / 50.0;
     assert!(
-        per_step <= 13.0,
-        "window_map allocated {per_step:.1} times per full-window step (11.5 expected)"
+        per_step <= 7.0,
+        "window_map allocated {per_step:.1} times per step while its map grew (6.1 expected)"
+    );
+    assert!(
+        grown <= 2,
+        "window_map allocated {grown} times in 100 steps over a map that no longer grows (1 expected)"
     );
 }

@@ -45,13 +45,9 @@ use crate::geometry::Pose2;
 use crate::solver::{reshape, reshape_vector, symmetrize};
 use crate::solver::{Factor, Key, LinearPrior, LinearizationPoints, States};
 use nalgebra::{
-    Cholesky, DMatrix, DMatrixView, DVector, DVectorView, DVectorViewMut, Dyn, SymmetricEigen,
-    Vector2,
+    Cholesky, DMatrix, DMatrixView, DVector, DVectorView, DVectorViewMut, Dyn, Vector2,
 };
 use std::collections::{BTreeSet, HashMap};
-
-/// Eigenvalues of a projection above this are taken as 1, below it as 0.
-const PROJECTION_SPLIT: f64 = 0.5;
 
 /// At most this many spare first-estimate points of each size are kept for keys that join
 /// the prior or a marginal.
@@ -98,10 +94,8 @@ struct Scratch {
     c: DVector<f64>,
     ja: DMatrix<f64>,
     jb: DMatrix<f64>,
-    /// Offsets of the touched prior keys' dimensions, of the null space's eigenvectors,
-    /// of a key list's dimensions.
+    /// Offsets of the touched prior keys' dimensions, of a key list's dimensions.
     cols: Vec<usize>,
-    null: Vec<usize>,
     idx: Vec<usize>,
     /// Per dimension of the prior: whether it belongs to a known key.
     known: Vec<bool>,
@@ -114,10 +108,10 @@ struct Scratch {
     jbt: DMatrix<f64>,
     hbb: DMatrix<f64>,
     hbb_inv: DMatrix<f64>,
-    jb_inv: DMatrix<f64>,
-    projection: DMatrix<f64>,
-    q2: DMatrix<f64>,
-    q2t: DMatrix<f64>,
+    /// `J_B` reduced by Householder reflections, which `(qc, qja)` = `(c, J_A)` went through.
+    qr: DMatrix<f64>,
+    qc: DVector<f64>,
+    qja: DMatrix<f64>,
     jp: DMatrix<f64>,
     jpt: DMatrix<f64>,
     cp: DVector<f64>,
@@ -203,6 +197,43 @@ fn product_vector_into(a: &DMatrix<f64>, v: &DVector<f64>, out: &mut DVector<f64
 /// The smallest eigenvalue and the largest absolute one of the symmetric `m`, by cyclic
 /// Jacobi rotations in place (`m` is left holding them on its diagonal). Accurate to a few
 /// rounding errors of `m`'s norm: what deciding a ratio of 10⁻¹² needs.
+/// Reduces `a` (m × n, m ≥ n) to upper triangular form by Householder reflections from the
+/// left, applying the same reflections to `c` and to every column of `b`. Afterwards the
+/// last `m − n` rows of `c` and `b` are `Q₂ᵀ c` and `Q₂ᵀ b`, with `Q₂` an orthonormal basis of
+/// the left null space of `a` (if `a` has full column rank). `a` is left holding the
+/// reflectors, not `R`.
+fn householder_reduce(a: &mut DMatrix<f64>, c: &mut DVector<f64>, b: &mut DMatrix<f64>) {
+    let (m, n) = a.shape();
+    for j in 0..n {
+        let norm = a.view((j, j), (m - j, 1)).norm();
+        if norm == 0.0 {
+            continue;
+        }
+        let x0 = a[(j, j)];
+        let alpha = if x0 > 0.0 { -norm } else { norm };
+        a[(j, j)] = x0 - alpha;
+        // vᵀv for v = x − αe₁.
+        let vv = 2.0 * norm * (norm + x0.abs());
+        let reflect = |v: &[f64], y: &mut [f64]| {
+            let dot: f64 = v.iter().zip(y.iter()).map(|(a, b)| a * b).sum();
+            let t = 2.0 * dot / vv;
+            for (y, v) in y.iter_mut().zip(v) {
+                *y -= t * v;
+            }
+        };
+        let (head, tail) = a.as_mut_slice().split_at_mut((j + 1) * m);
+        let v = &head[j * m + j..];
+        for k in 0..n - j - 1 {
+            reflect(v, &mut tail[k * m + j..(k + 1) * m]);
+        }
+        reflect(v, &mut c.as_mut_slice()[j..]);
+        let b = b.as_mut_slice();
+        for k in 0..b.len() / m {
+            reflect(v, &mut b[k * m + j..(k + 1) * m]);
+        }
+    }
+}
+
 fn eigenvalue_range(m: &mut DMatrix<f64>) -> (f64, f64) {
     let n = m.nrows();
     for _ in 0..JACOBI_SWEEPS {
@@ -259,16 +290,6 @@ const JACOBI_SWEEPS: usize = 50;
 fn add_identity(m: &mut DMatrix<f64>) {
     for i in 0..m.nrows() {
         m[(i, i)] += 1.0;
-    }
-}
-
-/// `m ← I − m`, each entry as `I_ij − m_ij`.
-fn identity_minus(m: &mut DMatrix<f64>) {
-    for j in 0..m.ncols() {
-        for i in 0..m.nrows() {
-            let e = if i == j { 1.0 } else { 0.0 };
-            m[(i, j)] = e - m[(i, j)];
-        }
     }
 }
 
@@ -593,7 +614,11 @@ impl MapPrior {
             return;
         }
         let nb = s.jb.ncols();
-        // H_BB⁻¹ and the projection onto the left null space of J_B.
+        if nb > m {
+            return;
+        }
+        // H_BB⁻¹, and (c, J_A) projected onto an orthonormal basis of the left null space of
+        // J_B: the last m − nb rows of Qᵀ(c, J_A), where J_B = Q [R; 0].
         if nb > 0 {
             transpose_into(&s.jb, &mut s.jbt);
             product_into(&s.jbt, &s.jb, &mut s.hbb);
@@ -604,30 +629,26 @@ impl MapPrior {
             s.hbb_inv.fill_with_identity();
             ch.solve_mut(&mut s.hbb_inv);
             s.hbb = ch.unpack_dirty();
-            product_into(&s.jb, &s.hbb_inv, &mut s.jb_inv);
-            product_into(&s.jb_inv, &s.jbt, &mut s.projection);
-            identity_minus(&mut s.projection);
-        } else {
-            reshape(&mut s.projection, m, m);
-            s.projection.fill_with_identity();
         }
-        symmetrize(&mut s.projection);
-        let eig = SymmetricEigen::new(std::mem::replace(&mut s.projection, DMatrix::zeros(0, 0)));
-        s.null.clear();
-        s.null
-            .extend((0..m).filter(|&i| eig.eigenvalues[i] > PROJECTION_SPLIT));
+        reshape(&mut s.qr, m, nb);
+        s.qr.copy_from(&s.jb);
+        reshape_vector(&mut s.qc, m);
+        s.qc.copy_from(&s.c);
+        reshape(&mut s.qja, m, s.ja.ncols());
+        s.qja.copy_from(&s.ja);
+        householder_reduce(&mut s.qr, &mut s.qc, &mut s.qja);
+        let r = m - nb;
+        reshape(&mut s.jp, r, s.ja.ncols());
+        s.jp.copy_from(&s.qja.rows(nb, r));
+        reshape_vector(&mut s.cp, r);
+        s.cp.copy_from(&s.qc.rows(nb, r));
 
         // A | F: a Kalman update with the projected rows.
         self.indices_into(&s.a_keys, &mut s.cols);
-        if !s.null.is_empty() && !s.cols.is_empty() {
-            let r = s.null.len();
-            gather_columns(&eig.eigenvectors, &s.null, &mut s.q2);
-            transpose_into(&s.q2, &mut s.q2t);
-            product_into(&s.q2t, &s.ja, &mut s.jp); // r' × |cols|
-            product_vector_into(&s.q2t, &s.c, &mut s.cp);
+        if r > 0 && !s.cols.is_empty() {
             gather_columns(&self.cov, &s.cols, &mut s.sigma_nc);
             transpose_into(&s.jp, &mut s.jpt);
-            product_into(&s.sigma_nc, &s.jpt, &mut s.w); // n × r'
+            product_into(&s.sigma_nc, &s.jpt, &mut s.w); // n × r
             gather_rows(&s.w, &s.cols, &mut s.w_c);
             product_into(&s.jp, &s.w_c, &mut s.s);
             add_identity(&mut s.s);
@@ -649,7 +670,6 @@ impl MapPrior {
                 s.s = ch.unpack_dirty();
             }
         }
-        s.projection = eig.eigenvectors;
 
         // B | A: append the new keys.
         if nb == 0 {
@@ -1019,6 +1039,41 @@ mod tests {
                 assert!((min - e.min()).abs() < 1e-12 * scale, "{min} {}", e.min());
                 assert!((max - e.amax()).abs() < 1e-12 * scale, "{max} {}", e.amax());
             }
+        }
+    }
+
+    #[test]
+    fn the_householder_reduction_projects_onto_the_left_null_space() {
+        // With Q₂ an orthonormal basis of the left null space of J_B, the projected rows'
+        // inner products are those of the projection I − J_B (J_BᵀJ_B)⁻¹ J_Bᵀ, whichever
+        // basis: [c, J_A]ᵀ Q₂ Q₂ᵀ [c, J_A] = [c, J_A]ᵀ (I − Π) [c, J_A].
+        for (m, nb, na) in [(4, 0, 2), (6, 2, 3), (9, 5, 4), (12, 5, 7), (5, 5, 2)] {
+            let jb = DMatrix::from_fn(m, nb, |i, j| ((i * 5 + j * 3 + 1) % 7) as f64 - 2.7);
+            let c = DVector::from_fn(m, |i, _| ((i * 3) % 5) as f64 - 1.9);
+            let ja = DMatrix::from_fn(m, na, |i, j| ((i + j * 4) % 6) as f64 - 2.2);
+            let mut both = DMatrix::zeros(m, na + 1);
+            both.column_mut(0).copy_from(&c);
+            both.columns_mut(1, na).copy_from(&ja);
+            let pi = if nb > 0 {
+                let h = (jb.transpose() * &jb).try_inverse().unwrap();
+                &jb * h * jb.transpose()
+            } else {
+                DMatrix::zeros(m, m)
+            };
+            let expected = both.transpose() * (DMatrix::identity(m, m) - pi) * &both;
+            let (mut a, mut qc, mut qja) = (jb.clone(), c.clone(), ja.clone());
+            householder_reduce(&mut a, &mut qc, &mut qja);
+            let mut projected = DMatrix::zeros(m - nb, na + 1);
+            projected.column_mut(0).copy_from(&qc.rows(nb, m - nb));
+            projected
+                .columns_mut(1, na)
+                .copy_from(&qja.rows(nb, m - nb));
+            let got = projected.transpose() * &projected;
+            let scale = expected.amax().max(1.0);
+            assert!(
+                (&got - &expected).amax() < 1e-10 * scale,
+                "m {m}, nb {nb}: {got} against {expected}"
+            );
         }
     }
 
