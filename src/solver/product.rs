@@ -82,7 +82,11 @@ fn kernel() -> Option<Kernel> {
 /// add: from zero (`from_zero`, `matrixmultiply`'s way) or from the first product
 /// (nalgebra's).
 fn accumulate(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>, from_zero: bool) {
-    let (m, k) = a.shape();
+    let m = a.nrows();
+    if (1..=SHORT_COLUMN).contains(&m) {
+        return accumulate_short(c, a, b, from_zero);
+    }
+    let k = a.ncols();
     let a = a.as_slice();
     for (j, column) in c.as_mut_slice().chunks_exact_mut(m.max(1)).enumerate() {
         let first = &a[..m];
@@ -102,6 +106,64 @@ fn accumulate(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>, from_zer
                 *e += x * bp;
             }
         }
+    }
+}
+
+/// Columns of `a` this short or shorter are multiplied [`COLUMN_GROUP`] columns of `c` at a
+/// time ([`accumulate_short`]).
+const SHORT_COLUMN: usize = 4;
+
+/// How many columns of `c` [`accumulate_short`] computes together.
+const COLUMN_GROUP: usize = 4;
+
+/// [`accumulate`] for `a` of at most [`SHORT_COLUMN`] rows (a row of keys' blocks times a
+/// matrix). A column of `c` is then a handful of running sums, each waiting on its last add;
+/// [`COLUMN_GROUP`] columns at a time keep that many more sums going at once. Every entry is
+/// still the same sum, in the same order, so the numbers are [`accumulate`]'s.
+fn accumulate_short(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>, from_zero: bool) {
+    match a.nrows() {
+        1 => accumulate_rows::<1>(c, a, b, from_zero),
+        2 => accumulate_rows::<2>(c, a, b, from_zero),
+        3 => accumulate_rows::<3>(c, a, b, from_zero),
+        _ => accumulate_rows::<4>(c, a, b, from_zero),
+    }
+}
+
+/// [`accumulate_short`] for `a` of `M` rows.
+fn accumulate_rows<const M: usize>(
+    c: &mut DMatrix<f64>,
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    from_zero: bool,
+) {
+    let (m, k) = a.shape();
+    debug_assert_eq!(m, M);
+    let n = b.ncols();
+    let (a, b) = (a.as_slice(), b.as_slice());
+    let c = c.as_mut_slice();
+    let mut j = 0;
+    while j < n {
+        let g = COLUMN_GROUP.min(n - j);
+        let mut acc = [[0.0; M]; COLUMN_GROUP];
+        for (jj, sums) in acc.iter_mut().enumerate().take(g) {
+            let b0 = b[(j + jj) * k];
+            for (e, x) in sums.iter_mut().zip(&a[..M]) {
+                *e = if from_zero { x * b0 + 0.0 } else { x * b0 };
+            }
+        }
+        for p in 1..k {
+            let column: &[f64; M] = a[p * M..(p + 1) * M].try_into().expect("M rows");
+            for (jj, sums) in acc.iter_mut().enumerate().take(g) {
+                let bp = b[(j + jj) * k + p];
+                for (e, x) in sums.iter_mut().zip(column) {
+                    *e += x * bp;
+                }
+            }
+        }
+        for (jj, sums) in acc.iter().enumerate().take(g) {
+            c[(j + jj) * M..(j + jj + 1) * M].copy_from_slice(sums);
+        }
+        j += g;
     }
 }
 
@@ -155,6 +217,12 @@ mod tests {
             (130, 11, 66),
             (4, 20, 30),
             (8, 300, 9),
+            // A short `a` (a key's rows): several columns of `c` at a time, and what is left.
+            (2, 97, 97),
+            (3, 40, 7),
+            (1, 9, 6),
+            (4, 1, 3),
+            (2, 0, 5),
         ] {
             for seed in [0.1, 2.3] {
                 let (a, b) = (matrix(m, k, seed), matrix(k, n, seed + 1.0));
