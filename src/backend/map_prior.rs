@@ -194,9 +194,6 @@ fn product_vector_into(a: &DMatrix<f64>, v: &DVector<f64>, out: &mut DVector<f64
     out.gemv(1.0, a, v, 0.0);
 }
 
-/// The smallest eigenvalue and the largest absolute one of the symmetric `m`, by cyclic
-/// Jacobi rotations in place (`m` is left holding them on its diagonal). Accurate to a few
-/// rounding errors of `m`'s norm: what deciding a ratio of 10⁻¹² needs.
 /// Reduces `a` (m × n, m ≥ n) to upper triangular form by Householder reflections from the
 /// left, applying the same reflections to `c` and to every column of `b`. Afterwards the
 /// last `m − n` rows of `c` and `b` are `Q₂ᵀ c` and `Q₂ᵀ b`, with `Q₂` an orthonormal basis of
@@ -234,6 +231,9 @@ fn householder_reduce(a: &mut DMatrix<f64>, c: &mut DVector<f64>, b: &mut DMatri
     }
 }
 
+/// The smallest eigenvalue and the largest absolute one of the symmetric `m`, by cyclic
+/// Jacobi rotations in place (`m` is left holding them on its diagonal). Accurate to a few
+/// rounding errors of `m`'s norm: what deciding a ratio of 10⁻¹² needs.
 fn eigenvalue_range(m: &mut DMatrix<f64>) -> (f64, f64) {
     let n = m.nrows();
     for _ in 0..JACOBI_SWEEPS {
