@@ -231,6 +231,35 @@ fn householder_reduce(a: &mut DMatrix<f64>, c: &mut DVector<f64>, b: &mut DMatri
     }
 }
 
+/// `out = L⁻¹` for the lower triangle `L` of `l` (what is above its diagonal is not read):
+/// the numbers of nalgebra's `solve_lower_triangular_mut` on the identity, at a third of its
+/// work. Column `c` of the identity is zero above row `c`, and the substitution leaves those
+/// zeros as they are (each step there subtracts an exact zero), so it starts at row `c`.
+/// False, as nalgebra's, if a diagonal entry is zero.
+fn lower_triangular_inverse_into(l: &DMatrix<f64>, out: &mut DMatrix<f64>) -> bool {
+    let n = l.nrows();
+    reshape(out, n, n);
+    out.fill(0.0);
+    if (0..n).any(|i| l[(i, i)] == 0.0) {
+        return false;
+    }
+    let ls = l.as_slice();
+    for (c, b) in out.as_mut_slice().chunks_exact_mut(n).enumerate() {
+        b[c] = 1.0;
+        for i in c..n {
+            let coeff = b[i] / ls[i * n + i];
+            b[i] = coeff;
+            // nalgebra's `axpy(-coeff, L[i + 1.., i], 1)`, each entry `-coeff·l + b` (an add
+            // commutes exactly).
+            let a = -coeff;
+            for (y, x) in b[i + 1..].iter_mut().zip(&ls[i * n + i + 1..(i + 1) * n]) {
+                *y += a * x;
+            }
+        }
+    }
+    true
+}
+
 /// The smallest eigenvalue and the largest absolute one of the symmetric `m`, by cyclic
 /// Jacobi rotations in place (`m` is left holding them on its diagonal). Accurate to a few
 /// rounding errors of `m`'s norm: what deciding a ratio of 10⁻¹² needs.
@@ -781,7 +810,6 @@ impl MapPrior {
         let mut scratch = self.scratch.0.borrow_mut();
         let s = &mut *scratch;
         self.indices_into(keys, &mut s.idx);
-        let n = s.idx.len();
         gather(&self.cov, &s.idx, &s.idx, &mut s.skk);
         let ch = cholesky_of(&mut s.skk)?;
         let (mut old_keys, old_points, mut jacobian, mut r0, information) = match old {
@@ -789,9 +817,7 @@ impl MapPrior {
             None => Default::default(),
         };
         // J = L⁻¹.
-        reshape(&mut jacobian, n, n);
-        jacobian.fill_with_identity();
-        let solved = ch.l_dirty().solve_lower_triangular_mut(&mut jacobian);
+        let solved = lower_triangular_inverse_into(ch.l_dirty(), &mut jacobian);
         s.skk = ch.unpack_dirty();
         if !solved {
             return None;
@@ -1040,6 +1066,30 @@ mod tests {
                 assert!((max - e.amax()).abs() < 1e-12 * scale, "{max} {}", e.amax());
             }
         }
+    }
+
+    #[test]
+    fn the_triangular_inverse_is_nalgebras_bit_for_bit() {
+        for n in [1, 2, 5, 17, 60] {
+            let a = DMatrix::from_fn(n + 3, n, |i, j| ((i * 7 + j * 3) % 11) as f64 - 4.5);
+            let spd = a.transpose() * &a + DMatrix::identity(n, n) * 0.25;
+            let ch = Cholesky::new(spd).unwrap();
+            let mut expected = DMatrix::identity(n, n);
+            assert!(ch.l_dirty().solve_lower_triangular_mut(&mut expected));
+            let mut got = DMatrix::zeros(1, 1);
+            assert!(lower_triangular_inverse_into(ch.l_dirty(), &mut got));
+            let same = got
+                .iter()
+                .zip(expected.iter())
+                .all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(same, "n {n}: {got} against {expected}");
+        }
+        let mut singular = DMatrix::identity(3, 3);
+        singular[(1, 1)] = 0.0;
+        assert!(!lower_triangular_inverse_into(
+            &singular,
+            &mut DMatrix::zeros(0, 0)
+        ));
     }
 
     #[test]

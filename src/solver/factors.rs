@@ -350,8 +350,14 @@ impl LinearPrior {
         let j = &self.jacobian;
         reshape(jt, j.ncols(), j.nrows());
         j.transpose_to(jt);
-        // The same numbers as `gemm`, without allocating.
-        super::product::product_into(&mut h, jt, j);
+        // The same numbers as `gemm`, without allocating; a lower triangular `J` (a map
+        // prior's marginal, `L⁻¹`) at a sixth of the multiplications.
+        let lower = j.is_square() && (0..j.ncols()).all(|c| (0..c).all(|r| j[(r, c)] == 0.0));
+        if lower {
+            super::product::gram_of_lower_triangular_into(&mut h, jt, j);
+        } else {
+            super::product::product_into(&mut h, jt, j);
+        }
         symmetrize(&mut h);
         reshape_vector(&mut g, j.ncols());
         g.gemv(1.0, jt, &self.r0, 0.0);

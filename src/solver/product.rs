@@ -50,6 +50,81 @@ pub(crate) fn product_into(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f
     }
 }
 
+/// `h = jᵀj` for a square lower triangular `j`, given `jt = jᵀ`: the numbers
+/// `product_into(h, jt, j)` gives, at a sixth of its multiplications. Every entry's sum skips
+/// only products with a factor above `j`'s diagonal, which are exact zeros that leave a sum
+/// started from zero as it was; the rest are summed in the same order, with the same
+/// operations. `h` is symmetric to the last bit either way (each term's two factors
+/// commute), so the lower triangle is computed and mirrored.
+pub(crate) fn gram_of_lower_triangular_into(
+    h: &mut DMatrix<f64>,
+    jt: &DMatrix<f64>,
+    j: &DMatrix<f64>,
+) {
+    let n = j.nrows();
+    assert!(
+        j.is_square() && jt.shape() == (n, n),
+        "a square factor and its transpose"
+    );
+    debug_assert!((0..n).all(|c| (0..c).all(|r| j[(r, c)] == 0.0)));
+    let kernel = kernel().filter(|_| n > SMALL_DIM && n <= INNER_BLOCK);
+    let Some(kernel) = kernel else {
+        // nalgebra's small products start each sum from its first product, and its large
+        // ones block the inner dimension: the general product keeps their numbers.
+        return product_into(h, jt, j);
+    };
+    super::normal_equations::reshape(h, n, n);
+    match kernel {
+        // SAFETY: `kernel` found the fused multiply-add instructions this function is
+        // compiled with.
+        Kernel::Fused => unsafe { gram_lower_fused(h, jt, j) },
+        Kernel::Separate => gram_lower(h, jt, j),
+    }
+    let h = h.as_mut_slice();
+    for c in 0..n {
+        for r in c + 1..n {
+            h[r * n + c] = h[c * n + r];
+        }
+    }
+}
+
+/// The lower triangle of [`gram_of_lower_triangular_into`], [`accumulate`]'s way from zero.
+fn gram_lower(h: &mut DMatrix<f64>, jt: &DMatrix<f64>, j: &DMatrix<f64>) {
+    let n = j.nrows();
+    let (jt, js) = (jt.as_slice(), j.as_slice());
+    for (c, column) in h.as_mut_slice().chunks_exact_mut(n).enumerate() {
+        column[c..].fill(0.0);
+        for p in c..n {
+            let bp = js[c * n + p];
+            for (e, x) in column[c..=p].iter_mut().zip(&jt[p * n + c..=p * n + p]) {
+                *e += x * bp;
+            }
+        }
+    }
+}
+
+/// [`gram_lower`] with a fused multiply-add per product, [`accumulate_fused`]'s way.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "fma")]
+fn gram_lower_fused(h: &mut DMatrix<f64>, jt: &DMatrix<f64>, j: &DMatrix<f64>) {
+    let n = j.nrows();
+    let (jt, js) = (jt.as_slice(), j.as_slice());
+    for (c, column) in h.as_mut_slice().chunks_exact_mut(n).enumerate() {
+        column[c..].fill(0.0);
+        for p in c..n {
+            let bp = js[c * n + p];
+            for (e, x) in column[c..=p].iter_mut().zip(&jt[p * n + c..=p * n + p]) {
+                *e = x.mul_add(bp, *e);
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn gram_lower_fused(h: &mut DMatrix<f64>, jt: &DMatrix<f64>, j: &DMatrix<f64>) {
+    gram_lower(h, jt, j)
+}
+
 /// How `matrixmultiply` accumulates an entry on this processor.
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
 enum Kernel {
@@ -197,6 +272,35 @@ mod tests {
         DMatrix::from_fn(rows, cols, |i, j| {
             ((i * 31 + j * 17) as f64 * 0.37 + seed).sin() * 10f64.powi((i + 2 * j) as i32 % 7 - 3)
         })
+    }
+
+    #[test]
+    fn the_gram_of_a_lower_triangular_factor_is_the_product_bit_for_bit() {
+        // Sizes on both sides of nalgebra's small threshold and of the inner block, with
+        // zeros below the diagonal too (an inverse Cholesky factor has them).
+        let mut h = DMatrix::zeros(2, 2);
+        for n in [1, 5, 6, 7, 31, 64, 97, 256, 257] {
+            for seed in [0.4, 1.9] {
+                let mut j = matrix(n, n, seed);
+                for c in 0..n {
+                    for r in 0..n {
+                        if r < c || (r + 2 * c) % 9 == 4 {
+                            j[(r, c)] = 0.0;
+                        }
+                    }
+                    j[(c, c)] = 1.0 + c as f64;
+                }
+                let jt = j.transpose();
+                let mut expected = DMatrix::zeros(n, n);
+                product_into(&mut expected, &jt, &j);
+                gram_of_lower_triangular_into(&mut h, &jt, &j);
+                let same = h
+                    .iter()
+                    .zip(expected.iter())
+                    .all(|(x, y)| x.to_bits() == y.to_bits());
+                assert!(same, "n {n}, seed {seed}, kernel {:?}", kernel());
+            }
+        }
     }
 
     #[test]
