@@ -67,6 +67,9 @@ pub struct MapPrior {
     /// The storage of the prior's algebra, kept from step to step (no result depends on
     /// what it holds; a clone starts with none).
     scratch: Kept<Scratch>,
+    /// Counts the changes to the Gaussian ([`Self::absorb`], [`Self::remove`]): what is
+    /// computed from it at one version holds as long as the version does.
+    version: u64,
 }
 
 /// One factor linearised: its number of residual rows, where its residual starts in
@@ -365,6 +368,11 @@ fn cholesky_of(m: &mut DMatrix<f64>) -> Option<Cholesky<f64, Dyn>> {
 }
 
 impl MapPrior {
+    /// See the field: a count of the changes to the Gaussian.
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
     pub fn dim(&self) -> usize {
         self.mean.len()
     }
@@ -433,6 +441,7 @@ impl MapPrior {
     /// connect to, then `remove` is dropped. With `fej`, factors are linearised at the
     /// first estimates of the prior's keys.
     pub fn absorb(&mut self, states: &States, factors: &[&Factor], remove: Key, fej: bool) {
+        self.version += 1;
         if !fej {
             self.recenter(states);
         }
@@ -753,6 +762,7 @@ impl MapPrior {
 
     /// [`Self::remove`] of the keys for which `gone` holds, in the prior's storage.
     fn remove_where(&mut self, gone: impl Fn(Key) -> bool) {
+        self.version += 1;
         if !self.keys.iter().any(|&k| gone(k)) {
             return;
         }

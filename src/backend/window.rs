@@ -264,6 +264,10 @@ pub struct Backend {
     /// A map-keeping window's lists of the keys its factors touch and of the map prior's
     /// keys among them.
     map_key_lists: Kept<(Vec<Key>, Vec<Key>)>,
+    /// The keys and the map prior's version of the marginal `prior` holds (a map-keeping
+    /// window's): the solve's refresh finds the shrink's marginal still current when the
+    /// new pose touches no other mapped state.
+    map_marginal_of: Kept<(Vec<Key>, Option<u64>)>,
     /// The storage of the factor lists the solve, the marginalisations and the covariance
     /// borrow (empty between them).
     factor_list: Kept<Vec<&'static Factor>>,
@@ -358,6 +362,7 @@ impl Backend {
             covariance_compile: Kept::default(),
             covariance_lists: Kept::default(),
             map_key_lists: Kept::default(),
+            map_marginal_of: Kept::default(),
             factor_list: Kept::default(),
             shrink_lists: Kept::default(),
             covariance_scope: Scope::All,
@@ -581,11 +586,20 @@ impl Backend {
             let mut lists = self.map_key_lists.0.borrow_mut();
             let (touched, keys) = &mut *lists;
             self.map_keys_in_window_into(touched, keys);
+            // The marginal is a function of the keys and the map prior alone.
+            let mut of = self.map_marginal_of.0.borrow_mut();
+            let version = self.map_prior.version();
+            if of.1 == Some(version) && of.0 == *keys {
+                return;
+            }
             let old = match self.prior.take() {
                 Some(Factor::Linear(p)) => Some(p),
                 _ => None,
             };
             self.prior = self.map_prior.marginal(keys, old).map(Factor::Linear);
+            of.0.clear();
+            of.0.extend_from_slice(keys);
+            of.1 = Some(version);
         }
     }
 
