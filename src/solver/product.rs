@@ -90,23 +90,25 @@ pub(crate) fn gram_of_lower_triangular_into(
 
 /// The lower triangle of [`gram_of_lower_triangular_into`], [`accumulate`]'s way from zero.
 fn gram_lower(h: &mut DMatrix<f64>, jt: &DMatrix<f64>, j: &DMatrix<f64>) {
-    let n = j.nrows();
-    let (jt, js) = (jt.as_slice(), j.as_slice());
-    for (c, column) in h.as_mut_slice().chunks_exact_mut(n).enumerate() {
-        column[c..].fill(0.0);
-        for p in c..n {
-            let bp = js[c * n + p];
-            for (e, x) in column[c..=p].iter_mut().zip(&jt[p * n + c..=p * n + p]) {
-                *e += x * bp;
-            }
-        }
-    }
+    gram_lower_with(h, jt, j, |x, b, e| e + x * b);
 }
 
 /// [`gram_lower`] with a fused multiply-add per product, [`accumulate_fused`]'s way.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "fma")]
 fn gram_lower_fused(h: &mut DMatrix<f64>, jt: &DMatrix<f64>, j: &DMatrix<f64>) {
+    gram_lower_with(h, jt, j, |x, b, e| x.mul_add(b, e));
+}
+
+/// The lower triangle of `jᵀj`, each entry from zero by `add(x, b, e)` per product `x b`, over
+/// the products not known to be zero, in order.
+#[inline(always)]
+fn gram_lower_with(
+    h: &mut DMatrix<f64>,
+    jt: &DMatrix<f64>,
+    j: &DMatrix<f64>,
+    add: impl Fn(f64, f64, f64) -> f64,
+) {
     let n = j.nrows();
     let (jt, js) = (jt.as_slice(), j.as_slice());
     for (c, column) in h.as_mut_slice().chunks_exact_mut(n).enumerate() {
@@ -114,7 +116,7 @@ fn gram_lower_fused(h: &mut DMatrix<f64>, jt: &DMatrix<f64>, j: &DMatrix<f64>) {
         for p in c..n {
             let bp = js[c * n + p];
             for (e, x) in column[c..=p].iter_mut().zip(&jt[p * n + c..=p * n + p]) {
-                *e = x.mul_add(bp, *e);
+                *e = add(*x, bp, *e);
             }
         }
     }
