@@ -234,6 +234,42 @@ fn householder_reduce(a: &mut DMatrix<f64>, c: &mut DVector<f64>, b: &mut DMatri
     }
 }
 
+/// `out = (tᵀ p)ᵀ` for `t` of at most five columns and a `p` that is symmetric to the last
+/// bit, with the numbers of `product_into(tᵀ, p)`: each entry `Σ_k t[k, r] p[k, j]` from its
+/// first product on, in order. With `p[k, j] = p[j, k]` the sum over `k` runs down `p`'s
+/// columns, so each of `out`'s columns is a sequence of `axpy`s over contiguous memory (the
+/// product itself, a short factor's, keeps only a few sums going at once).
+fn symmetric_product_transposed_into(t: &DMatrix<f64>, p: &DMatrix<f64>, out: &mut DMatrix<f64>) {
+    let (k, d) = t.shape();
+    debug_assert!(p.is_square() && p.nrows() == k);
+    debug_assert!((0..k).all(|j| (0..j).all(|i| p[(i, j)].to_bits() == p[(j, i)].to_bits())));
+    if d > 5 || k == 0 {
+        let mut tt = DMatrix::zeros(0, 0);
+        transpose_into(t, &mut tt);
+        let mut prod = DMatrix::zeros(0, 0);
+        product_into(&tt, p, &mut prod);
+        transpose_into(&prod, out);
+        return;
+    }
+    reshape(out, k, d);
+    let ps = p.as_slice();
+    for (column, tc) in out
+        .as_mut_slice()
+        .chunks_exact_mut(k)
+        .zip(t.as_slice().chunks_exact(k))
+    {
+        let x0 = tc[0];
+        for (e, b) in column.iter_mut().zip(&ps[..k]) {
+            *e = x0 * b;
+        }
+        for (i, &x) in tc.iter().enumerate().skip(1) {
+            for (e, b) in column.iter_mut().zip(&ps[i * k..(i + 1) * k]) {
+                *e += x * b;
+            }
+        }
+    }
+}
+
 /// `out = L⁻¹` for the lower triangle `L` of `l` (what is above its diagonal is not read):
 /// the numbers of nalgebra's `solve_lower_triangular_mut` on the identity, at a third of its
 /// work. Column `c` of the identity is zero above row `c`, and the substitution leaves those
@@ -955,8 +991,9 @@ impl MapPrior {
             transpose_into(&s.sku, &mut s.skut);
             product_into(&s.skut, &s.t, &mut s.prod);
             s.suu -= &s.prod;
-            transpose_into(&s.t, &mut s.tt);
-            product_into(&s.tt, p_known, &mut s.tp);
+            // Tᵀ P_K (P_K is symmetric to the last bit: its columns are its rows).
+            symmetric_product_transposed_into(&s.t, p_known, &mut s.tt);
+            transpose_into(&s.tt, &mut s.tp);
             product_into(&s.tp, &s.t, &mut s.prod);
             s.suu += &s.prod;
             symmetrize(&mut s.suu);
@@ -1075,6 +1112,29 @@ mod tests {
                 assert!((min - e.min()).abs() < 1e-12 * scale, "{min} {}", e.min());
                 assert!((max - e.amax()).abs() < 1e-12 * scale, "{max} {}", e.amax());
             }
+        }
+    }
+
+    #[test]
+    fn the_product_with_a_symmetric_matrix_is_the_general_one_bit_for_bit() {
+        for (k, d) in [(1, 2), (4, 2), (9, 3), (60, 2), (151, 2), (7, 6)] {
+            let a = DMatrix::from_fn(k, k, |i, j| ((i * 13 + j * 7) % 17) as f64 * 0.3 - 2.1);
+            let mut p = &a + a.transpose();
+            symmetrize(&mut p);
+            let t = DMatrix::from_fn(k, d, |i, j| ((i * 5 + j * 11) % 13) as f64 * 0.7 - 3.3);
+            let mut tt = DMatrix::zeros(0, 0);
+            transpose_into(&t, &mut tt);
+            let mut expected = DMatrix::zeros(0, 0);
+            product_into(&tt, &p, &mut expected);
+            let mut got = DMatrix::zeros(0, 0);
+            symmetric_product_transposed_into(&t, &p, &mut got);
+            assert_eq!(got.shape(), (k, d));
+            let same = got
+                .transpose()
+                .iter()
+                .zip(expected.iter())
+                .all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(same, "k {k}, d {d}");
         }
     }
 
