@@ -146,7 +146,7 @@ struct Scratch {
     sku: DMatrix<f64>,
     t: DMatrix<f64>,
     skut: DMatrix<f64>,
-    tt: DMatrix<f64>,
+    tpt: DMatrix<f64>,
     tp: DMatrix<f64>,
     prod: DMatrix<f64>,
 }
@@ -798,10 +798,10 @@ impl MapPrior {
 
     /// [`Self::remove`] of the keys for which `gone` holds, in the prior's storage.
     fn remove_where(&mut self, gone: impl Fn(Key) -> bool) {
-        self.version += 1;
         if !self.keys.iter().any(|&k| gone(k)) {
             return;
         }
+        self.version += 1;
         let s = self.scratch.0.get_mut();
         // The kept dimensions, in order: each entry moves to a position at or before its
         // own, and after every entry already moved, so the move is in place.
@@ -992,8 +992,8 @@ impl MapPrior {
             product_into(&s.skut, &s.t, &mut s.prod);
             s.suu -= &s.prod;
             // Tᵀ P_K (P_K is symmetric to the last bit: its columns are its rows).
-            symmetric_product_transposed_into(&s.t, p_known, &mut s.tt);
-            transpose_into(&s.tt, &mut s.tp);
+            symmetric_product_transposed_into(&s.t, p_known, &mut s.tpt);
+            transpose_into(&s.tpt, &mut s.tp);
             product_into(&s.tp, &s.t, &mut s.prod);
             s.suu += &s.prod;
             symmetrize(&mut s.suu);

@@ -352,8 +352,7 @@ impl LinearPrior {
         j.transpose_to(jt);
         // The same numbers as `gemm`, without allocating; a lower triangular `J` (a map
         // prior's marginal, `L⁻¹`) at a sixth of the multiplications.
-        let lower = j.is_square() && (0..j.ncols()).all(|c| (0..c).all(|r| j[(r, c)] == 0.0));
-        if lower {
+        if super::product::is_lower_triangular(j) {
             super::product::gram_of_lower_triangular_into(&mut h, jt, j);
         } else {
             super::product::product_into(&mut h, jt, j);

@@ -50,6 +50,11 @@ pub(crate) fn product_into(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f
     }
 }
 
+/// Whether `m` is square with every entry above its diagonal zero.
+pub(crate) fn is_lower_triangular(m: &DMatrix<f64>) -> bool {
+    m.is_square() && (0..m.ncols()).all(|c| (0..c).all(|r| m[(r, c)] == 0.0))
+}
+
 /// `h = jᵀj` for a square lower triangular `j`, given `jt = jᵀ`: the numbers
 /// `product_into(h, jt, j)` gives, at a sixth of its multiplications. Every entry's sum skips
 /// only products with a factor above `j`'s diagonal, which are exact zeros that leave a sum
@@ -66,7 +71,7 @@ pub(crate) fn gram_of_lower_triangular_into(
         j.is_square() && jt.shape() == (n, n),
         "a square factor and its transpose"
     );
-    debug_assert!((0..n).all(|c| (0..c).all(|r| j[(r, c)] == 0.0)));
+    debug_assert!(is_lower_triangular(j));
     let kernel = kernel().filter(|_| n > SMALL_DIM && n <= INNER_BLOCK);
     let Some(kernel) = kernel else {
         // nalgebra's small products start each sum from its first product, and its large
