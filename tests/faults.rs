@@ -14,6 +14,7 @@ use common::{names, snapshot, spawn, stderr, swslam, wait_until, Running, LIMIT}
 use std::collections::BTreeMap;
 use std::io::{Read as _, Write as _};
 use std::net::TcpListener;
+use std::os::unix::process::CommandExt as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::Duration;
@@ -497,6 +498,9 @@ fn a_real_viewer_killed_mid_run_costs_only_the_live_stream() {
         .local_addr()
         .unwrap()
         .port();
+    // In a process group of its own: the pip-installed `rerun` is a Python script that runs
+    // the viewer binary as its child, and killing the script alone would leave the viewer
+    // serving (and running after the test).
     let mut server = Command::new(&rerun)
         .args([
             "--serve-grpc",
@@ -508,6 +512,7 @@ fn a_real_viewer_killed_mid_run_costs_only_the_live_stream() {
         .env("RERUN_ANALYTICS", "0")
         .stdout(Stdio::null())
         .stderr(Stdio::null())
+        .process_group(0)
         .spawn()
         .unwrap();
     wait_until(Duration::from_secs(60), "the viewer to listen", || {
@@ -535,7 +540,8 @@ fn a_real_viewer_killed_mid_run_costs_only_the_live_stream() {
             .and_then(|f| std::fs::metadata(f).ok())
             .is_some_and(|m| m.len() > 2 << 20)
     });
-    server.kill().unwrap();
+    let group = libc::pid_t::try_from(server.id()).unwrap();
+    assert_eq!(unsafe { libc::kill(-group, libc::SIGKILL) }, 0);
     server.wait().unwrap();
     let o = child.wait(Duration::from_secs(600));
     assert!(o.status.success(), "{}", stderr(&o));
