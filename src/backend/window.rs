@@ -723,7 +723,16 @@ impl Backend {
         removed.push(Key::Pose(oldest));
         removed.extend(anchored.iter().map(|&s| Key::Landmark(s)));
         let removed = &*removed;
-        let touches = |f: &Factor| removed.iter().any(|&k| f.touches(k));
+        // An observation touches them through its pose or its landmark: two comparisons and
+        // a search of the few anchored landmarks instead of a test per removed key.
+        let anchored_ids = &*anchored;
+        debug_assert!(anchored_ids.is_sorted());
+        let touches = |f: &Factor| match f {
+            Factor::Observation(o) => {
+                o.pose == oldest || anchored_ids.binary_search(&o.landmark).is_ok()
+            }
+            _ => removed.iter().any(|&k| f.touches(k)),
+        };
 
         let mut prior_dim = 0;
         if prior {

@@ -82,6 +82,16 @@ pub trait Objective {
     /// Builds the normal equations `H`, `g` at `v`.
     fn linearize(&mut self, v: &Self::Values);
 
+    /// [`Self::chi2`] and [`Self::linearize`] at the same `v`, the χ² kept as the solution's
+    /// ([`Self::keep_last_chi2`]). An objective that evaluates its residuals while it
+    /// linearises can sum the χ² there, in one pass instead of two.
+    fn chi2_and_linearize(&mut self, v: &Self::Values) -> f64 {
+        let chi2 = self.chi2(v);
+        self.keep_last_chi2();
+        self.linearize(v);
+        chi2
+    }
+
     /// Solves `(H + μD) δ = −g` with `D` the damping scale (the floored diagonal of `H`),
     /// writing `δ` into `delta`, a buffer `minimise` keeps across iterations (an objective
     /// may reuse its allocation); returns the predicted decrease `½ δᵀ(μDδ − g)`, or `None`
@@ -144,8 +154,15 @@ pub fn minimise_in<O: Objective>(
     cfg: &LmConfig,
     scratch: &mut LmScratch<O::Values>,
 ) -> Minimised {
-    let chi2_before = objective.chi2(values);
-    objective.keep_last_chi2();
+    // With no unknowns there is nothing to linearise; otherwise the start's χ² comes with
+    // its linearisation (which a start of infinite cost does not use).
+    let chi2_before = if objective.dim() == 0 {
+        let chi2 = objective.chi2(values);
+        objective.keep_last_chi2();
+        chi2
+    } else {
+        objective.chi2_and_linearize(values)
+    };
     let done = |iterations, stop| Minimised {
         iterations,
         stop,
@@ -157,7 +174,6 @@ pub fn minimise_in<O: Objective>(
     if !chi2_before.is_finite() {
         return done(0, Stop::Failed("the initial cost is not finite".into()));
     }
-    objective.linearize(values);
     let candidate = match &mut scratch.candidate {
         Some(c) => {
             c.clone_from(values);
@@ -274,6 +290,14 @@ impl Objective for FactorObjective<'_, '_, '_> {
     fn linearize(&mut self, v: &Values) {
         self.factorized_at = None;
         self.problem.normal_equations(v, &mut self.ne);
+    }
+
+    fn chi2_and_linearize(&mut self, v: &Values) -> f64 {
+        self.factorized_at = None;
+        let (total, by_kind) = self.problem.normal_equations_and_chi2(v, &mut self.ne);
+        self.last_by_kind.set(by_kind);
+        self.by_kind = by_kind;
+        total
     }
 
     fn solve_damped(&mut self, mu: f64, out: &mut Vec<f64>) -> Option<f64> {

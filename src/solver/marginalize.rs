@@ -359,10 +359,14 @@ fn square_root_in(
         // The trailing block's lower triangle minus the new column's outer product (the
         // upper one would hold the same values: `H_p` is exactly symmetric, and each
         // mirrored pair is updated by the same product).
-        for c in j + 1..n {
-            let lc = a[(c, j)];
-            for r in c..n {
-                a[(r, c)] -= a[(r, j)] * lc;
+        // Column-major: column `j` and each later column as slices, the same products in
+        // the same order as indexing would take them.
+        let (head, tail) = a.as_mut_slice().split_at_mut((j + 1) * n);
+        let column_j = &head[j * n..];
+        for (c, column_c) in (j + 1..n).zip(tail.chunks_exact_mut(n)) {
+            let lc = column_j[c];
+            for (x, &y) in column_c[c..].iter_mut().zip(&column_j[c..]) {
+                *x -= y * lc;
             }
         }
     }

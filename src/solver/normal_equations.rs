@@ -703,10 +703,13 @@ impl NormalEquations {
                 }
             }
             Storage::General(g) => {
+                // Column-major entries, each triplet added where indexing would add it.
+                let n = self.dim;
+                let entries = h.as_mut_slice();
                 for e in &g.triplets {
-                    h[(e.row, e.col)] += e.val;
+                    entries[e.row + e.col * n] += e.val;
                     if e.row != e.col {
-                        h[(e.col, e.row)] += e.val;
+                        entries[e.col + e.row * n] += e.val;
                     }
                 }
             }

@@ -58,6 +58,24 @@ enum Compiled<'a> {
     },
 }
 
+impl Compiled<'_> {
+    /// The kind its χ² is counted under.
+    fn kind(&self) -> FactorKind {
+        match self {
+            Compiled::Observation { .. } => FactorKind::Observation,
+            Compiled::Odometry { .. } => FactorKind::Odometry,
+            Compiled::PosePrior { .. } => FactorKind::Gauge,
+            Compiled::Linear { .. } => FactorKind::Prior,
+        }
+    }
+}
+
+/// Adds one factor's `‖r‖²` to a running total and to its kind's.
+fn add_chi2(sum: &mut (f64, Chi2ByKind), kind: FactorKind, x: f64) {
+    sum.0 += x;
+    sum.1.add(kind, x);
+}
+
 /// The values a solve works on: poses and landmarks by slot, with the sine and cosine of
 /// every pose's heading.
 #[derive(Debug, PartialEq)]
@@ -558,13 +576,7 @@ impl<'a> Problem<'a> {
             .iter()
             .map(|c| {
                 let x = self.factor_chi2(c, v);
-                let kind = match c {
-                    Compiled::Observation { .. } => FactorKind::Observation,
-                    Compiled::Odometry { .. } => FactorKind::Odometry,
-                    Compiled::PosePrior { .. } => FactorKind::Gauge,
-                    Compiled::Linear { .. } => FactorKind::Prior,
-                };
-                kinds.add(kind, x);
+                kinds.add(c.kind(), x);
                 x
             })
             .sum();
@@ -573,10 +585,41 @@ impl<'a> Problem<'a> {
 
     /// Accumulates `H` and `g` at `v` into `ne` (cleared first).
     pub fn normal_equations(&self, v: &Values, ne: &mut NormalEquations) {
+        self.linearise_into(v, ne, None);
+    }
+
+    /// [`Self::normal_equations`] and [`Self::chi2_with_kinds`] at the same `v`, from one
+    /// pass over the factors: each residual the linearisation evaluates is the one the χ²
+    /// sums, so the χ² is [`Self::chi2_with_kinds`]'s to the last bit.
+    pub fn normal_equations_and_chi2(
+        &self,
+        v: &Values,
+        ne: &mut NormalEquations,
+    ) -> (f64, Chi2ByKind) {
+        let mut chi2 = (0.0, Chi2ByKind::default());
+        self.linearise_into(v, ne, Some(&mut chi2));
+        chi2
+    }
+
+    /// [`Self::normal_equations`]; with `chi2`, each factor's `‖r‖²` is also added to the
+    /// total and to its kind's, in the factors' order as [`Self::chi2_with_kinds`] adds them.
+    fn linearise_into(
+        &self,
+        v: &Values,
+        ne: &mut NormalEquations,
+        mut chi2: Option<&mut (f64, Chi2ByKind)>,
+    ) {
         ne.clear();
         let jp =
             |slot: usize, current: &Pose2| self.t.pose_points[slot].map_or(*current, |(p, _)| p);
         for c in &self.factors {
+            // A factor whose residual the linearisation does not evaluate is evaluated as the
+            // χ² pass does it.
+            let own = |chi2: &mut Option<&mut (f64, Chi2ByKind)>| {
+                if let Some(sum) = chi2 {
+                    add_chi2(sum, c.kind(), self.factor_chi2(c, v));
+                }
+            };
             match c {
                 Compiled::Observation {
                     f,
@@ -588,10 +631,14 @@ impl<'a> Problem<'a> {
                     let po = self.t.pose_offsets[*pose];
                     let lo = self.t.landmark_offsets[*landmark];
                     if po.is_none() && lo.is_none() {
+                        own(&mut chi2);
                         continue;
                     }
                     let (p, l) = (&v.poses[*pose], &v.landmarks[*landmark]);
                     let r = f.residual_with(p, v.headings[*pose], l, *iso);
+                    if let Some(sum) = &mut chi2 {
+                        add_chi2(sum, FactorKind::Observation, r.norm_squared());
+                    }
                     let (at, heading) =
                         self.t.pose_points[*pose].unwrap_or((*p, v.headings[*pose]));
                     let (j_pose, j_lm) = f.jacobians_with(
@@ -606,14 +653,19 @@ impl<'a> Problem<'a> {
                     let oa = self.t.pose_offsets[*from];
                     let ob = self.t.pose_offsets[*to];
                     if oa.is_none() && ob.is_none() {
+                        own(&mut chi2);
                         continue;
                     }
                     let (a, b) = (&v.poses[*from], &v.poses[*to]);
                     let r = f.residual_at(a, b);
+                    if let Some(sum) = &mut chi2 {
+                        add_chi2(sum, FactorKind::Odometry, r.norm_squared());
+                    }
                     let (ja, jb) = f.whitened_jacobians_at(&jp(*from, a), &jp(*to, b));
                     ne.add_pose_pair(oa, ob, &ja, &jb, &r);
                 }
                 Compiled::PosePrior { f, pose } => {
+                    own(&mut chi2);
                     let Some(o) = self.t.pose_offsets[*pose] else {
                         continue;
                     };
@@ -625,6 +677,7 @@ impl<'a> Problem<'a> {
                     ne.add_hessian_block(o, o, &(j.transpose() * &j));
                 }
                 Compiled::Linear { f, slots } => {
+                    own(&mut chi2);
                     let slots = &self.t.linear_slots[slots.clone()];
                     let offset = |s: &Slot| match *s {
                         Slot::Pose(p) => self.t.pose_offsets[p],
