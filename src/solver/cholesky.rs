@@ -106,8 +106,14 @@ pub(super) enum Cholesky {
 /// faer's blocked dense `LLᵀ`, in storage a refactorisation of the same size reuses: the
 /// factor (its upper triangle kept zero) and the factorisation's scratch memory. The same
 /// calls as faer's `Llt`, so the same factor to the last bit.
+///
+/// A matrix one to three rows short of a multiple of 16 is factorised bordered by an
+/// identity to that multiple ([`padded`]), and solved with the factor's leading block.
 pub(super) struct Dense {
+    /// The factor, [`padded`]`(n)` square; its leading `n × n` block is the matrix's.
     l: Mat<f64>,
+    /// The matrix's size.
+    n: usize,
     /// The largest size `l` has room for.
     capacity: usize,
     scratch: MemBuffer,
@@ -118,6 +124,24 @@ pub(super) struct Dense {
     /// The storage of an envelope factor's rows and row starts, kept for the next
     /// factorisation in case it is an envelope one.
     envelope: (Vec<f64>, Vec<usize>),
+}
+
+/// The size a dense factorisation of an `n × n` matrix is done at: the next multiple of 16
+/// when it is at most 3 rows away, else `n`.
+///
+/// faer's factorisation of such sizes is up to twice as slow as of the multiple of 16 (on
+/// the development machine, an AMD EPYC: 19 µs for 63, 11 µs for 64 and for 63 bordered to
+/// 64; docs/benchmarks.md, "The dense factor at a multiple of 16"), and a window of 21 poses
+/// makes 63. `[A 0; 0 I]` factorises to `[L 0; 0 I]` with the same `L` to the last bit, and
+/// solves with `L` itself (the factor's leading block, whatever its column stride) are the
+/// unbordered ones: the unit tests hold both.
+fn padded(n: usize) -> usize {
+    let m = n.next_multiple_of(16);
+    if n > 16 && m - n <= 3 {
+        m
+    } else {
+        n
+    }
 }
 
 impl Dense {
@@ -134,12 +158,14 @@ impl Dense {
         envelope: (Vec<f64>, Vec<usize>),
     ) -> Option<Self> {
         let n = m.nrows();
+        let size = padded(n);
         let par = Self::parallelism();
-        let need = llt::factor::cholesky_in_place_scratch::<f64>(n, par, Default::default());
+        let need = llt::factor::cholesky_in_place_scratch::<f64>(size, par, Default::default());
         let mut d = match previous {
-            Some(d) if d.l.nrows() == n => Dense {
+            Some(d) if d.l.nrows() == size => Dense {
                 profile,
                 envelope,
+                n,
                 ..d
             },
             // Another size: the factor in the old one's storage where it fits (faer keeps
@@ -147,11 +173,11 @@ impl Dense {
             // large enough; beyond them, both for half as much again, so that a system that
             // grows step by step (a map-keeping window's) does not allocate on every step.
             Some(mut d) => {
-                if n > d.capacity {
-                    d.capacity = n + n / 2;
+                if size > d.capacity {
+                    d.capacity = size + size / 2;
                     d.l.reserve(d.capacity, d.capacity);
                 }
-                d.l.resize_with(n, n, |_, _| 0.0);
+                d.l.resize_with(size, size, |_, _| 0.0);
                 let room = llt::factor::cholesky_in_place_scratch::<f64>(
                     d.capacity,
                     par,
@@ -165,21 +191,31 @@ impl Dense {
                 Dense {
                     profile,
                     envelope,
+                    n,
                     ..d
                 }
             }
             None => Dense {
                 profile,
                 envelope,
-                l: Mat::zeros(n, n),
-                capacity: n,
+                l: Mat::zeros(size, size),
+                n,
+                capacity: size,
                 scratch: MemBuffer::new(need),
                 scratch_need: need,
             },
         };
         // Only the lower triangle: the factorisation and both triangular solves read no
-        // other (the upper holds what an earlier factorisation left there).
-        d.l.copy_from_triangular_lower(faer::MatRef::from_column_major_slice(m.as_slice(), n, n));
+        // other (the upper holds what an earlier factorisation left there). A border's rows
+        // are zero below the matrix and the identity's beside it.
+        d.l.as_mut()
+            .submatrix_mut(0, 0, n, n)
+            .copy_from_triangular_lower(faer::MatRef::from_column_major_slice(m.as_slice(), n, n));
+        for j in 0..size {
+            for i in n.max(j)..size {
+                d.l[(i, j)] = if i == j { 1.0 } else { 0.0 };
+            }
+        }
         let factored = llt::factor::cholesky_in_place(
             d.l.as_mut(),
             Default::default(),
@@ -193,7 +229,7 @@ impl Dense {
 
     fn solve_in_place(&self, rhs: faer::MatMut<'_, f64>) {
         llt::solve::solve_in_place_with_conj(
-            self.l.as_ref(),
+            self.l.as_ref().submatrix(0, 0, self.n, self.n),
             Conj::No,
             rhs,
             Self::parallelism(),
@@ -530,6 +566,68 @@ mod tests {
         let (x, y) = (again.solve(&b), new.solve(&b));
         assert!(x.iter().all(|v| v.is_finite()));
         assert_eq!(x, y);
+    }
+
+    #[test]
+    fn a_factor_bordered_to_a_multiple_of_16_solves_as_faers_own_bit_for_bit() {
+        assert_eq!(
+            [13, 16, 17, 28, 29, 31, 32, 60, 61, 63, 64, 93, 95].map(padded),
+            [13, 16, 17, 28, 32, 32, 32, 60, 64, 64, 64, 96, 96]
+        );
+        // Dense matrices (no envelope) with junk in their upper triangles; each in new
+        // storage and in the storage of a factor of another size, which a bordered one
+        // must refill.
+        let matrix = |n: usize, s: f64| {
+            DMatrix::from_fn(n, n, |i, j| {
+                if i == j {
+                    n as f64 + s
+                } else if j > i {
+                    f64::NAN
+                } else {
+                    (s + (i * 7 + j * 3) as f64 * 0.13).sin()
+                }
+            })
+        };
+        let mut kept = None;
+        for n in [29, 30, 31, 45, 47, 60, 61, 62, 63, 64, 77, 79, 93, 95] {
+            let m = matrix(n, 0.5);
+            let b = DMatrix::from_fn(n, 3, |i, j| ((i + 5 * j) as f64 * 0.4).cos());
+            // faer's own, on the matrix as it is (its lower triangle).
+            let lower = DMatrix::from_fn(n, n, |i, j| if i >= j { m[(i, j)] } else { 0.0 });
+            let own = faer::MatRef::from_column_major_slice(lower.as_slice(), n, n)
+                .llt(faer::Side::Lower)
+                .unwrap();
+            let mut expected = b.clone();
+            own.solve_in_place_with_conj(
+                Conj::No,
+                faer::MatMut::from_column_major_slice_mut(expected.as_mut_slice(), n, 3),
+            );
+            let mut expected_vector = b.column(1).clone_owned();
+            own.solve_in_place_with_conj(
+                Conj::No,
+                faer::MatMut::from_column_major_slice_mut(expected_vector.as_mut_slice(), n, 1),
+            );
+            for c in [
+                Cholesky::dense(&m).unwrap(),
+                Cholesky::dense_reusing(&m, kept.take()).unwrap(),
+            ] {
+                let Cholesky::Dense(d) = &c else {
+                    panic!("{n}: a dense matrix takes the dense factor");
+                };
+                assert_eq!(d.l.nrows(), padded(n));
+                assert_eq!(c.solve(&b), expected, "{n}");
+                let mut x = b.column(1).clone_owned();
+                c.solve_vector(x.as_mut_slice());
+                assert_eq!(x, expected_vector, "{n}");
+                kept = Some(c);
+            }
+        }
+        // The border is refilled in storage whose last factor's rows there are large.
+        let b = DMatrix::from_fn(63, 2, |i, j| ((i + 5 * j) as f64 * 0.4).cos());
+        let large = Cholesky::dense(&(matrix(64, 0.5) * 1e6)).unwrap();
+        let again = Cholesky::dense_reusing(&matrix(63, 0.5), Some(large)).unwrap();
+        let new = Cholesky::dense(&matrix(63, 0.5)).unwrap();
+        assert_eq!(again.solve(&b), new.solve(&b));
     }
 
     #[test]
