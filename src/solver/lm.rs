@@ -154,23 +154,23 @@ pub fn minimise_in<O: Objective>(
     cfg: &LmConfig,
     scratch: &mut LmScratch<O::Values>,
 ) -> Minimised {
-    // With no unknowns there is nothing to linearise; otherwise the start's χ² comes with
-    // its linearisation (which a start of infinite cost does not use).
-    let chi2_before = if objective.dim() == 0 {
-        let chi2 = objective.chi2(values);
+    if objective.dim() == 0 {
+        // Nothing to linearise.
+        let chi2_before = objective.chi2(values);
         objective.keep_last_chi2();
-        chi2
-    } else {
-        objective.chi2_and_linearize(values)
-    };
+        return Minimised {
+            iterations: 0,
+            stop: Stop::NoVariables,
+            chi2_before,
+        };
+    }
+    // The start's χ² with its linearisation (which a start of infinite cost does not use).
+    let chi2_before = objective.chi2_and_linearize(values);
     let done = |iterations, stop| Minimised {
         iterations,
         stop,
         chi2_before,
     };
-    if objective.dim() == 0 {
-        return done(0, Stop::NoVariables);
-    }
     if !chi2_before.is_finite() {
         return done(0, Stop::Failed("the initial cost is not finite".into()));
     }

@@ -70,7 +70,9 @@ impl Compiled<'_> {
     }
 }
 
-/// Adds one factor's `‖r‖²` to a running total and to its kind's.
+/// Adds one factor's `‖r‖²` to a running total and to its kind's: the one sum of both χ²
+/// passes ([`Problem::chi2_with_kinds`], [`Problem::normal_equations_and_chi2`]), so that
+/// they agree to the last bit.
 fn add_chi2(sum: &mut (f64, Chi2ByKind), kind: FactorKind, x: f64) {
     sum.0 += x;
     sum.1.add(kind, x);
@@ -570,17 +572,11 @@ impl<'a> Problem<'a> {
     /// χ² of all factors at `v`, summed in the factors' order, and the χ² by factor kind,
     /// from one pass over the factors.
     pub fn chi2_with_kinds(&self, v: &Values) -> (f64, Chi2ByKind) {
-        let mut kinds = Chi2ByKind::default();
-        let total = self
-            .factors
-            .iter()
-            .map(|c| {
-                let x = self.factor_chi2(c, v);
-                kinds.add(c.kind(), x);
-                x
-            })
-            .sum();
-        (total, kinds)
+        let mut sum = (0.0, Chi2ByKind::default());
+        for c in &self.factors {
+            add_chi2(&mut sum, c.kind(), self.factor_chi2(c, v));
+        }
+        sum
     }
 
     /// Accumulates `H` and `g` at `v` into `ne` (cleared first).
