@@ -32,6 +32,18 @@ pub const DAMPING_FLOOR: f64 = 1e-9;
 /// A cross block `H_pj` by the pose's offset in the reduced system.
 type Cross = (usize, Matrix3x2<f64>);
 
+/// A pose's diagonal block `H_pp` and gradient `g_p` held in registers over a run of
+/// consecutive observations from that pose ([`NormalEquations::add_observation_in_run`]):
+/// loaded once from the system when the run starts, each observation's terms added in turn,
+/// stored once when it ends. Every entry takes the same additions in the same order as when
+/// each observation adds to the system directly; only the loads and stores between them go
+/// (each of which waited on the one before, a run of about twenty observations per pose).
+#[derive(Debug, Default)]
+pub struct PoseRun {
+    /// The pose's offset, the block and the gradient; `None` outside a run.
+    open: Option<(usize, Matrix3<f64>, Vector3<f64>)>,
+}
+
 /// Where one landmark's cross blocks are.
 #[derive(Clone)]
 enum CrossBlocks {
@@ -551,13 +563,7 @@ impl NormalEquations {
         r: &Vector2<f64>,
     ) {
         self.zeroed = false;
-        let pd = self.pose_dim;
-        if let Storage::Schur {
-            poses,
-            landmarks,
-            laid,
-        } = &mut self.storage
-        {
+        if let Storage::Schur { poses, .. } = &mut self.storage {
             if let Some(po) = pose {
                 add_dense(poses, po, po, &(jp.transpose() * jp));
                 let gp = jp.transpose() * r;
@@ -565,6 +571,51 @@ impl NormalEquations {
                     self.gradient[po + i] += gp[i];
                 }
             }
+            self.add_landmark_terms(pose, landmark, cross, jp, jl, r);
+            return;
+        }
+        let Storage::General(g) = &mut self.storage else {
+            unreachable!("the Schur storage returned above")
+        };
+        if let Some(po) = pose {
+            let hpp = jp.transpose() * jp;
+            g.add(po, po, 3, 3, |i, j| hpp[(i, j)]);
+            let gp = jp.transpose() * r;
+            for i in 0..3 {
+                self.gradient[po + i] += gp[i];
+            }
+        }
+        if let Some(lo) = landmark {
+            let hll = jl.transpose() * jl;
+            g.add(lo, lo, 2, 2, |i, j| hll[(i, j)]);
+            let gl = jl.transpose() * r;
+            self.gradient[lo] += gl.x;
+            self.gradient[lo + 1] += gl.y;
+            if let Some(po) = pose {
+                let hpl = jp.transpose() * jl;
+                g.add(po, lo, 3, 2, |i, j| hpl[(i, j)]);
+            }
+        }
+    }
+
+    /// An observation's terms in the Schur storage other than its pose's diagonal block and
+    /// gradient: the landmark's block and gradient, and the cross block.
+    fn add_landmark_terms(
+        &mut self,
+        pose: Option<usize>,
+        landmark: Option<usize>,
+        cross: Option<usize>,
+        jp: &nalgebra::Matrix2x3<f64>,
+        jl: &Matrix2<f64>,
+        r: &Vector2<f64>,
+    ) {
+        let pd = self.pose_dim;
+        if let Storage::Schur {
+            poses,
+            landmarks,
+            laid,
+        } = &mut self.storage
+        {
             if let Some(lo) = landmark.filter(|&lo| lo < pd) {
                 // A landmark a prior couples: kept in the reduced system.
                 let gl = jl.transpose() * r;
@@ -592,29 +643,52 @@ impl NormalEquations {
                     }
                 }
             }
-            return;
         }
-        let Storage::General(g) = &mut self.storage else {
-            unreachable!("the Schur storage returned above")
+    }
+
+    /// [`Self::add_observation_at`] with the pose's diagonal block and gradient added in
+    /// `run` (see [`PoseRun`]), which starts a run for the pose when it holds another or none;
+    /// `(jp, jl, r)` are the observation's Jacobians and residual.
+    /// [`Self::end_run`] must come before anything else adds to the system or reads it.
+    pub fn add_observation_in_run(
+        &mut self,
+        run: &mut PoseRun,
+        pose: Option<usize>,
+        landmark: Option<usize>,
+        cross: Option<usize>,
+        (jp, jl, r): (&nalgebra::Matrix2x3<f64>, &Matrix2<f64>, &Vector2<f64>),
+    ) {
+        self.zeroed = false;
+        let Some(po) = pose.filter(|_| matches!(self.storage, Storage::Schur { .. })) else {
+            self.end_run(run);
+            return self.add_observation_at(pose, landmark, cross, jp, jl, r);
         };
-        if let Some(po) = pose {
-            let hpp = jp.transpose() * jp;
-            g.add(po, po, 3, 3, |i, j| hpp[(i, j)]);
-            let gp = jp.transpose() * r;
-            for i in 0..3 {
-                self.gradient[po + i] += gp[i];
-            }
+        if !matches!(run.open, Some((o, ..)) if o == po) {
+            self.end_run(run);
+            let Storage::Schur { poses, .. } = &self.storage else {
+                unreachable!("the Schur storage was tested above")
+            };
+            run.open = Some((
+                po,
+                poses.fixed_view::<3, 3>(po, po).into_owned(),
+                self.gradient.fixed_rows::<3>(po).into_owned(),
+            ));
         }
-        if let Some(lo) = landmark {
-            let hll = jl.transpose() * jl;
-            g.add(lo, lo, 2, 2, |i, j| hll[(i, j)]);
-            let gl = jl.transpose() * r;
-            self.gradient[lo] += gl.x;
-            self.gradient[lo + 1] += gl.y;
-            if let Some(po) = pose {
-                let hpl = jp.transpose() * jl;
-                g.add(po, lo, 3, 2, |i, j| hpl[(i, j)]);
-            }
+        if let Some((_, h, g)) = &mut run.open {
+            *h += jp.transpose() * jp;
+            *g += jp.transpose() * r;
+        }
+        self.add_landmark_terms(Some(po), landmark, cross, jp, jl, r);
+    }
+
+    /// Stores the block and gradient of `run`'s pose, if a run is open, and closes it.
+    pub fn end_run(&mut self, run: &mut PoseRun) {
+        let Some((po, h, g)) = run.open.take() else {
+            return;
+        };
+        if let Storage::Schur { poses, .. } = &mut self.storage {
+            poses.fixed_view_mut::<3, 3>(po, po).copy_from(&h);
+            self.gradient.fixed_rows_mut::<3>(po).copy_from(&g);
         }
     }
 
@@ -837,13 +911,15 @@ impl NormalEquations {
             for (x, (a, wa)) in cross.iter().enumerate() {
                 let wa_ai = wa * ai;
                 for (b, wb) in &cross[x..] {
-                    let block = -(wa_ai * wb.transpose());
+                    // `s − x` is `s + (−x)` to the bit: the block is subtracted, not negated
+                    // and added.
+                    let block = wa_ai * wb.transpose();
                     if a >= b {
                         let mut v = s.fixed_view_mut::<3, 3>(*a, *b);
-                        v += block;
+                        v -= block;
                     } else {
                         let mut v = s.fixed_view_mut::<3, 3>(*b, *a);
-                        v += block.transpose();
+                        v -= block.transpose();
                     }
                 }
             }
@@ -1378,6 +1454,97 @@ mod tests {
                 assert_relative_eq!(*b, inv.view((o, o), (n, n)).into_owned(), epsilon = 1e-8);
             }
             assert_relative_eq!(ne.max_diagonal(), dense.diagonal().max(), epsilon = 1e-12);
+        }
+    }
+
+    #[test]
+    fn observations_added_in_runs_build_the_system_added_one_by_one_bit_for_bit() {
+        // Runs of one pose's observations, a run broken by another pose and taken up again,
+        // a pose that is not free, a landmark kept in the reduced system, a landmark that is
+        // not free, and a pose pair and a block added between runs: on both storages, the
+        // same entries and the same solution to the last bit as each observation added in
+        // turn.
+        let (poses, landmarks) = (4, 5);
+        let mut k = 0usize;
+        let mut v = || {
+            k += 1;
+            ((k as f64) * 0.618).sin()
+        };
+        let mut steps = Vec::new();
+        for (pose, landmark) in [
+            (0, 0),
+            (0, 1),
+            (0, 2),
+            (1, 1),
+            (1, 3),
+            (0, 4),
+            (9, 2),
+            (2, 0),
+            (2, 2),
+            (2, 4),
+            (3, 3),
+            (3, 7),
+            (3, 1),
+        ] {
+            let jp = nalgebra::Matrix2x3::from_fn(|_, _| v());
+            let jl = Matrix2::from_fn(|i, c| if i == c { 2.0 } else { 0.0 } + 0.3 * v());
+            let r = Vector2::new(v(), v());
+            steps.push((pose, landmark, jp, jl, r));
+        }
+        let (ja, jb, rp) = (
+            Matrix3::from_fn(|i, c| if i == c { 1.5 } else { 0.0 } + 0.2 * v()),
+            Matrix3::from_fn(|i, c| if i == c { 1.5 } else { 0.0 } + 0.2 * v()),
+            Vector3::new(v(), v(), v()),
+        );
+        // Landmark 0 is kept in the reduced system (a prior couples it), landmark 7 is not free.
+        let pd = 3 * poses + 2;
+        let dim = pd + 2 * (landmarks - 1);
+        let offsets = |pose: usize, landmark: usize| {
+            let po = (pose < poses).then_some(3 * pose);
+            let lo = match landmark {
+                0 => Some(3 * poses),
+                7 => None,
+                l => Some(pd + 2 * (l - 1)),
+            };
+            (po, lo)
+        };
+        for structured in [true, false] {
+            let build = |runs: bool| {
+                let mut ne = NormalEquations::new(dim, pd, structured);
+                let prior = DMatrix::from_fn(3, 3, |i, c| if i == c { 4.0 } else { 0.5 });
+                ne.add_hessian_block(0, 0, &prior);
+                let mut run = PoseRun::default();
+                for (x, (pose, landmark, jp, jl, r)) in steps.iter().enumerate() {
+                    let (po, lo) = offsets(*pose, *landmark);
+                    if runs {
+                        ne.add_observation_in_run(&mut run, po, lo, None, (jp, jl, r));
+                    } else {
+                        ne.add_observation_at(po, lo, None, jp, jl, r);
+                    }
+                    if x == 4 {
+                        ne.end_run(&mut run);
+                        ne.add_pose_pair(Some(0), Some(3), &ja, &jb, &rp);
+                    }
+                }
+                ne.end_run(&mut run);
+                ne
+            };
+            let (one_by_one, in_runs) = (build(false), build(true));
+            let bits = |m: &DMatrix<f64>| m.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&in_runs.to_dense()), bits(&one_by_one.to_dense()));
+            let gradient = |ne: &NormalEquations| {
+                ne.gradient()
+                    .iter()
+                    .map(|x| x.to_bits())
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(gradient(&in_runs), gradient(&one_by_one));
+            let mut cache = SymbolicCache::default();
+            let solve = |ne: &NormalEquations, cache: &mut SymbolicCache| {
+                let x = ne.solve_damped(1e-3, cache).unwrap();
+                x.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            };
+            assert_eq!(solve(&in_runs, &mut cache), solve(&one_by_one, &mut cache));
         }
     }
 

@@ -18,7 +18,7 @@ use super::factors::{
 use super::linearize::{touched_ids_into, Ordering, OrderingStorage};
 use super::lm::LmScratch;
 use super::marginalize::MarginalScratch;
-use super::normal_equations::{reshape_vector, NormalEquations};
+use super::normal_equations::{reshape_vector, NormalEquations, PoseRun};
 use crate::geometry::{Heading, Pose2};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 use std::cell::RefCell;
@@ -608,7 +608,12 @@ impl<'a> Problem<'a> {
         ne.clear();
         let jp =
             |slot: usize, current: &Pose2| self.t.pose_points[slot].map_or(*current, |(p, _)| p);
+        // Observations come pose by pose: each pose's block is added to in a run.
+        let mut run = PoseRun::default();
         for c in &self.factors {
+            if !matches!(c, Compiled::Observation { .. }) {
+                ne.end_run(&mut run);
+            }
             // A factor whose residual the linearisation does not evaluate is evaluated as the
             // χ² pass does it.
             let own = |chi2: &mut Option<&mut (f64, Chi2ByKind)>| {
@@ -643,7 +648,7 @@ impl<'a> Problem<'a> {
                         &self.t.landmark_points[*landmark].unwrap_or(*l),
                         *iso,
                     );
-                    ne.add_observation_at(po, lo, *cross, &j_pose, &j_lm, &r);
+                    ne.add_observation_in_run(&mut run, po, lo, *cross, (&j_pose, &j_lm, &r));
                 }
                 Compiled::Odometry { f, from, to } => {
                     let oa = self.t.pose_offsets[*from];
@@ -725,6 +730,7 @@ impl<'a> Problem<'a> {
                 }
             }
         }
+        ne.end_run(&mut run);
     }
 
     /// `v ⊞ δ` over the free states.
