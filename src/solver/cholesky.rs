@@ -144,6 +144,47 @@ fn padded(n: usize) -> usize {
     }
 }
 
+/// The smallest trailing block, of at least `need` of an `n × n` factor's last rows, that
+/// faer's triangular solves treat as a whole: solved on its own, it gives the rows the
+/// solve of the whole system gives them, to the last bit, when the right-hand side is zero
+/// above it. faer 0.24's solves split a lower triangle of `s` rows at
+/// `s − ⌈s/2⌉` (the half rounded up to a multiple of 16, 8 or 4 as `s` is at least 32, 16
+/// or 8) down to 4 rows; the forward solve takes the top part first and the trailing
+/// `⌈s/2⌉` rows then, the backward one (the reversed lower solve) the trailing
+/// `s − ⌈s/2⌉` rows first. A trailing block must be a part of both splittings: whole in
+/// both, the zero rows above it change none of its numbers (their solutions are exact
+/// zeros, which the products leave as they were). Found, with the unit test
+/// `a_trailing_solve_gives_the_whole_solves_last_rows_bit_for_bit`, by comparing the two
+/// for every size up to 400 and every first row; `n` itself when no smaller block is
+/// both.
+fn faer_trailing_block(n: usize, need: usize) -> usize {
+    fn top(s: usize) -> usize {
+        let half = s / 2;
+        s - if s >= 32 {
+            half.div_ceil(16) * 16
+        } else if s >= 16 {
+            half.div_ceil(8) * 8
+        } else if s >= 8 {
+            half.div_ceil(4) * 4
+        } else {
+            half
+        }
+    }
+    // The trailing parts of the forward splitting, largest first; the backward one's.
+    let (mut forward, mut backward) = (n, n);
+    let mut best = n;
+    while forward > 4 && forward >= need {
+        forward -= top(forward);
+        while backward > forward && backward > 4 {
+            backward = top(backward);
+        }
+        if forward >= need && backward == forward {
+            best = forward;
+        }
+    }
+    best
+}
+
 impl Dense {
     fn parallelism() -> Par {
         faer::get_global_parallelism()
@@ -228,8 +269,14 @@ impl Dense {
     }
 
     fn solve_in_place(&self, rhs: faer::MatMut<'_, f64>) {
+        self.solve_trailing_in_place(0, rhs);
+    }
+
+    /// Solves with the factor's rows and columns `start..n` (see [`faer_trailing_block`]).
+    fn solve_trailing_in_place(&self, start: usize, rhs: faer::MatMut<'_, f64>) {
+        let m = self.n - start;
         llt::solve::solve_in_place_with_conj(
-            self.l.as_ref().submatrix(0, 0, self.n, self.n),
+            self.l.as_ref().submatrix(start, start, m, m),
             Conj::No,
             rhs,
             Self::parallelism(),
@@ -348,22 +395,37 @@ impl Envelope {
 
     /// Solves `LLᵀ x = b` in place.
     fn solve_in_place(&self, b: &mut [f64]) {
+        self.solve_trailing_in_place(0, b);
+    }
+
+    /// The rows `start..` of `LLᵀ x = b` for a `b` whose rows before `start` are zero (as
+    /// in a column of the identity), given as those rows alone: the numbers of
+    /// [`Self::solve_in_place`] to the last bit. Forward, the rows before `start` solve to
+    /// zeros, whose products take nothing from a sum; backward, a row takes only from the
+    /// rows after it.
+    fn solve_trailing_in_place(&self, start: usize, b: &mut [f64]) {
         let n = self.first.len();
-        for i in 0..n {
+        debug_assert_eq!(b.len(), n - start);
+        for i in start..n {
             let (row, fi) = (self.row(i), self.first[i]);
+            let from = fi.max(start);
             let (below, at) = row.split_at(i - fi);
-            let mut sum = b[i];
-            for (l, x) in below.iter().zip(&b[fi..i]) {
+            let mut sum = b[i - start];
+            for (l, x) in below[from - fi..].iter().zip(&b[from - start..i - start]) {
                 sum -= l * x;
             }
-            b[i] = sum / at[0];
+            b[i - start] = sum / at[0];
         }
-        for i in (0..n).rev() {
+        for i in (start..n).rev() {
             let (row, fi) = (self.row(i), self.first[i]);
+            let from = fi.max(start);
             let (below, at) = row.split_at(i - fi);
-            b[i] /= at[0];
-            let xi = b[i];
-            for (x, l) in b[fi..i].iter_mut().zip(below) {
+            b[i - start] /= at[0];
+            let xi = b[i - start];
+            for (x, l) in b[from - start..i - start]
+                .iter_mut()
+                .zip(&below[from - fi..])
+            {
                 *x -= l * xi;
             }
         }
@@ -453,6 +515,41 @@ impl Cholesky {
                 }
             }
             Cholesky::Sparse(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
+        }
+    }
+
+    /// The first row of the smallest trailing block of rows that holds the rows from `from`
+    /// on and that [`Self::solve_trailing_matrix`] solves as the whole system's solve does,
+    /// to the last bit, for a right-hand side zero above it: `from` itself for an envelope
+    /// factor, faer's block that holds it for a dense one ([`faer_trailing_block`]), the
+    /// first row for a sparse one.
+    pub(super) fn trailing_start(&self, from: usize) -> usize {
+        match self {
+            Cholesky::Dense(d) => d.n - faer_trailing_block(d.n, d.n - from.min(d.n)),
+            Cholesky::Envelope(e) => from.min(e.first.len()),
+            Cholesky::Sparse(_) => 0,
+        }
+    }
+
+    /// Solves for the columns of `x` in place, each the rows from `start` (a
+    /// [`Self::trailing_start`]) on of a right-hand side zero above them: the solution's
+    /// rows from `start` on.
+    pub(super) fn solve_trailing_matrix(&self, start: usize, x: &mut DMatrix<f64>) {
+        if start == 0 {
+            return self.solve_matrix(x);
+        }
+        let (rows, cols) = x.shape();
+        match self {
+            Cholesky::Dense(d) => d.solve_trailing_in_place(
+                start,
+                faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), rows, cols),
+            ),
+            Cholesky::Envelope(e) => {
+                for c in 0..cols {
+                    e.solve_trailing_in_place(start, x.column_mut(c).as_mut_slice());
+                }
+            }
+            Cholesky::Sparse(_) => unreachable!("a sparse factor's trailing start is 0"),
         }
     }
 
@@ -628,6 +725,64 @@ mod tests {
         let again = Cholesky::dense_reusing(&matrix(63, 0.5), Some(large)).unwrap();
         let new = Cholesky::dense(&matrix(63, 0.5)).unwrap();
         assert_eq!(again.solve(&b), new.solve(&b));
+    }
+
+    #[test]
+    fn a_trailing_solve_gives_the_whole_solves_last_rows_bit_for_bit() {
+        // faer's splittings: the trailing block of a window's 60 and 63 poses' systems is
+        // their last 4 rows; 63 rows have none between 4 and the whole, nor do 66 rows.
+        assert_eq!(
+            [
+                (60, 3),
+                (63, 3),
+                (63, 5),
+                (66, 3),
+                (64, 17),
+                (100, 3),
+                (4, 1)
+            ]
+            .map(|(n, need)| faer_trailing_block(n, need)),
+            [4, 4, 63, 66, 32, 4, 4]
+        );
+        // Dense and envelope factors of every size to 130, a block of three columns of the
+        // identity (fewer at the end) at every first row, and a column of another
+        // right-hand side zero above it: the trailing solve's rows are the whole solve's,
+        // to the last bit.
+        for n in 1..=130 {
+            let dense = DMatrix::from_fn(n, n, |i, j| {
+                if i == j {
+                    n as f64 + 1.5
+                } else {
+                    ((i * 7 + j * 3) as f64 * 0.13 + (i.max(j) * 5) as f64 * 0.07).sin()
+                }
+            });
+            let mut factors = vec![Cholesky::dense(&dense).unwrap()];
+            if n >= 40 {
+                factors.push(Cholesky::dense(&banded(n)).unwrap());
+                assert!(matches!(factors[1], Cholesky::Envelope(_)), "{n}");
+            }
+            for c in &factors {
+                for from in 0..n {
+                    let w = 3.min(n - from);
+                    let b = DMatrix::from_fn(n, w + 1, |i, j| match (i >= from, j < w) {
+                        (false, _) => 0.0,
+                        (true, true) => f64::from(u8::from(i == from + j)),
+                        (true, false) => ((i * 3) as f64 * 0.29).cos(),
+                    });
+                    let whole = c.solve(&b);
+                    let start = c.trailing_start(from);
+                    assert!(start <= from, "{n} {from}");
+                    let mut x = b.rows(start, n - start).into_owned();
+                    c.solve_trailing_matrix(start, &mut x);
+                    let rows = whole.rows(start, n - start);
+                    let bits = |m: &DMatrix<f64>| m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&x), bits(&rows.into_owned()), "{n} {from} {start}");
+                    if matches!(c, Cholesky::Envelope(_)) {
+                        assert_eq!(start, from);
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -1149,27 +1149,31 @@ impl NormalEquations {
                     debug_assert_eq!(needed[i].0, a, "a needed block");
                     starts[i]
                 };
-                // Columns of S⁻¹ for the needed blocks: S X = E, solved in place.
-                let sinv = match reduced {
+                // Columns of S⁻¹ for the needed blocks: S X = E, solved in place, from the
+                // first row of the factor's trailing block that holds them on (`E` is zero
+                // above it, and no row above is read): the latest pose's covariance is a
+                // solve of the last few rows.
+                let (sinv, start) = match reduced {
                     Some(c) if !needed.is_empty() => {
-                        reshape(columns, pd, width);
+                        let start = c.trailing_start(needed[0].0);
+                        reshape(columns, pd - start, width);
                         columns.fill(0.0);
                         for &(a, n) in needed.iter() {
                             for k in 0..n {
-                                columns[(a + k, col(a) + k)] = 1.0;
+                                columns[(a - start + k, col(a) + k)] = 1.0;
                             }
                         }
-                        c.solve_matrix(columns);
-                        &*columns
+                        c.solve_trailing_matrix(start, columns);
+                        (&*columns, start)
                     }
                     _ => {
                         reshape(columns, pd, 0);
-                        &*columns
+                        (&*columns, 0)
                     }
                 };
                 for (i, &(o, n)) in ranges.iter().enumerate() {
                     if o < pd {
-                        block(i, sinv.view((o, col(o)), (n, n)));
+                        block(i, sinv.view((o - start, col(o)), (n, n)));
                     } else {
                         // Σ_jj = A⁻¹ + A⁻¹ H_jp S⁻¹ H_pj A⁻¹
                         let j = (o - pd) / 2;
@@ -1179,7 +1183,7 @@ impl NormalEquations {
                         for (a, wa) in cross {
                             for (b, wb) in cross {
                                 let sab: Matrix3<f64> =
-                                    sinv.fixed_view::<3, 3>(*a, col(*b)).into_owned();
+                                    sinv.fixed_view::<3, 3>(*a - start, col(*b)).into_owned();
                                 m += wa.transpose() * sab * wb;
                             }
                         }
