@@ -571,7 +571,7 @@ impl NormalEquations {
                     self.gradient[po + i] += gp[i];
                 }
             }
-            self.add_landmark_terms(pose, landmark, cross, jp, jl, r);
+            self.add_landmark_terms((pose, landmark, cross), (jp, jl, r));
             return;
         }
         let Storage::General(g) = &mut self.storage else {
@@ -602,12 +602,8 @@ impl NormalEquations {
     /// gradient: the landmark's block and gradient, and the cross block.
     fn add_landmark_terms(
         &mut self,
-        pose: Option<usize>,
-        landmark: Option<usize>,
-        cross: Option<usize>,
-        jp: &nalgebra::Matrix2x3<f64>,
-        jl: &Matrix2<f64>,
-        r: &Vector2<f64>,
+        (pose, landmark, cross): (Option<usize>, Option<usize>, Option<usize>),
+        (jp, jl, r): (&nalgebra::Matrix2x3<f64>, &Matrix2<f64>, &Vector2<f64>),
     ) {
         let pd = self.pose_dim;
         if let Storage::Schur {
@@ -678,7 +674,7 @@ impl NormalEquations {
             *h += jp.transpose() * jp;
             *g += jp.transpose() * r;
         }
-        self.add_landmark_terms(Some(po), landmark, cross, jp, jl, r);
+        self.add_landmark_terms((Some(po), landmark, cross), (jp, jl, r));
     }
 
     /// Stores the block and gradient of `run`'s pose, if a run is open, and closes it.
