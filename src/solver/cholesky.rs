@@ -147,16 +147,17 @@ fn padded(n: usize) -> usize {
 /// The smallest trailing block, of at least `need` of an `n × n` factor's last rows, that
 /// faer's triangular solves treat as a whole: solved on its own, it gives the rows the
 /// solve of the whole system gives them, to the last bit, when the right-hand side is zero
-/// above it. faer 0.24's solves split a lower triangle of `s` rows at
-/// `s − ⌈s/2⌉` (the half rounded up to a multiple of 16, 8 or 4 as `s` is at least 32, 16
-/// or 8) down to 4 rows; the forward solve takes the top part first and the trailing
-/// `⌈s/2⌉` rows then, the backward one (the reversed lower solve) the trailing
-/// `s − ⌈s/2⌉` rows first. A trailing block must be a part of both splittings: whole in
-/// both, the zero rows above it change none of its numbers (their solutions are exact
-/// zeros, which the products leave as they were). Found, with the unit test
-/// `a_trailing_solve_gives_the_whole_solves_last_rows_bit_for_bit`, by comparing the two
-/// for every size up to 400 and every first row; `n` itself when no smaller block is
-/// both.
+/// above it. faer 0.24's solves split a lower triangle of `s` rows into its top `s − h`
+/// rows and its trailing `h`, with `h` half of `s` (rounded down) rounded up to a multiple
+/// of 16, 8 or 4 as `s` is at least 32, 16 or 8 (half of `s` itself below 8), and split
+/// each part again down to parts of at most 4 rows. The forward solve takes the top part
+/// first; the backward one (a forward solve of the reversed triangle) takes the trailing
+/// `s − h` rows first. A trailing block must be a part of both splittings: then the zero
+/// rows above it change none of its numbers (their solutions are exact zeros, which the
+/// products leave as they were). A scratch program compared the two for every size up to
+/// 400 and every first row, and the unit test
+/// `a_trailing_solve_gives_the_whole_solves_last_rows_bit_for_bit` does so to 130; `n`
+/// itself when no smaller block is a part of both.
 fn faer_trailing_block(n: usize, need: usize) -> usize {
     fn top(s: usize) -> usize {
         let half = s / 2;
