@@ -506,17 +506,7 @@ impl Cholesky {
 
     /// Solves for the columns of `x` in place.
     pub(super) fn solve_matrix(&self, x: &mut DMatrix<f64>) {
-        let (rows, cols) = x.shape();
-        let rhs = faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), rows, cols);
-        match self {
-            Cholesky::Dense(d) => d.solve_in_place(rhs),
-            Cholesky::Envelope(e) => {
-                for c in 0..cols {
-                    e.solve_in_place(x.column_mut(c).as_mut_slice());
-                }
-            }
-            Cholesky::Sparse(llt) => llt.solve_in_place_with_conj(Conj::No, rhs),
-        }
+        self.solve_trailing_matrix(0, x);
     }
 
     /// The first row of the smallest trailing block of rows that holds the rows from `from`
@@ -533,24 +523,22 @@ impl Cholesky {
     }
 
     /// Solves for the columns of `x` in place, each the rows from `start` (a
-    /// [`Self::trailing_start`]) on of a right-hand side zero above them: the solution's
-    /// rows from `start` on.
+    /// [`Self::trailing_start`]; 0: the whole system) on of a right-hand side zero above
+    /// them: the solution's rows from `start` on.
     pub(super) fn solve_trailing_matrix(&self, start: usize, x: &mut DMatrix<f64>) {
-        if start == 0 {
-            return self.solve_matrix(x);
-        }
         let (rows, cols) = x.shape();
+        let rhs = faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), rows, cols);
         match self {
-            Cholesky::Dense(d) => d.solve_trailing_in_place(
-                start,
-                faer::MatMut::from_column_major_slice_mut(x.as_mut_slice(), rows, cols),
-            ),
+            Cholesky::Dense(d) => d.solve_trailing_in_place(start, rhs),
             Cholesky::Envelope(e) => {
                 for c in 0..cols {
                     e.solve_trailing_in_place(start, x.column_mut(c).as_mut_slice());
                 }
             }
-            Cholesky::Sparse(_) => unreachable!("a sparse factor's trailing start is 0"),
+            Cholesky::Sparse(llt) => {
+                assert_eq!(start, 0, "a sparse factor's trailing start is 0");
+                llt.solve_in_place_with_conj(Conj::No, rhs)
+            }
         }
     }
 

@@ -552,7 +552,7 @@ impl NormalEquations {
     }
 
     /// [`Self::add_observation`] with the pose's index among the landmark's laid-out cross
-    /// blocks, when known.
+    /// blocks, when known: a run of one observation.
     pub fn add_observation_at(
         &mut self,
         pose: Option<usize>,
@@ -562,40 +562,9 @@ impl NormalEquations {
         jl: &Matrix2<f64>,
         r: &Vector2<f64>,
     ) {
-        self.zeroed = false;
-        if let Storage::Schur { poses, .. } = &mut self.storage {
-            if let Some(po) = pose {
-                add_dense(poses, po, po, &(jp.transpose() * jp));
-                let gp = jp.transpose() * r;
-                for i in 0..3 {
-                    self.gradient[po + i] += gp[i];
-                }
-            }
-            self.add_landmark_terms((pose, landmark, cross), (jp, jl, r));
-            return;
-        }
-        let Storage::General(g) = &mut self.storage else {
-            unreachable!("the Schur storage returned above")
-        };
-        if let Some(po) = pose {
-            let hpp = jp.transpose() * jp;
-            g.add(po, po, 3, 3, |i, j| hpp[(i, j)]);
-            let gp = jp.transpose() * r;
-            for i in 0..3 {
-                self.gradient[po + i] += gp[i];
-            }
-        }
-        if let Some(lo) = landmark {
-            let hll = jl.transpose() * jl;
-            g.add(lo, lo, 2, 2, |i, j| hll[(i, j)]);
-            let gl = jl.transpose() * r;
-            self.gradient[lo] += gl.x;
-            self.gradient[lo + 1] += gl.y;
-            if let Some(po) = pose {
-                let hpl = jp.transpose() * jl;
-                g.add(po, lo, 3, 2, |i, j| hpl[(i, j)]);
-            }
-        }
+        let mut run = PoseRun::default();
+        self.add_observation_in_run(&mut run, pose, landmark, cross, (jp, jl, r));
+        self.end_run(&mut run);
     }
 
     /// An observation's terms in the Schur storage other than its pose's diagonal block and
@@ -655,26 +624,50 @@ impl NormalEquations {
         (jp, jl, r): (&nalgebra::Matrix2x3<f64>, &Matrix2<f64>, &Vector2<f64>),
     ) {
         self.zeroed = false;
-        let Some(po) = pose.filter(|_| matches!(self.storage, Storage::Schur { .. })) else {
-            self.end_run(run);
-            return self.add_observation_at(pose, landmark, cross, jp, jl, r);
-        };
-        if !matches!(run.open, Some((o, ..)) if o == po) {
-            self.end_run(run);
-            let Storage::Schur { poses, .. } = &self.storage else {
-                unreachable!("the Schur storage was tested above")
+        let Storage::Schur { poses, .. } = &self.storage else {
+            // A system kept as entries adds each block as it comes (no run is opened on it).
+            let Storage::General(g) = &mut self.storage else {
+                unreachable!("the storage is one of the two")
             };
-            run.open = Some((
-                po,
-                poses.fixed_view::<3, 3>(po, po).into_owned(),
-                self.gradient.fixed_rows::<3>(po).into_owned(),
-            ));
+            if let Some(po) = pose {
+                let hpp = jp.transpose() * jp;
+                g.add(po, po, 3, 3, |i, j| hpp[(i, j)]);
+                let gp = jp.transpose() * r;
+                for i in 0..3 {
+                    self.gradient[po + i] += gp[i];
+                }
+            }
+            if let Some(lo) = landmark {
+                let hll = jl.transpose() * jl;
+                g.add(lo, lo, 2, 2, |i, j| hll[(i, j)]);
+                let gl = jl.transpose() * r;
+                self.gradient[lo] += gl.x;
+                self.gradient[lo + 1] += gl.y;
+                if let Some(po) = pose {
+                    let hpl = jp.transpose() * jl;
+                    g.add(po, lo, 3, 2, |i, j| hpl[(i, j)]);
+                }
+            }
+            return;
+        };
+        if let Some(po) = pose {
+            if !matches!(run.open, Some((o, ..)) if o == po) {
+                // This pose's block as the system holds it (another pose's, still in the
+                // run, lies elsewhere), then the run before stored.
+                let open = (
+                    po,
+                    poses.fixed_view::<3, 3>(po, po).into_owned(),
+                    self.gradient.fixed_rows::<3>(po).into_owned(),
+                );
+                self.end_run(run);
+                run.open = Some(open);
+            }
+            if let Some((_, h, g)) = &mut run.open {
+                *h += jp.transpose() * jp;
+                *g += jp.transpose() * r;
+            }
         }
-        if let Some((_, h, g)) = &mut run.open {
-            *h += jp.transpose() * jp;
-            *g += jp.transpose() * r;
-        }
-        self.add_landmark_terms((Some(po), landmark, cross), (jp, jl, r));
+        self.add_landmark_terms((pose, landmark, cross), (jp, jl, r));
     }
 
     /// Stores the block and gradient of `run`'s pose, if a run is open, and closes it.
