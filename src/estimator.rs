@@ -11,6 +11,7 @@ use crate::config::{self, Config, CovarianceFrom, LmConfig, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings, Track};
 use crate::geometry::Pose2;
 use crate::solver::SolveReport;
+use crate::sorted_map::AscendingLookup;
 use crate::step::{Observation, Step};
 use nalgebra::{Matrix2, Matrix3, Vector2};
 use std::collections::BTreeMap;
@@ -160,6 +161,8 @@ pub struct Estimator {
     /// Poses shown as the window of the full batch.
     display_window: usize,
     sensor: crate::geometry::SensorModel,
+    /// The last estimate of every landmark that has left the back-end's window, by ID (the
+    /// ones still in it are the window's).
     latest_map: BTreeMap<u32, Vector2<f64>>,
     loop_closures: usize,
     /// The front-end's result of the current step, refilled every step.
@@ -262,8 +265,12 @@ impl Estimator {
     /// Every landmark's latest estimate, by ID: the front-end's map, or for a back-end
     /// variant each landmark's last estimate before it left the window.
     pub fn map(&self) -> BTreeMap<u32, Vector2<f64>> {
-        match self.backend {
-            Some(_) => self.latest_map.clone(),
+        match &self.backend {
+            Some(b) => {
+                let mut map = self.latest_map.clone();
+                map.extend(b.landmark_map());
+                map
+            }
             None => self.frontend.map(),
         }
     }
@@ -403,10 +410,10 @@ impl Estimator {
                 reason: format!("{:?}", report.stop),
             });
         }
-        // Every landmark's last back-end estimate, kept after it leaves the window.
-        self.latest_map.extend(backend.landmark_map());
         let (latest_step, latest) = backend.latest().expect("a pose was just added");
         let removal = backend.shrink_into(spare_ids);
+        // Every landmark's last back-end estimate, kept as it leaves the window.
+        self.latest_map.extend(backend.departed().iter().copied());
         self.frontend.set_map(backend.landmark_map());
         // What the solve spent on the covariances is the covariance's time.
         let solve_covariance_ms = backend.solve_covariance_ms();
@@ -445,16 +452,21 @@ impl Estimator {
             );
         let keeps_map = self.variant.mode.keeps_map();
         let found = &mut self.found;
-        // By landmark ID into `into`; a later state of an ID replaces an earlier one.
+        // The states `ids` (ascending) by landmark ID into `into`; a later state of an ID
+        // replaces an earlier one. Each state's bookkeeping, value and covariance are found by
+        // walking their lists (each in state order) beside the ids.
         let mut estimates = |ids: &mut dyn Iterator<Item = usize>,
                              into: &mut Vec<LandmarkEstimate>| {
             found.clear();
+            let mut infos = AscendingLookup::new(backend.landmark_infos());
+            let mut positions = AscendingLookup::new(states.landmarks.iter());
+            let mut covariances = AscendingLookup::new(cov.landmarks.iter());
             found.extend(
                 ids.filter_map(|s| {
-                    backend.landmark_info(s).map(|info| LandmarkEstimate {
+                    infos.get(&s).map(|info| LandmarkEstimate {
                         id: info.id,
-                        position: states.landmark(s),
-                        covariance: cov.landmarks.get(&s).copied().flatten(),
+                        position: *positions.get(&s).expect("a state for every landmark"),
+                        covariance: covariances.get(&s).copied().flatten(),
                     })
                 })
                 .enumerate()

@@ -39,6 +39,33 @@ fn pair<K, V>(e: &(K, V)) -> (&K, &V) {
     (&e.0, &e.1)
 }
 
+/// Lookups of ascending keys among entries sorted by key (a map's, or any sorted list's),
+/// each found by walking on from the last one instead of by a search: for keys that come in
+/// order, what a lookup of each would find, at one pass over the entries for all of them.
+pub struct AscendingLookup<'e, K: 'e, V, I: Iterator<Item = (&'e K, V)>> {
+    entries: std::iter::Peekable<I>,
+    last: Option<K>,
+}
+
+impl<'e, K: Ord + Copy + 'e, V, I: Iterator<Item = (&'e K, V)>> AscendingLookup<'e, K, V, I> {
+    /// Over `entries`, ascending and distinct by key.
+    pub fn new(entries: I) -> Self {
+        Self {
+            entries: entries.peekable(),
+            last: None,
+        }
+    }
+
+    /// The value at `key`, which must be above every key asked for before; `None` if there
+    /// is none.
+    pub fn get(&mut self, key: &K) -> Option<V> {
+        debug_assert!(self.last.is_none_or(|l| l < *key), "the keys ascend");
+        self.last = Some(*key);
+        while self.entries.next_if(|(e, _)| *e < key).is_some() {}
+        self.entries.next_if(|(e, _)| *e == key).map(|(_, v)| v)
+    }
+}
+
 impl<K, V> SortedMap<K, V> {
     pub fn new() -> Self {
         Self::default()

@@ -178,6 +178,11 @@ impl<M> Blocks<M> {
         self.entries.binary_search_by_key(&id, |e| e.0)
     }
 
+    /// `(id, block)` in id order.
+    pub fn iter(&self) -> impl Iterator<Item = (&usize, &Option<M>)> + '_ {
+        self.entries.iter().map(|(id, block)| (id, block))
+    }
+
     /// The block of `id`: `None` if `id` was not asked for, `Some(None)` if it has none.
     pub fn get(&self, id: &usize) -> Option<&Option<M>> {
         self.position(*id).ok().map(|i| &self.entries[i].1)
@@ -232,7 +237,7 @@ pub struct Backend {
     info: SortedMap<usize, LandmarkInfo>,
     active: SortedMap<u32, usize>,
     next_landmark: usize,
-    observations: Vec<Factor>,
+    observations: PoseGroups,
     gauge: Option<Factor>,
     prior: Option<Factor>,
     fixed: BTreeSet<Key>,
@@ -242,6 +247,8 @@ pub struct Backend {
     map_prior: MapPrior,
     /// Last step each landmark state was observed.
     last_seen: SortedMap<usize, usize>,
+    /// The landmarks the last shrink removed, by ID, with their estimates as they left.
+    departed: Vec<(u32, Vector2<f64>)>,
     /// With [`BackendSettings::observability`]: the prior as it would be without the gauge
     /// (in information form, for the map-keeping window too), made by the same
     /// marginalisations at the same linearisation points as the real one.
@@ -310,17 +317,80 @@ impl<T> std::fmt::Debug for Kept<T> {
     }
 }
 
+/// The window's observations and odometry factors, each pose's in a group of its own (its
+/// odometry first), the groups in the order the poses came. The factors iterate in that
+/// order, as one list would hold them. A pose leaving takes its group out whole instead of
+/// moving every later factor down, and a group emptied is kept for a later pose's, so that
+/// neither a removal nor an addition allocates once the window is full.
+#[derive(Debug, Clone, Default)]
+struct PoseGroups {
+    groups: std::collections::VecDeque<Vec<Factor>>,
+    /// Emptied groups, for the next poses'.
+    spare: Vec<Vec<Factor>>,
+    len: usize,
+}
+
+impl PoseGroups {
+    /// Opens a group for the next pose's factors.
+    fn start_group(&mut self) {
+        let group = self.spare.pop().unwrap_or_default();
+        self.groups.push_back(group);
+    }
+
+    /// Adds `f` to the last group.
+    fn push(&mut self, f: Factor) {
+        if self.groups.is_empty() {
+            self.start_group();
+        }
+        self.groups.back_mut().expect("a group").push(f);
+        self.len += 1;
+    }
+
+    fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Every factor, in the order they were added.
+    fn iter(&self) -> impl Iterator<Item = &Factor> + Clone + '_ {
+        self.groups.iter().flatten()
+    }
+
+    /// References to every factor, in [`Self::iter`]'s order, appended to `list` group by
+    /// group (a slice at a time, faster than one factor at a time).
+    fn extend_refs<'s>(&'s self, list: &mut Vec<&'s Factor>) {
+        list.reserve(self.len);
+        for group in &self.groups {
+            list.extend(group.iter());
+        }
+    }
+
+    /// Keeps the factors for which `keep` holds, in order; the groups left empty at the front
+    /// are kept for later poses'.
+    fn retain(&mut self, mut keep: impl FnMut(&Factor) -> bool) {
+        for group in &mut self.groups {
+            let before = group.len();
+            group.retain(&mut keep);
+            self.len -= before - group.len();
+        }
+        while self.groups.front().is_some_and(|g| g.is_empty()) {
+            let group = self.groups.pop_front().expect("a front group");
+            self.spare.push(group);
+        }
+    }
+}
+
 /// The window's factors (observations and odometry, the gauge, the prior) in the storage of
 /// `list` (whose elements are dropped), from the backend's fields (so that its states can be
 /// borrowed mutably alongside).
 fn factor_list<'s>(
     list: Vec<&'static Factor>,
-    observations: &'s [Factor],
+    observations: &'s PoseGroups,
     gauge: &'s Option<Factor>,
     prior: &'s Option<Factor>,
 ) -> Vec<&'s Factor> {
     let mut list: Vec<&Factor> = recycled(list);
-    list.extend(observations.iter().chain(gauge.iter()).chain(prior.iter()));
+    observations.extend_refs(&mut list);
+    list.extend(gauge.iter().chain(prior.iter()));
     list
 }
 
@@ -346,13 +416,14 @@ impl Backend {
             info: SortedMap::new(),
             active: SortedMap::new(),
             next_landmark: 0,
-            observations: Vec::new(),
+            observations: PoseGroups::default(),
             gauge: None,
             prior: None,
             fixed: BTreeSet::new(),
             retired: Vec::new(),
             map_prior: MapPrior::default(),
             last_seen: SortedMap::new(),
+            departed: Vec::new(),
             gauge_free_prior: None,
             prior_points: LinearizationPoints::new(),
             solve_workspace: Kept::default(),
@@ -421,8 +492,26 @@ impl Backend {
             .map(|(&id, s)| (id, self.states.landmark(*s)))
     }
 
-    pub fn landmark_info(&self, state: usize) -> Option<LandmarkInfo> {
-        self.info.get(&state).copied()
+    /// The landmarks the last shrink removed, by ID, each with its estimate as it left (what
+    /// [`Self::landmark_map`] gave for it just before): with the landmarks still in the
+    /// window, every landmark's last estimate.
+    pub fn departed(&self) -> &[(u32, Vector2<f64>)] {
+        &self.departed
+    }
+
+    /// Removes landmark `id`, whose state `state` held `position`, from the active map,
+    /// keeping its last estimate in [`Self::departed`] if the map held it at this state.
+    fn depart(&mut self, id: u32, state: usize, position: Option<Vector2<f64>>) {
+        if let (Some(s), Some(p)) = (self.active.remove(&id), position) {
+            if s == state {
+                self.departed.push((id, p));
+            }
+        }
+    }
+
+    /// Every landmark state's [`LandmarkInfo`], in state order.
+    pub fn landmark_infos(&self) -> impl Iterator<Item = (&usize, &LandmarkInfo)> + '_ {
+        self.info.iter()
     }
 
     /// The landmark states observed by any of `poses` (sorted), sorted and each once, into
@@ -490,6 +579,7 @@ impl Backend {
         closures: &mut Vec<LoopClosure>,
     ) {
         closures.clear();
+        self.observations.start_group();
         if let (Some((z, sqrt)), Some(sigma), Some((prev, _))) =
             (odometry, self.settings.odometry_sigma, self.latest())
         {
@@ -659,6 +749,7 @@ impl Backend {
     /// [`Self::shrink`], the removal's list of landmark IDs in the storage of `ids` (a
     /// removal's that its user is done with).
     pub fn shrink_into(&mut self, mut ids: Vec<u32>) -> Option<Removal> {
+        self.departed.clear();
         let (size, prior, retire) = match self.settings.horizon {
             Horizon::Full => return None,
             Horizon::MapWindow {
@@ -725,11 +816,20 @@ impl Backend {
         let removed = &*removed;
         // An observation touches them through its pose or its landmark: two comparisons and
         // a search of the few anchored landmarks instead of a test per removed key.
+        // The anchored landmarks are few, and their state ids, given in the order the
+        // landmarks were first seen, mostly the window's oldest: most observations fall
+        // outside their range without a search.
         let anchored_ids = &*anchored;
         debug_assert!(anchored_ids.is_sorted());
+        let (first, last) = (
+            anchored_ids.first().copied().unwrap_or(usize::MAX),
+            anchored_ids.last().copied().unwrap_or(0),
+        );
         let touches = |f: &Factor| match f {
             Factor::Observation(o) => {
-                o.pose == oldest || anchored_ids.binary_search(&o.landmark).is_ok()
+                o.pose == oldest
+                    || ((first..=last).contains(&o.landmark)
+                        && anchored_ids.binary_search(&o.landmark).is_ok())
             }
             _ => removed.iter().any(|&k| f.touches(k)),
         };
@@ -818,9 +918,9 @@ impl Backend {
         ids.clear();
         ids.reserve(anchored.len());
         for s in anchored.iter() {
-            self.states.landmarks.remove(s);
+            let position = self.states.landmarks.remove(s);
             if let Some(info) = self.info.remove(s) {
-                self.active.remove(&info.id);
+                self.depart(info.id, *s, position);
                 ids.push(info.id);
             }
         }
@@ -935,10 +1035,10 @@ impl Backend {
             }
             self.map_prior.remove(&gone_keys);
             for s in gone {
-                self.states.landmarks.remove(&s);
+                let position = self.states.landmarks.remove(&s);
                 self.last_seen.remove(&s);
                 if let Some(info) = self.info.remove(&s) {
-                    self.active.remove(&info.id);
+                    self.depart(info.id, s, position);
                     ids.push(info.id);
                 }
             }

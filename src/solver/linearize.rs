@@ -79,7 +79,6 @@ impl KeyOffsets {
     }
 
     /// `(key, offset)` in key order.
-    #[cfg(test)]
     pub fn iter(&self) -> impl Iterator<Item = (&Key, &usize)> + '_ {
         self.entries.iter().map(|e| (&e.0, &e.1))
     }
@@ -102,44 +101,64 @@ pub(crate) fn touched_ids_into(
     landmarks: &mut Vec<usize>,
     seen: &mut Vec<bool>,
 ) {
-    // One id each per observation, and room for every key of the other factors.
-    let others: usize = factors
-        .iter()
-        .filter(|f| !matches!(f, Factor::Observation(_)))
-        .map(|f| f.key_iter().count())
-        .sum();
+    // The ids, each kind's range found on the way. The lists keep the last call's storage,
+    // so that reserving one id per factor is all a like call needs.
     poses.clear();
-    poses.reserve(factors.len() + others);
+    poses.reserve(factors.len());
     landmarks.clear();
-    landmarks.reserve(factors.len() + others);
+    landmarks.reserve(factors.len());
+    let (mut pose_range, mut landmark_range) = ((usize::MAX, 0), (usize::MAX, 0));
+    let widen = |(lo, hi): &mut (usize, usize), id: usize| {
+        *lo = (*lo).min(id);
+        *hi = (*hi).max(id);
+    };
     for f in factors {
         match f {
             // The common case, without the allocation of `keys()`.
             Factor::Observation(o) => {
                 poses.push(o.pose);
+                widen(&mut pose_range, o.pose);
                 landmarks.push(o.landmark);
+                widen(&mut landmark_range, o.landmark);
             }
             _ => {
                 for k in f.key_iter() {
                     match k {
-                        Key::Pose(p) => poses.push(p),
-                        Key::Landmark(l) => landmarks.push(l),
+                        Key::Pose(p) => {
+                            poses.push(p);
+                            widen(&mut pose_range, p);
+                        }
+                        Key::Landmark(l) => {
+                            landmarks.push(l);
+                            widen(&mut landmark_range, l);
+                        }
                     }
                 }
             }
         }
     }
-    sort_unique(poses, seen);
-    sort_unique(landmarks, seen);
+    sort_unique_in(poses, pose_range, seen);
+    sort_unique_in(landmarks, landmark_range, seen);
 }
 
 /// Sorts `ids` and removes repeats. A window's ids are few distinct values repeated many
 /// times (each pose in every observation it makes) within a narrow range: there marking
 /// them in a table over the range (`seen`, refilled) is linear, where a sort is not.
+#[cfg(test)]
 fn sort_unique(ids: &mut Vec<usize>, seen: &mut Vec<bool>) {
-    let (Some(&lo), Some(&hi)) = (ids.iter().min(), ids.iter().max()) else {
+    let range = (
+        ids.iter().copied().min().unwrap_or(usize::MAX),
+        ids.iter().copied().max().unwrap_or(0),
+    );
+    sort_unique_in(ids, range, seen);
+}
+
+/// [`sort_unique`] of `ids`, whose smallest and largest are `(lo, hi)` (any range when there
+/// are none).
+fn sort_unique_in(ids: &mut Vec<usize>, (lo, hi): (usize, usize), seen: &mut Vec<bool>) {
+    if ids.is_empty() {
         return;
-    };
+    }
     let span = hi - lo + 1;
     if span > 4 * ids.len() + 64 {
         ids.sort_unstable();

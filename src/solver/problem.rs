@@ -20,6 +20,7 @@ use super::lm::LmScratch;
 use super::marginalize::MarginalScratch;
 use super::normal_equations::{reshape_vector, NormalEquations, PoseRun};
 use crate::geometry::{Heading, Pose2};
+use crate::sorted_map::AscendingLookup;
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 use std::cell::RefCell;
 use std::collections::BTreeSet;
@@ -229,13 +230,13 @@ pub struct CompileStorage {
     normal_equations: Option<NormalEquations>,
     /// The storage of the last compiled factor list (empty: its factors are gone).
     compiled: Vec<Compiled<'static>>,
-    /// The compile's own: the sort's and the slot indices' tables, the cross lists' starts
-    /// and counts.
+    /// The compile's own: the sort's and the slot indices' tables, the cross lists' starts,
+    /// and their lengths with their largest offsets.
     seen: Vec<bool>,
     pose_table: Vec<usize>,
     landmark_table: Vec<usize>,
     start: Vec<usize>,
-    count: Vec<usize>,
+    count: Vec<(usize, usize)>,
 }
 
 impl CompileStorage {
@@ -359,36 +360,41 @@ impl<'a> Problem<'a> {
                 None => Default::default(),
             };
             poses.clear();
-            poses.extend(pose_keys.iter().map(|&k| states.pose(k)));
+            let mut at = AscendingLookup::new(states.poses.iter());
+            poses.extend(
+                pose_keys
+                    .iter()
+                    .map(|k| *at.get(k).expect("a pose state for every pose key")),
+            );
             landmarks.clear();
-            landmarks.extend(landmark_keys.iter().map(|&k| states.landmark(k)));
+            let mut at = AscendingLookup::new(states.landmarks.iter());
+            landmarks.extend(
+                landmark_keys
+                    .iter()
+                    .map(|k| *at.get(k).expect("a landmark state for every landmark key")),
+            );
             Values::new_in(poses, landmarks, headings)
         };
+        // The offsets and the points by walking their lists (in key order) beside the keys.
+        let (mut offsets, mut at) = (
+            AscendingLookup::new(ordering.offsets.iter()),
+            AscendingLookup::new(points.iter()),
+        );
         pose_offsets.clear();
-        pose_offsets.extend(
-            pose_keys
-                .iter()
-                .map(|&k| ordering.offsets.get(&Key::Pose(k)).copied()),
-        );
-        landmark_offsets.clear();
-        landmark_offsets.extend(
-            landmark_keys
-                .iter()
-                .map(|&k| ordering.offsets.get(&Key::Landmark(k)).copied()),
-        );
         pose_points.clear();
-        pose_points.extend(pose_keys.iter().map(|&k| {
-            points.get(&Key::Pose(k)).map(|v| {
+        for &k in &pose_keys {
+            pose_offsets.push(offsets.get(&Key::Pose(k)).copied());
+            pose_points.push(at.get(&Key::Pose(k)).map(|v| {
                 let p = Pose2::new(v[0], v[1], v[2]);
                 (p, Heading::of(p.theta))
-            })
-        }));
+            }));
+        }
+        landmark_offsets.clear();
         landmark_points.clear();
-        landmark_points.extend(landmark_keys.iter().map(|&k| {
-            points
-                .get(&Key::Landmark(k))
-                .map(|v| Vector2::new(v[0], v[1]))
-        }));
+        for &k in &landmark_keys {
+            landmark_offsets.push(offsets.get(&Key::Landmark(k)).copied());
+            landmark_points.push(at.get(&Key::Landmark(k)).map(|v| Vector2::new(v[0], v[1])));
+        }
         let slot = |k: &Key| match *k {
             Key::Pose(p) => Slot::Pose(pose_slot(p)),
             Key::Landmark(l) => Slot::Landmark(landmark_slot(l)),
@@ -413,7 +419,7 @@ impl<'a> Problem<'a> {
         observers.resize(start[landmark_keys.len()], 0);
         let mut count = std::mem::take(&mut storage.count);
         count.clear();
-        count.resize(landmark_keys.len(), 0);
+        count.resize(landmark_keys.len(), (0, 0));
         let mut compiled: Vec<Compiled<'a>> = recycled(std::mem::take(&mut storage.compiled));
         compiled.reserve(factors.len());
         for f in factors {
@@ -423,15 +429,19 @@ impl<'a> Problem<'a> {
                     let index = match (pose_offsets[ps], landmark_offsets[ls]) {
                         (Some(po), Some(lo)) if eliminates(lo) => {
                             let list = &mut observers[start[ls]..start[ls + 1]];
-                            let n = &mut count[ls];
-                            Some(match list[..*n].iter().position(|&a| a == po) {
-                                Some(i) => i,
-                                None => {
-                                    list[*n] = po;
-                                    *n += 1;
-                                    *n - 1
-                                }
-                            })
+                            let (n, largest) = &mut count[ls];
+                            // Poses observe in order: a pose after every listed one is new
+                            // without a search.
+                            let found = match *n > 0 && po <= *largest {
+                                true => list[..*n].iter().position(|&a| a == po),
+                                false => None,
+                            };
+                            Some(found.unwrap_or_else(|| {
+                                list[*n] = po;
+                                *n += 1;
+                                *largest = (*largest).max(po);
+                                *n - 1
+                            }))
                         }
                         _ => None,
                     };
@@ -468,7 +478,7 @@ impl<'a> Problem<'a> {
         cross_lists.reserve(landmark_offsets.len());
         cross_lists.extend(landmark_offsets.iter().enumerate().filter_map(|(ls, lo)| {
             let lo = lo.filter(|&lo| eliminates(lo))?;
-            Some((lo, start[ls]..start[ls] + count[ls]))
+            Some((lo, start[ls]..start[ls] + count[ls].0))
         }));
         // The compile's own tables go back for the next one.
         storage.start = start;
