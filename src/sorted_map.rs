@@ -296,6 +296,48 @@ mod tests {
     }
 
     #[test]
+    fn ascending_lookups_find_what_searches_find() {
+        // Entries with gaps, keys that miss below, between and above them, runs of keys
+        // skipped: each lookup as the map's own search gives it.
+        let mut k = 11u64;
+        let mut next = || {
+            k = k
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            k >> 33
+        };
+        let (mut hits, mut misses) = (0, 0);
+        for _ in 0..200 {
+            let mut map = SortedMap::new();
+            for _ in 0..next() % 40 {
+                let key = next() % 100;
+                map.insert(key, next());
+            }
+            let keys: Vec<u64> = (0..120).filter(|_| next() % 3 == 0).collect();
+            let mut lookup = AscendingLookup::new(map.iter());
+            for key in &keys {
+                let found = lookup.get(key);
+                assert_eq!(found, map.get(key), "key {key}");
+                match found {
+                    Some(_) => hits += 1,
+                    None => misses += 1,
+                }
+            }
+        }
+        assert!(hits > 500 && misses > 500, "{hits} hits, {misses} misses");
+    }
+
+    #[test]
+    #[cfg(debug_assertions)]
+    #[should_panic(expected = "the keys ascend")]
+    fn a_lookup_below_the_last_one_is_refused() {
+        let map: SortedMap<u32, u32> = [(1, 10), (5, 50)].into_iter().collect();
+        let mut lookup = AscendingLookup::new(map.iter());
+        assert_eq!(lookup.get(&5), Some(&50));
+        lookup.get(&1);
+    }
+
+    #[test]
     fn extending_inserts_as_one_insert_after_another() {
         // In order, out of order, with keys already there and keys repeated: the same map as
         // inserting each entry in turn.

@@ -1299,6 +1299,7 @@ fn covariances_of_last_solve(last: LastSolve<'_, '_>, solved: &mut SolvedCovaria
 mod tests {
     use super::*;
     use crate::geometry::observe;
+    use std::collections::BTreeMap;
 
     /// A window of `size` poses over noisy x/y observations of a small grid, with or
     /// without a prior, landmarks retired as `retire`.
@@ -1640,6 +1641,79 @@ mod tests {
                 assert!(removal.landmarks.contains(&id), "landmark {id} retired");
                 assert!(!b.states.landmarks.contains_key(&s));
             }
+        }
+    }
+
+    #[test]
+    fn pose_groups_hold_the_factors_as_one_list_would() {
+        // Groups of every size (none too), the oldest pose leaving with a landmark's factors
+        // in later groups, as a retirement takes them: the same factors in the same order as
+        // one list, in a bounded number of groups once the window is full.
+        let observation = |pose, landmark| {
+            Factor::Observation(ObservationFactor {
+                pose,
+                landmark,
+                z: Vector2::new(pose as f64, landmark as f64),
+                sqrt_info: Matrix2::identity(),
+                model: SensorModel::Xy,
+            })
+        };
+        let (mut groups, mut list) = (PoseGroups::default(), Vec::new());
+        let (mut most, mut removed) = (0, 0);
+        for pose in 0..60usize {
+            groups.start_group();
+            for j in 0..pose * 7 % 5 {
+                let f = observation(pose, (pose * 3 + j) % 11);
+                groups.push(f.clone());
+                list.push(f);
+            }
+            if pose >= 8 {
+                let (oldest, gone) = (Key::Pose(pose - 8), Key::Landmark(pose % 11));
+                let leaves = |f: &Factor| f.touches(oldest) || f.touches(gone);
+                let before = list.len();
+                groups.retain(|f| !leaves(f));
+                list.retain(|f| !leaves(f));
+                removed += before - list.len();
+            }
+            assert_eq!(groups.len(), list.len(), "pose {pose}");
+            assert!(groups.iter().eq(list.iter()), "pose {pose}");
+            let mut refs = Vec::new();
+            groups.extend_refs(&mut refs);
+            assert!(refs.into_iter().eq(list.iter()), "pose {pose}");
+            most = most.max(groups.groups.len() + groups.spare.len());
+        }
+        assert!(removed > 60, "{removed} factors removed");
+        assert!(most <= 12, "{most} groups kept");
+    }
+
+    #[test]
+    fn the_departed_landmarks_and_the_window_hold_every_landmarks_last_estimate() {
+        // Against every step's map of the window's landmarks kept by ID before its shrink:
+        // the departed ones' estimates as they left, with the window's own, are the same
+        // map, for landmarks retired with their anchor, with their last observer, and
+        // marginalised beyond a map-keeping window's landmark budget.
+        let mut budgeted = keeping_the_map(3);
+        if let Horizon::MapWindow { max_landmarks, .. } = &mut budgeted.settings.horizon {
+            *max_landmarks = Some(4);
+        }
+        for mut b in [
+            backend(3, true, Retire::Anchored),
+            backend(3, false, Retire::Unobserved),
+            budgeted,
+        ] {
+            let (mut every_step, mut departed) = (BTreeMap::new(), BTreeMap::new());
+            let mut left = 0;
+            for k in 0..14 {
+                step(&mut b, k);
+                every_step.extend(b.landmark_map());
+                b.shrink();
+                left += b.departed().len();
+                departed.extend(b.departed().iter().copied());
+                let mut map = departed.clone();
+                map.extend(b.landmark_map());
+                assert_eq!(map, every_step, "step {k}");
+            }
+            assert!(left >= 4, "{left} landmarks left");
         }
     }
 

@@ -840,6 +840,70 @@ impl<'a> Problem<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::SensorModel;
+    use crate::solver::factors::ObservationFactor;
+    use nalgebra::Matrix2;
+
+    #[test]
+    fn each_landmark_lists_each_observing_pose_once_in_the_order_they_come() {
+        // Poses in order, out of order and observing a landmark twice: each eliminated
+        // landmark's cross list holds every observing pose's offset once, first come first,
+        // and each observation's cross index points at its own pose.
+        let mut states = States::default();
+        for p in 0..5 {
+            states.poses.insert(p, Pose2::new(p as f64, 0.0, 0.0));
+        }
+        for l in 0..3 {
+            states.landmarks.insert(l, Vector2::new(l as f64, 1.0));
+        }
+        let observations: Vec<Factor> = [(0, 0), (1, 0), (1, 0), (3, 0), (2, 0), (3, 0)]
+            .into_iter()
+            .chain([(4, 1), (2, 1), (4, 1), (0, 2), (0, 2)])
+            .map(|(pose, landmark)| {
+                Factor::Observation(ObservationFactor {
+                    pose,
+                    landmark,
+                    z: Vector2::new(0.5, 0.5),
+                    sqrt_info: Matrix2::identity(),
+                    model: SensorModel::Xy,
+                })
+            })
+            .collect();
+        let factors: Vec<&Factor> = observations.iter().collect();
+        let (problem, _) = Problem::new(
+            &states,
+            &factors,
+            &BTreeSet::new(),
+            &LinearizationPoints::new(),
+        );
+        assert!(problem.structured);
+        let pose_offset = |p: usize| problem.offset(Key::Pose(p)).unwrap();
+        let expected = [vec![0, 1, 3, 2], vec![4, 2], vec![0]];
+        for (l, poses) in expected.iter().enumerate() {
+            let lo = problem.offset(Key::Landmark(l)).unwrap();
+            let (_, range) = problem
+                .t
+                .cross_lists
+                .iter()
+                .find(|(o, _)| *o == lo)
+                .expect("an eliminated landmark's list")
+                .clone();
+            let listed = &problem.t.observers[range];
+            let wanted: Vec<usize> = poses.iter().map(|&p| pose_offset(p)).collect();
+            assert_eq!(listed, &wanted[..], "landmark {l}");
+        }
+        for c in &problem.factors {
+            let Compiled::Observation {
+                f, landmark, cross, ..
+            } = c
+            else {
+                unreachable!("observations only");
+            };
+            let (_, range) = problem.t.cross_lists[*landmark].clone();
+            let at = cross.expect("a cross index");
+            assert_eq!(problem.t.observers[range][at], pose_offset(f.pose));
+        }
+    }
 
     #[test]
     fn a_recycled_list_keeps_its_storage() {
