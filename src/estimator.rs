@@ -167,9 +167,12 @@ pub struct Estimator {
     loop_closures: usize,
     /// The front-end's result of the current step, refilled every step.
     track: Track,
-    /// The window's landmark estimates with the order they came in, refilled when a
-    /// snapshot's lists are made.
-    found: Vec<(LandmarkEstimate, usize)>,
+    /// The window's landmark estimates in the order they came in, refilled when a snapshot's
+    /// lists are made.
+    found: Vec<LandmarkEstimate>,
+    /// Each found estimate's ID and index in `found`, the list sorted by ID (small entries
+    /// sort faster than the estimates would).
+    by_id: Vec<(u32, u32)>,
     /// The shown poses' steps and the landmark states they observe (sorted), refilled
     /// likewise.
     shown_poses: Vec<usize>,
@@ -243,6 +246,7 @@ impl Estimator {
             loop_closures: 0,
             track: Track::default(),
             found: Vec::new(),
+            by_id: Vec::new(),
             shown_poses: Vec::new(),
             shown: Vec::new(),
             closures: Vec::new(),
@@ -451,7 +455,7 @@ impl Estimator {
                     }),
             );
         let keeps_map = self.variant.mode.keeps_map();
-        let found = &mut self.found;
+        let (found, by_id) = (&mut self.found, &mut self.by_id);
         // The states `ids` (ascending) by landmark ID into `into`; a later state of an ID
         // replaces an earlier one. Each state's bookkeeping, value and covariance are found by
         // walking their lists (each in state order) beside the ids.
@@ -461,20 +465,19 @@ impl Estimator {
             let mut infos = AscendingLookup::new(backend.landmark_infos());
             let mut positions = AscendingLookup::new(states.landmarks.iter());
             let mut covariances = AscendingLookup::new(cov.landmarks.iter());
-            found.extend(
-                ids.filter_map(|s| {
-                    infos.get(&s).map(|info| LandmarkEstimate {
-                        id: info.id,
-                        position: *positions.get(&s).expect("a state for every landmark"),
-                        covariance: covariances.get(&s).copied().flatten(),
-                    })
+            found.extend(ids.filter_map(|s| {
+                infos.get(&s).map(|info| LandmarkEstimate {
+                    id: info.id,
+                    position: *positions.get(&s).expect("a state for every landmark"),
+                    covariance: covariances.get(&s).copied().flatten(),
                 })
-                .enumerate()
-                .map(|(order, e)| (e, order)),
-            );
+            }));
             // The states of one ID in the order they came: by ID, then by that order.
-            found.sort_unstable_by_key(|(e, order)| (e.id, *order));
-            for &(e, _) in found.iter() {
+            by_id.clear();
+            by_id.extend((0u32..).zip(found.iter()).map(|(i, e)| (e.id, i)));
+            by_id.sort_unstable();
+            for &(_, i) in by_id.iter() {
+                let e = found[i as usize];
                 match into.last_mut() {
                     Some(last) if last.id == e.id => *last = e,
                     _ => into.push(e),

@@ -364,6 +364,17 @@ impl PoseGroups {
         }
     }
 
+    /// [`Self::extend_refs`] of the factors for which `wanted` holds.
+    fn extend_refs_where<'s>(
+        &'s self,
+        list: &mut Vec<&'s Factor>,
+        wanted: impl Fn(&Factor) -> bool,
+    ) {
+        for group in &self.groups {
+            list.extend(group.iter().filter(|f| wanted(f)));
+        }
+    }
+
     /// Keeps the factors for which `keep` holds, in order; the groups left empty at the front
     /// are kept for later poses'.
     fn retain(&mut self, mut keep: impl FnMut(&Factor) -> bool) {
@@ -841,7 +852,7 @@ impl Backend {
             let marginalise = |with_gauge: bool| {
                 let mut touching: Vec<&Factor> = recycled(self.factor_list.0.take());
                 touching.reserve(self.observations.len() + 2);
-                touching.extend(self.observations.iter().filter(|f| touches(f)));
+                self.observations.extend_refs_where(&mut touching, touches);
                 if with_gauge {
                     touching.extend(self.gauge.iter().filter(|f| touches(f)));
                     touching.extend(self.prior.iter());
@@ -1680,6 +1691,13 @@ mod tests {
             let mut refs = Vec::new();
             groups.extend_refs(&mut refs);
             assert!(refs.into_iter().eq(list.iter()), "pose {pose}");
+            let odd = |f: &Factor| matches!(f, Factor::Observation(o) if o.landmark % 2 == 1);
+            let mut refs = Vec::new();
+            groups.extend_refs_where(&mut refs, odd);
+            assert!(
+                refs.into_iter().eq(list.iter().filter(|f| odd(f))),
+                "pose {pose}"
+            );
             most = most.max(groups.groups.len() + groups.spare.len());
         }
         assert!(removed > 60, "{removed} factors removed");
