@@ -11,7 +11,7 @@ use crate::config::{self, Config, CovarianceFrom, LmConfig, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings, Track};
 use crate::geometry::Pose2;
 use crate::solver::SolveReport;
-use crate::sorted_map::AscendingLookup;
+use crate::sorted_map::{AscendingLookup, SortedMap};
 use crate::step::{Observation, Step};
 use nalgebra::{Matrix2, Matrix3, Vector2};
 use std::collections::BTreeMap;
@@ -163,7 +163,7 @@ pub struct Estimator {
     sensor: crate::geometry::SensorModel,
     /// The last estimate of every landmark that has left the back-end's window, by ID (the
     /// ones still in it are the window's).
-    latest_map: BTreeMap<u32, Vector2<f64>>,
+    latest_map: SortedMap<u32, Vector2<f64>>,
     loop_closures: usize,
     /// The front-end's result of the current step, refilled every step.
     track: Track,
@@ -242,7 +242,7 @@ impl Estimator {
             last: None,
             display_window: variant.window,
             sensor,
-            latest_map: BTreeMap::new(),
+            latest_map: SortedMap::new(),
             loop_closures: 0,
             track: Track::default(),
             found: Vec::new(),
@@ -271,7 +271,8 @@ impl Estimator {
     pub fn map(&self) -> BTreeMap<u32, Vector2<f64>> {
         match &self.backend {
             Some(b) => {
-                let mut map = self.latest_map.clone();
+                let mut map: BTreeMap<u32, Vector2<f64>> =
+                    self.latest_map.iter().map(|(&id, &l)| (id, l)).collect();
                 map.extend(b.landmark_map());
                 map
             }
@@ -417,7 +418,10 @@ impl Estimator {
         let (latest_step, latest) = backend.latest().expect("a pose was just added");
         let removal = backend.shrink_into(spare_ids);
         // Every landmark's last back-end estimate, kept as it leaves the window.
-        self.latest_map.extend(backend.departed().iter().copied());
+        // (One insert each: they are a few, and an extend's sort would allocate.)
+        for &(id, position) in backend.departed() {
+            self.latest_map.insert(id, position);
+        }
         self.frontend.set_map(backend.landmark_map());
         // What the solve spent on the covariances is the covariance's time.
         let solve_covariance_ms = backend.solve_covariance_ms();
