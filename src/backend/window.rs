@@ -320,8 +320,9 @@ impl<T> std::fmt::Debug for Kept<T> {
 /// The window's observations and odometry factors, each pose's in a group of its own (its
 /// odometry first), the groups in the order the poses came. The factors iterate in that
 /// order, as one list would hold them. A pose leaving takes its group out whole instead of
-/// moving every later factor down, and a group emptied is kept for a later pose's, so that
-/// neither a removal nor an addition allocates once the window is full.
+/// moving every later factor down, and a group emptied is kept for a later pose's: a full
+/// window's step allocates only for a pose that brings more factors than its kept group has
+/// held.
 #[derive(Debug, Clone, Default)]
 struct PoseGroups {
     groups: std::collections::VecDeque<Vec<Factor>>,
@@ -826,10 +827,9 @@ impl Backend {
         removed.extend(anchored.iter().map(|&s| Key::Landmark(s)));
         let removed = &*removed;
         // An observation touches them through its pose or its landmark: two comparisons and
-        // a search of the few anchored landmarks instead of a test per removed key.
-        // The anchored landmarks are few, and their state ids, given in the order the
-        // landmarks were first seen, mostly the window's oldest: most observations fall
-        // outside their range without a search.
+        // a search of the few anchored landmarks instead of a test per removed key. Their
+        // state ids, given in the order the landmarks were first seen, are mostly the
+        // window's oldest, so most observations fall outside their range without the search.
         let anchored_ids = &*anchored;
         debug_assert!(anchored_ids.is_sorted());
         let (first, last) = (
