@@ -328,7 +328,6 @@ struct PoseGroups {
     groups: std::collections::VecDeque<Vec<Factor>>,
     /// Emptied groups, for the next poses'.
     spare: Vec<Vec<Factor>>,
-    len: usize,
 }
 
 impl PoseGroups {
@@ -344,11 +343,10 @@ impl PoseGroups {
             self.start_group();
         }
         self.groups.back_mut().expect("a group").push(f);
-        self.len += 1;
     }
 
     fn len(&self) -> usize {
-        self.len
+        self.groups.iter().map(Vec::len).sum()
     }
 
     /// Every factor, in the order they were added.
@@ -359,7 +357,7 @@ impl PoseGroups {
     /// References to every factor, in [`Self::iter`]'s order, appended to `list` group by
     /// group (a slice at a time, faster than one factor at a time).
     fn extend_refs<'s>(&'s self, list: &mut Vec<&'s Factor>) {
-        list.reserve(self.len);
+        list.reserve(self.len());
         for group in &self.groups {
             list.extend(group.iter());
         }
@@ -380,9 +378,7 @@ impl PoseGroups {
     /// are kept for later poses'.
     fn retain(&mut self, mut keep: impl FnMut(&Factor) -> bool) {
         for group in &mut self.groups {
-            let before = group.len();
             group.retain(&mut keep);
-            self.len -= before - group.len();
         }
         while self.groups.front().is_some_and(|g| g.is_empty()) {
             let group = self.groups.pop_front().expect("a front group");

@@ -141,20 +141,10 @@ pub(crate) fn touched_ids_into(
     sort_unique_in(landmarks, landmark_range, seen);
 }
 
-/// Sorts `ids` and removes repeats. A window's ids are few distinct values repeated many
-/// times (each pose in every observation it makes) within a narrow range: there marking
-/// them in a table over the range (`seen`, refilled) is linear, where a sort is not.
-#[cfg(test)]
-fn sort_unique(ids: &mut Vec<usize>, seen: &mut Vec<bool>) {
-    let range = (
-        ids.iter().copied().min().unwrap_or(usize::MAX),
-        ids.iter().copied().max().unwrap_or(0),
-    );
-    sort_unique_in(ids, range, seen);
-}
-
-/// [`sort_unique`] of `ids`, whose smallest and largest are `(lo, hi)` (any range when there
-/// are none).
+/// Sorts `ids`, whose smallest and largest are `(lo, hi)` (any range when there are none),
+/// and removes repeats. A window's ids are few distinct values repeated many times (each pose
+/// in every observation it makes) within a narrow range: there marking them in a table over
+/// the range (`seen`, refilled) is linear, where a sort is not.
 fn sort_unique_in(ids: &mut Vec<usize>, (lo, hi): (usize, usize), seen: &mut Vec<bool>) {
     if ids.is_empty() {
         return;
@@ -379,8 +369,12 @@ mod tests {
             let mut expected = ids.clone();
             expected.sort_unstable();
             expected.dedup();
+            let range = (
+                ids.iter().copied().min().unwrap_or(usize::MAX),
+                ids.iter().copied().max().unwrap_or(0),
+            );
             let mut got = ids;
-            sort_unique(&mut got, &mut seen);
+            sort_unique_in(&mut got, range, &mut seen);
             assert_eq!(got, expected);
         }
     }

@@ -432,9 +432,10 @@ impl<'a> Problem<'a> {
                             let (n, largest) = &mut count[ls];
                             // Poses observe in order: a pose after every listed one is new
                             // without a search.
-                            let found = match *n > 0 && po <= *largest {
-                                true => list[..*n].iter().position(|&a| a == po),
-                                false => None,
+                            let found = if po <= *largest {
+                                list[..*n].iter().position(|&a| a == po)
+                            } else {
+                                None
                             };
                             Some(found.unwrap_or_else(|| {
                                 list[*n] = po;
