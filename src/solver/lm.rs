@@ -313,7 +313,7 @@ impl Objective for FactorObjective<'_, '_, '_> {
             delta
                 .iter()
                 .zip(d)
-                .zip(g.iter())
+                .zip(g.as_slice())
                 .map(|((x, d), g)| mu * (x * d) - g),
         );
         let n = delta.len();

@@ -187,12 +187,9 @@ pub fn marginalize_fej_in(
     // The kept keys, sorted and distinct.
     let mut keep = std::mem::take(&mut storage.marginal().keys);
     keep.clear();
-    keep.extend(
-        factors
-            .iter()
-            .flat_map(|f| f.key_iter())
-            .filter(|k| remove.binary_search(k).is_err()),
-    );
+    for f in factors {
+        keep.extend(f.key_iter().filter(|k| remove.binary_search(k).is_err()));
+    }
     keep.sort_unstable();
     keep.dedup();
     if keep.is_empty() {
@@ -222,7 +219,9 @@ pub fn marginalize_fej_in(
     reshape(&mut m.hmr, nm, nr);
     m.hrm.transpose_to(&mut m.hmr);
     product_into(&mut m.product, &m.t, &m.hmr);
-    hp -= &m.product;
+    for (h, p) in hp.as_mut_slice().iter_mut().zip(m.product.as_slice()) {
+        *h -= p;
+    }
     // Each pair of mirrored entries to their mean (on the diagonal an entry with itself).
     let h = hp.as_mut_slice();
     for c in 0..nr {
@@ -340,8 +339,9 @@ fn square_root_in(
     perm.extend(0..n);
     let mut rank = n;
     for j in 0..n {
+        let diagonal = a.as_slice();
         let (p, pivot) = (j..n)
-            .map(|i| (i, a[(i, i)]))
+            .map(|i| (i, diagonal[i + i * n]))
             .fold((j, f64::NEG_INFINITY), |m, x| if x.1 > m.1 { x } else { m });
         if pivot.is_nan() || pivot <= threshold {
             rank = j;
@@ -352,9 +352,10 @@ fn square_root_in(
             perm.swap(j, p);
         }
         let d = pivot.sqrt();
-        a[(j, j)] = d;
-        for i in j + 1..n {
-            a[(i, j)] /= d;
+        let column = &mut a.as_mut_slice()[j * n..(j + 1) * n];
+        column[j] = d;
+        for x in &mut column[j + 1..] {
+            *x /= d;
         }
         // The trailing block's lower triangle minus the new column's outer product (the
         // upper one would hold the same values: `H_p` is exactly symmetric, and each
@@ -374,20 +375,24 @@ fn square_root_in(
         return None;
     }
     reshape(&mut jacobian, rank, n);
-    jacobian.fill(0.0);
+    // Column-major slices throughout: the same entries and products as indexing.
+    let factor = a.as_slice();
+    let j_entries = jacobian.as_mut_slice();
+    j_entries.fill(0.0);
     for (i, &col) in perm.iter().enumerate() {
         for r in 0..rank.min(i + 1) {
-            jacobian[(r, col)] = a[(i, r)];
+            j_entries[r + col * rank] = factor[i + r * n];
         }
     }
     reshape_vector(&mut r0, rank);
-    r0.fill(0.0);
+    let r = r0.as_mut_slice();
+    r.fill(0.0);
     for i in 0..rank {
         let mut sum = gp[perm[i]];
         for k in 0..i {
-            sum -= a[(i, k)] * r0[k];
+            sum -= factor[i + k * n] * r[k];
         }
-        r0[i] = sum / a[(i, i)];
+        r[i] = sum / factor[i + i * n];
     }
     Some((jacobian, r0))
 }

@@ -482,12 +482,15 @@ impl NormalEquations {
                 match &mut self.storage {
                     Storage::General(gen) => gen.add(oa, ob, na, nb, |i, j| h[(pa + i, pb + j)]),
                     Storage::Schur { poses, .. } if oa < pd && ob < pd => {
+                        // Column-major slices, the entries in the order indexing took them.
+                        let (hn, pn) = (h.nrows(), poses.nrows());
+                        let (hs, ps) = (h.as_slice(), poses.as_mut_slice());
                         for j in 0..nb {
-                            for i in 0..na {
-                                let v = h[(pa + i, pb + j)];
-                                poses[(oa + i, ob + j)] += v;
+                            let column = &hs[pa + (pb + j) * hn..][..na];
+                            for (i, &v) in column.iter().enumerate() {
+                                ps[oa + i + (ob + j) * pn] += v;
                                 if oa != ob {
-                                    poses[(ob + j, oa + i)] += v;
+                                    ps[ob + j + (oa + i) * pn] += v;
                                 }
                             }
                         }
@@ -595,15 +598,17 @@ impl NormalEquations {
             if let Some(lo) = landmark {
                 let l = &mut landmarks[(lo - pd) / 2];
                 let gl = jl.transpose() * r;
-                l.hll += jl.transpose() * jl;
-                l.g += gl;
+                add_in_place(&mut l.hll, &(jl.transpose() * jl));
+                add_in_place(&mut l.g, &gl);
                 self.gradient[lo] += gl.x;
                 self.gradient[lo + 1] += gl.y;
                 if let Some(po) = pose {
                     let w = jp.transpose() * jl;
                     match (cross, &mut l.cross) {
-                        (Some(i), CrossBlocks::Laid { start, .. }) => laid[*start + i].1 += w,
-                        (Some(i), CrossBlocks::Kept(own)) => own[i].1 += w,
+                        (Some(i), CrossBlocks::Laid { start, .. }) => {
+                            add_in_place(&mut laid[*start + i].1, &w)
+                        }
+                        (Some(i), CrossBlocks::Kept(own)) => add_in_place(&mut own[i].1, &w),
                         _ => add_cross(l, laid, po, w),
                     }
                 }
@@ -663,8 +668,8 @@ impl NormalEquations {
                 run.open = Some(open);
             }
             if let Some((_, h, g)) = &mut run.open {
-                *h += jp.transpose() * jp;
-                *g += jp.transpose() * r;
+                add_in_place(h, &(jp.transpose() * jp));
+                add_in_place(g, &(jp.transpose() * r));
             }
         }
         self.add_landmark_terms((pose, landmark, cross), (jp, jl, r));
@@ -747,7 +752,8 @@ impl NormalEquations {
     /// [`Self::to_dense`] into `h` (in its storage when it is of `H`'s size).
     pub fn to_dense_into(&self, h: &mut DMatrix<f64>) {
         reshape(h, self.dim, self.dim);
-        h.fill(0.0);
+        // As a slice: nalgebra's `fill` walks the entries through its strided iterator.
+        h.as_mut_slice().fill(0.0);
         let pd = self.pose_dim;
         match &self.storage {
             Storage::Schur {
@@ -951,7 +957,7 @@ impl NormalEquations {
             return false;
         };
         b.clear();
-        b.extend(self.gradient.iter().map(|g| -g));
+        b.extend(self.gradient.as_slice().iter().map(|g| -g));
         self.solve_with(f, b, rhs, delta);
         delta.iter().all(|v| v.is_finite())
     }
@@ -1208,6 +1214,18 @@ impl NormalEquations {
 
 /// Adds `block` to the landmark's cross block for `pose`, making one if it has none. A
 /// laid-out landmark that gets a block outside its segment moves its blocks to its own list.
+/// `dst += src` entry by entry, inlined: nalgebra's `+=` on small fixed blocks is a call per
+/// block where it is not inlined, and this is the same sum of each entry.
+#[inline(always)]
+fn add_in_place<const R: usize, const C: usize>(
+    dst: &mut nalgebra::SMatrix<f64, R, C>,
+    src: &nalgebra::SMatrix<f64, R, C>,
+) {
+    for (d, s) in dst.as_mut_slice().iter_mut().zip(src.as_slice()) {
+        *d += s;
+    }
+}
+
 fn add_cross(l: &mut LandmarkBlock, laid: &mut [Cross], pose: usize, block: Matrix3x2<f64>) {
     let own = match &mut l.cross {
         CrossBlocks::Laid { start, len } => {

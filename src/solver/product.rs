@@ -249,20 +249,84 @@ fn accumulate_rows<const M: usize>(
     }
 }
 
-/// [`accumulate`] from zero with a fused multiply-add per product.
+/// [`accumulate`] from zero with a fused multiply-add per product. Its sums are kept in
+/// registers over the whole inner dimension, [`FUSED_ROWS`] rows by [`COLUMN_GROUP`]
+/// columns of `c` at a time, instead of being loaded and stored once per product: each entry
+/// is still its running sum from zero over the inner dimension in order. The last block of
+/// rows and of columns ends at `c`'s last one and overlaps the block before it: the entries
+/// computed twice are computed the same way both times.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "fma")]
 fn accumulate_fused(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>) {
     let (m, k) = a.shape();
-    let a = a.as_slice();
-    for (j, column) in c.as_mut_slice().chunks_exact_mut(m.max(1)).enumerate() {
-        column.fill(0.0);
-        for p in 0..k {
-            let bp = b[(p, j)];
-            for (e, x) in column.iter_mut().zip(&a[p * m..(p + 1) * m]) {
-                *e = x.mul_add(bp, *e);
+    let n = b.ncols();
+    let (a, b) = (a.as_slice(), b.as_slice());
+    let c = c.as_mut_slice();
+    if n < COLUMN_GROUP {
+        for j in 0..n {
+            fused_columns::<1>(c, a, b, (m, k), j);
+        }
+        return;
+    }
+    let mut j = 0;
+    loop {
+        fused_columns::<COLUMN_GROUP>(c, a, b, (m, k), j);
+        if j + COLUMN_GROUP == n {
+            break;
+        }
+        j = (j + COLUMN_GROUP).min(n - COLUMN_GROUP);
+    }
+}
+
+/// Rows of `c` that [`accumulate_fused`] keeps in registers at a time.
+#[cfg(target_arch = "x86_64")]
+const FUSED_ROWS: usize = 8;
+
+/// Columns `j..j + G` of `c = a b` for [`accumulate_fused`], `a` being `m × k` (column-major
+/// slices).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "fma")]
+#[inline]
+fn fused_columns<const G: usize>(
+    c: &mut [f64],
+    a: &[f64],
+    b: &[f64],
+    (m, k): (usize, usize),
+    j: usize,
+) {
+    if m < FUSED_ROWS {
+        for r in 0..m {
+            for jj in 0..G {
+                let mut e = 0.0;
+                for p in 0..k {
+                    e = a[p * m + r].mul_add(b[(j + jj) * k + p], e);
+                }
+                c[(j + jj) * m + r] = e;
             }
         }
+        return;
+    }
+    let mut i = 0;
+    loop {
+        let mut acc = [[0.0; FUSED_ROWS]; G];
+        for p in 0..k {
+            let column: &[f64; FUSED_ROWS] = a[p * m + i..p * m + i + FUSED_ROWS]
+                .try_into()
+                .expect("a block of rows");
+            for (jj, sums) in acc.iter_mut().enumerate() {
+                let bp = b[(j + jj) * k + p];
+                for (e, x) in sums.iter_mut().zip(column) {
+                    *e = x.mul_add(bp, *e);
+                }
+            }
+        }
+        for (jj, sums) in acc.iter().enumerate() {
+            c[(j + jj) * m + i..(j + jj) * m + i + FUSED_ROWS].copy_from_slice(sums);
+        }
+        if i + FUSED_ROWS == m {
+            break;
+        }
+        i = (i + FUSED_ROWS).min(m - FUSED_ROWS);
     }
 }
 
@@ -326,6 +390,12 @@ mod tests {
             (7, 3, 40),
             (9, 6, 17),
             (130, 11, 66),
+            // The marginalisation's: rows and columns past the last whole register block.
+            (27, 10, 10),
+            (27, 10, 27),
+            (33, 8, 5),
+            (6, 7, 6),
+            (16, 6, 8),
             (4, 20, 30),
             (8, 300, 9),
             // A short `a` (a key's rows): several columns of `c` at a time, and what is left.
