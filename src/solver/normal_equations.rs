@@ -1212,8 +1212,6 @@ impl NormalEquations {
     }
 }
 
-/// Adds `block` to the landmark's cross block for `pose`, making one if it has none. A
-/// laid-out landmark that gets a block outside its segment moves its blocks to its own list.
 /// `dst += src` entry by entry, inlined: nalgebra's `+=` on small fixed blocks is a call per
 /// block where it is not inlined, and this is the same sum of each entry.
 #[inline(always)]
@@ -1226,6 +1224,8 @@ fn add_in_place<const R: usize, const C: usize>(
     }
 }
 
+/// Adds `block` to the landmark's cross block for `pose`, making one if it has none. A
+/// laid-out landmark that gets a block outside its segment moves its blocks to its own list.
 fn add_cross(l: &mut LandmarkBlock, laid: &mut [Cross], pose: usize, block: Matrix3x2<f64>) {
     let own = match &mut l.cross {
         CrossBlocks::Laid { start, len } => {
