@@ -262,12 +262,8 @@ fn accumulate_fused(c: &mut DMatrix<f64>, a: &DMatrix<f64>, b: &DMatrix<f64>) {
     let n = b.ncols();
     let (a, b) = (a.as_slice(), b.as_slice());
     let c = c.as_mut_slice();
-    if n < COLUMN_GROUP {
-        for j in 0..n {
-            fused_columns::<1>(c, a, b, (m, k), j);
-        }
-        return;
-    }
+    // `product_into` calls it only with every dimension above `SMALL_DIM`.
+    debug_assert!(n >= COLUMN_GROUP && m > SMALL_DIM);
     let mut j = 0;
     loop {
         fused_columns::<COLUMN_GROUP>(c, a, b, (m, k), j);
