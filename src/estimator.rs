@@ -172,7 +172,7 @@ pub struct Estimator {
     found: Vec<LandmarkEstimate>,
     /// Each found estimate's ID and index in `found`, the list sorted by ID (small entries
     /// sort faster than the estimates would).
-    by_id: Vec<(u32, u32)>,
+    by_id: Vec<u64>,
     /// The shown poses' steps and the landmark states they observe (sorted), refilled
     /// likewise.
     shown_poses: Vec<usize>,
@@ -478,10 +478,15 @@ impl Estimator {
             }));
             // The states of one ID in the order they came: by ID, then by that order.
             by_id.clear();
-            by_id.extend((0u32..).zip(found.iter()).map(|(i, e)| (e.id, i)));
+            // Each (ID, index) as one word, ID in the high half: they sort as the pairs do.
+            by_id.extend(
+                (0u32..)
+                    .zip(found.iter())
+                    .map(|(i, e)| (u64::from(e.id) << 32) | u64::from(i)),
+            );
             by_id.sort_unstable();
-            for &(_, i) in by_id.iter() {
-                let e = found[i as usize];
+            for &key in by_id.iter() {
+                let e = found[(key & u64::from(u32::MAX)) as usize];
                 match into.last_mut() {
                     Some(last) if last.id == e.id => *last = e,
                     _ => into.push(e),

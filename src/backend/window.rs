@@ -721,6 +721,13 @@ impl Backend {
         if from_solve {
             self.wanted_into(self.covariance_scope, &mut solved.keys);
         }
+        let mut compile = self.solve_compile.0.borrow_mut();
+        // A window's and a batch's factors touch every state they hold; a map-keeping
+        // window's states include the map beyond its factors.
+        compile.expect_every_state_touched(!matches!(
+            self.settings.horizon,
+            Horizon::MapWindow { .. }
+        ));
         let report = levenberg_marquardt_fej_in(
             &mut self.states,
             &refs,
@@ -728,7 +735,7 @@ impl Backend {
             &self.settings.lm,
             &points,
             &mut self.solve_workspace.0.borrow_mut(),
-            &mut self.solve_compile.0.borrow_mut(),
+            &mut compile,
             |last| {
                 if from_solve {
                     let t = std::time::Instant::now();
@@ -737,6 +744,7 @@ impl Backend {
                 }
             },
         );
+        drop(compile);
         self.solved_covariances = solved;
         *self.factor_list.0.borrow_mut() = recycled(refs);
         if let (Horizon::MapWindow { .. }, Some(Factor::Linear(p))) =

@@ -47,6 +47,8 @@ pub struct OrderingStorage {
     rest: Vec<Key>,
     coupled: Vec<Key>,
     pub(crate) entries: Vec<(Key, usize)>,
+    /// Where the factors that are neither observations nor odometry are in the list.
+    couplers: Vec<usize>,
 }
 
 impl KeyOffsets {
@@ -183,16 +185,43 @@ impl Ordering {
         fixed: &BTreeSet<Key>,
         storage: &mut OrderingStorage,
     ) -> Self {
+        touched_ids_into(
+            factors,
+            &mut storage.poses,
+            &mut storage.landmarks,
+            &mut storage.seen,
+        );
+        Self::of_touched_in(factors, fixed, storage)
+    }
+
+    /// [`Ordering::new_in`] with the ids `factors` touch already in the storage's `poses`
+    /// and `landmarks` (as [`touched_ids_into`] gives them).
+    pub(crate) fn of_touched_in(
+        factors: &[&Factor],
+        fixed: &BTreeSet<Key>,
+        storage: &mut OrderingStorage,
+    ) -> Self {
         let OrderingStorage {
             poses,
             landmarks,
-            seen,
             keys,
             rest,
             coupled,
             entries,
+            couplers,
+            ..
         } = storage;
-        touched_ids_into(factors, poses, landmarks, seen);
+        // The factors that can couple landmarks (neither observations nor odometry), found
+        // in one pass: the coupled landmarks and the structure are theirs.
+        couplers.clear();
+        couplers.extend(
+            factors
+                .iter()
+                .enumerate()
+                .filter(|(_, f)| !matches!(f, Factor::Observation(_) | Factor::Odometry(_)))
+                .map(|(i, _)| i),
+        );
+        let couplers = || couplers.iter().map(|&i| factors[i]);
         // Key order: every pose, then every landmark, each by id.
         keys.clear();
         keys.extend(
@@ -206,16 +235,14 @@ impl Ordering {
         }
         coupled.clear();
         coupled.extend(
-            factors
-                .iter()
-                .filter(|f| !matches!(f, Factor::Observation(_) | Factor::Odometry(_)))
+            couplers()
                 .flat_map(|f| f.key_iter())
                 .filter(|k| matches!(k, Key::Landmark(_))),
         );
         coupled.sort_unstable();
         coupled.dedup();
         if coupled.is_empty() {
-            return Self::from_keys_in(keys.iter().copied(), factors, std::mem::take(entries));
+            return Self::from_keys_with(keys.iter().copied(), couplers(), std::mem::take(entries));
         }
         // Coupled landmarks join the poses in the reduced system, each part in key order.
         rest.clear();
@@ -227,7 +254,7 @@ impl Ordering {
         keys.retain(|k| matches!(k, Key::Pose(_)) || coupled.binary_search(k).is_ok());
         let reduced: usize = keys.iter().map(|k| k.dim()).sum();
         let lead = keys.iter().chain(rest.iter()).copied();
-        let mut ordering = Self::from_keys_in(lead, factors, std::mem::take(entries));
+        let mut ordering = Self::from_keys_with(lead, couplers(), std::mem::take(entries));
         ordering.pose_dim = reduced;
         ordering.structured = true;
         ordering
@@ -248,6 +275,20 @@ impl Ordering {
     pub fn from_keys_in(
         keys: impl IntoIterator<Item = Key>,
         factors: &[&Factor],
+        offsets: Vec<(Key, usize)>,
+    ) -> Self {
+        let couplers = factors
+            .iter()
+            .copied()
+            .filter(|f| !matches!(f, Factor::Observation(_)));
+        Self::from_keys_with(keys, couplers, offsets)
+    }
+
+    /// [`Ordering::from_keys_in`] given, of the factors, those that are not observations
+    /// (or a part of them that holds every factor touching two landmarks).
+    fn from_keys_with<'f>(
+        keys: impl IntoIterator<Item = Key>,
+        couplers: impl Iterator<Item = &'f Factor>,
         mut offsets: Vec<(Key, usize)>,
     ) -> Self {
         let keys = keys.into_iter();
@@ -268,12 +309,12 @@ impl Ordering {
         }
         let offsets = KeyOffsets::new(offsets);
         // An observation touches one landmark; only the other factors can couple two.
-        structured &= factors.iter().all(|f| {
-            matches!(f, Factor::Observation(_))
-                || f.key_iter()
-                    .filter(|k| matches!(k, Key::Landmark(_)) && offsets.contains_key(k))
-                    .count()
-                    <= 1
+        let mut couplers = couplers;
+        structured &= couplers.all(|f| {
+            f.key_iter()
+                .filter(|k| matches!(k, Key::Landmark(_)) && offsets.contains_key(k))
+                .count()
+                <= 1
         });
         Self {
             offsets,

@@ -512,6 +512,11 @@ impl NormalEquations {
         }
     }
 
+    /// Whether the system is kept as entries (and [`Self::reserve_entries`] makes room).
+    pub fn keeps_entries(&self) -> bool {
+        matches!(self.storage, Storage::General(_))
+    }
+
     /// Makes room for `n` laid-out cross blocks in all (what [`Self::lay_out_cross`] will lay
     /// out), so that laying them out allocates once.
     pub fn reserve_cross(&mut self, n: usize) {

@@ -148,7 +148,11 @@ impl SlotIndex {
     fn slot(&self, ids: &[usize], id: usize) -> usize {
         match self.table.get(id.wrapping_sub(self.first)) {
             Some(&slot) if slot != usize::MAX => slot,
-            _ => ids.partition_point(|&k| k < id),
+            _ => {
+                let slot = ids.partition_point(|&k| k < id);
+                debug_assert_eq!(ids.get(slot), Some(&id), "a slot for every id");
+                slot
+            }
         }
     }
 }
@@ -237,6 +241,11 @@ pub struct CompileStorage {
     landmark_table: Vec<usize>,
     start: Vec<usize>,
     count: Vec<(usize, usize)>,
+    /// The slots a checked compile found touched.
+    hit: Vec<bool>,
+    /// Whether the next [`Problem::new_in`] first tries the states' keys as the ids its
+    /// factors touch ([`Self::expect_every_state_touched`]).
+    every_state_touched: bool,
 }
 
 impl CompileStorage {
@@ -249,6 +258,14 @@ impl CompileStorage {
     /// Keeps `ne`, which its user no longer needs, for the next normal equations made here.
     pub fn keep_normal_equations(&mut self, ne: NormalEquations) {
         self.normal_equations = Some(ne);
+    }
+
+    /// Whether the problems [`Problem::new_in`] makes here are expected to touch every state
+    /// they are given (a window's are). If so, the states' keys are their slots' keys and
+    /// no pass over the factors collects the ids they touch; a compile that finds a state
+    /// untouched is made again from the touched ids, so the problem is the same either way.
+    pub fn expect_every_state_touched(&mut self, expect: bool) {
+        self.every_state_touched = expect;
     }
 
     /// The LM's storage for a solve of the problem compiled here.
@@ -293,14 +310,46 @@ impl<'a> Problem<'a> {
         points: &LinearizationPoints,
         storage: &mut CompileStorage,
     ) -> (Self, Values) {
+        if storage.every_state_touched {
+            // The states' keys, if the factors touch every state, are the ids they touch;
+            // the compile checks that they do, and if not, the problem is made as below.
+            let o = &mut storage.ordering;
+            o.poses.clear();
+            o.poses.extend(states.poses.keys().copied());
+            o.landmarks.clear();
+            o.landmarks.extend(states.landmarks.keys().copied());
+            let ordering = Ordering::of_touched_in(factors, fixed, o);
+            let (problem, values, every) =
+                Self::compile_touched_in(states, factors, ordering, points, storage, true);
+            if every {
+                return (problem, values);
+            }
+            problem.recycle(values, storage);
+        }
         let ordering = Ordering::new_in(factors, fixed, &mut storage.ordering);
-        // The ordering has just sorted the ids these factors touch: they are the slots' keys.
+        let (problem, values, _) =
+            Self::compile_touched_in(states, factors, ordering, points, storage, false);
+        (problem, values)
+    }
+
+    /// Compiles `factors` with `ordering`, whose storage's ids are those they touch (see
+    /// [`Problem::new_in`]), and recycles the ordering into the storage; with `check`, also
+    /// tells whether they touch every one of those ids (without it: true).
+    fn compile_touched_in(
+        states: &States,
+        factors: &[&'a Factor],
+        ordering: Ordering,
+        points: &LinearizationPoints,
+        storage: &mut CompileStorage,
+        check: bool,
+    ) -> (Self, Values, bool) {
+        // The ordering holds the sorted ids these factors touch: they are the slots' keys.
         std::mem::swap(&mut storage.tables.pose_keys, &mut storage.ordering.poses);
         std::mem::swap(
             &mut storage.tables.landmark_keys,
             &mut storage.ordering.landmarks,
         );
-        let compiled = Self::compile_in(states, factors, &ordering, points, storage, true);
+        let compiled = Self::compile_in(states, factors, &ordering, points, storage, true, check);
         ordering.recycle(&mut storage.ordering);
         compiled
     }
@@ -313,11 +362,14 @@ impl<'a> Problem<'a> {
         points: &LinearizationPoints,
         storage: &mut CompileStorage,
     ) -> (Self, Values) {
-        Self::compile_in(states, factors, ordering, points, storage, false)
+        let (problem, values, _) =
+            Self::compile_in(states, factors, ordering, points, storage, false, false);
+        (problem, values)
     }
 
     /// [`Problem::with_ordering_in`]; with `touched`, the storage's slot keys already hold
-    /// the ids `factors` touch ([`touched_ids_into`]'s).
+    /// the ids `factors` touch ([`touched_ids_into`]'s), or with `check` ids among which
+    /// those are: the third value then tells whether the factors touch every one.
     fn compile_in(
         states: &States,
         factors: &[&'a Factor],
@@ -325,7 +377,8 @@ impl<'a> Problem<'a> {
         points: &LinearizationPoints,
         storage: &mut CompileStorage,
         touched: bool,
-    ) -> (Self, Values) {
+        check: bool,
+    ) -> (Self, Values, bool) {
         // Every table is refilled (cleared first) in the storage of the last compile's.
         let Tables {
             mut pose_keys,
@@ -422,10 +475,21 @@ impl<'a> Problem<'a> {
         count.resize(landmark_keys.len(), (0, 0));
         let mut compiled: Vec<Compiled<'a>> = recycled(std::mem::take(&mut storage.compiled));
         compiled.reserve(factors.len());
+        // With `check`, which slots a factor touches: the poses', then the landmarks'.
+        let np = pose_keys.len();
+        let mut hit = std::mem::take(&mut storage.hit);
+        hit.clear();
+        if check {
+            hit.resize(np + landmark_keys.len(), false);
+        }
         for f in factors {
             compiled.push(match f {
                 Factor::Observation(o) => {
                     let (ps, ls) = (pose_slot(o.pose), landmark_slot(o.landmark));
+                    if check {
+                        hit[ps] = true;
+                        hit[np + ls] = true;
+                    }
                     let index = match (pose_offsets[ps], landmark_offsets[ls]) {
                         (Some(po), Some(lo)) if eliminates(lo) => {
                             let list = &mut observers[start[ls]..start[ls + 1]];
@@ -454,18 +518,32 @@ impl<'a> Problem<'a> {
                         cross: index,
                     }
                 }
-                Factor::Odometry(o) => Compiled::Odometry {
-                    f: o,
-                    from: pose_slot(o.from),
-                    to: pose_slot(o.to),
-                },
-                Factor::PosePrior(p) => Compiled::PosePrior {
-                    f: p,
-                    pose: pose_slot(p.pose),
-                },
+                Factor::Odometry(o) => {
+                    let (from, to) = (pose_slot(o.from), pose_slot(o.to));
+                    if check {
+                        hit[from] = true;
+                        hit[to] = true;
+                    }
+                    Compiled::Odometry { f: o, from, to }
+                }
+                Factor::PosePrior(p) => {
+                    let pose = pose_slot(p.pose);
+                    if check {
+                        hit[pose] = true;
+                    }
+                    Compiled::PosePrior { f: p, pose }
+                }
                 Factor::Linear(p) => {
                     let first = linear_slots.len();
                     linear_slots.extend(p.keys.iter().map(slot));
+                    if check {
+                        for s in &linear_slots[first..] {
+                            match *s {
+                                Slot::Pose(ps) => hit[ps] = true,
+                                Slot::Landmark(ls) => hit[np + ls] = true,
+                            }
+                        }
+                    }
                     Compiled::Linear {
                         f: p,
                         slots: first..linear_slots.len(),
@@ -481,7 +559,9 @@ impl<'a> Problem<'a> {
             let lo = lo.filter(|&lo| eliminates(lo))?;
             Some((lo, start[ls]..start[ls] + count[ls].0))
         }));
+        let every = hit.iter().all(|&h| h);
         // The compile's own tables go back for the next one.
+        storage.hit = hit;
         storage.start = start;
         storage.count = count;
         storage.pose_table = pose_index.table;
@@ -507,6 +587,7 @@ impl<'a> Problem<'a> {
                 scratch: RefCell::new(std::mem::take(&mut storage.scratch)),
             },
             values,
+            every,
         )
     }
 
@@ -818,18 +899,20 @@ impl<'a> Problem<'a> {
     pub fn new_normal_equations_in(&self, old: Option<NormalEquations>) -> NormalEquations {
         let mut ne = NormalEquations::new_in(self.dim, self.pose_dim, self.structured, old);
         // At most the lower triangle of each factor's blocks, for a system kept as entries.
-        let entries = |n: usize| n * (n + 1) / 2;
-        ne.reserve_entries(
-            self.factors
-                .iter()
-                .map(|c| match c {
-                    Compiled::Observation { .. } => entries(5),
-                    Compiled::Odometry { .. } => entries(6),
-                    Compiled::PosePrior { .. } => entries(3),
-                    Compiled::Linear { f, .. } => entries(f.dim()),
-                })
-                .sum(),
-        );
+        if ne.keeps_entries() {
+            let entries = |n: usize| n * (n + 1) / 2;
+            ne.reserve_entries(
+                self.factors
+                    .iter()
+                    .map(|c| match c {
+                        Compiled::Observation { .. } => entries(5),
+                        Compiled::Odometry { .. } => entries(6),
+                        Compiled::PosePrior { .. } => entries(3),
+                        Compiled::Linear { f, .. } => entries(f.dim()),
+                    })
+                    .sum(),
+            );
+        }
         ne.reserve_cross(self.t.cross_lists.iter().map(|(_, r)| r.len()).sum());
         for (lo, range) in &self.t.cross_lists {
             ne.lay_out_cross(*lo, &self.t.observers[range.clone()]);
@@ -903,6 +986,75 @@ mod tests {
             let (_, range) = problem.t.cross_lists[*landmark].clone();
             let at = cross.expect("a cross index");
             assert_eq!(problem.t.observers[range][at], pose_offset(f.pose));
+        }
+    }
+
+    #[test]
+    fn a_problem_over_the_states_keys_is_the_one_over_the_touched_ids() {
+        // Compiled from the states' keys (checked) and from the ids the factors touch, the
+        // same problem: with every state touched, and with a pose and a landmark that no
+        // factor touches, where the checked compile must find them and start again.
+        let mut states = States::default();
+        for p in 0..5 {
+            states
+                .poses
+                .insert(p, Pose2::new(p as f64, 0.1 * p as f64, 0.05));
+        }
+        for l in 0..4 {
+            states
+                .landmarks
+                .insert(l, Vector2::new(l as f64, 1.0 + l as f64));
+        }
+        let observation = |(pose, landmark): (usize, usize)| {
+            Factor::Observation(ObservationFactor {
+                pose,
+                landmark,
+                z: Vector2::new(0.5, 0.25 * landmark as f64),
+                sqrt_info: Matrix2::identity() * 2.0,
+                model: SensorModel::Xy,
+            })
+        };
+        let every: Vec<Factor> = [(0, 0), (0, 1), (1, 1), (2, 2), (3, 2), (3, 3), (4, 3)]
+            .into_iter()
+            .map(observation)
+            .collect();
+        let some: Vec<Factor> = [(0, 0), (1, 0), (1, 1), (2, 1), (3, 1)]
+            .into_iter()
+            .map(observation)
+            .collect();
+        for (factors, all) in [(&every, true), (&some, false)] {
+            let factors: Vec<&Factor> = factors.iter().collect();
+            let fixed = BTreeSet::from([Key::Pose(0)]);
+            let points = LinearizationPoints::new();
+            let solve = |expect: bool| {
+                let mut storage = CompileStorage::default();
+                storage.expect_every_state_touched(expect);
+                // Twice in the same storage, as a window's solves are.
+                for _ in 0..2 {
+                    let (problem, values) =
+                        Problem::new_in(&states, &factors, &fixed, &points, &mut storage);
+                    problem.recycle(values, &mut storage);
+                }
+                let (problem, values) =
+                    Problem::new_in(&states, &factors, &fixed, &points, &mut storage);
+                let mut ne = problem.new_normal_equations();
+                problem.normal_equations(&values, &mut ne);
+                let keys = (problem.t.pose_keys.clone(), problem.t.landmark_keys.clone());
+                let layout = (problem.dim, problem.pose_dim, problem.structured);
+                let lists = (problem.t.cross_lists.clone(), problem.t.observers.clone());
+                (
+                    keys,
+                    layout,
+                    lists,
+                    values,
+                    ne.to_dense(),
+                    ne.gradient().clone(),
+                )
+            };
+            let (given, found) = (solve(true), solve(false));
+            assert_eq!(given, found);
+            let (poses, landmarks) = &given.0;
+            assert_eq!((poses.len() == 5 && landmarks.len() == 4), all);
         }
     }
 
