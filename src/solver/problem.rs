@@ -20,7 +20,7 @@ use super::lm::LmScratch;
 use super::marginalize::MarginalScratch;
 use super::normal_equations::{reshape_vector, NormalEquations, PoseRun};
 use crate::geometry::{Heading, Pose2};
-use crate::sorted_map::AscendingLookup;
+use crate::sorted_map::{AscendingLookup, SortedMap};
 use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 use std::cell::RefCell;
 use std::collections::BTreeSet;
@@ -666,7 +666,26 @@ impl<'a> Problem<'a> {
     pub fn chi2_with_kinds(&self, v: &Values) -> (f64, Chi2ByKind) {
         let mut sum = (0.0, Chi2ByKind::default());
         for c in &self.factors {
-            add_chi2(&mut sum, c.kind(), self.factor_chi2(c, v));
+            // Observations, nearly every factor, evaluated in the loop (the same formula as
+            // `factor_chi2`'s, without a call per factor).
+            let x = match c {
+                Compiled::Observation {
+                    f,
+                    pose,
+                    landmark,
+                    iso,
+                    ..
+                } => f
+                    .residual_with(
+                        &v.poses[*pose],
+                        v.headings[*pose],
+                        &v.landmarks[*landmark],
+                        *iso,
+                    )
+                    .norm_squared(),
+                _ => self.factor_chi2(c, v),
+            };
+            add_chi2(&mut sum, c.kind(), x);
         }
         sum
     }
@@ -862,16 +881,18 @@ impl<'a> Problem<'a> {
 
     /// Writes `v` back into `states`.
     pub fn write_back(&self, v: &Values, states: &mut States) {
-        for (k, p) in self.t.pose_keys.iter().zip(&v.poses) {
-            if let Some(x) = states.poses.get_mut(k) {
-                *x = *p;
+        // Both in key order: each state found by walking the states beside the keys.
+        fn walk<T: Copy>(keys: &[usize], values: &[T], states: &mut SortedMap<usize, T>) {
+            let mut at = states.iter_mut().peekable();
+            for (k, value) in keys.iter().zip(values) {
+                while at.next_if(|(s, _)| *s < k).is_some() {}
+                if let Some((_, x)) = at.next_if(|(s, _)| *s == k) {
+                    *x = *value;
+                }
             }
         }
-        for (k, l) in self.t.landmark_keys.iter().zip(&v.landmarks) {
-            if let Some(x) = states.landmarks.get_mut(k) {
-                *x = *l;
-            }
-        }
+        walk(&self.t.pose_keys, &v.poses, &mut states.poses);
+        walk(&self.t.landmark_keys, &v.landmarks, &mut states.landmarks);
     }
 
     /// The offset of `key` in the normal equations (`None`: fixed, or not in the problem).
