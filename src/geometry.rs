@@ -27,8 +27,12 @@ pub fn wrap_angle(a: f64) -> f64 {
 
 /// Rotation matrix `R(θ)` mapping sensor-frame vectors to the world frame.
 pub fn rotation(theta: f64) -> Matrix2<f64> {
-    let (s, c) = theta.sin_cos();
-    Matrix2::new(c, -s, s, c)
+    rotation_of(Heading::of(theta))
+}
+
+/// [`rotation`] from the angle's sine and cosine.
+pub fn rotation_of(h: Heading) -> Matrix2<f64> {
+    Matrix2::new(h.cos, -h.sin, h.sin, h.cos)
 }
 
 /// A robot pose in the plane.
@@ -79,7 +83,12 @@ impl Pose2 {
 
     /// The motion `u` with `self.compose(u) == other`.
     pub fn between(&self, other: &Pose2) -> Vector3<f64> {
-        let d = rotation(self.theta).transpose() * (other.translation() - self.translation());
+        self.between_with(Heading::of(self.theta), other)
+    }
+
+    /// [`Self::between`] with this pose's heading given.
+    pub fn between_with(&self, heading: Heading, other: &Pose2) -> Vector3<f64> {
+        let d = rotation_of(heading).transpose() * (other.translation() - self.translation());
         Vector3::new(d.x, d.y, wrap_angle(other.theta - self.theta))
     }
 

@@ -279,7 +279,12 @@ pub struct OdometryFactor {
 impl OdometryFactor {
     /// Whitened residual with the poses at `a` and `b`.
     pub fn residual_at(&self, a: &Pose2, b: &Pose2) -> Vector3<f64> {
-        let d = a.between(b);
+        self.residual_with(a, Heading::of(a.theta), b)
+    }
+
+    /// [`Self::residual_at`] with `a`'s heading given.
+    pub fn residual_with(&self, a: &Pose2, heading: Heading, b: &Pose2) -> Vector3<f64> {
+        let d = a.between_with(heading, b);
         let e = Vector3::new(
             d.x - self.z.x,
             d.y - self.z.y,
@@ -290,13 +295,23 @@ impl OdometryFactor {
 
     /// Whitened Jacobians `S ∂between/∂a`, `S ∂between/∂b` at `a` and `b`.
     pub fn whitened_jacobians_at(&self, a: &Pose2, b: &Pose2) -> (Matrix3<f64>, Matrix3<f64>) {
-        let (ja, jb) = Self::jacobians(a, b);
+        self.whitened_jacobians_with(a, Heading::of(a.theta), b)
+    }
+
+    /// [`Self::whitened_jacobians_at`] with `a`'s heading given.
+    pub fn whitened_jacobians_with(
+        &self,
+        a: &Pose2,
+        heading: Heading,
+        b: &Pose2,
+    ) -> (Matrix3<f64>, Matrix3<f64>) {
+        let (ja, jb) = Self::jacobians_with(a, heading, b);
         (self.sqrt_info * ja, self.sqrt_info * jb)
     }
 
-    /// Jacobians of `between(a, b)` with respect to `a` and `b`.
-    pub fn jacobians(a: &Pose2, b: &Pose2) -> (Matrix3<f64>, Matrix3<f64>) {
-        let (s, c) = a.theta.sin_cos();
+    /// Jacobians of `between(a, b)` with respect to `a` and `b`, with `a`'s heading given.
+    pub fn jacobians_with(a: &Pose2, heading: Heading, b: &Pose2) -> (Matrix3<f64>, Matrix3<f64>) {
+        let (s, c) = (heading.sin, heading.cos);
         let d = b.translation() - a.translation();
         let ja = Matrix3::new(
             -c,

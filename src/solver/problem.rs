@@ -106,16 +106,34 @@ impl Clone for Values {
     }
 }
 
-impl Values {
-    /// The values `poses` and `landmarks`, with their headings in `headings`' storage.
-    fn new_in(poses: Vec<Pose2>, landmarks: Vec<Vector2<f64>>, mut headings: Vec<Heading>) -> Self {
-        headings.clear();
-        headings.extend(poses.iter().map(|p| Heading::of(p.theta)));
-        Self {
-            poses,
-            landmarks,
-            headings,
+/// The headings of the poses a compile or a solve last had, each with its pose's id and
+/// the angle it is of, in id order: a pose whose angle has not changed since (a window's,
+/// from one step to the next) takes its heading from here instead of a sine and cosine.
+#[derive(Default)]
+struct HeadingCache {
+    entries: Vec<(usize, f64, Heading)>,
+}
+
+impl HeadingCache {
+    /// The heading of `theta` for pose `id`, the ids asked for in ascending order.
+    fn lookup(&self) -> impl FnMut(usize, f64) -> Heading + '_ {
+        let mut at = 0;
+        move |id, theta| {
+            while self.entries.get(at).is_some_and(|e| e.0 < id) {
+                at += 1;
+            }
+            match self.entries.get(at) {
+                Some(&(k, t, h)) if k == id && t.to_bits() == theta.to_bits() => h,
+                _ => Heading::of(theta),
+            }
         }
+    }
+
+    /// Holds `entries` (in id order) instead.
+    fn refill(&mut self, entries: impl Iterator<Item = (usize, f64, Heading)>) {
+        self.entries.clear();
+        self.entries.extend(entries);
+        debug_assert!(self.entries.windows(2).all(|w| w[0].0 < w[1].0));
     }
 }
 
@@ -243,6 +261,9 @@ pub struct CompileStorage {
     count: Vec<(usize, usize)>,
     /// The slots a checked compile found touched.
     hit: Vec<bool>,
+    /// The headings of the last values handed back, and of the last first-estimate points.
+    headings: HeadingCache,
+    point_headings: HeadingCache,
     /// Whether the next [`Problem::new_in`] first tries the states' keys as the ids its
     /// factors touch ([`Self::expect_every_state_touched`]).
     every_state_touched: bool,
@@ -426,7 +447,20 @@ impl<'a> Problem<'a> {
                     .iter()
                     .map(|k| *at.get(k).expect("a landmark state for every landmark key")),
             );
-            Values::new_in(poses, landmarks, headings)
+            let mut headings = headings;
+            headings.clear();
+            let mut heading = storage.headings.lookup();
+            headings.extend(
+                pose_keys
+                    .iter()
+                    .zip(&poses)
+                    .map(|(&k, p)| heading(k, p.theta)),
+            );
+            Values {
+                poses,
+                landmarks,
+                headings,
+            }
         };
         // The offsets and the points by walking their lists (in key order) beside the keys.
         let (mut offsets, mut at) = (
@@ -435,13 +469,22 @@ impl<'a> Problem<'a> {
         );
         pose_offsets.clear();
         pose_points.clear();
-        for &k in &pose_keys {
-            pose_offsets.push(offsets.get(&Key::Pose(k)).copied());
-            pose_points.push(at.get(&Key::Pose(k)).map(|v| {
-                let p = Pose2::new(v[0], v[1], v[2]);
-                (p, Heading::of(p.theta))
-            }));
+        {
+            let mut heading = storage.point_headings.lookup();
+            for &k in &pose_keys {
+                pose_offsets.push(offsets.get(&Key::Pose(k)).copied());
+                pose_points.push(at.get(&Key::Pose(k)).map(|v| {
+                    let p = Pose2::new(v[0], v[1], v[2]);
+                    (p, heading(k, p.theta))
+                }));
+            }
         }
+        storage.point_headings.refill(
+            pose_keys
+                .iter()
+                .zip(&pose_points)
+                .filter_map(|(&k, point)| point.map(|(p, h)| (k, p.theta, h))),
+        );
         landmark_offsets.clear();
         landmark_points.clear();
         for &k in &landmark_keys {
@@ -594,6 +637,14 @@ impl<'a> Problem<'a> {
     /// Hands this problem's storage and the `values` it handed out back to `storage`, for
     /// the next compile to refill.
     pub fn recycle(self, values: Values, storage: &mut CompileStorage) {
+        storage.headings.refill(
+            self.t
+                .pose_keys
+                .iter()
+                .zip(&values.poses)
+                .zip(&values.headings)
+                .map(|((&k, p), &h)| (k, p.theta, h)),
+        );
         storage.tables = self.t;
         storage.scratch = self.scratch.into_inner();
         storage.compiled = recycled(self.factors);
@@ -638,9 +689,9 @@ impl<'a> Problem<'a> {
                     *iso,
                 )
                 .norm_squared(),
-            Compiled::Odometry { f, from, to } => {
-                f.residual_at(&v.poses[*from], &v.poses[*to]).norm_squared()
-            }
+            Compiled::Odometry { f, from, to } => f
+                .residual_with(&v.poses[*from], v.headings[*from], &v.poses[*to])
+                .norm_squared(),
             Compiled::PosePrior { f, pose } => {
                 let r = f.sqrt_info * v.poses[*pose].boxminus(&f.mean);
                 DVector::from_column_slice(r.as_slice()).norm_squared()
@@ -769,11 +820,15 @@ impl<'a> Problem<'a> {
                         continue;
                     }
                     let (a, b) = (&v.poses[*from], &v.poses[*to]);
-                    let r = f.residual_at(a, b);
+                    let r = f.residual_with(a, v.headings[*from], b);
                     if let Some(sum) = &mut chi2 {
                         add_chi2(sum, FactorKind::Odometry, r.norm_squared());
                     }
-                    let (ja, jb) = f.whitened_jacobians_at(&jp(*from, a), &jp(*to, b));
+                    // Jacobians at the first-estimate points where there are (`from`'s with
+                    // its heading), the residual at the values.
+                    let (at, heading) =
+                        self.t.pose_points[*from].unwrap_or((*a, v.headings[*from]));
+                    let (ja, jb) = f.whitened_jacobians_with(&at, heading, &jp(*to, b));
                     ne.add_pose_pair(oa, ob, &ja, &jb, &r);
                 }
                 Compiled::PosePrior { f, pose } => {
@@ -1076,6 +1131,53 @@ mod tests {
             assert_eq!(given, found);
             let (poses, landmarks) = &given.0;
             assert_eq!((poses.len() == 5 && landmarks.len() == 4), all);
+        }
+    }
+
+    #[test]
+    fn every_compiled_heading_is_its_poses_angles() {
+        // Headings carried from the last values (and first-estimate points) of the storage
+        // where the angle is unchanged, computed where it changed or the pose is new.
+        let mut states = States::default();
+        for p in 0..4 {
+            states
+                .poses
+                .insert(p, Pose2::new(p as f64, 0.0, 0.3 * p as f64));
+        }
+        states.landmarks.insert(0, Vector2::new(1.0, 2.0));
+        let observations: Vec<Factor> = (0..5)
+            .map(|pose| {
+                Factor::Observation(ObservationFactor {
+                    pose,
+                    landmark: 0,
+                    z: Vector2::new(0.5, 0.5),
+                    sqrt_info: Matrix2::identity(),
+                    model: SensorModel::Xy,
+                })
+            })
+            .collect();
+        let mut points = LinearizationPoints::new();
+        let mut storage = CompileStorage::default();
+        for round in 0..3 {
+            // The second round moves pose 1 and adds pose 4; the third moves a point.
+            if round == 1 {
+                states.poses.insert(1, Pose2::new(1.0, 0.0, -2.0));
+                states.poses.insert(4, Pose2::new(4.0, 0.0, 1.1));
+            }
+            points.insert(
+                Key::Pose(2),
+                DVector::from_vec(vec![2.0, 0.1, 0.2 * round as f64]),
+            );
+            let n = if round == 0 { 4 } else { 5 };
+            let factors: Vec<&Factor> = observations[..n].iter().collect();
+            let (problem, values) =
+                Problem::new_in(&states, &factors, &BTreeSet::new(), &points, &mut storage);
+            for (p, h) in values.poses.iter().zip(&values.headings) {
+                assert_eq!(*h, Heading::of(p.theta), "round {round}");
+            }
+            let (point, h) = problem.t.pose_points[2].expect("a point for pose 2");
+            assert_eq!(h, Heading::of(point.theta), "round {round}");
+            problem.recycle(values, &mut storage);
         }
     }
 
