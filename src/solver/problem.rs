@@ -25,6 +25,10 @@ use nalgebra::{DMatrix, DVector, Vector2, Vector3};
 use std::cell::RefCell;
 use std::collections::BTreeSet;
 
+/// The most entries the observer lists take when each landmark's segment is as long as
+/// there are poses ([`Problem::compile_in`]).
+const SEGMENTS_BY_POSES: usize = 1 << 14;
+
 /// A state's place in the arrays.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Slot {
@@ -211,7 +215,7 @@ struct Tables {
     /// Slots of the free states in key order (poses, then landmarks).
     free: Vec<Slot>,
     /// Observer pose offsets of the eliminated landmarks, each landmark's in cross-block
-    /// order, one after another.
+    /// order in a segment of its own (see `cross_lists`).
     observers: Vec<usize>,
     /// Each eliminated landmark's offset and the range of its observers in `observers`.
     cross_lists: Vec<(usize, std::ops::Range<usize>)>,
@@ -497,29 +501,34 @@ impl<'a> Problem<'a> {
         };
         // The cross blocks of each eliminated landmark, in the order the observations add
         // them: each observation's index among them is fixed for the whole solve. Every
-        // landmark's list lives in one array, in a segment as long as its observations (the
-        // most observers it can have).
+        // landmark's list lives in one array, in a segment as long as the most observers it
+        // can have: as many as there are poses where that holds every landmark in a small
+        // array (a window's do), else its observations, counted first. Only the first
+        // `count` entries of a segment are ever read.
         let eliminates = |lo: usize| ordering.structured && lo >= ordering.pose_dim;
+        let (nl, np) = (landmark_keys.len(), pose_keys.len());
         let mut start = std::mem::take(&mut storage.start);
         start.clear();
-        start.resize(landmark_keys.len() + 1, 0);
-        for f in factors {
-            if let Factor::Observation(o) = f {
-                start[landmark_slot(o.landmark) + 1] += 1;
+        if nl * np <= SEGMENTS_BY_POSES {
+            start.extend((0..=nl).map(|i| i * np));
+        } else {
+            start.resize(nl + 1, 0);
+            for f in factors {
+                if let Factor::Observation(o) = f {
+                    start[landmark_slot(o.landmark) + 1] += 1;
+                }
+            }
+            for i in 0..nl {
+                start[i + 1] += start[i];
             }
         }
-        for i in 0..landmark_keys.len() {
-            start[i + 1] += start[i];
-        }
-        observers.clear();
-        observers.resize(start[landmark_keys.len()], 0);
+        observers.resize(start[nl], 0);
         let mut count = std::mem::take(&mut storage.count);
         count.clear();
         count.resize(landmark_keys.len(), (0, 0));
         let mut compiled: Vec<Compiled<'a>> = recycled(std::mem::take(&mut storage.compiled));
         compiled.reserve(factors.len());
         // With `check`, which slots a factor touches: the poses', then the landmarks'.
-        let np = pose_keys.len();
         let mut hit = std::mem::take(&mut storage.hit);
         hit.clear();
         if check {
@@ -1117,7 +1126,12 @@ mod tests {
                 problem.normal_equations(&values, &mut ne);
                 let keys = (problem.t.pose_keys.clone(), problem.t.landmark_keys.clone());
                 let layout = (problem.dim, problem.pose_dim, problem.structured);
-                let lists = (problem.t.cross_lists.clone(), problem.t.observers.clone());
+                let lists: Vec<(usize, Vec<usize>)> = problem
+                    .t
+                    .cross_lists
+                    .iter()
+                    .map(|(lo, range)| (*lo, problem.t.observers[range.clone()].to_vec()))
+                    .collect();
                 (
                     keys,
                     layout,
@@ -1178,6 +1192,58 @@ mod tests {
             let (point, h) = problem.t.pose_points[2].expect("a point for pose 2");
             assert_eq!(h, Heading::of(point.theta), "round {round}");
             problem.recycle(values, &mut storage);
+        }
+    }
+
+    #[test]
+    fn a_large_problem_counts_its_observers_segments() {
+        // 130 poses by 130 landmarks: too many for segments as long as the poses, so each
+        // landmark's segment is as long as its observations. Pose p observes landmark p,
+        // then landmark p + 1 (mod 130), then landmark p again.
+        let n = 130;
+        let mut states = States::default();
+        for p in 0..n {
+            states.poses.insert(p, Pose2::new(p as f64, 0.0, 0.0));
+            states.landmarks.insert(p, Vector2::new(p as f64, 1.0));
+        }
+        assert!(n * n > SEGMENTS_BY_POSES);
+        let observations: Vec<Factor> = (0..n)
+            .flat_map(|p| [(p, p), (p, (p + 1) % n), (p, p)])
+            .map(|(pose, landmark)| {
+                Factor::Observation(ObservationFactor {
+                    pose,
+                    landmark,
+                    z: Vector2::new(0.5, 0.5),
+                    sqrt_info: Matrix2::identity(),
+                    model: SensorModel::Xy,
+                })
+            })
+            .collect();
+        let factors: Vec<&Factor> = observations.iter().collect();
+        let (problem, _) = Problem::new(
+            &states,
+            &factors,
+            &BTreeSet::new(),
+            &LinearizationPoints::new(),
+        );
+        let pose_offset = |p: usize| problem.offset(Key::Pose(p)).unwrap();
+        for l in 0..n {
+            let lo = problem.offset(Key::Landmark(l)).unwrap();
+            let (_, range) = problem
+                .t
+                .cross_lists
+                .iter()
+                .find(|(o, _)| *o == lo)
+                .expect("an eliminated landmark's list")
+                .clone();
+            // Landmark 0 is seen by pose 0 first and pose 129 last; every other by pose
+            // l - 1 first.
+            let wanted = if l == 0 {
+                vec![pose_offset(0), pose_offset(n - 1)]
+            } else {
+                vec![pose_offset(l - 1), pose_offset(l)]
+            };
+            assert_eq!(problem.t.observers[range], wanted[..], "landmark {l}");
         }
     }
 
