@@ -681,6 +681,23 @@ impl<'a> Problem<'a> {
         debug_assert_eq!(o, f.dim());
     }
 
+    /// χ² of an observation at `v` (inlined where the χ² pass walks the factors).
+    #[inline(always)]
+    fn observation_chi2(
+        f: &ObservationFactor,
+        (pose, landmark): (usize, usize),
+        iso: Option<f64>,
+        v: &Values,
+    ) -> f64 {
+        f.residual_with(
+            &v.poses[pose],
+            v.headings[pose],
+            &v.landmarks[landmark],
+            iso,
+        )
+        .norm_squared()
+    }
+
     /// χ² of one factor at `v`.
     fn factor_chi2(&self, c: &Compiled<'_>, v: &Values) -> f64 {
         match c {
@@ -690,14 +707,7 @@ impl<'a> Problem<'a> {
                 landmark,
                 iso,
                 ..
-            } => f
-                .residual_with(
-                    &v.poses[*pose],
-                    v.headings[*pose],
-                    &v.landmarks[*landmark],
-                    *iso,
-                )
-                .norm_squared(),
+            } => Self::observation_chi2(f, (*pose, *landmark), *iso, v),
             Compiled::Odometry { f, from, to } => f
                 .residual_with(&v.poses[*from], v.headings[*from], &v.poses[*to])
                 .norm_squared(),
@@ -735,14 +745,7 @@ impl<'a> Problem<'a> {
                     landmark,
                     iso,
                     ..
-                } => f
-                    .residual_with(
-                        &v.poses[*pose],
-                        v.headings[*pose],
-                        &v.landmarks[*landmark],
-                        *iso,
-                    )
-                    .norm_squared(),
+                } => Self::observation_chi2(f, (*pose, *landmark), *iso, v),
                 _ => self.factor_chi2(c, v),
             };
             add_chi2(&mut sum, c.kind(), x);
@@ -1013,6 +1016,35 @@ mod tests {
     use crate::solver::factors::ObservationFactor;
     use nalgebra::Matrix2;
 
+    /// An observation of `landmark` from `pose` of (0.5, 0.5), with unit information.
+    fn observation((pose, landmark): (usize, usize)) -> Factor {
+        Factor::Observation(ObservationFactor {
+            pose,
+            landmark,
+            z: Vector2::new(0.5, 0.5),
+            sqrt_info: Matrix2::identity(),
+            model: SensorModel::Xy,
+        })
+    }
+
+    /// `factors` compiled at `states`, nothing fixed and no first-estimate points.
+    fn compiled<'a>(states: &States, factors: &[&'a Factor]) -> Problem<'a> {
+        let none = LinearizationPoints::new();
+        Problem::new(states, factors, &BTreeSet::new(), &none).0
+    }
+
+    /// The observer pose offsets in the cross list of `landmark`, which must be eliminated.
+    fn observer_list(problem: &Problem<'_>, landmark: usize) -> Vec<usize> {
+        let lo = problem.offset(Key::Landmark(landmark)).unwrap();
+        let (_, range) = problem
+            .t
+            .cross_lists
+            .iter()
+            .find(|(o, _)| *o == lo)
+            .expect("an eliminated landmark's list");
+        problem.t.observers[range.clone()].to_vec()
+    }
+
     #[test]
     fn each_landmark_lists_each_observing_pose_once_in_the_order_they_come() {
         // Poses in order, out of order and observing a landmark twice: each eliminated
@@ -1028,38 +1060,16 @@ mod tests {
         let observations: Vec<Factor> = [(0, 0), (1, 0), (1, 0), (3, 0), (2, 0), (3, 0)]
             .into_iter()
             .chain([(4, 1), (2, 1), (4, 1), (0, 2), (0, 2)])
-            .map(|(pose, landmark)| {
-                Factor::Observation(ObservationFactor {
-                    pose,
-                    landmark,
-                    z: Vector2::new(0.5, 0.5),
-                    sqrt_info: Matrix2::identity(),
-                    model: SensorModel::Xy,
-                })
-            })
+            .map(observation)
             .collect();
         let factors: Vec<&Factor> = observations.iter().collect();
-        let (problem, _) = Problem::new(
-            &states,
-            &factors,
-            &BTreeSet::new(),
-            &LinearizationPoints::new(),
-        );
+        let problem = compiled(&states, &factors);
         assert!(problem.structured);
         let pose_offset = |p: usize| problem.offset(Key::Pose(p)).unwrap();
         let expected = [vec![0, 1, 3, 2], vec![4, 2], vec![0]];
         for (l, poses) in expected.iter().enumerate() {
-            let lo = problem.offset(Key::Landmark(l)).unwrap();
-            let (_, range) = problem
-                .t
-                .cross_lists
-                .iter()
-                .find(|(o, _)| *o == lo)
-                .expect("an eliminated landmark's list")
-                .clone();
-            let listed = &problem.t.observers[range];
             let wanted: Vec<usize> = poses.iter().map(|&p| pose_offset(p)).collect();
-            assert_eq!(listed, &wanted[..], "landmark {l}");
+            assert_eq!(observer_list(&problem, l), wanted, "landmark {l}");
         }
         for c in &problem.factors {
             let Compiled::Observation {
@@ -1159,17 +1169,7 @@ mod tests {
                 .insert(p, Pose2::new(p as f64, 0.0, 0.3 * p as f64));
         }
         states.landmarks.insert(0, Vector2::new(1.0, 2.0));
-        let observations: Vec<Factor> = (0..5)
-            .map(|pose| {
-                Factor::Observation(ObservationFactor {
-                    pose,
-                    landmark: 0,
-                    z: Vector2::new(0.5, 0.5),
-                    sqrt_info: Matrix2::identity(),
-                    model: SensorModel::Xy,
-                })
-            })
-            .collect();
+        let observations: Vec<Factor> = (0..5).map(|pose| observation((pose, 0))).collect();
         let mut points = LinearizationPoints::new();
         let mut storage = CompileStorage::default();
         for round in 0..3 {
@@ -1209,33 +1209,12 @@ mod tests {
         assert!(n * n > SEGMENTS_BY_POSES);
         let observations: Vec<Factor> = (0..n)
             .flat_map(|p| [(p, p), (p, (p + 1) % n), (p, p)])
-            .map(|(pose, landmark)| {
-                Factor::Observation(ObservationFactor {
-                    pose,
-                    landmark,
-                    z: Vector2::new(0.5, 0.5),
-                    sqrt_info: Matrix2::identity(),
-                    model: SensorModel::Xy,
-                })
-            })
+            .map(observation)
             .collect();
         let factors: Vec<&Factor> = observations.iter().collect();
-        let (problem, _) = Problem::new(
-            &states,
-            &factors,
-            &BTreeSet::new(),
-            &LinearizationPoints::new(),
-        );
+        let problem = compiled(&states, &factors);
         let pose_offset = |p: usize| problem.offset(Key::Pose(p)).unwrap();
         for l in 0..n {
-            let lo = problem.offset(Key::Landmark(l)).unwrap();
-            let (_, range) = problem
-                .t
-                .cross_lists
-                .iter()
-                .find(|(o, _)| *o == lo)
-                .expect("an eliminated landmark's list")
-                .clone();
             // Landmark 0 is seen by pose 0 first and pose 129 last; every other by pose
             // l - 1 first.
             let wanted = if l == 0 {
@@ -1243,7 +1222,7 @@ mod tests {
             } else {
                 vec![pose_offset(l - 1), pose_offset(l)]
             };
-            assert_eq!(problem.t.observers[range], wanted[..], "landmark {l}");
+            assert_eq!(observer_list(&problem, l), wanted, "landmark {l}");
         }
     }
 
