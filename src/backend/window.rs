@@ -934,6 +934,9 @@ impl Backend {
         ids.reserve(anchored.len());
         for s in anchored.iter() {
             let position = self.states.landmarks.remove(s);
+            // A state that leaves is never observed again (a landmark seen again gets a new
+            // one), so its last sighting goes too and the list stays the window's size.
+            self.last_seen.remove(s);
             if let Some(info) = self.info.remove(s) {
                 self.depart(info.id, *s, position);
                 ids.push(info.id);
@@ -1734,6 +1737,13 @@ mod tests {
                 let mut map = departed.clone();
                 map.extend(b.landmark_map());
                 assert_eq!(map, every_step, "step {k}");
+                // The last sightings are kept for the states there are, no more.
+                assert!(
+                    b.last_seen
+                        .keys()
+                        .all(|s| b.states.landmarks.contains_key(s)),
+                    "step {k}"
+                );
             }
             assert!(left >= 4, "{left} landmarks left");
         }
