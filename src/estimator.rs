@@ -422,7 +422,8 @@ impl Estimator {
         for &(id, position) in backend.departed() {
             self.latest_map.insert(id, position);
         }
-        self.frontend.set_map(backend.landmark_map());
+        // In state order: the front-end's map is keyed by ID, so the order is the same to it.
+        self.frontend.set_map(backend.landmark_map_by_state());
         // What the solve spent on the covariances is the covariance's time.
         let solve_covariance_ms = backend.solve_covariance_ms();
         out.timing.backend_ms = ms(t) - solve_covariance_ms;

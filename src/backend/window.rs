@@ -500,6 +500,23 @@ impl Backend {
             .map(|(&id, s)| (id, self.states.landmark(*s)))
     }
 
+    /// [`Self::landmark_map`]'s entries in state order: each landmark state with its
+    /// bookkeeping, walked side by side (every state has its own, and is its ID's active
+    /// one), without a search per landmark.
+    pub fn landmark_map_by_state(&self) -> impl Iterator<Item = (u32, Vector2<f64>)> + '_ {
+        debug_assert_eq!(self.states.landmarks.len(), self.info.len());
+        debug_assert_eq!(self.active.len(), self.info.len());
+        self.states
+            .landmarks
+            .iter()
+            .zip(self.info.iter())
+            .map(|((s, position), (t, info))| {
+                debug_assert_eq!(s, t, "a state's bookkeeping beside it");
+                debug_assert_eq!(self.active.get(&info.id), Some(s), "its ID's active state");
+                (info.id, *position)
+            })
+    }
+
     /// The landmarks the last shrink removed, by ID, each with its estimate as it left (what
     /// [`Self::landmark_map`] gave for it just before): with the landmarks still in the
     /// window, every landmark's last estimate.
@@ -1737,6 +1754,9 @@ mod tests {
                 let mut map = departed.clone();
                 map.extend(b.landmark_map());
                 assert_eq!(map, every_step, "step {k}");
+                // The map by state holds what the map by ID holds.
+                let by_state: BTreeMap<u32, Vector2<f64>> = b.landmark_map_by_state().collect();
+                assert_eq!(by_state, b.landmark_map().collect(), "step {k}");
                 // The last sightings are kept for the states there are, no more.
                 assert!(
                     b.last_seen
