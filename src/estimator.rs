@@ -422,8 +422,12 @@ impl Estimator {
         for &(id, position) in backend.departed() {
             self.latest_map.insert(id, position);
         }
-        // In state order: the front-end's map is keyed by ID, so the order is the same to it.
-        self.frontend.set_map(backend.landmark_map_by_state());
+        // In state order where it can be: the front-end's map is keyed by ID, so the order
+        // is the same to it.
+        match backend.landmark_map_by_state() {
+            Some(map) => self.frontend.set_map(map),
+            None => self.frontend.set_map(backend.landmark_map()),
+        }
         // What the solve spent on the covariances is the covariance's time.
         let solve_covariance_ms = backend.solve_covariance_ms();
         out.timing.backend_ms = ms(t) - solve_covariance_ms;

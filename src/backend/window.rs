@@ -501,20 +501,23 @@ impl Backend {
     }
 
     /// [`Self::landmark_map`]'s entries in state order: each landmark state with its
-    /// bookkeeping, walked side by side (every state has its own, and is its ID's active
-    /// one), without a search per landmark.
-    pub fn landmark_map_by_state(&self) -> impl Iterator<Item = (u32, Vector2<f64>)> + '_ {
-        debug_assert_eq!(self.states.landmarks.len(), self.info.len());
-        debug_assert_eq!(self.active.len(), self.info.len());
-        self.states
-            .landmarks
-            .iter()
-            .zip(self.info.iter())
-            .map(|((s, position), (t, info))| {
-                debug_assert_eq!(s, t, "a state's bookkeeping beside it");
-                debug_assert_eq!(self.active.get(&info.id), Some(s), "its ID's active state");
-                (info.id, *position)
-            })
+    /// bookkeeping, walked side by side, without a search per landmark. `None` unless every
+    /// landmark state has its bookkeeping and there are as many active IDs (each state is
+    /// then its ID's active one).
+    pub fn landmark_map_by_state(&self) -> Option<impl Iterator<Item = (u32, Vector2<f64>)> + '_> {
+        let (states, info) = (&self.states.landmarks, &self.info);
+        let aligned = states.len() == info.len()
+            && self.active.len() == info.len()
+            && states.keys().eq(info.keys());
+        aligned.then(|| {
+            states
+                .iter()
+                .zip(info.iter())
+                .map(|((s, position), (_, info))| {
+                    debug_assert_eq!(self.active.get(&info.id), Some(s), "its ID's active state");
+                    (info.id, *position)
+                })
+        })
     }
 
     /// The landmarks the last shrink removed, by ID, each with its estimate as it left (what
@@ -1755,7 +1758,10 @@ mod tests {
                 map.extend(b.landmark_map());
                 assert_eq!(map, every_step, "step {k}");
                 // The map by state holds what the map by ID holds.
-                let by_state: BTreeMap<u32, Vector2<f64>> = b.landmark_map_by_state().collect();
+                let by_state: BTreeMap<u32, Vector2<f64>> = b
+                    .landmark_map_by_state()
+                    .expect("the states beside their bookkeeping")
+                    .collect();
                 assert_eq!(by_state, b.landmark_map().collect(), "step {k}");
                 // The last sightings are kept for the states there are, no more.
                 assert!(

@@ -171,8 +171,14 @@ impl SlotIndex {
         match self.table.get(id.wrapping_sub(self.first)) {
             Some(&slot) if slot != usize::MAX => slot,
             _ => {
+                // Checked in every build: a compile from the states' keys would otherwise
+                // give a factor touching a missing state its neighbour's slot.
                 let slot = ids.partition_point(|&k| k < id);
-                debug_assert_eq!(ids.get(slot), Some(&id), "a slot for every id");
+                assert_eq!(
+                    ids.get(slot),
+                    Some(&id),
+                    "a state for every id a factor touches"
+                );
                 slot
             }
         }
@@ -1156,6 +1162,27 @@ mod tests {
             let (poses, landmarks) = &given.0;
             assert_eq!((poses.len() == 5 && landmarks.len() == 4), all);
         }
+    }
+
+    #[test]
+    #[should_panic(expected = "a state for every id a factor touches")]
+    fn a_factor_on_a_missing_state_is_an_error_with_the_states_keys_too() {
+        // Compiled from the states' keys, an observation from a pose the states lack must
+        // stop the compile, as the touched ids' lookup of its value does.
+        let mut states = States::default();
+        for p in 0..3 {
+            states.poses.insert(p, Pose2::new(p as f64, 0.0, 0.0));
+        }
+        states.landmarks.insert(0, Vector2::new(1.0, 1.0));
+        let observations: Vec<Factor> = [(0, 0), (1, 0), (2, 0), (7, 0)]
+            .into_iter()
+            .map(observation)
+            .collect();
+        let factors: Vec<&Factor> = observations.iter().collect();
+        let mut storage = CompileStorage::default();
+        storage.expect_every_state_touched(true);
+        let none = LinearizationPoints::new();
+        let _ = Problem::new_in(&states, &factors, &BTreeSet::new(), &none, &mut storage);
     }
 
     #[test]
