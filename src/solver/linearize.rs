@@ -288,7 +288,7 @@ impl Ordering {
     /// (or a part of them that holds every factor touching two landmarks).
     fn from_keys_with<'f>(
         keys: impl IntoIterator<Item = Key>,
-        couplers: impl Iterator<Item = &'f Factor>,
+        mut couplers: impl Iterator<Item = &'f Factor>,
         mut offsets: Vec<(Key, usize)>,
     ) -> Self {
         let keys = keys.into_iter();
@@ -309,7 +309,6 @@ impl Ordering {
         }
         let offsets = KeyOffsets::new(offsets);
         // An observation touches one landmark; only the other factors can couple two.
-        let mut couplers = couplers;
         structured &= couplers.all(|f| {
             f.key_iter()
                 .filter(|k| matches!(k, Key::Landmark(_)) && offsets.contains_key(k))

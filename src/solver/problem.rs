@@ -115,26 +115,22 @@ impl Clone for Values {
 /// from one step to the next) takes its heading from here instead of a sine and cosine.
 #[derive(Default)]
 struct HeadingCache {
-    entries: Vec<(usize, f64, Heading)>,
+    /// Each pose id with the angle and its heading, by id.
+    entries: Vec<(usize, (f64, Heading))>,
 }
 
 impl HeadingCache {
     /// The heading of `theta` for pose `id`, the ids asked for in ascending order.
     fn lookup(&self) -> impl FnMut(usize, f64) -> Heading + '_ {
-        let mut at = 0;
-        move |id, theta| {
-            while self.entries.get(at).is_some_and(|e| e.0 < id) {
-                at += 1;
-            }
-            match self.entries.get(at) {
-                Some(&(k, t, h)) if k == id && t.to_bits() == theta.to_bits() => h,
-                _ => Heading::of(theta),
-            }
+        let mut at = AscendingLookup::new(self.entries.iter().map(|(k, v)| (k, v)));
+        move |id, theta| match at.get(&id) {
+            Some(&(t, h)) if t.to_bits() == theta.to_bits() => h,
+            _ => Heading::of(theta),
         }
     }
 
     /// Holds `entries` (in id order) instead.
-    fn refill(&mut self, entries: impl Iterator<Item = (usize, f64, Heading)>) {
+    fn refill(&mut self, entries: impl Iterator<Item = (usize, (f64, Heading))>) {
         self.entries.clear();
         self.entries.extend(entries);
         debug_assert!(self.entries.windows(2).all(|w| w[0].0 < w[1].0));
@@ -493,7 +489,7 @@ impl<'a> Problem<'a> {
             pose_keys
                 .iter()
                 .zip(&pose_points)
-                .filter_map(|(&k, point)| point.map(|(p, h)| (k, p.theta, h))),
+                .filter_map(|(&k, point)| point.map(|(p, h)| (k, (p.theta, h)))),
         );
         landmark_offsets.clear();
         landmark_points.clear();
@@ -658,7 +654,7 @@ impl<'a> Problem<'a> {
                 .iter()
                 .zip(&values.poses)
                 .zip(&values.headings)
-                .map(|((&k, p), &h)| (k, p.theta, h)),
+                .map(|((&k, p), &h)| (k, (p.theta, h))),
         );
         storage.tables = self.t;
         storage.scratch = self.scratch.into_inner();
@@ -786,8 +782,10 @@ impl<'a> Problem<'a> {
         mut chi2: Option<&mut (f64, Chi2ByKind)>,
     ) {
         ne.clear();
-        let jp =
-            |slot: usize, current: &Pose2| self.t.pose_points[slot].map_or(*current, |(p, _)| p);
+        // Where a pose's Jacobians are evaluated, with its heading: its first-estimate point
+        // if it has one, else its value.
+        let jacobian_point =
+            |slot: usize| self.t.pose_points[slot].unwrap_or((v.poses[slot], v.headings[slot]));
         // Observations come pose by pose: each pose's block is added to in a run.
         let mut run = PoseRun::default();
         for c in &self.factors {
@@ -820,8 +818,7 @@ impl<'a> Problem<'a> {
                     if let Some(sum) = &mut chi2 {
                         add_chi2(sum, FactorKind::Observation, r.norm_squared());
                     }
-                    let (at, heading) =
-                        self.t.pose_points[*pose].unwrap_or((*p, v.headings[*pose]));
+                    let (at, heading) = jacobian_point(*pose);
                     let (j_pose, j_lm) = f.jacobians_with(
                         &at,
                         heading,
@@ -842,11 +839,8 @@ impl<'a> Problem<'a> {
                     if let Some(sum) = &mut chi2 {
                         add_chi2(sum, FactorKind::Odometry, r.norm_squared());
                     }
-                    // Jacobians at the first-estimate points where there are (`from`'s with
-                    // its heading), the residual at the values.
-                    let (at, heading) =
-                        self.t.pose_points[*from].unwrap_or((*a, v.headings[*from]));
-                    let (ja, jb) = f.whitened_jacobians_with(&at, heading, &jp(*to, b));
+                    let ((at, heading), (to_at, _)) = (jacobian_point(*from), jacobian_point(*to));
+                    let (ja, jb) = f.whitened_jacobians_with(&at, heading, &to_at);
                     ne.add_pose_pair(oa, ob, &ja, &jb, &r);
                 }
                 Compiled::PosePrior { f, pose } => {
@@ -956,10 +950,9 @@ impl<'a> Problem<'a> {
     pub fn write_back(&self, v: &Values, states: &mut States) {
         // Both in key order: each state found by walking the states beside the keys.
         fn walk<T: Copy>(keys: &[usize], values: &[T], states: &mut SortedMap<usize, T>) {
-            let mut at = states.iter_mut().peekable();
+            let mut at = AscendingLookup::new(states.iter_mut());
             for (k, value) in keys.iter().zip(values) {
-                while at.next_if(|(s, _)| *s < k).is_some() {}
-                if let Some((_, x)) = at.next_if(|(s, _)| *s == k) {
+                if let Some(x) = at.get(k) {
                     *x = *value;
                 }
             }
