@@ -51,6 +51,19 @@ pub struct OrderingStorage {
     couplers: Vec<usize>,
 }
 
+impl OrderingStorage {
+    /// The ids `factors` touch into `poses` and `landmarks`, as [`touched_ids_into`] gives
+    /// them.
+    pub(crate) fn touched_ids(&mut self, factors: &[&Factor]) {
+        touched_ids_into(
+            factors,
+            &mut self.poses,
+            &mut self.landmarks,
+            &mut self.seen,
+        );
+    }
+}
+
 impl KeyOffsets {
     /// From distinct keys with their offsets, in any order.
     fn new(mut entries: Vec<(Key, usize)>) -> Self {
@@ -361,6 +374,22 @@ pub fn normal_equations_fej_in(
 ) -> NormalEquations {
     let (problem, values) = Problem::with_ordering_in(states, factors, ordering, points, storage);
     let mut ne = problem.new_normal_equations_in(storage.take_normal_equations());
+    problem.normal_equations(&values, &mut ne);
+    problem.recycle(values, storage);
+    ne
+}
+
+/// [`normal_equations_fej_in`] kept as the matrix `H` itself ([`NormalEquations::new_whole_in`]),
+/// for a small system that is read whole: a marginalisation's.
+pub(crate) fn normal_equations_whole_fej_in(
+    states: &States,
+    factors: &[&Factor],
+    ordering: &Ordering,
+    points: &LinearizationPoints,
+    storage: &mut CompileStorage,
+) -> NormalEquations {
+    let (problem, values) = Problem::with_ordering_in(states, factors, ordering, points, storage);
+    let mut ne = NormalEquations::new_whole_in(problem.dim(), storage.take_normal_equations());
     problem.normal_equations(&values, &mut ne);
     problem.recycle(values, storage);
     ne

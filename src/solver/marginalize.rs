@@ -16,7 +16,7 @@
 //! [`square_root`]), and `H_p` itself is kept as the prior's information.
 
 use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
-use super::linearize::{normal_equations_fej_in, Ordering};
+use super::linearize::{normal_equations_whole_fej_in, Ordering};
 use super::normal_equations::{reshape, reshape_vector};
 use super::problem::CompileStorage;
 use super::product::product_into;
@@ -24,12 +24,12 @@ use nalgebra::{DMatrix, DVector, SymmetricEigen};
 use std::collections::BTreeSet;
 
 /// The dense matrices and vectors a marginalisation computes in, kept with its compile
-/// storage ([`CompileStorage`]) so that each marginalisation refills the last one's: `H`,
-/// its removed and cross blocks, `H_mm⁻¹` and its factor, the products of the Schur
-/// complement, the square root's work, and the prior's shift.
+/// storage ([`CompileStorage`]) so that each marginalisation refills the last one's: the
+/// removed and cross blocks of `H` (which its normal equations hold whole), `H_mm⁻¹` and its
+/// factor, the products of the Schur complement, the square root's work, and the prior's
+/// shift.
 #[derive(Debug, Clone, Default)]
 pub struct MarginalScratch {
-    h: DMatrix<f64>,
     hmm: DMatrix<f64>,
     hrm: DMatrix<f64>,
     hmr: DMatrix<f64>,
@@ -184,36 +184,41 @@ pub fn marginalize_fej_in(
         remove.windows(2).all(|w| w[0] < w[1]),
         "sorted and distinct"
     );
-    // The kept keys, sorted and distinct.
+    // The kept keys, sorted and distinct: the ids the factors touch, poses before landmarks
+    // as keys sort, less the removed ones.
     let mut keep = std::mem::take(&mut storage.marginal().keys);
     keep.clear();
-    for f in factors {
-        keep.extend(f.key_iter().filter(|k| remove.binary_search(k).is_err()));
-    }
-    keep.sort_unstable();
-    keep.dedup();
+    let touched = storage.ordering();
+    touched.touched_ids(factors);
+    keep.extend(
+        (touched.poses.iter().map(|&p| Key::Pose(p)))
+            .chain(touched.landmarks.iter().map(|&l| Key::Landmark(l)))
+            .filter(|k| remove.binary_search(k).is_err()),
+    );
     if keep.is_empty() {
         return None;
     }
     let entries = std::mem::take(&mut storage.ordering().entries);
     let ordering =
         Ordering::from_keys_in(remove.iter().chain(keep.iter()).copied(), factors, entries);
-    let ne = normal_equations_fej_in(states, factors, &ordering, points, storage);
+    let ne = normal_equations_whole_fej_in(states, factors, &ordering, points, storage);
     let nm: usize = remove.iter().map(|k| k.dim()).sum();
     let nr = ordering.dim - nm;
     ordering.recycle(storage.ordering());
     let m = storage.marginal();
-    ne.to_dense_into(&mut m.h);
+    let h = ne
+        .whole()
+        .expect("a marginalisation's system is kept whole");
     let g = ne.gradient();
 
     // H_p = H_rr − H_rm H_mm⁻¹ H_mr, symmetrised.
     let mut hp = std::mem::take(&mut m.hp);
     reshape(&mut hp, nr, nr);
-    hp.copy_from(&m.h.view((nm, nm), (nr, nr)));
+    hp.copy_from(&h.view((nm, nm), (nr, nr)));
     reshape(&mut m.hmm, nm, nm);
-    m.hmm.copy_from(&m.h.view((0, 0), (nm, nm)));
+    m.hmm.copy_from(&h.view((0, 0), (nm, nm)));
     reshape(&mut m.hrm, nr, nm);
-    m.hrm.copy_from(&m.h.view((nm, 0), (nr, nm)));
+    m.hrm.copy_from(&h.view((nm, 0), (nr, nm)));
     pseudo_inverse_into(&m.hmm, &mut m.hmm_inv, &mut m.factor);
     product_into(&mut m.t, &m.hrm, &m.hmm_inv);
     reshape(&mut m.hmr, nm, nr);

@@ -146,6 +146,13 @@ struct General {
     triplets: Vec<Triplet<usize, usize, f64>>,
     /// The diagonal of `H`, kept up to date as blocks are added.
     diag: Vec<f64>,
+    /// For a system read whole ([`NormalEquations::new_whole_in`]): `H` itself, both
+    /// triangles, into which each block is added as it comes instead of as triplets. Each
+    /// entry is the sum, from zero, of the same values in the same order as the triplets'
+    /// [`NormalEquations::to_dense_into`] would give it.
+    whole: bool,
+    /// `H` while `whole`; kept for the next system read whole otherwise.
+    h: DMatrix<f64>,
 }
 
 impl General {
@@ -153,6 +160,8 @@ impl General {
         Self {
             triplets: Vec::new(),
             diag: vec![0.0; dim],
+            whole: false,
+            h: DMatrix::zeros(0, 0),
         }
     }
 
@@ -167,6 +176,25 @@ impl General {
         cols: usize,
         get: impl Fn(usize, usize) -> f64,
     ) {
+        if self.whole {
+            // Each value where `to_dense_into` scatters its triplet: the entry and its mirror
+            // (column-major, `n` rows).
+            let n = self.h.nrows();
+            let h = self.h.as_mut_slice();
+            for j in 0..cols {
+                for i in 0..rows {
+                    let (r, c, v) = (row + i, col + j, get(i, j));
+                    if r == c {
+                        self.diag[r] += v;
+                        h[r + r * n] += v;
+                    } else if r > c || row != col {
+                        h[r + c * n] += v;
+                        h[c + r * n] += v;
+                    }
+                }
+            }
+            return;
+        }
         for j in 0..cols {
             for i in 0..rows {
                 let (r, c, v) = (row + i, col + j, get(i, j));
@@ -348,6 +376,7 @@ impl NormalEquations {
                 g.triplets.clear();
                 g.diag.clear();
                 g.diag.resize(dim, 0.0);
+                g.whole = false;
                 Storage::General(g)
             }
             _ => unreachable!("the storage was chosen by its kind"),
@@ -361,6 +390,31 @@ impl NormalEquations {
             gradient,
             zeroed: true,
             spare,
+        }
+    }
+
+    /// Normal equations over `dim` dimensions in the general storage, kept as the matrix `H`
+    /// itself rather than as entries, for a small system that is read whole
+    /// ([`Self::whole`], [`Self::to_dense_into`]): a marginalisation's. `H` is the same to
+    /// the bit as the entries' [`Self::to_dense_into`] gives. In the storage of `old` as
+    /// [`Self::new_in`].
+    pub fn new_whole_in(dim: usize, old: Option<Self>) -> Self {
+        let mut ne = Self::new_in(dim, 0, false, old);
+        let Storage::General(g) = &mut ne.storage else {
+            unreachable!("an unstructured system is kept in the general storage")
+        };
+        reshape(&mut g.h, dim, dim);
+        g.h.as_mut_slice().fill(0.0);
+        g.whole = true;
+        ne
+    }
+
+    /// `H` of a system kept whole ([`Self::new_whole_in`]), both triangles; `None` for the
+    /// other storages.
+    pub fn whole(&self) -> Option<&DMatrix<f64>> {
+        match &self.storage {
+            Storage::General(g) => g.whole.then_some(&g.h),
+            Storage::Schur { .. } => None,
         }
     }
 
@@ -397,6 +451,9 @@ impl NormalEquations {
             Storage::General(g) => {
                 g.triplets.clear();
                 g.diag.fill(0.0);
+                if g.whole {
+                    g.h.as_mut_slice().fill(0.0);
+                }
             }
         }
     }
@@ -514,7 +571,7 @@ impl NormalEquations {
 
     /// Whether the system is kept as entries (and [`Self::reserve_entries`] makes room).
     pub fn keeps_entries(&self) -> bool {
-        matches!(self.storage, Storage::General(_))
+        matches!(&self.storage, Storage::General(g) if !g.whole)
     }
 
     /// Makes room for `n` laid-out cross blocks in all (what [`Self::lay_out_cross`] will lay
@@ -776,6 +833,7 @@ impl NormalEquations {
                     }
                 }
             }
+            Storage::General(g) if g.whole => h.copy_from(&g.h),
             Storage::General(g) => {
                 // Column-major entries, each triplet added where indexing would add it.
                 let n = self.dim;
@@ -835,6 +893,19 @@ impl NormalEquations {
         self.damping_into(&mut ws.damp);
         let previous = ws.factorization.take();
         ws.factorization = match &self.storage {
+            Storage::General(g) if g.whole => {
+                let mut damped = g.h.clone();
+                for (i, d) in ws.damp.iter().enumerate() {
+                    damped[(i, i)] += mu * d;
+                }
+                let previous = previous.and_then(|f| match f.inner {
+                    FactorizationKind::General(c) => Some(c),
+                    FactorizationKind::Schur { .. } => None,
+                });
+                Cholesky::dense_reusing(&damped, previous).map(|c| Factorization {
+                    inner: FactorizationKind::General(c),
+                })
+            }
             Storage::General(g) => {
                 let damping: Vec<f64> = ws.damp.iter().map(|d| mu * d).collect();
                 Cholesky::sparse(self.dim, &g.triplets, &damping, &mut ws.cache).map(|c| {
@@ -1273,7 +1344,21 @@ mod tests {
     ) -> (NormalEquations, DMatrix<f64>) {
         let pd = 3 * poses;
         let dim = pd + 2 * landmarks;
-        let mut ne = NormalEquations::new_in(dim, pd, structured, old);
+        system_into(
+            NormalEquations::new_in(dim, pd, structured, old),
+            poses,
+            landmarks,
+        )
+    }
+
+    /// [`system`]'s blocks added to `ne`, made for `poses` poses and `landmarks` landmarks.
+    fn system_into(
+        mut ne: NormalEquations,
+        poses: usize,
+        landmarks: usize,
+    ) -> (NormalEquations, DMatrix<f64>) {
+        let pd = 3 * poses;
+        let dim = pd + 2 * landmarks;
         let mut dense = DMatrix::zeros(dim, dim);
         let mut grad = DVector::zeros(dim);
         let mut k = 0usize;
@@ -1340,7 +1425,7 @@ mod tests {
     fn a_clear_after_each_kind_of_addition_leaves_zeros() {
         // A new system is zero and its first clear does nothing; after any addition a clear
         // zeroes again. Each adder on its own, on both storages.
-        for structured in [true, false] {
+        for kind in ["structured", "general", "whole"] {
             let (pd, dim) = (6, 10);
             let adders: [&dyn Fn(&mut NormalEquations); 6] = [
                 &|ne| ne.add_gradient(pd, &[1.0, 2.0]),
@@ -1368,14 +1453,17 @@ mod tests {
                 },
             ];
             for (k, add) in adders.iter().enumerate() {
-                let mut ne = NormalEquations::new(dim, pd, structured);
+                let mut ne = match kind {
+                    "whole" => NormalEquations::new_whole_in(dim, None),
+                    _ => NormalEquations::new(dim, pd, kind == "structured"),
+                };
                 ne.clear();
                 add(&mut ne);
                 let before = ne.to_dense().abs().sum() + ne.gradient().abs().sum();
                 assert!(before > 0.0, "adder {k} added nothing");
                 ne.clear();
-                assert_eq!(ne.to_dense(), DMatrix::zeros(dim, dim), "adder {k}");
-                assert_eq!(*ne.gradient(), DVector::zeros(dim), "adder {k}");
+                assert_eq!(ne.to_dense(), DMatrix::zeros(dim, dim), "{kind}, adder {k}");
+                assert_eq!(*ne.gradient(), DVector::zeros(dim), "{kind}, adder {k}");
             }
         }
     }
@@ -1439,6 +1527,63 @@ mod tests {
             }
             kept = Some(ne);
         }
+    }
+
+    #[test]
+    fn a_system_kept_whole_is_its_entries_scattered_bit_for_bit() {
+        // One storage through whole systems of changing sizes and general ones, as a
+        // marginalisation's and a solve's might share it: each whole `H` is the dense `H` of
+        // the same blocks kept as entries, bit for bit, with a dense prior's information on
+        // top; it solves, and a general system in the same storage keeps entries again.
+        let to_bits = |m: &DMatrix<f64>| m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        let mut kept: Option<NormalEquations> = None;
+        for (p, l) in [(5, 7), (6, 9), (4, 3), (30, 25), (5, 7)] {
+            let dim = 3 * p + 2 * l;
+            let (mut entries, dense) = system(p, l, false);
+            let (mut whole, _) = system_into(NormalEquations::new_whole_in(dim, kept.take()), p, l);
+            // A prior over the second pose and the last landmark, in blocks out of order.
+            let h = DMatrix::from_fn(5, 5, |i, j| 1.0 / (1.0 + i as f64 + j as f64));
+            let g = DVector::from_fn(5, |i, _| 0.25 * i as f64 - 0.4);
+            let at = [(dim - 2, 3, 2), (3, 0, 3)];
+            entries.add_information(&at, &h, &g);
+            whole.add_information(&at, &h, &g);
+            assert!(!whole.keeps_entries() && entries.keeps_entries());
+            let h_whole = whole.whole().expect("kept whole").clone();
+            assert_eq!(
+                to_bits(&h_whole),
+                to_bits(&entries.to_dense()),
+                "{p} poses, {l} landmarks"
+            );
+            assert_eq!(to_bits(&whole.to_dense()), to_bits(&h_whole));
+            assert_eq!(whole.gradient(), entries.gradient());
+            assert_eq!(whole.damping_diagonal(), entries.damping_diagonal());
+            assert_relative_eq!(
+                h_whole,
+                dense + {
+                    let mut prior = DMatrix::zeros(dim, dim);
+                    for &(oa, pa, na) in &at {
+                        for &(ob, pb, nb) in &at {
+                            prior
+                                .view_mut((oa, ob), (na, nb))
+                                .copy_from(&h.view((pa, pb), (na, nb)));
+                        }
+                    }
+                    prior
+                },
+                epsilon = 1e-12
+            );
+            for mu in [0.0, 1e-3] {
+                let x = whole
+                    .solve_damped(mu, &mut SymbolicCache::default())
+                    .unwrap();
+                let d = DMatrix::from_diagonal(&DVector::from_vec(whole.damping_diagonal()));
+                assert_relative_eq!((&h_whole + d * mu) * &x, -whole.gradient(), epsilon = 1e-8);
+            }
+            kept = Some(whole);
+        }
+        let (general, _) = system_in(5, 7, false, kept);
+        assert!(general.whole().is_none() && general.keeps_entries());
+        assert_eq!(general.to_dense(), system(5, 7, false).0.to_dense());
     }
 
     #[test]
