@@ -372,24 +372,31 @@ pub fn normal_equations_fej_in(
     points: &LinearizationPoints,
     storage: &mut CompileStorage,
 ) -> NormalEquations {
-    let (problem, values) = Problem::with_ordering_in(states, factors, ordering, points, storage);
-    let mut ne = problem.new_normal_equations_in(storage.take_normal_equations());
-    problem.normal_equations(&values, &mut ne);
-    problem.recycle(values, storage);
-    ne
+    normal_equations_made_in(
+        states,
+        factors,
+        ordering,
+        points,
+        storage,
+        |problem, old| problem.new_normal_equations_in(old),
+    )
 }
 
-/// [`normal_equations_fej_in`] kept as the matrix `H` itself ([`NormalEquations::new_whole_in`]),
-/// for a small system that is read whole: a marginalisation's.
-pub(crate) fn normal_equations_whole_fej_in(
+/// The normal equations of `factors` under `ordering` at `states` (with `points` for FEJ),
+/// compiled in `storage`, in the system `make` gives for the compiled problem from the
+/// storage's last normal equations: [`normal_equations_fej_in`]'s, or one kept whole
+/// ([`NormalEquations::new_whole_in`]) for a small system that is read whole, a
+/// marginalisation's.
+pub(crate) fn normal_equations_made_in(
     states: &States,
     factors: &[&Factor],
     ordering: &Ordering,
     points: &LinearizationPoints,
     storage: &mut CompileStorage,
+    make: impl FnOnce(&Problem, Option<NormalEquations>) -> NormalEquations,
 ) -> NormalEquations {
     let (problem, values) = Problem::with_ordering_in(states, factors, ordering, points, storage);
-    let mut ne = NormalEquations::new_whole_in(problem.dim(), storage.take_normal_equations());
+    let mut ne = make(&problem, storage.take_normal_equations());
     problem.normal_equations(&values, &mut ne);
     problem.recycle(values, storage);
     ne

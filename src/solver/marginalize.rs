@@ -16,8 +16,8 @@
 //! [`square_root`]), and `H_p` itself is kept as the prior's information.
 
 use super::factors::{Factor, Key, LinearPrior, LinearizationPoints, States};
-use super::linearize::{normal_equations_whole_fej_in, Ordering};
-use super::normal_equations::{reshape, reshape_vector};
+use super::linearize::{normal_equations_made_in, Ordering};
+use super::normal_equations::{reshape, reshape_vector, NormalEquations};
 use super::problem::CompileStorage;
 use super::product::product_into;
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
@@ -201,7 +201,9 @@ pub fn marginalize_fej_in(
     let entries = std::mem::take(&mut storage.ordering().entries);
     let ordering =
         Ordering::from_keys_in(remove.iter().chain(keep.iter()).copied(), factors, entries);
-    let ne = normal_equations_whole_fej_in(states, factors, &ordering, points, storage);
+    let ne = normal_equations_made_in(states, factors, &ordering, points, storage, |p, old| {
+        NormalEquations::new_whole_in(p.dim(), old)
+    });
     let nm: usize = remove.iter().map(|k| k.dim()).sum();
     let nr = ordering.dim - nm;
     ordering.recycle(storage.ordering());
