@@ -1424,7 +1424,8 @@ mod tests {
     #[test]
     fn a_clear_after_each_kind_of_addition_leaves_zeros() {
         // A new system is zero and its first clear does nothing; after any addition a clear
-        // zeroes again. Each adder on its own, on both storages.
+        // zeroes again. Each adder on its own, on each storage: the Schur one, the general one
+        // and the general one kept whole.
         for kind in ["structured", "general", "whole"] {
             let (pd, dim) = (6, 10);
             let adders: [&dyn Fn(&mut NormalEquations); 6] = [
