@@ -178,7 +178,8 @@ impl General {
     ) {
         if self.whole {
             // Each value where `to_dense_into` scatters its triplet: the entry and its mirror
-            // (column-major, `n` rows).
+            // (column-major, `n` rows). A loop of its own: one loop choosing between this and
+            // the triplet per value took 1.007x the instructions of a real-time window step.
             let n = self.h.nrows();
             let h = self.h.as_mut_slice();
             for j in 0..cols {
