@@ -14,6 +14,8 @@ use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, Triplet};
 use faer::{Conj, Mat, Par, Side};
 use nalgebra::DMatrix;
 
+use super::small_llt;
+
 /// The symbolic analysis of a sparse pattern, kept across factorisations.
 #[derive(Default)]
 pub struct SymbolicCache {
@@ -105,7 +107,9 @@ pub(super) enum Cholesky {
 
 /// faer's blocked dense `LLᵀ`, in storage a refactorisation of the same size reuses: the
 /// factor (its upper triangle kept zero) and the factorisation's scratch memory. The same
-/// calls as faer's `Llt`, so the same factor to the last bit.
+/// calls as faer's `Llt`, so the same factor to the last bit; a matrix of at most
+/// [`small_llt::UNBLOCKED_MAX`] rows is factorised by [`small_llt`], which gives faer's factor
+/// to the last bit in a fraction of its time.
 ///
 /// A matrix one to three rows short of a multiple of 16 is factorised bordered by an
 /// identity to that multiple ([`padded`]), and solved with the factor's leading block.
@@ -124,6 +128,8 @@ pub(super) struct Dense {
     /// The storage of an envelope factor's rows and row starts, kept for the next
     /// factorisation in case it is an envelope one.
     envelope: (Vec<f64>, Vec<usize>),
+    /// The storage [`small_llt`] factorises in (empty until a matrix it takes comes).
+    work: Vec<f64>,
 }
 
 /// The size a dense factorisation of an `n × n` matrix is done at: the next multiple of 16
@@ -245,8 +251,16 @@ impl Dense {
                 capacity: size,
                 scratch: MemBuffer::new(need),
                 scratch_need: need,
+                work: Vec::new(),
             },
         };
+        if size <= small_llt::UNBLOCKED_MAX {
+            match d.factor_small(m, size) {
+                Some(true) => return Some(d),
+                Some(false) => return None,
+                None => {}
+            }
+        }
         // Only the lower triangle: the factorisation and both triangular solves read no
         // other (the upper holds what an earlier factorisation left there). A border's rows
         // are zero below the matrix and the identity's beside it.
@@ -267,6 +281,45 @@ impl Dense {
         );
         factored.ok()?;
         Some(d)
+    }
+
+    /// Factorises `m`, bordered to `size` rows, with [`small_llt`] in `work`, and copies the
+    /// factor's lower triangle into `l`: `None` when the machine lacks the vector
+    /// instructions it needs (see [`small_llt::factor`]).
+    fn factor_small(&mut self, m: &DMatrix<f64>, size: usize) -> Option<bool> {
+        let n = m.nrows();
+        let s = small_llt::stride(size);
+        if self.work.len() < s * s {
+            self.work.resize(s * s, 0.0);
+        }
+        let work = &mut self.work[..s * s];
+        for (j, col) in work.chunks_exact_mut(s).enumerate() {
+            // The entries above the diagonal in its 4 × 4 block, the matrix's lower
+            // triangle, the border's and the rows below it, each refilled: what an earlier
+            // factor left there cannot turn into infinities or subnormal numbers.
+            let below = if j < n {
+                &m.as_slice()[j * n + j..(j + 1) * n]
+            } else {
+                &[]
+            };
+            let first = j - j % 4;
+            col[first..j].fill(0.0);
+            if j < size {
+                col[j..j + below.len()].copy_from_slice(below);
+                for (i, v) in col.iter_mut().enumerate().skip(n.max(j)) {
+                    *v = if i == j { 1.0 } else { 0.0 };
+                }
+            } else {
+                col[first..].fill(0.0);
+            }
+        }
+        if !small_llt::factor(work, size)? {
+            return Some(false);
+        }
+        self.l.as_mut().copy_from_triangular_lower(
+            faer::MatRef::from_column_major_slice_with_stride(work, size, size, s),
+        );
+        Some(true)
     }
 
     fn solve_in_place(&self, rhs: faer::MatMut<'_, f64>) {

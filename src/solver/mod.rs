@@ -18,6 +18,7 @@ mod marginalize;
 mod normal_equations;
 mod problem;
 mod product;
+mod small_llt;
 
 pub use factors::{
     diagonal_sqrt_info3, Chi2ByKind, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,
