@@ -44,9 +44,9 @@ pub(super) fn stride(n: usize) -> usize {
 /// finite), as faer's factorisation fails, and `None` when the machine lacks the vector
 /// instructions (x86-64-v3) faer's own factorisation would use, to be factorised by faer.
 ///
-/// Only the lower triangle and the diagonal are read. The entries above the diagonal in the
-/// diagonal's 4 × 4 blocks, the rows below `n` and the columns right of it are overwritten
-/// with numbers no entry of the factor depends on.
+/// The factor depends on the lower triangle alone. The entries above the diagonal in the
+/// diagonal's 4 × 4 blocks, the rows below `n` and the columns right of it are read and
+/// overwritten with numbers no entry of the factor depends on.
 pub(super) fn factor(b: &mut [f64], n: usize) -> Option<bool> {
     let s = stride(n);
     assert!(n <= UNBLOCKED_MAX && b.len() >= s * s);
