@@ -895,7 +895,10 @@ impl NormalEquations {
         let previous = ws.factorization.take();
         ws.factorization = match &self.storage {
             Storage::General(g) if g.whole => {
-                let mut damped = g.h.clone();
+                // Damped in the reduced system's storage, which a general system leaves idle.
+                let damped = &mut ws.reduced;
+                reshape(damped, self.dim, self.dim);
+                damped.copy_from(&g.h);
                 for (i, d) in ws.damp.iter().enumerate() {
                     damped[(i, i)] += mu * d;
                 }
@@ -903,7 +906,7 @@ impl NormalEquations {
                     FactorizationKind::General(c) => Some(c),
                     FactorizationKind::Schur { .. } => None,
                 });
-                Cholesky::dense_reusing(&damped, previous).map(|c| Factorization {
+                Cholesky::dense_reusing(damped, previous).map(|c| Factorization {
                     inner: FactorizationKind::General(c),
                 })
             }
