@@ -14,8 +14,13 @@
 //! - **scaling with the window size**: the same run for each `W` in `--windows`;
 //! - **recording overhead**: the same run with and without a `.rrd` written, alternated
 //!   `--repeat` times, as the ratio of the medians.
+//!
+//! Between steps, every [`PROBE_EVERY_SECONDS`] of the run and outside the timed calls, a
+//! probe ([`crate::core_share`]) reads how much of its core the run had, so each step can be
+//! told apart as timed on a core of its own or on one another hardware thread shared.
 
 use crate::config::{Experiment, Mode, Variant};
+use crate::core_share::{self, issue_rate, Probes, PROBE_EVERY_SECONDS};
 use crate::error::{Error, Result};
 use crate::estimator::{Detail, Estimator, Snapshot};
 use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
@@ -33,6 +38,8 @@ pub struct StepTimes {
     pub iterations: Vec<usize>,
     /// Resident memory added during the run (bytes), sampled at each tenth of the run.
     pub rss_growth: Vec<i64>,
+    /// The core-share probes taken between the steps.
+    pub probes: Probes,
 }
 
 /// Resident set size of this process in bytes, where `/proc` has it.
@@ -53,10 +60,21 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
     let mut rss_growth = Vec::new();
     // One snapshot for the run, refilled every step, as a real-time consumer would keep.
     let mut snapshot = Snapshot::default();
+    let mut probes = Probes::default();
+    let probe = |at: usize, probes: &mut Probes| {
+        if let Some(rate) = issue_rate() {
+            probes.taken.push((at, rate));
+        }
+        Instant::now()
+    };
+    let mut probed = probe(0, &mut probes);
     for (k, step) in sim.steps.iter().enumerate() {
         let t = Instant::now();
         estimator.step_into(step, Detail::Latest, &mut snapshot);
         seconds.push(t.elapsed().as_secs_f64());
+        if k + 1 == n || probed.elapsed().as_secs_f64() >= PROBE_EVERY_SECONDS {
+            probed = probe(k + 1, &mut probes);
+        }
         let report = snapshot.backend.as_ref().or(snapshot.frontend.as_ref());
         iterations.push(report.map_or(0, |r| r.iterations));
         std::hint::black_box(&snapshot);
@@ -68,6 +86,7 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
         seconds,
         iterations,
         rss_growth,
+        probes,
     }
 }
 
@@ -82,6 +101,49 @@ impl StepTimes {
             mean(&self.iterations[..tenth]),
             mean(&self.iterations[n - tenth..]),
         )
+    }
+}
+
+/// A run's steps split by the core they were timed on: on one the run had alone, or on one
+/// another hardware thread shared ([`core_share::alone`] against `best`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoreSplit {
+    /// The rate a core alone must reach (a share of [`core_share::reference`]), in additions
+    /// per cycle.
+    pub threshold: f64,
+    pub best: f64,
+    /// Step times (seconds) on a core alone and on a shared one.
+    pub alone: Vec<f64>,
+    pub shared: Vec<f64>,
+}
+
+impl StepTimes {
+    /// Every step's probed rate (additions per cycle) and whether its core was its own,
+    /// against `best`; `None` where nothing was probed.
+    pub fn core_per_step(&self, best: Option<f64>) -> Vec<(Option<f64>, Option<bool>)> {
+        self.probes
+            .per_step(self.seconds.len())
+            .into_iter()
+            .map(|r| (r, core_share::alone(r, best)))
+            .collect()
+    }
+
+    /// The steps split by their core against `best`; `None` where nothing was probed.
+    pub fn core_split(&self, best: Option<f64>) -> Option<CoreSplit> {
+        let best = best?;
+        let (mut alone, mut shared) = (Vec::new(), Vec::new());
+        for (s, (_, a)) in self.seconds.iter().zip(self.core_per_step(Some(best))) {
+            match a? {
+                true => alone.push(*s),
+                false => shared.push(*s),
+            }
+        }
+        Some(CoreSplit {
+            threshold: core_share::ALONE_SHARE * core_share::reference(best),
+            best,
+            alone,
+            shared,
+        })
     }
 }
 
@@ -233,6 +295,41 @@ pub fn print_row(label: &str, s: &TimeStats, iterations: (f64, f64), rss: Option
     );
 }
 
+/// Prints the line under a run's row that splits its steps by their core.
+pub fn print_core(split: Option<&CoreSplit>) {
+    let Some(c) = split else {
+        println!("  core: not probed on this architecture");
+        return;
+    };
+    let part = |v: &[f64]| {
+        if v.is_empty() {
+            "-".to_string()
+        } else {
+            format!(
+                "median {} us, p99 {} us",
+                us(quantile(v, 0.5)),
+                us(quantile(v, 0.99))
+            )
+        }
+    };
+    println!(
+        "  core alone in {} of {} steps (probe >= {:.2} additions/cycle, best {:.2}): {}; shared: {}",
+        c.alone.len(),
+        c.alone.len() + c.shared.len(),
+        c.threshold,
+        c.best,
+        part(&c.alone),
+        part(&c.shared)
+    );
+    if c.best < c.threshold {
+        println!(
+            "  (no probe read {:.2} additions/cycle, {} of what a core with four integer units reads alone: the core was shared throughout, or it has fewer units)",
+            c.threshold,
+            core_share::ALONE_SHARE
+        );
+    }
+}
+
 pub fn print_header() {
     println!(
         "{:<28} {:>8} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7} {:>13} {:>10}",
@@ -260,12 +357,14 @@ mod tests {
             seconds: vec![0.0; 20],
             iterations: (1..=20).collect(),
             rss_growth: Vec::new(),
+            probes: Probes::default(),
         };
         assert_eq!(t.iterations_first_last(), (1.5, 19.5));
         let short = StepTimes {
             seconds: vec![0.0; 3],
             iterations: vec![4, 5, 6],
             rss_growth: Vec::new(),
+            probes: Probes::default(),
         };
         assert_eq!(short.iterations_first_last(), (4.0, 6.0));
     }
@@ -302,6 +401,22 @@ mod tests {
         assert_eq!(t.seconds.len(), 20);
         assert!(t.seconds.iter().all(|s| *s > 0.0));
         assert_eq!(t.rss_growth.len(), 10);
+        // Probed before the first step and after the last (where there is a probe), so
+        // every step has a rate and a side of the split.
+        if cfg!(target_arch = "x86_64") {
+            let taken = &t.probes.taken;
+            assert_eq!(taken.first().map(|p| p.0), Some(0));
+            assert_eq!(taken.last().map(|p| p.0), Some(20));
+            assert!(taken.windows(2).all(|w| w[0].0 < w[1].0), "{taken:?}");
+            let split = t.core_split(t.probes.best()).unwrap();
+            let per_step = t.core_per_step(t.probes.best());
+            assert!(per_step.iter().all(|(r, a)| r.is_some() && a.is_some()));
+            let alone = per_step.iter().filter(|(_, a)| *a == Some(true)).count();
+            assert_eq!((split.alone.len(), split.shared.len()), (alone, 20 - alone));
+        } else {
+            assert!(t.probes.taken.is_empty());
+            assert_eq!(t.core_split(t.probes.best()), None);
+        }
         assert_eq!(with_window(&v, 5).window, 5);
         let f = e.variant("frontend_only").unwrap();
         assert_eq!(with_window(&f, 5).window, f.window);

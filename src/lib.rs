@@ -86,6 +86,8 @@ mod calibrate;
 #[cfg(feature = "record")]
 mod cli;
 mod config;
+#[cfg(feature = "record")]
+mod core_share;
 mod dataset;
 mod error;
 mod estimator;
