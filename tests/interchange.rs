@@ -1,5 +1,5 @@
 //! Interchange: g2o export → solve equals `full_batch`; a g2o file is minimised under g2o's
-//! own error; TUM export round-trips.
+//! own error; TUM export round-trips; `bench --csv` has every step's time and core.
 
 use std::num::NonZeroUsize;
 use std::path::Path;
@@ -355,4 +355,66 @@ fn a_g2o_file_is_minimised_under_g2os_own_error() {
         theirs > best + 1e-6,
         "g2o's objective {best} vs {theirs} at the other minimum"
     );
+}
+
+#[test]
+fn cli_bench_writes_each_steps_time_and_core_to_its_csv() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("times.csv");
+    let o = Command::new(env!("CARGO_BIN_EXE_swslam"))
+        .args([
+            "bench",
+            "experiments/seed.toml",
+            "--variant",
+            "window_prior_rt",
+            "--steps",
+            "40",
+            "--windows",
+            "5,10",
+            "--csv",
+        ])
+        .arg(&csv)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next(),
+        Some("variant,window,step,seconds,iterations,core_rate,core_alone")
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 80);
+    let probed = cfg!(target_arch = "x86_64");
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r.len(), 7, "{r:?}");
+        assert_eq!(r[0], "window_prior_rt");
+        assert_eq!(r[1], if i < 40 { "5" } else { "10" });
+        assert_eq!(r[2].parse::<usize>().unwrap(), i % 40);
+        assert!(r[3].parse::<f64>().unwrap() > 0.0, "{r:?}");
+        if probed {
+            assert!(r[5].parse::<f64>().unwrap() > 0.0, "{r:?}");
+            assert!(r[6] == "0" || r[6] == "1", "{r:?}");
+        } else {
+            assert_eq!((r[5], r[6]), ("", ""));
+        }
+    }
+    // A line under each row splits its steps by their core; the last row's is judged
+    // against the same best probe as the CSV.
+    let core: Vec<&str> = stdout
+        .lines()
+        .filter(|l| l.trim_start().starts_with("core"))
+        .collect();
+    assert_eq!(core.len(), 2, "{stdout}");
+    if probed {
+        let alone = rows[40..].iter().filter(|r| r[6] == "1").count();
+        assert!(
+            core[1].contains(&format!("core alone in {alone} of 40 steps")),
+            "{}",
+            core[1]
+        );
+    } else {
+        assert!(core.iter().all(|l| l.contains("not probed")), "{stdout}");
+    }
 }
