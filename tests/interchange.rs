@@ -1,6 +1,8 @@
 //! Interchange: g2o export → solve equals `full_batch`; a g2o file is minimised under g2o's
 //! own error; TUM export round-trips; `bench --csv` has every step's time and core.
 
+mod common;
+
 use std::num::NonZeroUsize;
 use std::path::Path;
 use std::process::Command;
@@ -361,8 +363,8 @@ fn a_g2o_file_is_minimised_under_g2os_own_error() {
 fn cli_bench_writes_each_steps_time_and_core_to_its_csv() {
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("times.csv");
-    let o = Command::new(env!("CARGO_BIN_EXE_swslam"))
-        .args([
+    let o = common::swslam(
+        &[
             "bench",
             "experiments/seed.toml",
             "--variant",
@@ -372,10 +374,10 @@ fn cli_bench_writes_each_steps_time_and_core_to_its_csv() {
             "--windows",
             "5,10",
             "--csv",
-        ])
-        .arg(&csv)
-        .output()
-        .unwrap();
+            csv.to_str().unwrap(),
+        ],
+        common::LIMIT,
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let stdout = String::from_utf8_lossy(&o.stdout);
     let text = std::fs::read_to_string(&csv).unwrap();
