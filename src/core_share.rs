@@ -17,8 +17,6 @@
 //!
 //! The probe exists on x86-64 only; elsewhere [`issue_rate`] gives `None`.
 
-use std::time::Instant;
-
 /// A probed rate of at least this share of the reference ([`reference`]) counts as a core
 /// the run had to itself. On the AMD EPYC development VM the core read 3.6–3.8 additions per
 /// cycle alone and 2.1–3.0 while another thread shared it (docs/benchmarks.md, "The slow
@@ -40,17 +38,15 @@ const ROUNDS: usize = 4;
 const ITERATIONS: u64 = 2_500;
 
 /// Additions per cycle this thread was given just now, or `None` where there is no probe.
+#[cfg(target_arch = "x86_64")]
 pub fn issue_rate() -> Option<f64> {
-    if !cfg!(target_arch = "x86_64") {
-        return None;
-    }
     // Interruptions only lengthen a loop, so each loop's shortest round is its reading.
     let (mut dependent, mut independent) = (f64::INFINITY, f64::INFINITY);
     for _ in 0..ROUNDS {
-        let t = Instant::now();
+        let t = std::time::Instant::now();
         dependent_adds(ITERATIONS);
         dependent = dependent.min(t.elapsed().as_secs_f64());
-        let t = Instant::now();
+        let t = std::time::Instant::now();
         independent_adds(ITERATIONS);
         independent = independent.min(t.elapsed().as_secs_f64());
     }
@@ -110,11 +106,11 @@ fn independent_adds(iterations: u64) {
     std::hint::black_box(r);
 }
 
+/// No probe: the loops are x86-64 assembly.
 #[cfg(not(target_arch = "x86_64"))]
-fn dependent_adds(_: u64) {}
-
-#[cfg(not(target_arch = "x86_64"))]
-fn independent_adds(_: u64) {}
+pub fn issue_rate() -> Option<f64> {
+    None
+}
 
 /// Probes taken during a run: each is the index of the step it ran before (the run's
 /// length for one after its last step) and the rate it read.
