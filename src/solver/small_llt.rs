@@ -104,8 +104,9 @@ impl WithSimd for Kernel<'_> {
                 if diagonal.is_nan() || diagonal <= 0.0 {
                     return false;
                 }
+                // A positive diagonal has a positive root: only an infinite one fails here.
                 let d = diagonal.sqrt();
-                if d == 0.0 || !d.is_finite() {
+                if !d.is_finite() {
                     return false;
                 }
                 let inverse = simd.splat_f64s(d.recip());
