@@ -5,7 +5,7 @@
 //! the estimate that the recorder and the metrics read.
 
 use crate::backend::{
-    Backend, BackendSettings, Covariances, Horizon, Observability, Removal, Retire, Scope,
+    Backend, BackendSettings, Covariances, Horizon, NewPose, Observability, Removal, Retire, Scope,
 };
 use crate::config::{self, Config, CovarianceFrom, LmConfig, Mode, Variant};
 use crate::frontend::{Frontend, FrontendSettings, Track};
@@ -280,12 +280,6 @@ impl Estimator {
         }
     }
 
-    /// The back-end's current problem for the kernel benchmarks (`None` without one).
-    #[doc(hidden)]
-    pub fn kernels(&self) -> Option<crate::solver::Kernels> {
-        self.backend.as_ref()?.kernels()
-    }
-
     /// One step with every covariance a recording or the landmark NEES needs.
     pub fn step(&mut self, step: &Step) -> Snapshot {
         self.step_with(step, Detail::Window)
@@ -301,45 +295,45 @@ impl Estimator {
     /// [`Self::step_with`] into `out`, whose lists are refilled in their storage: a caller
     /// that keeps one snapshot for its run allocates none per step once they have grown.
     pub fn step_into(&mut self, step: &Step, detail: Detail, out: &mut Snapshot) {
-        // The last removal's ID list holds this step's.
-        let spare_ids = out
-            .events
-            .iter_mut()
-            .find_map(|e| match e {
-                Event::Marginalized(r) | Event::Dropped(r) => {
-                    Some(std::mem::take(&mut r.landmarks))
-                }
-                _ => None,
-            })
-            .unwrap_or_default();
+        let spare_ids = take_removal_ids(out);
         out.events.clear();
-        let mut timing = Timing::default();
+        self.track(step, out);
+        if self.backend.is_none() {
+            self.frontend_only(step.index, out);
+            return;
+        }
+        let full = matches!(self.variant.mode, Mode::FullBatch);
+        let scope = match detail {
+            Detail::Latest => Scope::Latest,
+            Detail::Window if full => Scope::LatestAndItsLandmarks,
+            Detail::Window => Scope::All,
+        };
+        let latest_step = self.backend_step(step, scope, spare_ids, out);
+        let t = Instant::now();
+        let backend = self.backend.as_mut().expect("a back-end variant");
+        backend.covariances_into(scope, &mut self.covariances);
+        out.timing.covariance_ms = ms(t) + backend.solve_covariance_ms();
+        self.window_snapshot(latest_step, full, out);
+    }
 
+    /// The front-end's tracking of the step into `out`, with its events and timing.
+    fn track(&mut self, step: &Step, out: &mut Snapshot) {
         let t = Instant::now();
         let track = &mut self.track;
         match self.last {
-            None => self
-                .frontend
-                .start_into(self.initial, &step.observations, track),
+            None => self.frontend.start_into(self.initial, &step.observations, track),
             Some(previous) => {
                 let predicted = step.odometry.map_or(previous, |u| previous.compose(&u));
-                self.frontend
-                    .track_into(predicted, &step.observations, track)
+                self.frontend.track_into(predicted, &step.observations, track)
             }
         };
-        timing.frontend_ms = ms(t);
+        let timing = Timing { frontend_ms: ms(t), ..Timing::default() };
         if track.lost {
-            out.events.push(Event::TrackingLost {
-                tracked: track.tracked.len(),
-            });
+            out.events.push(Event::TrackingLost { tracked: track.tracked.len() });
         }
         if let Some(r) = track.report.as_ref().filter(|r| r.stop.is_failure()) {
-            out.events.push(Event::SolveFailed {
-                stage: "frontend",
-                reason: format!("{:?}", r.stop),
-            });
+            out.events.push(Event::SolveFailed { stage: "frontend", reason: format!("{:?}", r.stop) });
         }
-
         out.step = step.index;
         out.time = step.time;
         out.truth = step.truth;
@@ -347,9 +341,6 @@ impl Estimator {
         out.covariance = track.covariance;
         out.window_poses.clear();
         out.window_landmarks.clear();
-        // The map's list, refilled below if the variant keeps a map.
-        let mut map_landmarks = out.map_landmarks.take().unwrap_or_default();
-        map_landmarks.clear();
         out.loop_closures = None;
         // The track's list becomes the snapshot's, the snapshot's old one the next track's.
         std::mem::swap(&mut out.tracked, &mut track.tracked);
@@ -361,169 +352,142 @@ impl Estimator {
         out.backend = None;
         out.timing = timing;
         out.observability = None;
+    }
 
-        let Some(backend) = self.backend.as_mut() else {
-            self.trajectory.push((step.index, track.pose));
-            self.last = Some(track.pose);
-            out.window_poses.push(PoseEstimate {
-                step: step.index,
-                pose: track.pose,
-                covariance: track.covariance,
-            });
-            out.window_landmarks
-                .extend(
-                    track
-                        .observed
-                        .iter()
-                        .map(|&(id, position)| LandmarkEstimate {
-                            id,
-                            position,
-                            covariance: None,
-                        }),
-                );
-            return;
-        };
-
-        let t = Instant::now();
-        let closures = &mut self.closures;
-        backend.add_pose_into(
-            step.index,
-            track.pose,
-            &step.observations,
-            step.odometry.map(|u| (u, step.odometry_sqrt_info)),
-            &track.initialised,
-            closures,
+    /// A front-end-only variant's snapshot: the tracked pose and the landmarks it observed.
+    fn frontend_only(&mut self, index: usize, out: &mut Snapshot) {
+        let track = &self.track;
+        self.trajectory.push((index, track.pose));
+        self.last = Some(track.pose);
+        out.map_landmarks = None;
+        out.window_poses.push(PoseEstimate { step: index, pose: track.pose, covariance: track.covariance });
+        out.window_landmarks.extend(
+            track.observed.iter().map(|&(id, position)| LandmarkEstimate { id, position, covariance: None }),
         );
-        self.loop_closures += closures.len();
-        out.loop_closures = Some(self.loop_closures);
-        out.events
-            .extend(closures.iter().map(|c| Event::LoopClosure {
-                landmark: c.landmark,
-                unseen_steps: c.unseen_steps,
-            }));
-        let full = matches!(self.variant.mode, Mode::FullBatch);
-        let scope = match detail {
-            Detail::Latest => Scope::Latest,
-            Detail::Window if full => Scope::LatestAndItsLandmarks,
-            Detail::Window => Scope::All,
+    }
+
+    /// The back-end's part of the step: the new pose, the solve, the shrink, the front-end's
+    /// map refreshed from the window; events and timing into `out`. Returns the latest step.
+    fn backend_step(&mut self, step: &Step, scope: Scope, spare_ids: Vec<u32>, out: &mut Snapshot) -> usize {
+        let t = Instant::now();
+        let backend = self.backend.as_mut().expect("a back-end variant");
+        let new = NewPose {
+            step: step.index,
+            pose: self.track.pose,
+            observations: &step.observations,
+            odometry: step.odometry.map(|u| (u, step.odometry_sqrt_info)),
+            new_landmarks: &self.track.initialised,
         };
+        backend.add_pose(&new, &mut self.closures);
+        self.loop_closures += self.closures.len();
+        out.loop_closures = Some(self.loop_closures);
+        out.events.extend(self.closures.iter().map(|c| Event::LoopClosure { landmark: c.landmark, unseen_steps: c.unseen_steps }));
         backend.set_covariance_scope(scope);
         let report = backend.solve();
         if report.stop.is_failure() {
-            out.events.push(Event::SolveFailed {
-                stage: "backend",
-                reason: format!("{:?}", report.stop),
-            });
+            out.events.push(Event::SolveFailed { stage: "backend", reason: format!("{:?}", report.stop) });
         }
         let (latest_step, latest) = backend.latest().expect("a pose was just added");
-        let removal = backend.shrink_into(spare_ids);
+        let removal = backend.shrink(spare_ids);
         // Every landmark's last back-end estimate, kept as it leaves the window.
-        // (One insert each: they are a few, and an extend's sort would allocate.)
         for &(id, position) in backend.departed() {
             self.latest_map.insert(id, position);
         }
-        // In state order where it can be: the front-end's map is keyed by ID, so the order
-        // is the same to it.
-        match backend.landmark_map_by_state() {
-            Some(map) => self.frontend.set_map(map),
-            None => self.frontend.set_map(backend.landmark_map()),
-        }
-        // What the solve spent on the covariances is the covariance's time.
-        let solve_covariance_ms = backend.solve_covariance_ms();
-        out.timing.backend_ms = ms(t) - solve_covariance_ms;
+        self.frontend.set_map(backend.landmark_map());
+        out.timing.backend_ms = ms(t) - backend.solve_covariance_ms();
         out.observability = backend.observability();
         if let Some(r) = removal {
-            let prior = r.prior_dim > 0;
-            out.events.push(if prior {
-                Event::Marginalized(r)
-            } else {
-                Event::Dropped(r)
-            });
+            out.events.push(if r.prior_dim > 0 { Event::Marginalized(r) } else { Event::Dropped(r) });
         }
+        out.estimate = latest;
+        out.backend = Some(report);
+        self.last = Some(latest);
+        latest_step
+    }
 
-        let t = Instant::now();
-        backend.covariances_into(scope, &mut self.covariances);
-        let cov = &self.covariances;
-        out.timing.covariance_ms = ms(t) + solve_covariance_ms;
-
-        let states = backend.states();
-        let first_shown = if full {
-            latest_step.saturating_sub(self.display_window.saturating_sub(1))
-        } else {
-            0
-        };
-        out.window_poses
-            .extend(
-                states
-                    .poses
-                    .range(first_shown..)
-                    .map(|(&k, &pose)| PoseEstimate {
-                        step: k,
-                        pose,
-                        covariance: cov.poses.get(&k).copied().flatten(),
-                    }),
-            );
+    /// The window's poses and landmarks (and a map-keeping window's map) with their
+    /// covariances into `out`.
+    fn window_snapshot(&mut self, latest_step: usize, full: bool, out: &mut Snapshot) {
+        let backend = self.backend.as_ref().expect("a back-end variant");
+        let (states, cov) = (backend.states(), &self.covariances);
+        let first_shown = if full { latest_step.saturating_sub(self.display_window.saturating_sub(1)) } else { 0 };
+        out.window_poses.extend(states.poses.range(first_shown..).map(|(&k, &pose)| PoseEstimate {
+            step: k,
+            pose,
+            covariance: cov.poses.get(&k).copied().flatten(),
+        }));
+        out.covariance = cov.poses.get(&latest_step).copied().flatten();
+        let mut map_landmarks = out.map_landmarks.take().unwrap_or_default();
+        map_landmarks.clear();
         let keeps_map = self.variant.mode.keeps_map();
-        let (found, by_id) = (&mut self.found, &mut self.by_id);
-        // The states `ids` (ascending) by landmark ID into `into`; a later state of an ID
-        // replaces an earlier one. Each state's bookkeeping, value and covariance are found by
-        // walking their lists (each in state order) beside the ids.
-        let mut estimates = |ids: &mut dyn Iterator<Item = usize>,
-                             into: &mut Vec<LandmarkEstimate>| {
-            found.clear();
-            let mut infos = AscendingLookup::new(backend.landmark_infos());
-            let mut positions = AscendingLookup::new(states.landmarks.iter());
-            let mut covariances = AscendingLookup::new(cov.landmarks.iter());
-            found.extend(ids.filter_map(|s| {
-                infos.get(&s).map(|info| LandmarkEstimate {
-                    id: info.id,
-                    position: *positions.get(&s).expect("a state for every landmark"),
-                    covariance: covariances.get(&s).copied().flatten(),
-                })
-            }));
-            // The states of one ID in the order they came: by ID, then by that order.
-            by_id.clear();
-            // Each (ID, index) as one word, ID in the high half: they sort as the pairs do.
-            by_id.extend(
-                (0u32..)
-                    .zip(found.iter())
-                    .map(|(i, e)| (u64::from(e.id) << 32) | u64::from(i)),
-            );
-            by_id.sort_unstable();
-            for &key in by_id.iter() {
-                let e = found[(key & u64::from(u32::MAX)) as usize];
-                match into.last_mut() {
-                    Some(last) if last.id == e.id => *last = e,
-                    _ => into.push(e),
-                }
-            }
-        };
+        let lists = Lists { found: &mut self.found, by_id: &mut self.by_id };
         if full || keeps_map {
             let (poses, shown) = (&mut self.shown_poses, &mut self.shown);
             poses.clear();
             poses.extend(out.window_poses.iter().map(|p| p.step));
-            backend.landmarks_observed_by_into(poses, shown);
-            estimates(&mut shown.iter().copied(), &mut out.window_landmarks);
+            backend.landmarks_observed_by(poses, shown);
+            landmark_estimates(backend, cov, &mut shown.iter().copied(), lists, &mut out.window_landmarks);
             if keeps_map {
-                estimates(
-                    &mut states
-                        .landmarks
-                        .keys()
-                        .copied()
-                        .filter(|s| shown.binary_search(s).is_err()),
-                    &mut map_landmarks,
-                );
+                let lists = Lists { found: &mut self.found, by_id: &mut self.by_id };
+                let mut rest = states.landmarks.keys().copied().filter(|s| shown.binary_search(s).is_err());
+                landmark_estimates(backend, cov, &mut rest, lists, &mut map_landmarks);
                 out.map_landmarks = Some(map_landmarks);
             }
         } else {
-            estimates(
-                &mut states.landmarks.keys().copied(),
-                &mut out.window_landmarks,
-            );
+            landmark_estimates(backend, cov, &mut states.landmarks.keys().copied(), lists, &mut out.window_landmarks);
         }
-        out.estimate = latest;
-        out.covariance = cov.poses.get(&latest_step).copied().flatten();
-        out.backend = Some(report);
-        self.last = Some(latest);
+    }
+}
+
+/// The ID list of the last removal in `out`'s events, for this step's removal to be made in.
+fn take_removal_ids(out: &mut Snapshot) -> Vec<u32> {
+    out.events
+        .iter_mut()
+        .find_map(|e| match e {
+            Event::Marginalized(r) | Event::Dropped(r) => Some(std::mem::take(&mut r.landmarks)),
+            _ => None,
+        })
+        .unwrap_or_default()
+}
+
+/// Storage the landmark lists of a snapshot are sorted in.
+struct Lists<'a> {
+    found: &'a mut Vec<LandmarkEstimate>,
+    by_id: &'a mut Vec<u64>,
+}
+
+/// The landmark states `ids` (ascending) by landmark ID into `into`; a later state of an ID
+/// replaces an earlier one. Each state's bookkeeping, value and covariance are found by
+/// walking their lists (each in state order) beside the ids.
+fn landmark_estimates(
+    backend: &Backend,
+    cov: &Covariances,
+    ids: &mut dyn Iterator<Item = usize>,
+    lists: Lists<'_>,
+    into: &mut Vec<LandmarkEstimate>,
+) {
+    let Lists { found, by_id } = lists;
+    found.clear();
+    let mut infos = AscendingLookup::new(backend.landmark_infos());
+    let mut positions = AscendingLookup::new(backend.states().landmarks.iter());
+    let mut covariances = AscendingLookup::new(cov.landmarks.iter());
+    found.extend(ids.filter_map(|s| {
+        infos.get(&s).map(|info| LandmarkEstimate {
+            id: info.id,
+            position: *positions.get(&s).expect("a state for every landmark"),
+            covariance: covariances.get(&s).copied().flatten(),
+        })
+    }));
+    // The states of one ID in the order they came: by ID, then by that order, each pair as
+    // one word with the ID in its high half.
+    by_id.clear();
+    by_id.extend((0u32..).zip(found.iter()).map(|(i, e)| (u64::from(e.id) << 32) | u64::from(i)));
+    by_id.sort_unstable();
+    for &key in by_id.iter() {
+        let e = found[(key & u64::from(u32::MAX)) as usize];
+        match into.last_mut() {
+            Some(last) if last.id == e.id => *last = e,
+            _ => into.push(e),
+        }
     }
 }

@@ -16,7 +16,7 @@ use crate::config::LmConfig;
 use crate::geometry::{Heading, Pose2, SensorModel};
 use crate::id_map::IdMap;
 use crate::solver::{
-    minimise_in, Chi2ByKind, FactorKind, LmScratch, Objective, ObservationFactor, SolveReport,
+    minimise, Chi2ByKind, FactorKind, LmScratch, Objective, ObservationFactor, SolveReport,
     DAMPING_FLOOR,
 };
 use crate::sorted_map::SortedMap;
@@ -220,7 +220,7 @@ impl Frontend {
             g: Vector3::zeros(),
         };
         let mut pose = predicted;
-        let m = minimise_in(&mut tracking, &mut pose, &self.settings.lm, &mut scratch.lm);
+        let m = minimise(&mut tracking, &mut pose, &self.settings.lm, &mut scratch.lm);
         let chi2 = tracking.chi2(&pose);
         let report = SolveReport {
             chi2_before: m.chi2_before,
@@ -356,11 +356,11 @@ impl Objective for Tracking {
         3
     }
 
-    fn chi2(&self, p: &Pose2) -> f64 {
+    fn chi2(&mut self, p: &Pose2) -> f64 {
         let heading = Heading::of(p.theta);
         self.pairs
             .iter()
-            .map(|(f, l)| f.residual_with(p, heading, l, f.isotropic()).norm_squared())
+            .map(|(f, l)| f.residual(p, heading, l).norm_squared())
             .sum()
     }
 
@@ -369,9 +369,8 @@ impl Objective for Tracking {
         self.h = Matrix3::zeros();
         self.g = Vector3::zeros();
         for (f, l) in &self.pairs {
-            let iso = f.isotropic();
-            let r = f.residual_with(p, heading, l, iso);
-            let (jp, _) = f.jacobians_with(p, heading, l, iso);
+            let r = f.residual(p, heading, l);
+            let (jp, _) = f.jacobians(p, heading, l);
             self.h += jp.transpose() * jp;
             self.g += jp.transpose() * r;
         }

@@ -146,8 +146,6 @@ pub use runner::{
 };
 pub use sim::simulate;
 pub use solver::{Chi2ByKind, FactorKind, SolveReport, Stop};
-#[doc(hidden)]
-pub use solver::{Kernels, Linearizer, NormalEquations, RepeatedSolve};
 pub use stats::anees_bounds;
 pub use step::{Landmark, Observation, Source, Step};
 #[cfg(feature = "record")]

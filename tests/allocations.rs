@@ -43,18 +43,6 @@ fn allocations_of<T>(f: impl FnOnce() -> T) -> (T, usize) {
     (out, ALLOCATIONS.with(Cell::get) - before)
 }
 
-/// The reference window (`seed.toml`, `window_prior`, W = 20) after `steps` steps.
-fn window(steps: usize) -> swslam::Kernels {
-    let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
-    let (source, _) = swslam::load_source(&mut e, true).unwrap();
-    let v = e.variant("window_prior").unwrap();
-    let mut estimator = swslam::Estimator::new(&e.config, &v);
-    for s in &source.steps[..steps] {
-        estimator.step(s);
-    }
-    estimator.kernels().expect("a back-end variant")
-}
-
 /// `seed.toml`'s first `steps` steps and an estimator of its `variant`.
 fn reference_run(variant: &str, steps: usize) -> (swslam::Source, swslam::Estimator) {
     let mut e = swslam::Experiment::load(Path::new("experiments/seed.toml")).unwrap();
@@ -63,33 +51,6 @@ fn reference_run(variant: &str, steps: usize) -> (swslam::Source, swslam::Estima
     let v = e.variant(variant).unwrap();
     let estimator = swslam::Estimator::new(&e.config, &v);
     (source, estimator)
-}
-
-#[test]
-fn an_lm_iteration_of_the_window_allocates_nothing() {
-    let k = window(60);
-    let (poses, landmarks, _) = k.size();
-    assert!(
-        poses >= 20 && landmarks > 30,
-        "a full window: {poses} poses, {landmarks} landmarks"
-    );
-    let (one, a1) = allocations_of(|| k.lm(1));
-    let (six, a6) = allocations_of(|| k.lm(6));
-    assert_eq!(
-        (one, six),
-        (1, 6),
-        "the solves ran the iterations asked for"
-    );
-    assert!(
-        a1 > 0,
-        "the counter counts: compiling the problem allocates"
-    );
-    assert_eq!(
-        a6,
-        a1,
-        "five more iterations allocated {} more times",
-        a6 as i64 - a1 as i64
-    );
 }
 
 #[test]

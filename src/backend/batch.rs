@@ -7,7 +7,8 @@
 use crate::geometry::Pose2;
 use crate::graph::{Graph, GraphError, OdometryResidual};
 use crate::solver::{
-    levenberg_marquardt, Factor, Key, ObservationFactor, OdometryFactor, SolveReport, States,
+    levenberg_marquardt, Factor, FactorList, FactorProblem, Key, LinearizationPoints, ObservationFactor, OdometryFactor,
+    SolveReport, SolverWorkspace, States,
 };
 use nalgebra::{Cholesky, Matrix3, Vector2};
 use std::collections::{BTreeMap, BTreeSet};
@@ -44,7 +45,7 @@ fn sqrt_info<const N: usize>(
 /// convention, whose error is `e_g2o = Bᵀ e_between` with `B = blockdiag(R(z_θ), 1)`, the
 /// square root information is taken as `S = chol(Ω)ᵀ Bᵀ`: the same χ² as g2o's for every
 /// state, with one kind of factor.
-fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, BTreeSet<Key>), GraphError> {
+fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, Vec<Key>), GraphError> {
     let mut states = States::default();
     for &(id, p) in &graph.poses {
         states.poses.insert(id, p);
@@ -84,7 +85,7 @@ fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, BTreeSet<Key>), Gra
         }));
     }
     let landmark_ids: BTreeSet<usize> = graph.landmarks.iter().map(|(id, _)| *id).collect();
-    let fixed: BTreeSet<Key> = graph
+    let fixed: Vec<Key> = graph
         .fixed
         .iter()
         .map(|&id| {
@@ -101,7 +102,7 @@ fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, BTreeSet<Key>), Gra
 /// χ² of a graph at its vertices' values.
 pub fn graph_chi2(graph: &Graph) -> Result<f64, GraphError> {
     let (states, factors, _) = problem_of(graph)?;
-    Ok(factors.iter().map(|f| f.chi2(&states)).sum())
+    Ok(factors.iter().map(|f| f.chi2(|k| states.value(k).expect("a vertex"))).sum())
 }
 
 /// Solves a graph with LM in one shot from its vertices' values; vertex ids are used as
@@ -112,9 +113,10 @@ pub fn solve_graph(
 ) -> Result<BatchSolution, SolveError> {
     graph.validate()?;
     let (mut states, factors, fixed) = problem_of(graph)?;
-    let refs: Vec<&Factor> = factors.iter().collect();
     let t = std::time::Instant::now();
-    let report = levenberg_marquardt(&mut states, &refs, &fixed, lm);
+    let points = LinearizationPoints::new();
+    let p = FactorProblem { factors: FactorList::new(&factors), prior: None, fixed: &fixed, points: &points, eliminate: true };
+    let report = levenberg_marquardt(&p, &mut states, lm, &mut SolverWorkspace::default());
     Ok(BatchSolution {
         report,
         states,

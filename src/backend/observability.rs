@@ -31,9 +31,9 @@
 //! Translation is linear in the states, so its generator is the same everywhere and stays
 //! unobservable in both schemes.
 
-use crate::solver::{normal_equations_fej, Factor, Key, LinearizationPoints, Ordering, States};
-use nalgebra::{DVector, SymmetricEigen};
-use std::collections::BTreeSet;
+use crate::solver::dense::{symmetric_eigenvalues, Stack};
+use crate::solver::{linearize, Factor, FactorList, FactorProblem, Key, LinearPrior, LinearizationPoints, SolverWorkspace, States, Value};
+use nalgebra::{DMatrix, DVector, Vector3};
 
 /// Information along the unobservable directions, each as a fraction of the largest
 /// eigenvalue of the system (see the module documentation).
@@ -56,72 +56,57 @@ impl Observability {
     }
 }
 
-/// The three generators at a key's value `v` (a pose `(x, y, θ)` or a landmark `(x, y)`).
-fn generators(key: Key, v: &DVector<f64>) -> [DVector<f64>; 3] {
-    match key {
-        Key::Pose(_) => [
-            DVector::from_vec(vec![1.0, 0.0, 0.0]),
-            DVector::from_vec(vec![0.0, 1.0, 0.0]),
-            DVector::from_vec(vec![-v[1], v[0], 1.0]),
-        ],
-        Key::Landmark(_) => [
-            DVector::from_vec(vec![1.0, 0.0]),
-            DVector::from_vec(vec![0.0, 1.0]),
-            DVector::from_vec(vec![-v[1], v[0]]),
-        ],
+/// The three generators at a state's value `v`, each padded to three entries (a landmark's
+/// third is zero).
+fn generators(v: &Value) -> [Vector3<f64>; 3] {
+    let [x, y, _] = v.coordinates();
+    match v {
+        Value::Pose(_) => [Vector3::new(1.0, 0.0, 0.0), Vector3::new(0.0, 1.0, 0.0), Vector3::new(-y, x, 1.0)],
+        Value::Landmark(_) => [Vector3::new(1.0, 0.0, 0.0), Vector3::new(0.0, 1.0, 0.0), Vector3::new(-y, x, 0.0)],
     }
 }
 
-/// [`Observability`] of the system of `factors` (which must not include the gauge prior)
-/// at `states`, the Jacobians of the keys in `points` taken there (FEJ), every other
-/// Jacobian at `states`, and every linear prior's generators at its own `x_lin`. `None`
-/// when the system is empty or has no positive eigenvalue.
+/// [`Observability`] of the system of `factors` (which must not include the gauge prior) and
+/// `prior` at `states`, the Jacobians of the keys in `points` taken there (FEJ), every other
+/// Jacobian at `states`, and the prior's generators at its own `x_lin`. `None` when the system
+/// is empty or has no positive eigenvalue.
 pub fn observability(
     states: &States,
-    factors: &[&Factor],
+    factors: FactorList<'_>,
+    prior: Option<&LinearPrior>,
     points: &LinearizationPoints,
 ) -> Option<Observability> {
-    let ordering = Ordering::new(factors, &BTreeSet::new());
-    if ordering.dim == 0 {
+    let p = FactorProblem { factors, prior, fixed: &[], points, eliminate: false };
+    let mut ws = SolverWorkspace::default();
+    if !linearize(&p, states, &mut ws) {
         return None;
     }
-    let h = normal_equations_fej(states, factors, &ordering, points).to_dense();
-    let h = 0.5 * (&h + h.transpose());
-    let lambda_max = SymmetricEigen::new(h).eigenvalues.max();
+    let mut h = DMatrix::zeros(0, 0);
+    ws.normal_equations.to_dense_into(&mut h);
+    let mut eigenvalues = DVector::zeros(0);
+    if !symmetric_eigenvalues(&h, &mut eigenvalues, &mut Stack::default()) {
+        return None;
+    }
+    let lambda_max = eigenvalues.max();
     if lambda_max.is_nan() || lambda_max <= 0.0 {
         return None;
     }
-    // ‖n‖² over every state of the system, each generator at the solver's Jacobian point.
-    let at = states.with_points(points);
+    let point = |k: Key| states.jacobian_point(k, points).expect("a factor's state");
+    // ‖n‖² over every free state, each generator at the solver's Jacobian point.
     let mut norm2 = [0.0; 3];
-    for &key in ordering.offsets.keys() {
-        for (n2, g) in norm2.iter_mut().zip(generators(key, &at.value(key))) {
-            *n2 += g.norm_squared();
+    let free = factors.iter().flat_map(|f| f.keys()).flatten().chain(prior.into_iter().flat_map(|p| p.keys.iter().copied()));
+    let mut keys: Vec<Key> = free.collect();
+    keys.sort_unstable();
+    keys.dedup();
+    for &k in &keys {
+        for (n2, g) in norm2.iter_mut().zip(generators(&point(k))) {
+            *n2 += g.rows(0, k.dim()).norm_squared();
         }
     }
-    let mut info = [0.0; 3];
-    for f in factors {
-        let keys = f.keys();
-        let js = states.restricted(&keys).with_points(points);
-        let lin = f.linearize_at(states, &js);
-        // The generators at the point this factor's Jacobian was taken.
-        let value = |k: Key, i: usize| match f {
-            Factor::Linear(p) => p.x_lin[i].clone(),
-            _ => js.value(k),
-        };
-        let rows = lin.residual.len();
-        let mut jn = [
-            DVector::zeros(rows),
-            DVector::zeros(rows),
-            DVector::zeros(rows),
-        ];
-        for (i, (k, j)) in lin.jacobians.iter().enumerate() {
-            for (acc, g) in jn.iter_mut().zip(generators(*k, &value(*k, i))) {
-                *acc += j * g;
-            }
-        }
-        for (total, v) in info.iter_mut().zip(&jn) {
-            *total += v.norm_squared();
+    let mut info = factor_information(states, factors, &point);
+    if let Some(p) = prior {
+        for (i, v) in prior_information(p).into_iter().enumerate() {
+            info[i] += v;
         }
     }
     let ratio = |i: usize| info[i] / (norm2[i] * lambda_max);
@@ -133,27 +118,63 @@ pub fn observability(
     })
 }
 
+/// `Σᵢ ‖Jᵢ n(x̂ᵢ)‖²` over the factors, each generator at the point its Jacobian was taken.
+fn factor_information(states: &States, factors: FactorList<'_>, point: &dyn Fn(Key) -> Value) -> [f64; 3] {
+    let value = |k: Key| states.value(k).expect("a factor's state");
+    let mut info = [0.0; 3];
+    for f in factors.iter() {
+        let lin = f.linearize(value, point);
+        let mut jn = [Vector3::zeros(); 3];
+        for (k, j) in lin.jacobians.iter().flatten() {
+            for (acc, g) in jn.iter_mut().zip(generators(&point(*k))) {
+                let padded = Vector3::new(g[0], g[1], if k.dim() == 3 { g[2] } else { 0.0 });
+                *acc += j * padded;
+            }
+        }
+        for (total, v) in info.iter_mut().zip(&jn) {
+            *total += v.rows(0, lin.rows).norm_squared();
+        }
+    }
+    info
+}
+
+/// `‖J n(x_lin)‖²` of a linear prior, its generators at its own linearisation point.
+fn prior_information(p: &LinearPrior) -> [f64; 3] {
+    let mut info = [0.0; 3];
+    for (i, total) in info.iter_mut().enumerate() {
+        let mut n = DVector::zeros(p.dim());
+        let mut o = 0;
+        for (k, x) in p.keys.iter().zip(&p.x_lin) {
+            n.rows_mut(o, k.dim()).copy_from(&generators(x)[i].rows(0, k.dim()));
+            o += k.dim();
+        }
+        *total = (&p.jacobian * n).norm_squared();
+    }
+    info
+}
+
+/// A factor list's measurement factors without the gauge.
+pub fn without_gauge(f: &Factor) -> bool {
+    !matches!(f, Factor::PosePrior(_))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::geometry::{Pose2, SensorModel};
-    use crate::solver::{diagonal_sqrt_info3, marginalize_fej, ObservationFactor, OdometryFactor};
-    use nalgebra::{Matrix2, Vector2, Vector3};
+    use crate::solver::{diagonal_sqrt_info, marginalize, MarginalWorkspace, ObservationFactor, OdometryFactor};
+    use nalgebra::{Matrix2, Vector2};
 
     /// Three poses observing four landmarks, with odometry.
     fn problem() -> (States, Vec<Factor>) {
         let mut states = States::default();
         for k in 0..3 {
             let t = k as f64;
-            states
-                .poses
-                .insert(k, Pose2::new(2.0 + t, 1.0 + 0.5 * t, 0.3 * t));
+            states.poses.insert(k, Pose2::new(2.0 + t, 1.0 + 0.5 * t, 0.3 * t));
         }
         for l in 0..4 {
             let t = l as f64;
-            states
-                .landmarks
-                .insert(l, Vector2::new(1.0 + 1.5 * t, 4.0 - t));
+            states.landmarks.insert(l, Vector2::new(1.0 + 1.5 * t, 4.0 - t));
         }
         let mut factors = Vec::new();
         for k in 0..3 {
@@ -171,7 +192,7 @@ mod tests {
                     from: k - 1,
                     to: k,
                     z: Vector3::new(1.0, 0.0, 0.3),
-                    sqrt_info: diagonal_sqrt_info3([0.1, 0.1, 0.05]),
+                    sqrt_info: diagonal_sqrt_info([0.1, 0.1, 0.05]),
                 }));
             }
         }
@@ -181,37 +202,27 @@ mod tests {
     #[test]
     fn factors_at_one_point_have_the_rigid_motions_as_nullspace() {
         let (states, factors) = problem();
-        let refs: Vec<&Factor> = factors.iter().collect();
         let none = LinearizationPoints::new();
-        let o = observability(&states, &refs, &none).unwrap();
+        let o = observability(&states, FactorList::new(&factors), None, &none).unwrap();
         for v in [o.translation_x, o.translation_y, o.rotation] {
             assert!(v.abs() < 1e-12, "{o:?}");
         }
         // Pose 0 marginalised where everything else is linearised: still no information
         // along any rigid motion.
-        let remove: BTreeSet<Key> = [Key::Pose(0)].into_iter().collect();
+        let touching: Vec<Factor> = factors.iter().filter(|f| f.touches(Key::Pose(0))).cloned().collect();
         let prior_at = |at: &States| {
-            let touching: Vec<&Factor> = refs
-                .iter()
-                .copied()
-                .filter(|f| f.touches(Key::Pose(0)))
-                .collect();
-            Factor::Linear(marginalize_fej(at, &touching, &remove, &none).unwrap())
+            let p = FactorProblem { factors: FactorList::new(&touching), prior: None, fixed: &[], points: &none, eliminate: false };
+            let mut prior = LinearPrior::default();
+            assert!(marginalize(&p, at, &[Key::Pose(0)], &mut MarginalWorkspace::default(), &mut prior));
+            prior
         };
-        let rest: Vec<Factor> = factors
-            .iter()
-            .filter(|f| !f.touches(Key::Pose(0)))
-            .cloned()
-            .collect();
+        let rest: Vec<Factor> = factors.iter().filter(|f| !f.touches(Key::Pose(0))).cloned().collect();
         let mut kept = states.clone();
         kept.poses.remove(&0);
-        let with = |prior: Factor| {
-            let mut all = rest.clone();
-            all.push(prior);
-            let refs: Vec<&Factor> = all.iter().collect();
-            observability(&kept, &refs, &none).unwrap()
+        let with = |prior: &LinearPrior| {
+            observability(&kept, FactorList::new(&rest), Some(prior), &none).unwrap()
         };
-        let o = with(prior_at(&states));
+        let o = with(&prior_at(&states));
         assert!(o.rotation.abs() < 1e-12 && o.translation() < 1e-12, "{o:?}");
         // A prior whose Jacobians were taken away from its recorded linearisation point
         // (the estimate moved and was marginalised again): the rotation is observed, the
@@ -221,11 +232,9 @@ mod tests {
             p.x += 0.3;
             p.y -= 0.2;
         }
-        let Factor::Linear(mut stale) = prior_at(&moved) else {
-            unreachable!()
-        };
-        stale.x_lin = stale.keys.iter().map(|&k| states.value(k)).collect();
-        let o = with(Factor::Linear(stale));
+        let mut stale = prior_at(&moved);
+        stale.x_lin = stale.keys.iter().map(|&k| states.value(k).unwrap()).collect();
+        let o = with(&stale);
         assert!(o.rotation > 1e-6, "{o:?}");
         assert!(o.translation() < 1e-12, "{o:?}");
     }

@@ -18,12 +18,8 @@
 //! near the solution the cost cannot follow it), when the step is small against the state,
 //! or after a maximum number of iterations.
 
-use super::factors::{Chi2ByKind, Factor, Key, LinearizationPoints, States};
-use super::normal_equations::{NormalEquations, Workspace};
-use super::problem::{CompileStorage, Problem, Values};
+use super::factor::Chi2ByKind;
 use crate::config::LmConfig;
-use std::cell::Cell;
-use std::collections::BTreeSet;
 
 /// Why a solve ended.
 #[derive(Debug, Clone, PartialEq)]
@@ -62,8 +58,8 @@ pub struct SolveReport {
 
 /// What Levenberg–Marquardt needs of a least-squares problem: its χ², its normal equations
 /// at the current values, their damped solution, and how a step moves the values. The factor
-/// graphs of the back-ends ([`Problem`]) and the front-end's single pose implement it; both
-/// are minimised by the one loop in [`minimise_in`].
+/// graphs of the back-ends ([`super::solve::FactorObjective`]) and the front-end's single pose implement it; both
+/// are minimised by the one loop in [`minimise`].
 pub trait Objective {
     /// The unknowns' values.
     type Values: Clone;
@@ -72,7 +68,7 @@ pub trait Objective {
     fn dim(&self) -> usize;
 
     /// `Σ ‖rᵢ‖²` at `v`.
-    fn chi2(&self, v: &Self::Values) -> f64;
+    fn chi2(&mut self, v: &Self::Values) -> f64;
 
     /// The values of the last [`Self::chi2`] are the solution's from now on (the start, or
     /// an accepted step): an objective that keeps more of its cost than the total keeps
@@ -105,7 +101,7 @@ pub trait Objective {
     fn state_norm(&self, v: &Self::Values) -> f64;
 }
 
-/// Outcome of [`minimise_in`]: iterations, why it stopped, χ² before.
+/// Outcome of [`minimise`]: iterations, why it stopped, χ² before.
 pub struct Minimised {
     pub iterations: usize,
     pub stop: Stop,
@@ -116,7 +112,7 @@ pub struct Minimised {
 /// failed or was rejected (a damping of 0 cannot grow by a factor).
 const DAMPING_AFTER_UNDAMPED: f64 = 1e-6;
 
-/// What [`minimise_in`] writes on every iteration besides the values: the trial values and the
+/// What [`minimise`] writes on every iteration besides the values: the trial values and the
 /// step. A caller that keeps it from one solve to the next saves their allocations; the
 /// result does not depend on what it held.
 #[derive(Debug, Clone)]
@@ -134,21 +130,10 @@ impl<V> Default for LmScratch<V> {
     }
 }
 
-/// Minimises `objective` from `values`, in place, with Nielsen's damping rule. The objective
-/// is left linearised at the values of its last solve, not necessarily at the result.
-#[cfg(test)]
-pub fn minimise<O: Objective>(
-    objective: &mut O,
-    values: &mut O::Values,
-    cfg: &LmConfig,
-) -> Minimised {
-    minimise_in(objective, values, cfg, &mut LmScratch::default())
-}
-
-/// Minimises `objective` from `values`, in place, with Nielsen's damping rule, with the trial
+/// Minimises `objective` from `values`, in place, with Nielsen's damping rule, the trial
 /// values and the step in `scratch`'s storage. The objective is left linearised at the values
 /// of its last solve, not necessarily at the result.
-pub fn minimise_in<O: Objective>(
+pub fn minimise<O: Objective>(
     objective: &mut O,
     values: &mut O::Values,
     cfg: &LmConfig,
@@ -257,181 +242,9 @@ fn grown(mu: f64, nu: f64) -> f64 {
     }
 }
 
-/// A compiled factor problem with its normal equations, as an [`Objective`].
-struct FactorObjective<'p, 'a, 'w> {
-    problem: &'p Problem<'a>,
-    ne: NormalEquations,
-    ws: &'w mut Workspace,
-    /// The damping of the factorisation `ws` holds while it is one of `ne` as it stands
-    /// (`None` after a linearisation or a failed solve).
-    factorized_at: Option<f64>,
-    /// The χ² by kind of the last [`Objective::chi2`], and of the solution's values.
-    last_by_kind: Cell<Chi2ByKind>,
-    by_kind: Chi2ByKind,
-}
-
-impl Objective for FactorObjective<'_, '_, '_> {
-    type Values = Values;
-
-    fn dim(&self) -> usize {
-        self.problem.dim()
-    }
-
-    fn chi2(&self, v: &Values) -> f64 {
-        let (total, by_kind) = self.problem.chi2_with_kinds(v);
-        self.last_by_kind.set(by_kind);
-        total
-    }
-
-    fn keep_last_chi2(&mut self) {
-        self.by_kind = self.last_by_kind.get();
-    }
-
-    fn linearize(&mut self, v: &Values) {
-        self.factorized_at = None;
-        self.problem.normal_equations(v, &mut self.ne);
-    }
-
-    fn chi2_and_linearize(&mut self, v: &Values) -> f64 {
-        self.factorized_at = None;
-        let (total, by_kind) = self.problem.normal_equations_and_chi2(v, &mut self.ne);
-        self.last_by_kind.set(by_kind);
-        self.by_kind = by_kind;
-        total
-    }
-
-    fn solve_damped(&mut self, mu: f64, out: &mut Vec<f64>) -> Option<f64> {
-        self.factorized_at = None;
-        if !self.ne.solve_damped_in(mu, self.ws) {
-            return None;
-        }
-        self.factorized_at = Some(mu);
-        let (delta, d, g) = (self.ws.delta(), self.ws.damping(), self.ne.gradient());
-        // `δ · (μ D δ − g)`, in the workspace's vectors.
-        out.clear();
-        out.extend(
-            delta
-                .iter()
-                .zip(d)
-                .zip(g.as_slice())
-                .map(|((x, d), g)| mu * (x * d) - g),
-        );
-        let n = delta.len();
-        let predicted = 0.5
-            * nalgebra::DVectorView::from_slice(delta, n)
-                .dot(&nalgebra::DVectorView::from_slice(out, n));
-        out.copy_from_slice(delta);
-        Some(predicted)
-    }
-
-    fn retract(&self, v: &Values, delta: &[f64], out: &mut Values) {
-        out.clone_from(v);
-        self.problem.retract(out, delta);
-    }
-
-    fn state_norm(&self, v: &Values) -> f64 {
-        self.problem.state_norm(v)
-    }
-}
-
-/// Minimises `Σ ‖rᵢ‖²` over the states that are not `fixed`, in place.
-pub fn levenberg_marquardt(
-    states: &mut States,
-    factors: &[&Factor],
-    fixed: &BTreeSet<Key>,
-    cfg: &LmConfig,
-) -> SolveReport {
-    levenberg_marquardt_fej(states, factors, fixed, cfg, &LinearizationPoints::new())
-}
-
-/// As [`levenberg_marquardt`], with first-estimate Jacobians for the keys in `points`. The
-/// factors are compiled once ([`Problem`]); the iterations run on contiguous states.
-pub fn levenberg_marquardt_fej(
-    states: &mut States,
-    factors: &[&Factor],
-    fixed: &BTreeSet<Key>,
-    cfg: &LmConfig,
-    points: &LinearizationPoints,
-) -> SolveReport {
-    levenberg_marquardt_fej_in(
-        states,
-        factors,
-        fixed,
-        cfg,
-        points,
-        &mut Workspace::default(),
-        &mut CompileStorage::default(),
-        |_| {},
-    )
-}
-
-/// What a solve leaves of its last iteration, for [`levenberg_marquardt_fej_in`]'s caller
-/// to read before the compiled problem goes back to its storage.
-pub struct LastSolve<'s, 'a> {
-    pub problem: &'s Problem<'a>,
-    /// The normal equations at the last linearisation (the values before the last step).
-    pub ne: &'s NormalEquations,
-    /// The workspace of the last damped solve, holding its factorisation.
-    pub ws: &'s mut Workspace,
-    /// The damping `μ` of that factorisation when it is one of `ne` (`None`: the solve
-    /// failed, or nothing was solved).
-    pub factorized_at: Option<f64>,
-}
-
-/// [`levenberg_marquardt_fej`] with its factorisations and solves in `ws` and its compiled
-/// problem in `compile`, which a caller keeps from one solve to the next (a window's from
-/// step to step): a problem like the last one is compiled, and a system of the last one's
-/// shape factorised, in their storage. The result does not depend on what either held.
-/// What the last iteration left ([`LastSolve`]) is handed to `then` once the values are
-/// solved.
-#[allow(clippy::too_many_arguments)]
-pub fn levenberg_marquardt_fej_in(
-    states: &mut States,
-    factors: &[&Factor],
-    fixed: &BTreeSet<Key>,
-    cfg: &LmConfig,
-    points: &LinearizationPoints,
-    ws: &mut Workspace,
-    compile: &mut CompileStorage,
-    then: impl FnOnce(LastSolve<'_, '_>),
-) -> SolveReport {
-    let (problem, mut values) = Problem::new_in(states, factors, fixed, points, compile);
-    let mut objective = FactorObjective {
-        problem: &problem,
-        ne: problem.new_normal_equations_in(compile.take_normal_equations()),
-        ws,
-        factorized_at: None,
-        last_by_kind: Cell::default(),
-        by_kind: Chi2ByKind::default(),
-    };
-    let m = minimise_in(&mut objective, &mut values, cfg, compile.lm_scratch());
-    // The χ² by kind of the values it ends at, from the χ² pass that found them.
-    let by_kind = objective.by_kind;
-    then(LastSolve {
-        problem: &problem,
-        ne: &objective.ne,
-        ws: objective.ws,
-        factorized_at: objective.factorized_at,
-    });
-    compile.keep_normal_equations(objective.ne);
-    problem.write_back(&values, states);
-    problem.recycle(values, compile);
-    SolveReport {
-        chi2_before: m.chi2_before,
-        chi2_after: by_kind.total(),
-        chi2_by_kind: by_kind,
-        iterations: m.iterations,
-        stop: m.stop,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::{observe, Pose2};
-    use crate::solver::factors::{isotropic_sqrt_info2, ObservationFactor, PosePriorFactor};
-    use approx::assert_relative_eq;
-    use nalgebra::{Matrix2, Matrix3, Vector2};
 
     /// `(x − 3)² + floor` in one unknown, counting its linearisations, with a model whose
     /// gradient is off by `bias` (as first-estimate Jacobians make it: the model's optimum
@@ -449,7 +262,7 @@ mod tests {
         fn dim(&self) -> usize {
             1
         }
-        fn chi2(&self, x: &f64) -> f64 {
+        fn chi2(&mut self, x: &f64) -> f64 {
             (x - 3.0).powi(2) + self.floor
         }
         fn linearize(&mut self, x: &f64) {
@@ -480,7 +293,7 @@ mod tests {
         for budget in [1, 2, 4] {
             let mut p = Parabola::default();
             let mut x = 0.0;
-            let m = minimise(&mut p, &mut x, &cfg(budget));
+            let m = minimise(&mut p, &mut x, &cfg(budget), &mut LmScratch::default());
             // Every solve is accepted (the damped step only shortens the exact one): one
             // linearisation before each, none after the last.
             assert_eq!(
@@ -509,150 +322,20 @@ mod tests {
             ..Parabola::default()
         };
         let mut x = 3.0;
-        let m = minimise(&mut p, &mut x, &cfg(1e-8));
+        let m = minimise(&mut p, &mut x, &cfg(1e-8), &mut LmScratch::default());
         assert_eq!((m.iterations, m.stop), (1, Stop::CostConverged));
         assert_eq!(x, 3.0);
         // With a tolerance below that, the damping is raised step after step (each step
         // shorter, each rejected) until the model predicts less than the tolerance.
         let mut x = 3.0;
-        let m = minimise(&mut p, &mut x, &cfg(1e-14));
+        let m = minimise(&mut p, &mut x, &cfg(1e-14), &mut LmScratch::default());
         assert_eq!(m.stop, Stop::CostConverged);
         assert!(m.iterations > 5, "{}", m.iterations);
         assert_eq!(x, 3.0);
         // Away from the optimum the steps are accepted and the bias is where it ends.
         let mut x = 0.0;
-        let m = minimise(&mut p, &mut x, &cfg(1e-8));
+        let m = minimise(&mut p, &mut x, &cfg(1e-8), &mut LmScratch::default());
         assert!(!m.stop.is_failure());
         assert!((x - 3.0).abs() < 2e-5, "{x}");
-    }
-
-    #[test]
-    fn recovers_a_pose_from_exact_observations() {
-        let truth = Pose2::new(1.0, 2.0, 0.8);
-        let lms = [
-            Vector2::new(3.0, 2.0),
-            Vector2::new(1.0, 5.0),
-            Vector2::new(-1.0, 0.0),
-        ];
-        let mut states = States::default();
-        states.poses.insert(0, Pose2::new(0.6, 2.4, 0.4));
-        let mut factors = Vec::new();
-        for (i, l) in lms.iter().enumerate() {
-            states.landmarks.insert(i, *l);
-            factors.push(Factor::Observation(ObservationFactor {
-                pose: 0,
-                landmark: i,
-                z: observe(&truth, l),
-                sqrt_info: isotropic_sqrt_info2(0.05),
-                model: crate::geometry::SensorModel::Xy,
-            }));
-        }
-        let fixed = (0..lms.len()).map(Key::Landmark).collect();
-        let refs: Vec<&Factor> = factors.iter().collect();
-        let report = levenberg_marquardt(&mut states, &refs, &fixed, &LmConfig::default());
-        assert!(!report.stop.is_failure(), "{report:?}");
-        assert!(report.chi2_after < 1e-16, "{report:?}");
-        assert!(report.chi2_after < report.chi2_before);
-        let p = states.pose(0);
-        assert_relative_eq!(p.to_vector(), truth.to_vector(), epsilon = 1e-9);
-    }
-
-    #[test]
-    fn reports_no_variables_when_all_are_fixed() {
-        let mut states = States::default();
-        states.poses.insert(0, Pose2::new(0.0, 0.0, 0.0));
-        let f = Factor::PosePrior(PosePriorFactor {
-            pose: 0,
-            mean: Pose2::new(1.0, 0.0, 0.0),
-            sqrt_info: Matrix3::identity(),
-        });
-        let fixed = [Key::Pose(0)].into_iter().collect();
-        let report = levenberg_marquardt(&mut states, &[&f], &fixed, &LmConfig::default());
-        assert_eq!(report.stop, Stop::NoVariables);
-        assert_relative_eq!(report.chi2_after, 1.0);
-    }
-
-    /// A pose tracked from range-bearing readings of fixed landmarks, started `offset` away
-    /// from the truth; returns the solve and the error left.
-    fn track(offset: Pose2, cfg: &LmConfig) -> (SolveReport, f64) {
-        let truth = Pose2::new(1.0, 2.0, 0.3);
-        let lms = [
-            Vector2::new(4.0, 2.5),
-            Vector2::new(0.5, 6.0),
-            Vector2::new(-2.0, 1.0),
-            Vector2::new(2.0, -1.5),
-        ];
-        let mut states = States::default();
-        states.poses.insert(
-            0,
-            Pose2::new(
-                truth.x + offset.x,
-                truth.y + offset.y,
-                truth.theta + offset.theta,
-            ),
-        );
-        let model = crate::geometry::SensorModel::RangeBearing;
-        let factors: Vec<Factor> = lms
-            .iter()
-            .enumerate()
-            .map(|(i, l)| {
-                states.landmarks.insert(i, *l);
-                Factor::Observation(ObservationFactor {
-                    pose: 0,
-                    landmark: i,
-                    z: model.measure(&truth, l),
-                    sqrt_info: Matrix2::new(10.0, 0.0, 0.0, 50.0),
-                    model,
-                })
-            })
-            .collect();
-        let fixed = (0..lms.len()).map(Key::Landmark).collect();
-        let refs: Vec<&Factor> = factors.iter().collect();
-        let report = levenberg_marquardt(&mut states, &refs, &fixed, cfg);
-        let error = states.pose(0).boxminus(&truth).amax();
-        (report, error)
-    }
-
-    #[test]
-    fn damping_grows_until_a_step_lowers_the_cost() {
-        // From 5 m and 2 rad off, the undamped Gauss–Newton steps of the bearings overshoot
-        // and raise the cost (seven are rejected on the way): only a larger damping gives a
-        // step that is accepted. Started with no damping at all, which cannot grow by a
-        // factor, a rejected step must be followed by a damped one all the same.
-        for initial_damping in [1e-9, 0.0] {
-            let cfg = LmConfig {
-                max_iterations: 100,
-                relative_cost_tolerance: 1e-14,
-                step_tolerance: 1e-14,
-                initial_damping,
-            };
-            let (report, error) = track(Pose2::new(4.0, -3.0, 2.0), &cfg);
-            assert!(!report.stop.is_failure(), "{initial_damping}: {report:?}");
-            assert!(
-                report.stop != Stop::MaxIterations,
-                "{initial_damping}: {report:?}"
-            );
-            assert!(report.chi2_after < 1e-12, "{initial_damping}: {report:?}");
-            assert!(error < 1e-7, "{initial_damping}: {error}");
-        }
-        assert_eq!(grown(0.0, 2.0), DAMPING_AFTER_UNDAMPED);
-    }
-
-    #[test]
-    fn damping_shrinks_after_steps_that_work() {
-        // Started with a huge damping, each step is a tiny gradient step until the damping
-        // comes down; a solver that kept it would crawl and stop at the iteration limit.
-        let cfg = LmConfig {
-            max_iterations: 40,
-            relative_cost_tolerance: 1e-14,
-            step_tolerance: 1e-14,
-            initial_damping: 1e4,
-        };
-        let (report, error) = track(Pose2::new(0.2, -0.1, 0.1), &cfg);
-        assert!(report.stop != Stop::MaxIterations, "{report:?}");
-        assert!(
-            report.chi2_after < 1e-12 && error < 1e-7,
-            "{report:?} {error}"
-        );
     }
 }

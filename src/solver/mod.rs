@@ -1,37 +1,44 @@
-//! The solver core shared by the front-end and every back-end: states and whitened factors,
-//! their linearisation into normal equations, the Schur complement and Cholesky
-//! factorisations that solve them, Levenberg–Marquardt, and marginalisation.
+//! The solver core shared by the front-end and every back-end.
+//!
+//! A problem is a set of whitened factors over poses and landmarks (and at most one linear
+//! prior), minimised by Levenberg–Marquardt:
 //!
 //! ```text
-//! factors ──▶ linearize ──▶ normal_equations ──▶ cholesky
-//!                 │                 ▲
-//!                 ▼                 │
-//!                lm          marginalize
+//! χ²(x) = Σᵢ ‖rᵢ(x)‖² + ‖r₀ + J (x ⊟ x_lin)‖²
+//! (H + μD) δ = −g,   H = Σ JᵢᵀJᵢ,  g = Σ Jᵢᵀrᵢ,  D = diag(H)
+//! ```
+//!
+//! ```text
+//! states ─ factor ─▶ problem ──▶ normal_equations ──▶ factorization ──▶ lm / solve
+//!  (keys,   (residual,  (slots,     (H, g by blocks)    (schur: landmarks    │
+//!   ⊞ ⊟)     Jacobian)   ordering)                        eliminated;        ▼
+//!                                                         cholesky)      covariance
+//!                                  marginalize: the Schur complement into a linear prior
 //! ```
 
 mod cholesky;
-mod factors;
-mod kernels;
-mod linearize;
+mod covariance;
+pub(crate) mod dense;
+mod factor;
+mod factorization;
 mod lm;
 mod marginalize;
 mod normal_equations;
+mod ordering;
 mod problem;
-mod product;
-mod small_llt;
+mod schur;
+mod solve;
+mod states;
 
-pub use factors::{
-    diagonal_sqrt_info3, Chi2ByKind, Factor, FactorKind, Key, LinearPrior, LinearizationPoints,
-    ObservationFactor, OdometryFactor, PosePriorFactor, States,
+pub use covariance::{joint_block, marginal_blocks, CovarianceWorkspace};
+pub use factor::{
+    diagonal_sqrt_info, Chi2ByKind, Factor, FactorKind, FactorList, LinearPrior, Linearized, ObservationFactor,
+    OdometryFactor, PosePriorFactor, SquareRootWorkspace,
 };
-pub use kernels::{Kernels, Linearizer, RepeatedSolve};
-pub use linearize::{normal_equations_fej, normal_equations_fej_in, Ordering};
-pub use lm::{
-    levenberg_marquardt, levenberg_marquardt_fej_in, minimise_in, LastSolve, LmScratch, Objective,
-    SolveReport, Stop,
-};
-pub use marginalize::{marginalize_fej, marginalize_fej_in};
-pub(crate) use normal_equations::{reshape, reshape_vector, symmetrize};
-pub use normal_equations::{NormalEquations, Workspace, DAMPING_FLOOR};
-pub use problem::{recycled, CompileStorage};
-pub(crate) use product::product_into;
+pub use cholesky::DenseCholesky;
+pub use factorization::Factorization;
+pub use lm::{minimise, LmScratch, Objective, SolveReport, Stop};
+pub use marginalize::{marginalize, MarginalWorkspace};
+pub use normal_equations::{NormalEquations, DAMPING_FLOOR};
+pub use solve::{levenberg_marquardt, linearize, FactorProblem, SolverWorkspace};
+pub use states::{Key, LinearizationPoints, States, Value};
