@@ -321,18 +321,29 @@ impl Estimator {
         let t = Instant::now();
         let track = &mut self.track;
         match self.last {
-            None => self.frontend.start_into(self.initial, &step.observations, track),
+            None => self
+                .frontend
+                .start_into(self.initial, &step.observations, track),
             Some(previous) => {
                 let predicted = step.odometry.map_or(previous, |u| previous.compose(&u));
-                self.frontend.track_into(predicted, &step.observations, track)
+                self.frontend
+                    .track_into(predicted, &step.observations, track)
             }
         };
-        let timing = Timing { frontend_ms: ms(t), ..Timing::default() };
+        let timing = Timing {
+            frontend_ms: ms(t),
+            ..Timing::default()
+        };
         if track.lost {
-            out.events.push(Event::TrackingLost { tracked: track.tracked.len() });
+            out.events.push(Event::TrackingLost {
+                tracked: track.tracked.len(),
+            });
         }
         if let Some(r) = track.report.as_ref().filter(|r| r.stop.is_failure()) {
-            out.events.push(Event::SolveFailed { stage: "frontend", reason: format!("{:?}", r.stop) });
+            out.events.push(Event::SolveFailed {
+                stage: "frontend",
+                reason: format!("{:?}", r.stop),
+            });
         }
         out.step = step.index;
         out.time = step.time;
@@ -360,15 +371,33 @@ impl Estimator {
         self.trajectory.push((index, track.pose));
         self.last = Some(track.pose);
         out.map_landmarks = None;
-        out.window_poses.push(PoseEstimate { step: index, pose: track.pose, covariance: track.covariance });
-        out.window_landmarks.extend(
-            track.observed.iter().map(|&(id, position)| LandmarkEstimate { id, position, covariance: None }),
-        );
+        out.window_poses.push(PoseEstimate {
+            step: index,
+            pose: track.pose,
+            covariance: track.covariance,
+        });
+        out.window_landmarks
+            .extend(
+                track
+                    .observed
+                    .iter()
+                    .map(|&(id, position)| LandmarkEstimate {
+                        id,
+                        position,
+                        covariance: None,
+                    }),
+            );
     }
 
     /// The back-end's part of the step: the new pose, the solve, the shrink, the front-end's
     /// map refreshed from the window; events and timing into `out`. Returns the latest step.
-    fn backend_step(&mut self, step: &Step, scope: Scope, spare_ids: Vec<u32>, out: &mut Snapshot) -> usize {
+    fn backend_step(
+        &mut self,
+        step: &Step,
+        scope: Scope,
+        spare_ids: Vec<u32>,
+        out: &mut Snapshot,
+    ) -> usize {
         let t = Instant::now();
         let backend = self.backend.as_mut().expect("a back-end variant");
         let new = NewPose {
@@ -381,11 +410,18 @@ impl Estimator {
         backend.add_pose(&new, &mut self.closures);
         self.loop_closures += self.closures.len();
         out.loop_closures = Some(self.loop_closures);
-        out.events.extend(self.closures.iter().map(|c| Event::LoopClosure { landmark: c.landmark, unseen_steps: c.unseen_steps }));
+        out.events
+            .extend(self.closures.iter().map(|c| Event::LoopClosure {
+                landmark: c.landmark,
+                unseen_steps: c.unseen_steps,
+            }));
         backend.set_covariance_scope(scope);
         let report = backend.solve();
         if report.stop.is_failure() {
-            out.events.push(Event::SolveFailed { stage: "backend", reason: format!("{:?}", report.stop) });
+            out.events.push(Event::SolveFailed {
+                stage: "backend",
+                reason: format!("{:?}", report.stop),
+            });
         }
         let (latest_step, latest) = backend.latest().expect("a pose was just added");
         let removal = backend.shrink(spare_ids);
@@ -397,7 +433,11 @@ impl Estimator {
         out.timing.backend_ms = ms(t) - backend.solve_covariance_ms();
         out.observability = backend.observability();
         if let Some(r) = removal {
-            out.events.push(if r.prior_dim > 0 { Event::Marginalized(r) } else { Event::Dropped(r) });
+            out.events.push(if r.prior_dim > 0 {
+                Event::Marginalized(r)
+            } else {
+                Event::Dropped(r)
+            });
         }
         out.estimate = latest;
         out.backend = Some(report);
@@ -410,31 +450,63 @@ impl Estimator {
     fn window_snapshot(&mut self, latest_step: usize, full: bool, out: &mut Snapshot) {
         let backend = self.backend.as_ref().expect("a back-end variant");
         let (states, cov) = (backend.states(), &self.covariances);
-        let first_shown = if full { latest_step.saturating_sub(self.display_window.saturating_sub(1)) } else { 0 };
-        out.window_poses.extend(states.poses.range(first_shown..).map(|(&k, &pose)| PoseEstimate {
-            step: k,
-            pose,
-            covariance: cov.poses.get(&k).copied().flatten(),
-        }));
+        let first_shown = if full {
+            latest_step.saturating_sub(self.display_window.saturating_sub(1))
+        } else {
+            0
+        };
+        out.window_poses
+            .extend(
+                states
+                    .poses
+                    .range(first_shown..)
+                    .map(|(&k, &pose)| PoseEstimate {
+                        step: k,
+                        pose,
+                        covariance: cov.poses.get(&k).copied().flatten(),
+                    }),
+            );
         out.covariance = cov.poses.get(&latest_step).copied().flatten();
         let mut map_landmarks = out.map_landmarks.take().unwrap_or_default();
         map_landmarks.clear();
         let keeps_map = self.variant.mode.keeps_map();
-        let lists = Lists { found: &mut self.found, by_id: &mut self.by_id };
+        let lists = Lists {
+            found: &mut self.found,
+            by_id: &mut self.by_id,
+        };
         if full || keeps_map {
             let (poses, shown) = (&mut self.shown_poses, &mut self.shown);
             poses.clear();
             poses.extend(out.window_poses.iter().map(|p| p.step));
             backend.landmarks_observed_by(poses, shown);
-            landmark_estimates(backend, cov, &mut shown.iter().copied(), lists, &mut out.window_landmarks);
+            landmark_estimates(
+                backend,
+                cov,
+                &mut shown.iter().copied(),
+                lists,
+                &mut out.window_landmarks,
+            );
             if keeps_map {
-                let lists = Lists { found: &mut self.found, by_id: &mut self.by_id };
-                let mut rest = states.landmarks.keys().copied().filter(|s| shown.binary_search(s).is_err());
+                let lists = Lists {
+                    found: &mut self.found,
+                    by_id: &mut self.by_id,
+                };
+                let mut rest = states
+                    .landmarks
+                    .keys()
+                    .copied()
+                    .filter(|s| shown.binary_search(s).is_err());
                 landmark_estimates(backend, cov, &mut rest, lists, &mut map_landmarks);
                 out.map_landmarks = Some(map_landmarks);
             }
         } else {
-            landmark_estimates(backend, cov, &mut states.landmarks.keys().copied(), lists, &mut out.window_landmarks);
+            landmark_estimates(
+                backend,
+                cov,
+                &mut states.landmarks.keys().copied(),
+                lists,
+                &mut out.window_landmarks,
+            );
         }
     }
 }
@@ -481,7 +553,11 @@ fn landmark_estimates(
     // The states of one ID in the order they came: by ID, then by that order, each pair as
     // one word with the ID in its high half.
     by_id.clear();
-    by_id.extend((0u32..).zip(found.iter()).map(|(i, e)| (u64::from(e.id) << 32) | u64::from(i)));
+    by_id.extend(
+        (0u32..)
+            .zip(found.iter())
+            .map(|(i, e)| (u64::from(e.id) << 32) | u64::from(i)),
+    );
     by_id.sort_unstable();
     for &key in by_id.iter() {
         let e = found[(key & u64::from(u32::MAX)) as usize];

@@ -7,8 +7,8 @@
 use crate::geometry::Pose2;
 use crate::graph::{Graph, GraphError, OdometryResidual};
 use crate::solver::{
-    levenberg_marquardt, Factor, FactorList, FactorProblem, Key, LinearizationPoints, ObservationFactor, OdometryFactor,
-    SolveReport, SolverWorkspace, States,
+    levenberg_marquardt, Factor, FactorList, FactorProblem, Key, LinearizationPoints,
+    ObservationFactor, OdometryFactor, SolveReport, SolverWorkspace, States,
 };
 use nalgebra::{Cholesky, Matrix3, Vector2};
 use std::collections::{BTreeMap, BTreeSet};
@@ -102,7 +102,10 @@ fn problem_of(graph: &Graph) -> Result<(States, Vec<Factor>, Vec<Key>), GraphErr
 /// χ² of a graph at its vertices' values.
 pub fn graph_chi2(graph: &Graph) -> Result<f64, GraphError> {
     let (states, factors, _) = problem_of(graph)?;
-    Ok(factors.iter().map(|f| f.chi2(|k| states.value(k).expect("a vertex"))).sum())
+    Ok(factors
+        .iter()
+        .map(|f| f.chi2(|k| states.value(k).expect("a vertex")))
+        .sum())
 }
 
 /// Solves a graph with LM in one shot from its vertices' values; vertex ids are used as
@@ -115,7 +118,13 @@ pub fn solve_graph(
     let (mut states, factors, fixed) = problem_of(graph)?;
     let t = std::time::Instant::now();
     let points = LinearizationPoints::new();
-    let p = FactorProblem { factors: FactorList::new(&factors), prior: None, fixed: &fixed, points: &points, eliminate: true };
+    let p = FactorProblem {
+        factors: FactorList::new(&factors),
+        prior: None,
+        fixed: &fixed,
+        points: &points,
+        eliminate: true,
+    };
     let report = levenberg_marquardt(&p, &mut states, lm, &mut SolverWorkspace::default());
     Ok(BatchSolution {
         report,
@@ -139,41 +148,83 @@ pub fn solve_graph_incremental(
     chunk: std::num::NonZeroUsize,
 ) -> Result<BatchSolution, SolveError> {
     graph.validate()?;
-    let chunk = chunk.get();
     let t = std::time::Instant::now();
-    let mut order: Vec<(usize, Pose2)> = graph.poses.clone();
-    order.sort_by_key(|p| p.0);
-    let initial: BTreeMap<usize, Pose2> = order.iter().copied().collect();
-    let landmark_initial: BTreeMap<usize, Vector2<f64>> = graph.landmarks.iter().copied().collect();
-    // First observer of each landmark (in pose order): it carries the landmark's correction.
-    let rank: BTreeMap<usize, usize> = order.iter().enumerate().map(|(i, p)| (p.0, i)).collect();
-    let mut first: BTreeMap<usize, usize> = BTreeMap::new();
-    for e in &graph.observations {
-        let r = rank[&e.pose];
-        first
-            .entry(e.landmark)
-            .and_modify(|p| *p = (*p).min(r))
-            .or_insert(r);
-    }
+    let mut growth = Growth::new(graph);
     let stage_lm = crate::config::LmConfig {
         max_iterations: lm.max_iterations.min(5),
         relative_cost_tolerance: lm.relative_cost_tolerance.max(1e-3),
         ..lm.clone()
     };
-    let mut solved: BTreeMap<usize, Pose2> = BTreeMap::new();
-    let mut solved_landmarks: BTreeMap<usize, Vector2<f64>> = BTreeMap::new();
-    let mut iterations = 0;
-    let mut end = 0;
-    let mut report = None;
-    while end < order.len() {
-        end = (end + chunk).min(order.len());
-        let last = end == order.len();
-        // Starting values: solved ones, and the rest moved by the correction of the last
-        // solved pose before them.
+    let (mut iterations, mut end) = (0, 0);
+    let mut last = None;
+    while end < growth.order.len() {
+        end = (end + chunk.get()).min(growth.order.len());
+        let whole = end == growth.order.len();
+        let sub = growth.prefix(end);
+        let sol = solve_graph(&sub, if whole { lm } else { &stage_lm })?;
+        iterations += sol.report.iterations;
+        if sol.report.stop.is_failure() {
+            let stop = &sol.report.stop;
+            return Err(SolveError::Failed(format!(
+                "the solve of the first {end} poses failed: {stop:?}"
+            )));
+        }
+        growth.keep(&sub, &sol.states);
+        last = Some(sol);
+    }
+    let mut sol = last.ok_or_else(|| SolveError::Failed("the graph has no poses".into()))?;
+    sol.report.chi2_before = graph_chi2(graph)?;
+    sol.report.iterations = iterations;
+    sol.seconds = t.elapsed().as_secs_f64();
+    Ok(sol)
+}
+
+/// A graph grown pose by pose: its poses in id order, their initial values, each landmark's
+/// first observer, and what the prefixes solved so far.
+struct Growth<'g> {
+    graph: &'g Graph,
+    order: Vec<(usize, Pose2)>,
+    initial: BTreeMap<usize, Pose2>,
+    landmark_initial: BTreeMap<usize, Vector2<f64>>,
+    /// Each landmark's first observer, by its rank in `order`: it carries the landmark's
+    /// correction.
+    first: BTreeMap<usize, usize>,
+    solved: BTreeMap<usize, Pose2>,
+    solved_landmarks: BTreeMap<usize, Vector2<f64>>,
+}
+
+impl<'g> Growth<'g> {
+    fn new(graph: &'g Graph) -> Self {
+        let mut order = graph.poses.clone();
+        order.sort_by_key(|p| p.0);
+        let rank: BTreeMap<usize, usize> =
+            order.iter().enumerate().map(|(i, p)| (p.0, i)).collect();
+        let mut first: BTreeMap<usize, usize> = BTreeMap::new();
+        for e in &graph.observations {
+            let r = rank[&e.pose];
+            first
+                .entry(e.landmark)
+                .and_modify(|p| *p = (*p).min(r))
+                .or_insert(r);
+        }
+        Self {
+            graph,
+            initial: order.iter().copied().collect(),
+            landmark_initial: graph.landmarks.iter().copied().collect(),
+            order,
+            first,
+            solved: BTreeMap::new(),
+            solved_landmarks: BTreeMap::new(),
+        }
+    }
+
+    /// The graph of the first `end` poses: solved values where there are, the rest moved by
+    /// the correction of the last solved pose before them.
+    fn prefix(&self, end: usize) -> Graph {
         let mut correction = Correction::default();
         let mut values: BTreeMap<usize, Pose2> = BTreeMap::new();
-        for &(id, p0) in &order[..end] {
-            match solved.get(&id) {
+        for &(id, p0) in &self.order[..end] {
+            match self.solved.get(&id) {
                 Some(&p) => {
                     correction = Correction::between(&p0, &p);
                     values.insert(id, p);
@@ -183,65 +234,59 @@ pub fn solve_graph_incremental(
                 }
             }
         }
+        let g = self.graph;
         let mut sub = Graph {
-            poses: order[..end]
+            poses: self.order[..end]
                 .iter()
                 .map(|&(id, _)| (id, values[&id]))
                 .collect(),
-            fixed: graph.fixed.clone(),
-            sensor: graph.sensor,
-            odometry_residual: graph.odometry_residual,
+            fixed: g.fixed.clone(),
+            sensor: g.sensor,
+            odometry_residual: g.odometry_residual,
             ..Graph::default()
         };
-        sub.odometry = graph
+        let known = |id: &usize| values.contains_key(id);
+        sub.odometry = g
             .odometry
             .iter()
-            .filter(|e| values.contains_key(&e.from) && values.contains_key(&e.to))
+            .filter(|e| known(&e.from) && known(&e.to))
             .cloned()
             .collect();
-        sub.observations = graph
+        sub.observations = g
             .observations
             .iter()
-            .filter(|e| values.contains_key(&e.pose))
+            .filter(|e| known(&e.pose))
             .cloned()
             .collect();
         let seen: BTreeSet<usize> = sub.observations.iter().map(|e| e.landmark).collect();
         sub.landmarks = seen
             .iter()
-            .map(|&l| {
-                let v = solved_landmarks.get(&l).copied().unwrap_or_else(|| {
-                    let observer = order[first[&l]];
-                    Correction::between(&initial[&observer.0], &values[&observer.0])
-                        .apply_point(&landmark_initial[&l])
-                });
-                (l, v)
-            })
+            .map(|&l| (l, self.landmark_start(l, &values)))
             .collect();
         sub.fixed
             .retain(|id| values.contains_key(id) || seen.contains(id));
-        let sol = solve_graph(&sub, if last { lm } else { &stage_lm })?;
-        iterations += sol.report.iterations;
-        if sol.report.stop.is_failure() {
-            return Err(SolveError::Failed(format!(
-                "the solve of the first {end} poses failed: {:?}",
-                sol.report.stop
-            )));
-        }
+        sub
+    }
+
+    /// Landmark `l`'s starting value: its solved one, or its initial one moved with its first
+    /// observer.
+    fn landmark_start(&self, l: usize, values: &BTreeMap<usize, Pose2>) -> Vector2<f64> {
+        self.solved_landmarks.get(&l).copied().unwrap_or_else(|| {
+            let observer = self.order[self.first[&l]].0;
+            Correction::between(&self.initial[&observer], &values[&observer])
+                .apply_point(&self.landmark_initial[&l])
+        })
+    }
+
+    /// Keeps the solution of the prefix `sub`.
+    fn keep(&mut self, sub: &Graph, states: &States) {
         for &(id, _) in &sub.poses {
-            solved.insert(id, sol.states.pose(id));
+            self.solved.insert(id, states.pose(id));
         }
         for &(id, _) in &sub.landmarks {
-            solved_landmarks.insert(id, sol.states.landmark(id));
-        }
-        if last {
-            report = Some(sol);
+            self.solved_landmarks.insert(id, states.landmark(id));
         }
     }
-    let mut sol = report.ok_or_else(|| SolveError::Failed("the graph has no poses".into()))?;
-    sol.report.chi2_before = graph_chi2(graph)?;
-    sol.report.iterations = iterations;
-    sol.seconds = t.elapsed().as_secs_f64();
-    Ok(sol)
 }
 
 /// The rigid motion that takes one pose onto another, applied to the states that follow it.

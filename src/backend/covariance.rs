@@ -103,7 +103,11 @@ pub struct KeyLists {
 /// undamped, else a new one), into `out`, every wanted key reset first. False, with no block
 /// set, if the system is singular or a block is not finite.
 pub fn blocks_into(ws: &mut SolverWorkspace, lists: &mut KeyLists, out: &mut Covariances) -> bool {
-    let KeyLists { wanted, free, ranges } = lists;
+    let KeyLists {
+        wanted,
+        free,
+        ranges,
+    } = lists;
     out.reset(wanted);
     free.clear();
     ranges.clear();
@@ -120,5 +124,7 @@ pub fn blocks_into(ws: &mut SolverWorkspace, lists: &mut KeyLists, out: &mut Cov
     if ws.factorization.mu() != Some(0.0) && !ws.factorization.factor(ne, 0.0) {
         return false;
     }
-    marginal_blocks(ne, &ws.factorization, ranges, &mut ws.covariance, |i, b| out.set(free[i], b))
+    marginal_blocks(ne, &ws.factorization, ranges, &mut ws.covariance, |i, b| {
+        out.set(free[i], b)
+    })
 }

@@ -21,7 +21,10 @@ pub struct FejPoints {
 
 impl FejPoints {
     pub fn new(enabled: bool) -> Self {
-        Self { enabled, points: LinearizationPoints::new() }
+        Self {
+            enabled,
+            points: LinearizationPoints::new(),
+        }
     }
 
     /// The points Jacobians must use (none without FEJ).
@@ -34,7 +37,8 @@ impl FejPoints {
     pub fn refresh(&mut self, prior: Option<&LinearPrior>) {
         self.points.clear();
         if let (true, Some(p)) = (self.enabled, prior) {
-            self.points.extend(p.keys.iter().copied().zip(p.x_lin.iter().copied()));
+            self.points
+                .extend(p.keys.iter().copied().zip(p.x_lin.iter().copied()));
         }
     }
 }

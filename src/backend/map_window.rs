@@ -12,7 +12,10 @@ use super::covariance::Covariances;
 use super::map_prior::{AbsorbWorkspace, MapPrior, MarginalScratch};
 use super::marginalization::Removal;
 use super::window::Window;
-use crate::solver::{joint_block, marginalize, Factor, FactorList, FactorProblem, Key, LinearPrior, MarginalWorkspace, SolverWorkspace};
+use crate::solver::{
+    joint_block, marginalize, Factor, FactorList, FactorProblem, Key, LinearPrior,
+    MarginalWorkspace, SolverWorkspace,
+};
 use nalgebra::{DMatrix, Matrix2};
 
 /// How a map-keeping window shrinks.
@@ -52,16 +55,32 @@ impl MapKeeping {
     /// touch (made again only when those keys or the map prior changed).
     pub fn refresh_marginal(&mut self, window: &mut Window, ws: &mut MapWorkspace) {
         ws.touched.clear();
-        ws.touched.extend(window.measurements.iter().chain(window.gauge.iter()).flat_map(|f| f.keys()).flatten());
+        ws.touched.extend(
+            window
+                .measurements
+                .iter()
+                .chain(window.gauge.iter())
+                .flat_map(|f| f.keys())
+                .flatten(),
+        );
         ws.touched.sort_unstable();
         ws.touched.dedup();
         ws.keys.clear();
-        ws.keys.extend(self.prior.keys().iter().copied().filter(|k| ws.touched.binary_search(k).is_ok()));
+        ws.keys.extend(
+            self.prior
+                .keys()
+                .iter()
+                .copied()
+                .filter(|k| ws.touched.binary_search(k).is_ok()),
+        );
         let version = Some(self.prior.version());
         if self.marginal_of.1 == version && self.marginal_of.0 == ws.keys {
             return;
         }
-        let mut next = window.prior.take().unwrap_or_else(|| std::mem::take(&mut ws.spare));
+        let mut next = window
+            .prior
+            .take()
+            .unwrap_or_else(|| std::mem::take(&mut ws.spare));
         if self.prior.marginal(&ws.keys, &mut next, &mut ws.scratch) {
             window.prior = Some(next);
         } else {
@@ -74,7 +93,8 @@ impl MapKeeping {
     /// After a solve: the map outside the window to its mean given the solved window.
     pub fn condition(&self, window: &mut Window, ws: &mut MapWorkspace) {
         if let Some(p) = &window.prior {
-            self.prior.condition(&p.keys, &mut window.states, &mut ws.scratch);
+            self.prior
+                .condition(&p.keys, &mut window.states, &mut ws.scratch);
         }
     }
 
@@ -95,12 +115,32 @@ impl MapKeeping {
         let (oldest, _) = window.oldest()?;
         let key = Key::Pose(oldest);
         ws.touching.clear();
-        ws.touching.extend(window.measurements.iter().chain(window.gauge.iter()).filter(|f| f.touches(key)).cloned());
+        ws.touching.extend(
+            window
+                .measurements
+                .iter()
+                .chain(window.gauge.iter())
+                .filter(|f| f.touches(key))
+                .cloned(),
+        );
         if let Some(free) = gauge_free.as_deref_mut() {
-            let without: Vec<Factor> = ws.touching.iter().filter(|f| !matches!(f, Factor::PosePrior(_))).cloned().collect();
-            marginalise_free(window, &self.prior, &without, &[key], free, &mut ws.marginal);
+            let without: Vec<Factor> = ws
+                .touching
+                .iter()
+                .filter(|f| !matches!(f, Factor::PosePrior(_)))
+                .cloned()
+                .collect();
+            marginalise_free(
+                window,
+                &self.prior,
+                &without,
+                &[key],
+                free,
+                &mut ws.marginal,
+            );
         }
-        self.prior.absorb(&window.states, &ws.touching, key, how.fej, &mut ws.absorb);
+        self.prior
+            .absorb(&window.states, &ws.touching, key, how.fej, &mut ws.absorb);
         window.remove_factors(|f| f.touches(key));
         window.retire_pose(oldest);
         ids.clear();
@@ -108,7 +148,11 @@ impl MapKeeping {
             self.evict_beyond(window, max, gauge_free, ws, &mut ids);
         }
         self.refresh_marginal(window, ws);
-        Some(Removal { pose: oldest, landmarks: ids, prior_dim: self.prior.dim() })
+        Some(Removal {
+            pose: oldest,
+            landmarks: ids,
+            prior_dim: self.prior.dim(),
+        })
     }
 
     /// Marginalises the landmarks beyond `max` that no window pose observes, those unseen
@@ -122,10 +166,11 @@ impl MapKeeping {
         ids: &mut Vec<u32>,
     ) {
         ws.touched.clear();
-        ws.touched.extend(window.measurements.iter().filter_map(|f| match f {
-            Factor::Observation(o) => Some(Key::Landmark(o.landmark)),
-            _ => None,
-        }));
+        ws.touched
+            .extend(window.measurements.iter().filter_map(|f| match f {
+                Factor::Observation(o) => Some(Key::Landmark(o.landmark)),
+                _ => None,
+            }));
         ws.touched.sort_unstable();
         ws.touched.dedup();
         let excess = window.states.landmarks.len().saturating_sub(max);
@@ -141,13 +186,15 @@ impl MapKeeping {
         ws.unseen.sort_unstable();
         ws.unseen.truncate(excess);
         ws.keys.clear();
-        ws.keys.extend(ws.unseen.iter().map(|&(_, s)| Key::Landmark(s)));
+        ws.keys
+            .extend(ws.unseen.iter().map(|&(_, s)| Key::Landmark(s)));
         ws.keys.sort_unstable();
         if let Some(free) = gauge_free {
             marginalise_free(window, &self.prior, &[], &ws.keys, free, &mut ws.marginal);
         }
         let gone = &ws.keys;
-        self.prior.remove(|k| gone.binary_search(&k).is_ok(), &mut ws.idx);
+        self.prior
+            .remove(|k| gone.binary_search(&k).is_ok(), &mut ws.idx);
         for &(_, s) in &ws.unseen {
             window.remove_landmark(s, ids);
         }
@@ -156,28 +203,55 @@ impl MapKeeping {
     /// The covariances of the map's landmarks outside the window into `out` (those it
     /// holds a slot for), given the window's solve of the states it shares with the prior:
     /// their joint covariance from `solver`'s undamped factorisation, which must be current.
-    pub fn map_covariances(&self, window: &Window, solver: &mut SolverWorkspace, ws: &mut MapWorkspace, out: &mut Covariances) {
+    pub fn map_covariances(
+        &self,
+        window: &Window,
+        solver: &mut SolverWorkspace,
+        ws: &mut MapWorkspace,
+        out: &mut Covariances,
+    ) {
         let Some(prior) = &window.prior else {
             return;
         };
         ws.ranges.clear();
-        ws.ranges.extend(prior.keys.iter().map(|&k| (solver.layout.offset(k).unwrap_or(0), k.dim())));
-        let known = joint_block(&solver.normal_equations, &solver.factorization, &ws.ranges, &mut solver.covariance, &mut ws.p_known);
+        ws.ranges.extend(
+            prior
+                .keys
+                .iter()
+                .map(|&k| (solver.layout.offset(k).unwrap_or(0), k.dim())),
+        );
+        let known = joint_block(
+            &solver.normal_equations,
+            &solver.factorization,
+            &ws.ranges,
+            &mut solver.covariance,
+            &mut ws.p_known,
+        );
         if !known {
             return;
         }
         let layout = &solver.layout;
         ws.map_keys.clear();
         ws.map_keys.extend(
-            self.prior.keys().iter().copied().filter(|&k| matches!(k, Key::Landmark(_)) && layout.offset(k).is_none()),
+            self.prior
+                .keys()
+                .iter()
+                .copied()
+                .filter(|&k| matches!(k, Key::Landmark(_)) && layout.offset(k).is_none()),
         );
-        self.prior.posterior_blocks(&prior.keys, &ws.p_known, &ws.map_keys, &mut ws.scratch, |k, b| {
-            if let Key::Landmark(l) = k {
-                if let Some(slot) = out.landmarks.get_mut(&l) {
-                    *slot = Some(Matrix2::from_fn(|i, j| b[(i, j)]));
+        self.prior.posterior_blocks(
+            &prior.keys,
+            &ws.p_known,
+            &ws.map_keys,
+            &mut ws.scratch,
+            |k, b| {
+                if let Key::Landmark(l) = k {
+                    if let Some(slot) = out.landmarks.get_mut(&l) {
+                        *slot = Some(Matrix2::from_fn(|i, j| b[(i, j)]));
+                    }
                 }
-            }
-        });
+            },
+        );
     }
 }
 

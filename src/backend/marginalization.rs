@@ -13,7 +13,9 @@
 use super::fej::FejPoints;
 use super::settings::Retire;
 use super::window::Window;
-use crate::solver::{marginalize, Factor, FactorList, FactorProblem, Key, LinearPrior, MarginalWorkspace};
+use crate::solver::{
+    marginalize, Factor, FactorList, FactorProblem, Key, LinearPrior, MarginalWorkspace,
+};
 
 /// What left the window at one step.
 #[derive(Debug, Clone, PartialEq)]
@@ -64,10 +66,21 @@ pub fn shrink(
     leaving_landmarks(window, oldest, how.retire, ws);
     ws.removed.clear();
     ws.removed.push(Key::Pose(oldest));
-    ws.removed.extend(ws.anchored.iter().map(|&s| Key::Landmark(s)));
-    let leaving = Leaving { pose: oldest, landmarks: &ws.anchored };
+    ws.removed
+        .extend(ws.anchored.iter().map(|&s| Key::Landmark(s)));
+    let leaving = Leaving {
+        pose: oldest,
+        landmarks: &ws.anchored,
+    };
     ws.touching.clear();
-    ws.touching.extend(window.measurements.iter().chain(window.gauge.iter()).filter(|f| leaving.touches(f)).cloned());
+    ws.touching.extend(
+        window
+            .measurements
+            .iter()
+            .chain(window.gauge.iter())
+            .filter(|f| leaving.touches(f))
+            .cloned(),
+    );
     let mut prior_dim = 0;
     if how.prior {
         if let Some(free) = gauge_free {
@@ -76,7 +89,10 @@ pub fn shrink(
         prior_dim = marginalise_into_prior(window, fej, ws);
         fej.refresh(window.prior.as_ref());
     }
-    let leaving = Leaving { pose: oldest, landmarks: &ws.anchored };
+    let leaving = Leaving {
+        pose: oldest,
+        landmarks: &ws.anchored,
+    };
     window.remove_factors(|f| leaving.touches(f));
     window.retire_pose(oldest);
     ids.clear();
@@ -85,9 +101,15 @@ pub fn shrink(
     }
     if !how.prior {
         window.fixed.clear();
-        window.fixed.extend(window.oldest().map(|(p, _)| Key::Pose(p)));
+        window
+            .fixed
+            .extend(window.oldest().map(|(p, _)| Key::Pose(p)));
     }
-    Some(Removal { pose: oldest, landmarks: ids, prior_dim })
+    Some(Removal {
+        pose: oldest,
+        landmarks: ids,
+        prior_dim,
+    })
 }
 
 /// The oldest pose and the landmark states (sorted) that leave with it.
@@ -115,7 +137,11 @@ fn leaving_landmarks(window: &mut Window, oldest: usize, retire: Retire, ws: &mu
     ws.anchored.clear();
     let states = &window.states;
     ws.anchored.extend(
-        window.info.iter().filter(|(s, i)| i.anchor == oldest && states.landmarks.contains_key(s)).map(|(&s, _)| s),
+        window
+            .info
+            .iter()
+            .filter(|(s, i)| i.anchor == oldest && states.landmarks.contains_key(s))
+            .map(|(&s, _)| s),
     );
     if retire == Retire::Anchored {
         return;
@@ -124,22 +150,29 @@ fn leaving_landmarks(window: &mut Window, oldest: usize, retire: Retire, ws: &mu
     // (landmark, pose) pairs once they are sorted.
     let anchored = &ws.anchored;
     ws.observers.clear();
-    ws.observers.extend(window.measurements.iter().filter_map(|f| match f {
-        Factor::Observation(o) if o.pose != oldest && anchored.binary_search(&o.landmark).is_ok() => Some((o.landmark, o.pose)),
-        _ => None,
-    }));
+    ws.observers
+        .extend(window.measurements.iter().filter_map(|f| match f {
+            Factor::Observation(o)
+                if o.pose != oldest && anchored.binary_search(&o.landmark).is_ok() =>
+            {
+                Some((o.landmark, o.pose))
+            }
+            _ => None,
+        }));
     ws.observers.sort_unstable();
     ws.observers.dedup_by_key(|&mut (landmark, _)| landmark);
     let (observers, info) = (&ws.observers, &mut window.info);
-    ws.anchored.retain(|s| match observers.binary_search_by_key(s, |&(landmark, _)| landmark) {
-        Ok(at) => {
-            if let Some(i) = info.get_mut(s) {
-                i.anchor = observers[at].1;
+    ws.anchored.retain(
+        |s| match observers.binary_search_by_key(s, |&(landmark, _)| landmark) {
+            Ok(at) => {
+                if let Some(i) = info.get_mut(s) {
+                    i.anchor = observers[at].1;
+                }
+                false
             }
-            false
-        }
-        Err(_) => true,
-    });
+            Err(_) => true,
+        },
+    );
 }
 
 /// The new prior from the factors touching the removed states and the old prior, into the
@@ -161,9 +194,25 @@ fn marginalise_into_prior(window: &mut Window, fej: &FejPoints, ws: &mut ShrinkW
 }
 
 /// The same marginalisation without the gauge, of the gauge-free prior, at the same points.
-fn marginalise_without_gauge(window: &Window, fej: &FejPoints, free: &mut Option<LinearPrior>, ws: &mut ShrinkWorkspace) {
-    let without: Vec<Factor> = ws.touching.iter().filter(|f| !matches!(f, Factor::PosePrior(_))).cloned().collect();
-    let p = FactorProblem { factors: FactorList::new(&without), prior: free.as_ref(), fixed: &[], points: fej.points(), eliminate: false };
+fn marginalise_without_gauge(
+    window: &Window,
+    fej: &FejPoints,
+    free: &mut Option<LinearPrior>,
+    ws: &mut ShrinkWorkspace,
+) {
+    let without: Vec<Factor> = ws
+        .touching
+        .iter()
+        .filter(|f| !matches!(f, Factor::PosePrior(_)))
+        .cloned()
+        .collect();
+    let p = FactorProblem {
+        factors: FactorList::new(&without),
+        prior: free.as_ref(),
+        fixed: &[],
+        points: fej.points(),
+        eliminate: false,
+    };
     let mut next = LinearPrior::default();
     let made = marginalize(&p, &window.states, &ws.removed, &mut ws.marginal, &mut next);
     *free = made.then_some(next);

@@ -35,7 +35,10 @@ use marginalization::{Shrink, ShrinkWorkspace};
 use window::{FactorNoise, Window};
 
 use crate::geometry::Pose2;
-use crate::solver::{levenberg_marquardt, linearize, FactorList, FactorProblem, LinearPrior, LinearizationPoints, SolveReport, SolverWorkspace, States};
+use crate::solver::{
+    levenberg_marquardt, linearize, FactorList, FactorProblem, LinearPrior, LinearizationPoints,
+    SolveReport, SolverWorkspace, States,
+};
 use nalgebra::Vector2;
 use std::time::Instant;
 
@@ -150,15 +153,21 @@ impl Backend {
     pub fn solve(&mut self) -> SolveReport {
         let keeps_map = matches!(self.settings.horizon, Horizon::MapWindow { .. });
         if keeps_map {
-            self.map.refresh_marginal(&mut self.window, &mut self.ws.map);
+            self.map
+                .refresh_marginal(&mut self.window, &mut self.ws.map);
         }
         let report = self.solve_window();
         self.solved_valid = false;
         self.solved_ms = 0.0;
         if self.settings.covariance_from_solve {
             let t = Instant::now();
-            wanted_keys(&self.window, self.covariance_scope, &mut self.ws.lists.wanted);
-            self.solved_valid = blocks_into(&mut self.ws.solver, &mut self.ws.lists, &mut self.solved);
+            wanted_keys(
+                &self.window,
+                self.covariance_scope,
+                &mut self.ws.lists.wanted,
+            );
+            self.solved_valid =
+                blocks_into(&mut self.ws.solver, &mut self.ws.lists, &mut self.solved);
             self.solved_ms = t.elapsed().as_secs_f64() * 1e3;
         }
         if keeps_map {
@@ -169,7 +178,14 @@ impl Backend {
 
     /// LM over the window's factors and prior, into its states.
     fn solve_window(&mut self) -> SolveReport {
-        let Self { settings, window, fej, map, ws, .. } = self;
+        let Self {
+            settings,
+            window,
+            fej,
+            map,
+            ws,
+            ..
+        } = self;
         let p = FactorProblem {
             factors: FactorList::grouped(window.measurements.groups(), window.gauge.as_slice()),
             prior: window.prior.as_ref(),
@@ -185,16 +201,50 @@ impl Backend {
     /// storage of `ids`.
     pub fn shrink(&mut self, ids: Vec<u32>) -> Option<Removal> {
         self.window.departed.clear();
-        let Self { settings, window, fej, map, gauge_free_prior, ws, .. } = self;
+        let Self {
+            settings,
+            window,
+            fej,
+            map,
+            gauge_free_prior,
+            ws,
+            ..
+        } = self;
         let free = settings.observability.then_some(gauge_free_prior);
         match settings.horizon {
             Horizon::Full => None,
-            Horizon::Window { size, prior, retire, .. } => {
-                marginalization::shrink(window, Shrink { size, prior, retire }, fej, free, &mut ws.shrink, ids)
-            }
-            Horizon::MapWindow { size, fej, max_landmarks } => {
-                map.shrink(window, MapShrink { size, fej, max_landmarks }, free, &mut ws.map, ids)
-            }
+            Horizon::Window {
+                size,
+                prior,
+                retire,
+                ..
+            } => marginalization::shrink(
+                window,
+                Shrink {
+                    size,
+                    prior,
+                    retire,
+                },
+                fej,
+                free,
+                &mut ws.shrink,
+                ids,
+            ),
+            Horizon::MapWindow {
+                size,
+                fej,
+                max_landmarks,
+            } => map.shrink(
+                window,
+                MapShrink {
+                    size,
+                    fej,
+                    max_landmarks,
+                },
+                free,
+                &mut ws.map,
+                ids,
+            ),
         }
     }
 
@@ -203,19 +253,37 @@ impl Backend {
     /// [`BackendSettings::covariance_from_solve`], those the last solve kept, when it kept
     /// them for this scope.
     pub fn covariances_into(&mut self, scope: Scope, out: &mut Covariances) {
-        if self.settings.covariance_from_solve && self.solved_valid && scope == self.covariance_scope {
+        if self.settings.covariance_from_solve
+            && self.solved_valid
+            && scope == self.covariance_scope
+        {
             let (solved, states) = (&self.solved, &self.window.states);
             wanted_keys(&self.window, scope, &mut self.ws.lists.wanted);
             out.reset(&self.ws.lists.wanted);
-            for (&p, b) in solved.poses.iter().filter(|(p, _)| states.poses.contains_key(p)) {
+            for (&p, b) in solved
+                .poses
+                .iter()
+                .filter(|(p, _)| states.poses.contains_key(p))
+            {
                 out.poses.insert(p, *b);
             }
-            for (&l, b) in solved.landmarks.iter().filter(|(l, _)| states.landmarks.contains_key(l)) {
+            for (&l, b) in solved
+                .landmarks
+                .iter()
+                .filter(|(l, _)| states.landmarks.contains_key(l))
+            {
                 out.landmarks.insert(l, *b);
             }
             return;
         }
-        let Self { settings, window, fej, map, ws, .. } = self;
+        let Self {
+            settings,
+            window,
+            fej,
+            map,
+            ws,
+            ..
+        } = self;
         wanted_keys(window, scope, &mut ws.lists.wanted);
         let p = FactorProblem {
             factors: window.factor_list(),
@@ -241,21 +309,36 @@ impl Backend {
     /// solver takes them. `None` unless [`BackendSettings::observability`] is on and the window
     /// marginalises into a prior.
     pub fn observability(&self) -> Option<Observability> {
-        let marginalising = matches!(self.settings.horizon, Horizon::Window { prior: true, .. } | Horizon::MapWindow { .. });
+        let marginalising = matches!(
+            self.settings.horizon,
+            Horizon::Window { prior: true, .. } | Horizon::MapWindow { .. }
+        );
         if !(self.settings.observability && marginalising) {
             return None;
         }
         let measurements = FactorList::grouped(self.window.measurements.groups(), &[]);
         let points = points(self.settings.horizon, &self.fej, &self.map);
-        observability::observability(&self.window.states, measurements, self.gauge_free_prior.as_ref(), points)
+        observability::observability(
+            &self.window.states,
+            measurements,
+            self.gauge_free_prior.as_ref(),
+            points,
+        )
     }
 }
 
 /// The points Jacobians must use: with FEJ, those of the prior's states (a map-keeping
 /// window's map prior's).
-fn points<'a>(horizon: Horizon, fej: &'a FejPoints, map: &'a MapKeeping) -> &'a LinearizationPoints {
+fn points<'a>(
+    horizon: Horizon,
+    fej: &'a FejPoints,
+    map: &'a MapKeeping,
+) -> &'a LinearizationPoints {
     match horizon {
         Horizon::MapWindow { fej: true, .. } => map.prior.points(),
         _ => fej.points(),
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -32,7 +32,10 @@
 //! unobservable in both schemes.
 
 use crate::solver::dense::{symmetric_eigenvalues, Stack};
-use crate::solver::{linearize, Factor, FactorList, FactorProblem, Key, LinearPrior, LinearizationPoints, SolverWorkspace, States, Value};
+use crate::solver::{
+    linearize, FactorList, FactorProblem, Key, LinearPrior, LinearizationPoints, SolverWorkspace,
+    States, Value,
+};
 use nalgebra::{DMatrix, DVector, Vector3};
 
 /// Information along the unobservable directions, each as a fraction of the largest
@@ -61,8 +64,16 @@ impl Observability {
 fn generators(v: &Value) -> [Vector3<f64>; 3] {
     let [x, y, _] = v.coordinates();
     match v {
-        Value::Pose(_) => [Vector3::new(1.0, 0.0, 0.0), Vector3::new(0.0, 1.0, 0.0), Vector3::new(-y, x, 1.0)],
-        Value::Landmark(_) => [Vector3::new(1.0, 0.0, 0.0), Vector3::new(0.0, 1.0, 0.0), Vector3::new(-y, x, 0.0)],
+        Value::Pose(_) => [
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(0.0, 1.0, 0.0),
+            Vector3::new(-y, x, 1.0),
+        ],
+        Value::Landmark(_) => [
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(0.0, 1.0, 0.0),
+            Vector3::new(-y, x, 0.0),
+        ],
     }
 }
 
@@ -76,7 +87,13 @@ pub fn observability(
     prior: Option<&LinearPrior>,
     points: &LinearizationPoints,
 ) -> Option<Observability> {
-    let p = FactorProblem { factors, prior, fixed: &[], points, eliminate: false };
+    let p = FactorProblem {
+        factors,
+        prior,
+        fixed: &[],
+        points,
+        eliminate: false,
+    };
     let mut ws = SolverWorkspace::default();
     if !linearize(&p, states, &mut ws) {
         return None;
@@ -94,7 +111,11 @@ pub fn observability(
     let point = |k: Key| states.jacobian_point(k, points).expect("a factor's state");
     // ‖n‖² over every free state, each generator at the solver's Jacobian point.
     let mut norm2 = [0.0; 3];
-    let free = factors.iter().flat_map(|f| f.keys()).flatten().chain(prior.into_iter().flat_map(|p| p.keys.iter().copied()));
+    let free = factors
+        .iter()
+        .flat_map(|f| f.keys())
+        .flatten()
+        .chain(prior.into_iter().flat_map(|p| p.keys.iter().copied()));
     let mut keys: Vec<Key> = free.collect();
     keys.sort_unstable();
     keys.dedup();
@@ -119,7 +140,11 @@ pub fn observability(
 }
 
 /// `Σᵢ ‖Jᵢ n(x̂ᵢ)‖²` over the factors, each generator at the point its Jacobian was taken.
-fn factor_information(states: &States, factors: FactorList<'_>, point: &dyn Fn(Key) -> Value) -> [f64; 3] {
+fn factor_information(
+    states: &States,
+    factors: FactorList<'_>,
+    point: &dyn Fn(Key) -> Value,
+) -> [f64; 3] {
     let value = |k: Key| states.value(k).expect("a factor's state");
     let mut info = [0.0; 3];
     for f in factors.iter() {
@@ -145,7 +170,8 @@ fn prior_information(p: &LinearPrior) -> [f64; 3] {
         let mut n = DVector::zeros(p.dim());
         let mut o = 0;
         for (k, x) in p.keys.iter().zip(&p.x_lin) {
-            n.rows_mut(o, k.dim()).copy_from(&generators(x)[i].rows(0, k.dim()));
+            n.rows_mut(o, k.dim())
+                .copy_from(&generators(x)[i].rows(0, k.dim()));
             o += k.dim();
         }
         *total = (&p.jacobian * n).norm_squared();
@@ -153,16 +179,14 @@ fn prior_information(p: &LinearPrior) -> [f64; 3] {
     info
 }
 
-/// A factor list's measurement factors without the gauge.
-pub fn without_gauge(f: &Factor) -> bool {
-    !matches!(f, Factor::PosePrior(_))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::geometry::{Pose2, SensorModel};
-    use crate::solver::{diagonal_sqrt_info, marginalize, MarginalWorkspace, ObservationFactor, OdometryFactor};
+    use crate::solver::{
+        diagonal_sqrt_info, marginalize, Factor, MarginalWorkspace, ObservationFactor,
+        OdometryFactor,
+    };
     use nalgebra::{Matrix2, Vector2};
 
     /// Three poses observing four landmarks, with odometry.
@@ -170,11 +194,15 @@ mod tests {
         let mut states = States::default();
         for k in 0..3 {
             let t = k as f64;
-            states.poses.insert(k, Pose2::new(2.0 + t, 1.0 + 0.5 * t, 0.3 * t));
+            states
+                .poses
+                .insert(k, Pose2::new(2.0 + t, 1.0 + 0.5 * t, 0.3 * t));
         }
         for l in 0..4 {
             let t = l as f64;
-            states.landmarks.insert(l, Vector2::new(1.0 + 1.5 * t, 4.0 - t));
+            states
+                .landmarks
+                .insert(l, Vector2::new(1.0 + 1.5 * t, 4.0 - t));
         }
         let mut factors = Vec::new();
         for k in 0..3 {
@@ -209,14 +237,34 @@ mod tests {
         }
         // Pose 0 marginalised where everything else is linearised: still no information
         // along any rigid motion.
-        let touching: Vec<Factor> = factors.iter().filter(|f| f.touches(Key::Pose(0))).cloned().collect();
+        let touching: Vec<Factor> = factors
+            .iter()
+            .filter(|f| f.touches(Key::Pose(0)))
+            .cloned()
+            .collect();
         let prior_at = |at: &States| {
-            let p = FactorProblem { factors: FactorList::new(&touching), prior: None, fixed: &[], points: &none, eliminate: false };
+            let p = FactorProblem {
+                factors: FactorList::new(&touching),
+                prior: None,
+                fixed: &[],
+                points: &none,
+                eliminate: false,
+            };
             let mut prior = LinearPrior::default();
-            assert!(marginalize(&p, at, &[Key::Pose(0)], &mut MarginalWorkspace::default(), &mut prior));
+            assert!(marginalize(
+                &p,
+                at,
+                &[Key::Pose(0)],
+                &mut MarginalWorkspace::default(),
+                &mut prior
+            ));
             prior
         };
-        let rest: Vec<Factor> = factors.iter().filter(|f| !f.touches(Key::Pose(0))).cloned().collect();
+        let rest: Vec<Factor> = factors
+            .iter()
+            .filter(|f| !f.touches(Key::Pose(0)))
+            .cloned()
+            .collect();
         let mut kept = states.clone();
         kept.poses.remove(&0);
         let with = |prior: &LinearPrior| {
@@ -233,7 +281,11 @@ mod tests {
             p.y -= 0.2;
         }
         let mut stale = prior_at(&moved);
-        stale.x_lin = stale.keys.iter().map(|&k| states.value(k).unwrap()).collect();
+        stale.x_lin = stale
+            .keys
+            .iter()
+            .map(|&k| states.value(k).unwrap())
+            .collect();
         let o = with(&stale);
         assert!(o.rotation > 1e-6, "{o:?}");
         assert!(o.translation() < 1e-12, "{o:?}");

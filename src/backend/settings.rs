@@ -70,4 +70,3 @@ pub struct BackendSettings {
     /// Window horizons only.
     pub covariance_from_solve: bool,
 }
-

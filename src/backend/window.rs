@@ -8,8 +8,8 @@
 
 use crate::geometry::{Pose2, SensorModel};
 use crate::solver::{
-    diagonal_sqrt_info, Factor, FactorList, Key, LinearPrior, ObservationFactor, OdometryFactor, PosePriorFactor,
-    States,
+    diagonal_sqrt_info, Factor, FactorList, Key, LinearPrior, ObservationFactor, OdometryFactor,
+    PosePriorFactor, States,
 };
 use crate::sorted_map::SortedMap;
 use crate::step::Observation;
@@ -138,20 +138,35 @@ impl Window {
         self.states.poses.first_key_value().map(|(&k, &p)| (k, p))
     }
 
-
     /// Adds a pose with its estimate, its odometry and observations; landmark IDs without a
     /// state get one, initialised where the front-end put them (or from the observation).
     /// The first pose gets the gauge. The loop closures go into `closures`.
-    pub fn add_pose(&mut self, new: &NewPose<'_>, noise: &FactorNoise, closures: &mut Vec<LoopClosure>) {
+    pub fn add_pose(
+        &mut self,
+        new: &NewPose<'_>,
+        noise: &FactorNoise,
+        closures: &mut Vec<LoopClosure>,
+    ) {
         closures.clear();
         self.measurements.start_group();
-        if let (Some((z, sqrt)), Some(sigma), Some((prev, _))) = (new.odometry, noise.odometry_sigma, self.latest()) {
+        if let (Some((z, sqrt)), Some(sigma), Some((prev, _))) =
+            (new.odometry, noise.odometry_sigma, self.latest())
+        {
             let sqrt_info = sqrt.unwrap_or_else(|| diagonal_sqrt_info(sigma));
-            self.measurements.push(Factor::Odometry(OdometryFactor { from: prev, to: new.step, z, sqrt_info }));
+            self.measurements.push(Factor::Odometry(OdometryFactor {
+                from: prev,
+                to: new.step,
+                z,
+                sqrt_info,
+            }));
         }
         if self.states.poses.is_empty() && self.retired.is_empty() {
             let sqrt_info = diagonal_sqrt_info(noise.gauge_sigma);
-            self.gauge = Some(Factor::PosePrior(PosePriorFactor { pose: new.step, mean: new.pose, sqrt_info }));
+            self.gauge = Some(Factor::PosePrior(PosePriorFactor {
+                pose: new.step,
+                mean: new.pose,
+                sqrt_info,
+            }));
         }
         self.states.poses.insert(new.step, new.pose);
         for o in new.observations {
@@ -159,16 +174,20 @@ impl Window {
             if let Some(last) = self.last_seen.insert(state, new.step) {
                 let unseen = new.step.saturating_sub(last);
                 if unseen > noise.loop_gap {
-                    closures.push(LoopClosure { landmark: o.id, unseen_steps: unseen });
+                    closures.push(LoopClosure {
+                        landmark: o.id,
+                        unseen_steps: unseen,
+                    });
                 }
             }
-            self.measurements.push(Factor::Observation(ObservationFactor {
-                pose: new.step,
-                landmark: state,
-                z: o.z,
-                sqrt_info: noise.observation_sqrt_info,
-                model: noise.sensor,
-            }));
+            self.measurements
+                .push(Factor::Observation(ObservationFactor {
+                    pose: new.step,
+                    landmark: state,
+                    z: o.z,
+                    sqrt_info: noise.observation_sqrt_info,
+                    model: noise.sensor,
+                }));
         }
     }
 
@@ -177,11 +196,21 @@ impl Window {
         if let Some(&s) = self.active.get(&o.id) {
             return s;
         }
-        let init = new.new_landmarks.get(&o.id).copied().unwrap_or_else(|| sensor.landmark(&new.pose, &o.z));
+        let init = new
+            .new_landmarks
+            .get(&o.id)
+            .copied()
+            .unwrap_or_else(|| sensor.landmark(&new.pose, &o.z));
         let s = self.next_landmark;
         self.next_landmark += 1;
         self.states.landmarks.insert(s, init);
-        self.info.insert(s, LandmarkInfo { id: o.id, anchor: new.step });
+        self.info.insert(
+            s,
+            LandmarkInfo {
+                id: o.id,
+                anchor: new.step,
+            },
+        );
         self.active.insert(o.id, s);
         s
     }
@@ -232,7 +261,9 @@ impl Window {
 
     /// The landmark IDs with their estimates, by ID.
     pub fn landmark_map(&self) -> impl Iterator<Item = (u32, Vector2<f64>)> + '_ {
-        self.active.iter().map(|(&id, s)| (id, self.states.landmark(*s)))
+        self.active
+            .iter()
+            .map(|(&id, s)| (id, self.states.landmark(*s)))
     }
 
     /// Every pose's last estimate: those that left the window, then the window.

@@ -5,10 +5,12 @@
 
 use super::dense::{faer_mut, faer_ref, reshape, Stack};
 use faer::linalg::cholesky::llt;
-use faer::linalg::triangular_solve::{solve_lower_triangular_in_place, solve_upper_triangular_in_place};
+use faer::linalg::solvers::SolveCore;
+use faer::linalg::triangular_solve::{
+    solve_lower_triangular_in_place, solve_upper_triangular_in_place,
+};
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMat, Triplet};
-use faer::linalg::solvers::SolveCore;
 use faer::{Conj, MatMut, Par, Side, Spec};
 use nalgebra::DMatrix;
 
@@ -43,10 +45,6 @@ impl DenseCholesky {
     /// Factorises `a` (its lower triangle); false if it is not positive definite.
     pub fn factor(&mut self, a: &DMatrix<f64>) -> bool {
         self.factor_with(a.nrows(), |l| l.copy_from(a))
-    }
-
-    pub fn dim(&self) -> usize {
-        self.l.nrows()
     }
 
     /// Solves `L Lᵀ X = B` for the columns of `x` in place.
@@ -136,16 +134,29 @@ impl Pattern {
     fn matches(&self, dim: usize, entries: &[Triplet<usize, usize, f64>]) -> bool {
         self.dim == dim
             && self.entries.len() == entries.len()
-            && self.entries.iter().zip(entries).all(|(&(r, c), t)| r == t.row && c == t.col)
+            && self
+                .entries
+                .iter()
+                .zip(entries)
+                .all(|(&(r, c), t)| r == t.row && c == t.col)
     }
 }
 
 impl SparseCholesky {
     /// Factorises the symmetric matrix whose lower triangle is the sum of `entries` plus
     /// `diagonal`; false if it is not positive definite.
-    pub fn factor(&mut self, dim: usize, entries: &[Triplet<usize, usize, f64>], diagonal: &[f64]) -> bool {
+    pub fn factor(
+        &mut self,
+        dim: usize,
+        entries: &[Triplet<usize, usize, f64>],
+        diagonal: &[f64],
+    ) -> bool {
         self.llt = None;
-        if !self.pattern.as_ref().is_some_and(|p| p.matches(dim, entries)) {
+        if !self
+            .pattern
+            .as_ref()
+            .is_some_and(|p| p.matches(dim, entries))
+        {
             self.pattern = Pattern::new(dim, entries);
         }
         let Some(p) = &self.pattern else {

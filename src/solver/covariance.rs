@@ -66,7 +66,12 @@ pub fn marginal_blocks(
 
 /// The columns of `S⁻¹` of every reduced block that `ranges` need, rows from the first
 /// needed one on, into `ws.columns`; returns that first row.
-fn solve_needed_columns(ne: &NormalEquations, f: &Factorization, ranges: &[(usize, usize)], ws: &mut CovarianceWorkspace) -> usize {
+fn solve_needed_columns(
+    ne: &NormalEquations,
+    f: &Factorization,
+    ranges: &[(usize, usize)],
+    ws: &mut CovarianceWorkspace,
+) -> usize {
     let r = ne.reduced_dim();
     ws.needed.clear();
     for &(o, n) in ranges {
@@ -93,19 +98,29 @@ fn solve_needed_columns(ne: &NormalEquations, f: &Factorization, ranges: &[(usiz
         }
     }
     if width > 0 {
-        f.reduced_factor().solve_trailing_in_place(start, faer_mut(&mut ws.columns));
+        f.reduced_factor()
+            .solve_trailing_in_place(start, faer_mut(&mut ws.columns));
     }
     start
 }
 
 /// `Σ_jj` of eliminated landmark `j` from the solved columns (rows from `start`).
-fn eliminated_block(ne: &NormalEquations, f: &Factorization, j: usize, start: usize, ws: &CovarianceWorkspace) -> Matrix2<f64> {
+fn eliminated_block(
+    ne: &NormalEquations,
+    f: &Factorization,
+    j: usize,
+    start: usize,
+    ws: &CovarianceWorkspace,
+) -> Matrix2<f64> {
     let inverse = f.landmark_inverses()[j];
     let cross = &ne.landmarks()[j].cross;
     let mut m = Matrix2::zeros();
     for (a, wa) in cross {
         for (b, wb) in cross {
-            let s_ab: Matrix3<f64> = ws.columns.fixed_view::<3, 3>(a - start, ws.column(*b)).into_owned();
+            let s_ab: Matrix3<f64> = ws
+                .columns
+                .fixed_view::<3, 3>(a - start, ws.column(*b))
+                .into_owned();
             m += wa.transpose() * s_ab * wb;
         }
     }
@@ -134,7 +149,12 @@ fn sparse_blocks(
 }
 
 /// The columns of `H⁻¹` for `ranges`, one range after another, of a sparse system.
-fn sparse_columns(ne: &NormalEquations, f: &Factorization, ranges: &[(usize, usize)], ws: &mut CovarianceWorkspace) {
+fn sparse_columns(
+    ne: &NormalEquations,
+    f: &Factorization,
+    ranges: &[(usize, usize)],
+    ws: &mut CovarianceWorkspace,
+) {
     let width: usize = ranges.iter().map(|r| r.1).sum();
     zeroed(&mut ws.columns, ne.dim(), width);
     let mut c = 0;
@@ -167,7 +187,10 @@ pub fn joint_block(
         sparse_columns(ne, f, ranges, ws);
         0
     } else {
-        assert!(ranges.iter().all(|&(o, _)| o < ne.reduced_dim()), "ranges in the reduced part");
+        assert!(
+            ranges.iter().all(|&(o, _)| o < ne.reduced_dim()),
+            "ranges in the reduced part"
+        );
         solve_needed_columns(ne, f, ranges, ws)
     };
     let mut c = 0;
@@ -183,4 +206,102 @@ pub fn joint_block(
     }
     super::dense::symmetrize(out);
     out.iter().all(|v| v.is_finite())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::solver::normal_equations::PoseRun;
+    use crate::solver::ordering::{Ordering, Role};
+    use nalgebra::{Matrix2x3, Vector2, Vector3};
+
+    /// Four anchored poses observing four landmarks (one coupled, as a prior would make it).
+    fn system(sparse: bool) -> (Ordering, NormalEquations) {
+        let mut o = Ordering::default();
+        o.assign(
+            &[Role::Pose; 4],
+            &[
+                Role::Coupled,
+                Role::Observed,
+                Role::Observed,
+                Role::Observed,
+            ],
+            true,
+        );
+        o.sparse = sparse;
+        let mut ne = NormalEquations::default();
+        ne.reset(&o);
+        let mut run = PoseRun::default();
+        for p in 0..4 {
+            let po = o.pose_offsets[p];
+            let anchor = Matrix3::identity() * (1.0 + p as f64);
+            ne.add_pose_pair((po, None), (&anchor, &anchor, &Vector3::zeros()));
+            for l in (0..4).filter(|l| (l + p) % 3 != 0) {
+                let s = (p * 4 + l) as f64;
+                let jp = Matrix2x3::new(-1.0, 0.1 * s, 0.3, 0.2, -1.0, 0.5 - 0.05 * s);
+                let jl = Matrix2::new(1.0, 0.05 * s, -0.1, 1.0);
+                ne.add_observation(
+                    &mut run,
+                    po,
+                    o.landmark_offsets[l],
+                    (&jp, &jl, &Vector2::new(0.1, -0.2)),
+                );
+            }
+        }
+        ne.end_run(&mut run);
+        (o, ne)
+    }
+
+    #[test]
+    fn marginal_blocks_are_the_blocks_of_the_inverse() {
+        for sparse in [false, true] {
+            let (o, ne) = system(sparse);
+            let inverse = ne.to_dense().try_inverse().expect("regular");
+            let mut f = Factorization::default();
+            assert!(f.factor(&ne, 0.0));
+            let mut ranges: Vec<(usize, usize)> =
+                o.pose_offsets.iter().map(|p| (p.unwrap(), 3)).collect();
+            ranges.extend(o.landmark_offsets.iter().map(|l| (l.unwrap(), 2)));
+            let mut ws = CovarianceWorkspace::default();
+            let mut seen = 0;
+            let ok = marginal_blocks(&ne, &f, &ranges, &mut ws, |i, b| {
+                let (at, n) = ranges[i];
+                let expected = inverse.view((at, at), (n, n));
+                assert!(
+                    (b - expected).amax() < 1e-10 * expected.amax(),
+                    "sparse {sparse}, range {i}"
+                );
+                seen += 1;
+            });
+            assert!(ok && seen == ranges.len());
+            // Only the latest pose: a solve with the trailing block of the factor.
+            let latest = [ranges[3]];
+            assert!(marginal_blocks(&ne, &f, &latest, &mut ws, |_, b| {
+                let expected = inverse.view((latest[0].0, latest[0].0), (3, 3));
+                assert!((b - expected).amax() < 1e-10 * expected.amax());
+            }));
+            // The joint block of the reduced part's states.
+            let joint = [ranges[4], ranges[1], ranges[3]];
+            let mut out = DMatrix::zeros(0, 0);
+            assert!(joint_block(&ne, &f, &joint, &mut ws, &mut out));
+            let idx: Vec<usize> = joint.iter().flat_map(|&(o, n)| o..o + n).collect();
+            let expected = DMatrix::from_fn(idx.len(), idx.len(), |i, j| inverse[(idx[i], idx[j])]);
+            assert!((out - &expected).amax() < 1e-10 * expected.amax());
+        }
+    }
+
+    #[test]
+    fn a_damped_factorisation_gives_no_covariance() {
+        let (o, ne) = system(false);
+        let mut f = Factorization::default();
+        assert!(f.factor(&ne, 1e-3));
+        let ranges = [(o.pose_offsets[0].unwrap(), 3)];
+        assert!(!marginal_blocks(
+            &ne,
+            &f,
+            &ranges,
+            &mut CovarianceWorkspace::default(),
+            |_, _| panic!("no block")
+        ));
+    }
 }

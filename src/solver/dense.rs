@@ -65,7 +65,10 @@ impl Stack {
     /// A stack that holds `req`.
     pub fn get(&mut self, req: StackReq) -> &mut MemStack {
         let made = self.buffer.as_ref().map_or(StackReq::EMPTY, |(_, r)| *r);
-        if made.size_bytes() < req.size_bytes() || made.align_bytes() < req.align_bytes() || self.buffer.is_none() {
+        if made.size_bytes() < req.size_bytes()
+            || made.align_bytes() < req.align_bytes()
+            || self.buffer.is_none()
+        {
             let both = req.or(made);
             self.buffer = Some((MemBuffer::new(both), both));
         }
@@ -89,7 +92,12 @@ impl std::fmt::Debug for Stack {
 /// `Qᵀ rhs` in place, for the QR factorisation `a = Q [R; 0]` of a tall `a` (faer's
 /// Householder QR, which leaves its reflectors in `a`); `coeff` holds the reflectors' block
 /// factors.
-pub fn apply_qr_transpose(a: &mut DMatrix<f64>, rhs: &mut DMatrix<f64>, coeff: &mut DMatrix<f64>, stack: &mut Stack) {
+pub fn apply_qr_transpose(
+    a: &mut DMatrix<f64>,
+    rhs: &mut DMatrix<f64>,
+    coeff: &mut DMatrix<f64>,
+    stack: &mut Stack,
+) {
     use faer::linalg::{householder, qr::no_pivoting::factor as qr};
     let (m, n) = a.shape();
     if n == 0 || m == 0 {
@@ -98,9 +106,12 @@ pub fn apply_qr_transpose(a: &mut DMatrix<f64>, rhs: &mut DMatrix<f64>, coeff: &
     let block = qr::recommended_block_size::<f64>(m, n);
     reshape(coeff, block, n.min(m));
     let params = Default::default();
-    let req = qr::qr_in_place_scratch::<f64>(m, n, block, faer::Par::Seq, params).or(
-        householder::apply_block_householder_sequence_transpose_on_the_left_in_place_scratch::<f64>(m, block, rhs.ncols()),
-    );
+    let req =
+        qr::qr_in_place_scratch::<f64>(m, n, block, faer::Par::Seq, params).or(
+            householder::apply_block_householder_sequence_transpose_on_the_left_in_place_scratch::<
+                f64,
+            >(m, block, rhs.ncols()),
+        );
     let stack = stack.get(req);
     qr::qr_in_place(faer_mut(a), faer_mut(coeff), faer::Par::Seq, stack, params);
     householder::apply_block_householder_sequence_transpose_on_the_left_in_place_with_conj(
@@ -119,7 +130,12 @@ pub fn symmetric_eigenvalues(m: &DMatrix<f64>, out: &mut DVector<f64>, stack: &m
     let n = m.nrows();
     reshape_vector(out, n);
     let params = Default::default();
-    let req = evd::self_adjoint_evd_scratch::<f64>(n, evd::ComputeEigenvectors::No, faer::Par::Seq, params);
+    let req = evd::self_adjoint_evd_scratch::<f64>(
+        n,
+        evd::ComputeEigenvectors::No,
+        faer::Par::Seq,
+        params,
+    );
     let s = faer::ColMut::from_slice_mut(out.as_mut_slice()).as_diagonal_mut();
     evd::self_adjoint_evd(faer_ref(m), s, None, faer::Par::Seq, stack.get(req), params).is_ok()
 }
@@ -127,12 +143,17 @@ pub fn symmetric_eigenvalues(m: &DMatrix<f64>, out: &mut DVector<f64>, stack: &m
 /// `dst = alpha lhs rhs` (or `dst += …` with `accumulate`), faer's product on nalgebra
 /// storage: its kernels keep their packing memory per thread, so a product allocates
 /// nothing. `dst` must have the product's shape; `lhs` and `rhs` may be transposed views.
-pub fn matmul(dst: &mut DMatrix<f64>, accumulate: bool, lhs: MatRef<'_, f64>, rhs: MatRef<'_, f64>, alpha: f64) {
-    let accum = if accumulate { faer::Accum::Add } else { faer::Accum::Replace };
+pub fn matmul(
+    dst: &mut DMatrix<f64>,
+    accumulate: bool,
+    lhs: MatRef<'_, f64>,
+    rhs: MatRef<'_, f64>,
+    alpha: f64,
+) {
+    let accum = if accumulate {
+        faer::Accum::Add
+    } else {
+        faer::Accum::Replace
+    };
     faer::linalg::matmul::matmul(faer_mut(dst), accum, lhs, rhs, alpha, faer::Par::Seq);
-}
-
-/// A vector as a faer column matrix.
-pub fn column_ref(v: &DVector<f64>) -> MatRef<'_, f64> {
-    MatRef::from_column_major_slice(v.as_slice(), v.len(), 1)
 }

@@ -35,8 +35,10 @@ impl Factorization {
         ne.damping_into(&mut self.damping);
         let ok = if ne.is_sparse() {
             self.sparse_diagonal.clear();
-            self.sparse_diagonal.extend(self.damping.iter().map(|d| mu * d));
-            self.sparse.factor(ne.dim(), ne.entries(), &self.sparse_diagonal)
+            self.sparse_diagonal
+                .extend(self.damping.iter().map(|d| mu * d));
+            self.sparse
+                .factor(ne.dim(), ne.entries(), &self.sparse_diagonal)
         } else {
             self.factor_reduced(ne, mu)
         };
@@ -78,13 +80,19 @@ impl Factorization {
         x.extend_from_slice(b);
         let n = x.len();
         if ne.is_sparse() {
-            self.sparse.solve_in_place(faer::MatMut::from_column_major_slice_mut(x, n, 1));
+            self.sparse
+                .solve_in_place(faer::MatMut::from_column_major_slice_mut(x, n, 1));
             return;
         }
         let r = ne.reduced_dim();
         self.rhs.resize(r, 0.0);
         schur::reduced_rhs(ne, &self.inverses, b, &mut self.rhs);
-        self.reduced.solve_in_place(faer::MatMut::from_column_major_slice_mut(&mut self.rhs, r, 1));
+        self.reduced
+            .solve_in_place(faer::MatMut::from_column_major_slice_mut(
+                &mut self.rhs,
+                r,
+                1,
+            ));
         x[..r].copy_from_slice(&self.rhs);
         schur::back_substitute(ne, &self.inverses, b, x);
     }
@@ -114,14 +122,21 @@ mod tests {
     /// Observations of three landmarks (one coupled) from three poses, each pose anchored.
     fn system(sparse: bool) -> NormalEquations {
         let mut o = Ordering::default();
-        o.assign(&[Role::Pose; 3], &[Role::Coupled, Role::Observed, Role::Observed], true);
+        o.assign(
+            &[Role::Pose; 3],
+            &[Role::Coupled, Role::Observed, Role::Observed],
+            true,
+        );
         o.sparse = sparse;
         let mut ne = NormalEquations::default();
         ne.reset(&o);
         for p in 0..3 {
             let po = o.pose_offsets[p];
             let anchor = nalgebra::Matrix3::identity() * (1.0 + p as f64);
-            ne.add_pose_pair((po, None), (&anchor, &anchor, &nalgebra::Vector3::new(0.1, 0.2, -0.1)));
+            ne.add_pose_pair(
+                (po, None),
+                (&anchor, &anchor, &nalgebra::Vector3::new(0.1, 0.2, -0.1)),
+            );
             for l in 0..3 {
                 let s = (p * 3 + l) as f64;
                 let jp = Matrix2x3::new(-1.0, 0.1 * s, 0.3, 0.2, -1.0, 0.5 - 0.1 * s);
@@ -152,10 +167,17 @@ mod tests {
                     a[(i, i)] += mu * d;
                 }
                 let residual = &a * DVector::from_column_slice(&x) - DVector::from_column_slice(&b);
-                assert!(residual.amax() < 1e-10, "mu {mu}, sparse {sparse}: {residual}");
+                assert!(
+                    residual.amax() < 1e-10,
+                    "mu {mu}, sparse {sparse}: {residual}"
+                );
                 solutions.push(x);
             }
-            let gap = solutions[0].iter().zip(&solutions[1]).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            let gap = solutions[0]
+                .iter()
+                .zip(&solutions[1])
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
             assert!(gap < 1e-10);
         }
     }
@@ -168,7 +190,10 @@ mod tests {
         ne.reset(&o);
         // A pose pair measured by one factor only: H is singular, its null space undamped.
         let j = nalgebra::Matrix3::identity();
-        ne.add_pose_pair((o.pose_offsets[0], o.pose_offsets[1]), (&j, &(-j), &nalgebra::Vector3::zeros()));
+        ne.add_pose_pair(
+            (o.pose_offsets[0], o.pose_offsets[1]),
+            (&j, &(-j), &nalgebra::Vector3::zeros()),
+        );
         let mut f = Factorization::default();
         assert!(!f.factor(&ne, 0.0));
         assert_eq!(f.mu(), None);

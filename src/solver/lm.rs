@@ -130,6 +130,31 @@ impl<V> Default for LmScratch<V> {
     }
 }
 
+/// Nielsen's damping: `μ` and its growth factor `ν`.
+struct Damping {
+    mu: f64,
+    nu: f64,
+}
+
+impl Damping {
+    /// After an accepted step of gain ratio `rho`.
+    fn accept(&mut self, rho: f64) {
+        self.mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
+        self.nu = 2.0;
+    }
+
+    /// After a failed or rejected step; false once the damping is past any use.
+    fn grow(&mut self) -> bool {
+        self.mu = if self.mu > 0.0 {
+            self.mu * self.nu
+        } else {
+            DAMPING_AFTER_UNDAMPED
+        };
+        self.nu *= 2.0;
+        self.mu.is_finite() && self.mu <= 1e30
+    }
+}
+
 /// Minimises `objective` from `values`, in place, with Nielsen's damping rule, the trial
 /// values and the step in `scratch`'s storage. The objective is left linearised at the values
 /// of its last solve, not necessarily at the result.
@@ -151,14 +176,27 @@ pub fn minimise<O: Objective>(
     }
     // The start's χ² with its linearisation (which a start of infinite cost does not use).
     let chi2_before = objective.chi2_and_linearize(values);
-    let done = |iterations, stop| Minimised {
+    let (iterations, stop) = if chi2_before.is_finite() {
+        iterate(objective, values, cfg, scratch, 0.5 * chi2_before)
+    } else {
+        (0, Stop::Failed("the initial cost is not finite".into()))
+    };
+    Minimised {
         iterations,
         stop,
         chi2_before,
-    };
-    if !chi2_before.is_finite() {
-        return done(0, Stop::Failed("the initial cost is not finite".into()));
     }
+}
+
+/// The LM iterations from `values`, of cost `cost` (½χ²), the objective linearised there:
+/// the number of linear solves and why they ended.
+fn iterate<O: Objective>(
+    objective: &mut O,
+    values: &mut O::Values,
+    cfg: &LmConfig,
+    scratch: &mut LmScratch<O::Values>,
+    mut cost: f64,
+) -> (usize, Stop) {
     let candidate = match &mut scratch.candidate {
         Some(c) => {
             c.clone_from(values);
@@ -167,17 +205,14 @@ pub fn minimise<O: Objective>(
         empty => empty.insert(values.clone()),
     };
     let delta = &mut scratch.delta;
-    let mut cost = 0.5 * chi2_before;
-    let mut mu = cfg.initial_damping;
-    let mut nu = 2.0;
-    let mut iterations = 0;
-    while iterations < cfg.max_iterations {
-        iterations += 1;
-        let Some(predicted) = objective.solve_damped(mu, delta) else {
-            mu = grown(mu, nu);
-            nu *= 2.0;
-            if !mu.is_finite() || mu > 1e30 {
-                return done(
+    let mut damping = Damping {
+        mu: cfg.initial_damping,
+        nu: 2.0,
+    };
+    for iterations in 1..=cfg.max_iterations {
+        let Some(predicted) = objective.solve_damped(damping.mu, delta) else {
+            if !damping.grow() {
+                return (
                     iterations,
                     Stop::Failed("the damped system is singular".into()),
                 );
@@ -185,9 +220,8 @@ pub fn minimise<O: Objective>(
             continue;
         };
         let step_norm = delta.iter().map(|d| d * d).sum::<f64>().sqrt();
-        let x_norm = objective.state_norm(values);
-        if step_norm <= cfg.step_tolerance * (x_norm + cfg.step_tolerance) {
-            return done(iterations, Stop::StepConverged);
+        if step_norm <= cfg.step_tolerance * (objective.state_norm(values) + cfg.step_tolerance) {
+            return (iterations, Stop::StepConverged);
         }
         objective.retract(values, delta, candidate);
         let new_cost = 0.5 * objective.chi2(candidate);
@@ -201,45 +235,29 @@ pub fn minimise<O: Objective>(
             std::mem::swap(values, candidate);
             objective.keep_last_chi2();
             cost = new_cost;
-            mu *= (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3));
-            nu = 2.0;
+            damping.accept(rho);
             if decrease <= cfg.relative_cost_tolerance * (cost + decrease) {
-                return done(iterations, Stop::CostConverged);
+                return (iterations, Stop::CostConverged);
             }
-            if iterations == cfg.max_iterations {
-                // No solve follows: linearising at the new values would be wasted.
-                break;
+            if iterations < cfg.max_iterations {
+                // The last solve of a budget is not followed by a linearisation it would not use.
+                objective.linearize(values);
             }
-            objective.linearize(values);
         } else {
             // A rejected step whose model predicted a decrease below the tolerance: the model
-            // sees nothing left to gain at the tolerance, so the values (which this step did
-            // not move) have converged. Without this test LM raises the damping step after
-            // step, because near the solution the cost does not follow the model: with
-            // first-estimate Jacobians the model's gradient is not the cost's, and the FEJ
-            // solution is not the cost's minimum. (A larger damping only shortens the step
-            // and its predicted decrease.)
-            let tolerance = cfg.relative_cost_tolerance * cost;
-            if predicted > 0.0 && predicted <= tolerance {
-                return done(iterations, Stop::CostConverged);
+            // sees nothing left to gain, so the values (which this step did not move) have
+            // converged. Without this test LM raises the damping step after step, because near
+            // the solution the cost does not follow the model: with first-estimate Jacobians
+            // the model's gradient is not the cost's.
+            if predicted > 0.0 && predicted <= cfg.relative_cost_tolerance * cost {
+                return (iterations, Stop::CostConverged);
             }
-            mu = grown(mu, nu);
-            nu *= 2.0;
-            if !mu.is_finite() || mu > 1e30 {
-                return done(iterations, Stop::Failed("no step lowers the cost".into()));
+            if !damping.grow() {
+                return (iterations, Stop::Failed("no step lowers the cost".into()));
             }
         }
     }
-    done(iterations, Stop::MaxIterations)
-}
-
-/// The damping after a failed or rejected step at `mu`.
-fn grown(mu: f64, nu: f64) -> f64 {
-    if mu > 0.0 {
-        mu * nu
-    } else {
-        DAMPING_AFTER_UNDAMPED
-    }
+    (cfg.max_iterations, Stop::MaxIterations)
 }
 
 #[cfg(test)]

@@ -30,15 +30,14 @@ mod schur;
 mod solve;
 mod states;
 
-pub use covariance::{joint_block, marginal_blocks, CovarianceWorkspace};
-pub use factor::{
-    diagonal_sqrt_info, Chi2ByKind, Factor, FactorKind, FactorList, LinearPrior, Linearized, ObservationFactor,
-    OdometryFactor, PosePriorFactor, SquareRootWorkspace,
-};
 pub use cholesky::DenseCholesky;
-pub use factorization::Factorization;
+pub use covariance::{joint_block, marginal_blocks};
+pub use factor::{
+    diagonal_sqrt_info, Chi2ByKind, Factor, FactorKind, FactorList, LinearPrior, Linearized,
+    ObservationFactor, OdometryFactor, PosePriorFactor,
+};
 pub use lm::{minimise, LmScratch, Objective, SolveReport, Stop};
 pub use marginalize::{marginalize, MarginalWorkspace};
-pub use normal_equations::{NormalEquations, DAMPING_FLOOR};
+pub use normal_equations::DAMPING_FLOOR;
 pub use solve::{levenberg_marquardt, linearize, FactorProblem, SolverWorkspace};
 pub use states::{Key, LinearizationPoints, States, Value};

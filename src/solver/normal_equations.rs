@@ -13,7 +13,10 @@
 
 use super::ordering::Ordering;
 use faer::sparse::Triplet;
-use nalgebra::{DMatrix, DMatrixView, DVector, Matrix2, Matrix2x3, Matrix3, Matrix3x2, SMatrix, Vector2, Vector3};
+use nalgebra::{
+    DMatrix, DMatrixView, DVector, Matrix2, Matrix2x3, Matrix3, Matrix3x2, SMatrix, Vector2,
+    Vector3,
+};
 
 /// Smallest damping scale of a state: one without information still gets damped.
 pub const DAMPING_FLOOR: f64 = 1e-9;
@@ -76,10 +79,15 @@ impl NormalEquations {
         self.sparse = ordering.sparse;
         self.entries.clear();
         let (r, dense) = (ordering.reduced_dim, !ordering.sparse);
-        super::dense::zeroed(&mut self.reduced, if dense { r } else { 0 }, if dense { r } else { 0 });
+        super::dense::zeroed(
+            &mut self.reduced,
+            if dense { r } else { 0 },
+            if dense { r } else { 0 },
+        );
         self.eliminated = ordering.eliminated_landmarks();
         if self.landmarks.len() < self.eliminated {
-            self.landmarks.resize_with(self.eliminated, Default::default);
+            self.landmarks
+                .resize_with(self.eliminated, Default::default);
         }
         // A landmark has at most one cross block per pose: room for that many from the start.
         let poses = ordering.pose_offsets.iter().flatten().count();
@@ -133,7 +141,12 @@ impl NormalEquations {
 
     /// `H[row.., col..] += block` and its mirror, for two states of the reduced part (or any
     /// two of a sparse system).
-    pub fn add_block<const R: usize, const C: usize>(&mut self, row: usize, col: usize, block: &SMatrix<f64, R, C>) {
+    pub fn add_block<const R: usize, const C: usize>(
+        &mut self,
+        row: usize,
+        col: usize,
+        block: &SMatrix<f64, R, C>,
+    ) {
         if self.sparse {
             self.add_entries(row, col, R, C, |i, j| block[(i, j)]);
         } else if row >= col {
@@ -161,7 +174,14 @@ impl NormalEquations {
 
     /// The lower-triangle entries of a block at `(row, col)` (mirrored when above the
     /// diagonal), as sparse entries.
-    fn add_entries(&mut self, row: usize, col: usize, rows: usize, cols: usize, at: impl Fn(usize, usize) -> f64) {
+    fn add_entries(
+        &mut self,
+        row: usize,
+        col: usize,
+        rows: usize,
+        cols: usize,
+        at: impl Fn(usize, usize) -> f64,
+    ) {
         for j in 0..cols {
             for i in 0..rows {
                 let (r, c) = (row + i, col + j);
@@ -243,7 +263,12 @@ impl NormalEquations {
 
     /// A linear prior's information `h` and gradient `g` over its keys, each key's place
     /// given as `(offset in the system or None when fixed, offset in the prior, dimension)`.
-    pub fn add_prior(&mut self, places: &[(Option<usize>, usize, usize)], h: &DMatrix<f64>, g: &DVector<f64>) {
+    pub fn add_prior(
+        &mut self,
+        places: &[(Option<usize>, usize, usize)],
+        h: &DMatrix<f64>,
+        g: &DVector<f64>,
+    ) {
         for (a, &(oa, pa, na)) in places.iter().enumerate() {
             let Some(oa) = oa else { continue };
             for k in 0..na {
@@ -369,10 +394,18 @@ mod tests {
         let mut ne = NormalEquations::default();
         ne.reset(&o);
         let j = Matrix3::identity();
-        ne.add_pose_pair((o.pose_offsets[0], o.pose_offsets[1]), (&j, &j, &Vector3::new(1.0, 2.0, 3.0)));
+        ne.add_pose_pair(
+            (o.pose_offsets[0], o.pose_offsets[1]),
+            (&j, &j, &Vector3::new(1.0, 2.0, 3.0)),
+        );
         let jp = Matrix2x3::new(1.0, 2.0, 0.5, -1.0, 0.3, 2.0);
         let mut run = PoseRun::default();
-        ne.add_observation(&mut run, o.pose_offsets[0], o.landmark_offsets[1], (&jp, &Matrix2::identity(), &Vector2::new(1.0, 1.0)));
+        ne.add_observation(
+            &mut run,
+            o.pose_offsets[0],
+            o.landmark_offsets[1],
+            (&jp, &Matrix2::identity(), &Vector2::new(1.0, 1.0)),
+        );
         ne.end_run(&mut run);
         assert!(ne.to_dense().amax() > 0.0);
         ne.reset(&o);

@@ -55,7 +55,10 @@ impl Ordering {
         lo.resize(landmarks.len(), None);
         let reduced = |r: Role| r == Role::Coupled || (!eliminate && r == Role::Observed);
         let mut at = 0;
-        let mut place = |offsets: &mut [Option<usize>], roles: &[Role], dim: usize, wanted: &dyn Fn(Role) -> bool| {
+        let mut place = |offsets: &mut [Option<usize>],
+                         roles: &[Role],
+                         dim: usize,
+                         wanted: &dyn Fn(Role) -> bool| {
             for (o, _) in offsets.iter_mut().zip(roles).filter(|(_, r)| wanted(**r)) {
                 *o = Some(at);
                 at += dim;
@@ -67,11 +70,6 @@ impl Ordering {
         let at = place(lo, landmarks, 2, &|r| eliminate && r == Role::Observed);
         self.dim = at;
         self.sparse = self.reduced_dim > DENSE_MAX_DIM;
-    }
-
-    /// Whether the landmark at `offset` is eliminated (outside the reduced part).
-    pub fn eliminated(&self, offset: usize) -> bool {
-        !self.sparse && offset >= self.reduced_dim
     }
 
     /// The number of eliminated landmarks.
@@ -97,11 +95,10 @@ mod tests {
         assert_eq!(o.landmark_offsets, [Some(8), Some(0), None, Some(10)]);
         assert_eq!(o.pose_offsets, [None, Some(2), Some(5)]);
         assert_eq!((o.reduced_dim, o.dim, o.sparse), (8, 12, false));
-        assert!(o.eliminated(8) && !o.eliminated(5));
         assert_eq!(o.eliminated_landmarks(), 2);
         // More poses than a dense reduced system holds: the whole system is sparse.
         o.assign(&[Role::Pose; 101], &landmarks, true);
-        assert!(o.sparse && !o.eliminated(400));
+        assert!(o.sparse && o.eliminated_landmarks() == 0);
         // Without elimination every landmark is in the reduced part.
         o.assign(&poses, &landmarks, false);
         assert_eq!((o.reduced_dim, o.dim), (12, 12));

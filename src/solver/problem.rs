@@ -27,7 +27,11 @@ pub struct Values {
 /// at every iteration).
 impl Clone for Values {
     fn clone(&self) -> Self {
-        Self { poses: self.poses.clone(), headings: self.headings.clone(), landmarks: self.landmarks.clone() }
+        Self {
+            poses: self.poses.clone(),
+            headings: self.headings.clone(),
+            landmarks: self.landmarks.clone(),
+        }
     }
 
     fn clone_from(&mut self, source: &Self) {
@@ -122,13 +126,15 @@ impl Layout {
     /// (`None`: fixed, or not a state).
     pub fn offset(&self, key: Key) -> Option<usize> {
         match key {
-            Key::Pose(id) => self.pose_ids.slot(id).and_then(|s| self.ordering.pose_offsets[s]),
-            Key::Landmark(id) => self.landmark_ids.slot(id).and_then(|s| self.ordering.landmark_offsets[s]),
+            Key::Pose(id) => self
+                .pose_ids
+                .slot(id)
+                .and_then(|s| self.ordering.pose_offsets[s]),
+            Key::Landmark(id) => self
+                .landmark_ids
+                .slot(id)
+                .and_then(|s| self.ordering.landmark_offsets[s]),
         }
-    }
-
-    pub fn ordering(&self) -> &Ordering {
-        &self.ordering
     }
 }
 
@@ -153,13 +159,18 @@ impl<'f, 'w> Problem<'f, 'w> {
         eliminate: bool,
         layout: &'w mut Layout,
     ) -> Self {
-        let mut problem = Self { factors, prior, layout };
+        let mut problem = Self {
+            factors,
+            prior,
+            layout,
+        };
         problem.assign_slots(states);
         problem.bind_factors();
         problem.bind_prior();
         problem.hold_fixed(fixed);
         let l = &mut *problem.layout;
-        l.ordering.assign(&l.pose_roles, &l.landmark_roles, eliminate);
+        l.ordering
+            .assign(&l.pose_roles, &l.landmark_roles, eliminate);
         problem.take_points(points);
         problem.place_prior();
         problem
@@ -182,7 +193,9 @@ impl<'f, 'w> Problem<'f, 'w> {
             Key::Pose(id) => (&self.layout.pose_ids, id),
             Key::Landmark(id) => (&self.layout.landmark_ids, id),
         };
-        let slot = ids.slot(id).unwrap_or_else(|| panic!("{key:?} is touched by a factor but is not a state"));
+        let slot = ids
+            .slot(id)
+            .unwrap_or_else(|| panic!("{key:?} is touched by a factor but is not a state"));
         match key {
             Key::Pose(_) => Slot::Pose(slot),
             Key::Landmark(_) => Slot::Landmark(slot),
@@ -234,7 +247,11 @@ impl<'f, 'w> Problem<'f, 'w> {
         for &key in fixed {
             let (ids, roles, id) = match key {
                 Key::Pose(id) => (&self.layout.pose_ids, &mut self.layout.pose_roles, id),
-                Key::Landmark(id) => (&self.layout.landmark_ids, &mut self.layout.landmark_roles, id),
+                Key::Landmark(id) => (
+                    &self.layout.landmark_ids,
+                    &mut self.layout.landmark_roles,
+                    id,
+                ),
             };
             if let Some(slot) = ids.slot(id) {
                 roles[slot] = Role::Fixed;
@@ -246,15 +263,26 @@ impl<'f, 'w> Problem<'f, 'w> {
     fn take_points(&mut self, points: &LinearizationPoints) {
         let l = &mut *self.layout;
         l.pose_points.clear();
-        l.pose_points.extend(l.pose_ids.ids.iter().map(|&id| match points.get(&Key::Pose(id)) {
-            Some(Value::Pose(p)) => Some((*p, Heading::of(p.theta))),
-            _ => None,
-        }));
+        l.pose_points.extend(
+            l.pose_ids
+                .ids
+                .iter()
+                .map(|&id| match points.get(&Key::Pose(id)) {
+                    Some(Value::Pose(p)) => Some((*p, Heading::of(p.theta))),
+                    _ => None,
+                }),
+        );
         l.landmark_points.clear();
-        l.landmark_points.extend(l.landmark_ids.ids.iter().map(|&id| match points.get(&Key::Landmark(id)) {
-            Some(Value::Landmark(x)) => Some(*x),
-            _ => None,
-        }));
+        l.landmark_points
+            .extend(
+                l.landmark_ids
+                    .ids
+                    .iter()
+                    .map(|&id| match points.get(&Key::Landmark(id)) {
+                        Some(Value::Landmark(x)) => Some(*x),
+                        _ => None,
+                    }),
+            );
     }
 
     /// Where each of the prior's keys goes in the normal equations.
@@ -277,7 +305,9 @@ impl<'f, 'w> Problem<'f, 'w> {
         values.poses.clear();
         values.poses.extend(states.poses.values());
         values.headings.clear();
-        values.headings.extend(values.poses.iter().map(|p| Heading::of(p.theta)));
+        values
+            .headings
+            .extend(values.poses.iter().map(|p| Heading::of(p.theta)));
         values.landmarks.clear();
         values.landmarks.extend(states.landmarks.values());
     }
@@ -296,7 +326,6 @@ impl<'f, 'w> Problem<'f, 'w> {
         &self.layout.ordering
     }
 
-
     /// Where pose `slot`'s Jacobians are taken: its first estimate, or its value.
     #[inline]
     fn pose_point(&self, slot: usize, v: &Values) -> (Pose2, Heading) {
@@ -312,7 +341,10 @@ impl<'f, 'w> Problem<'f, 'w> {
     fn prior_delta(&mut self, v: &Values) {
         let Some(prior) = self.prior else { return };
         let l = &mut *self.layout;
-        prior.delta_into(l.prior_slots.iter().map(|&s| v.value(s)), &mut l.prior_delta);
+        prior.delta_into(
+            l.prior_slots.iter().map(|&s| v.value(s)),
+            &mut l.prior_delta,
+        );
     }
 
     /// χ² at `v`, in total and by factor kind.
@@ -324,7 +356,10 @@ impl<'f, 'w> Problem<'f, 'w> {
         if let Some(prior) = self.prior {
             self.prior_delta(v);
             let l = &mut *self.layout;
-            by_kind.add(FactorKind::Prior, prior.chi2(&l.prior_delta, &mut l.prior_residual));
+            by_kind.add(
+                FactorKind::Prior,
+                prior.chi2(&l.prior_delta, &mut l.prior_residual),
+            );
         }
         (by_kind.total(), by_kind)
     }
@@ -355,7 +390,10 @@ impl<'f, 'w> Problem<'f, 'w> {
         if let Some(prior) = self.prior {
             self.prior_delta(v);
             let l = &mut *self.layout;
-            by_kind.add(FactorKind::Prior, prior.chi2(&l.prior_delta, &mut l.prior_residual));
+            by_kind.add(
+                FactorKind::Prior,
+                prior.chi2(&l.prior_delta, &mut l.prior_residual),
+            );
             prior.gradient_into(&l.prior_delta, &mut l.prior_gradient);
             ne.add_prior(&l.prior_places, &prior.hessian, &l.prior_gradient);
         }
@@ -364,7 +402,14 @@ impl<'f, 'w> Problem<'f, 'w> {
 
     /// One factor's blocks into `ne`; its `‖r‖²`.
     #[inline]
-    fn linearize_factor(&self, f: &Factor, b: &[usize; 2], v: &Values, ne: &mut NormalEquations, run: &mut PoseRun) -> f64 {
+    fn linearize_factor(
+        &self,
+        f: &Factor,
+        b: &[usize; 2],
+        v: &Values,
+        ne: &mut NormalEquations,
+        run: &mut PoseRun,
+    ) -> f64 {
         let o = &self.layout.ordering;
         match f {
             Factor::Observation(obs) => {
@@ -404,7 +449,8 @@ impl<'f, 'w> Problem<'f, 'w> {
         let o = &self.layout.ordering;
         for (p, offset) in o.pose_offsets.iter().enumerate() {
             if let Some(i) = *offset {
-                out.poses[p] = v.poses[p].boxplus(&Vector3::new(delta[i], delta[i + 1], delta[i + 2]));
+                out.poses[p] =
+                    v.poses[p].boxplus(&Vector3::new(delta[i], delta[i + 1], delta[i + 2]));
                 out.headings[p] = Heading::of(out.poses[p].theta);
             }
         }
@@ -418,10 +464,197 @@ impl<'f, 'w> Problem<'f, 'w> {
     /// The norm of the free states' values (for the step tolerance).
     pub fn state_norm(&self, v: &Values) -> f64 {
         let o = &self.layout.ordering;
-        let poses = o.pose_offsets.iter().zip(&v.poses).filter(|(o, _)| o.is_some());
-        let landmarks = o.landmark_offsets.iter().zip(&v.landmarks).filter(|(o, _)| o.is_some());
-        let sum: f64 = poses.map(|(_, p)| p.to_vector().norm_squared()).sum::<f64>()
+        let poses = o
+            .pose_offsets
+            .iter()
+            .zip(&v.poses)
+            .filter(|(o, _)| o.is_some());
+        let landmarks = o
+            .landmark_offsets
+            .iter()
+            .zip(&v.landmarks)
+            .filter(|(o, _)| o.is_some());
+        let sum: f64 = poses
+            .map(|(_, p)| p.to_vector().norm_squared())
+            .sum::<f64>()
             + landmarks.map(|(_, l)| l.norm_squared()).sum::<f64>();
         sum.sqrt()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::SensorModel;
+    use crate::solver::factor::{
+        diagonal_sqrt_info, ObservationFactor, OdometryFactor, SquareRootWorkspace,
+    };
+    use nalgebra::{DMatrix, Matrix2};
+
+    fn states() -> States {
+        let mut s = States::default();
+        for k in 0..3 {
+            s.poses
+                .insert(10 + k, Pose2::new(k as f64, 0.3 * k as f64, 0.2 * k as f64));
+        }
+        for j in 0..4 {
+            s.landmarks
+                .insert(j, Vector2::new(1.0 + j as f64, 2.0 - 0.5 * j as f64));
+        }
+        s
+    }
+
+    fn factors() -> Vec<Factor> {
+        let mut f = vec![Factor::Odometry(OdometryFactor {
+            from: 10,
+            to: 11,
+            z: Vector3::new(1.0, 0.2, 0.1),
+            sqrt_info: diagonal_sqrt_info([0.1, 0.1, 0.05]),
+        })];
+        for (p, l) in [
+            (10, 0),
+            (10, 1),
+            (11, 1),
+            (11, 2),
+            (12, 2),
+            (12, 3),
+            (10, 3),
+        ] {
+            f.push(Factor::Observation(ObservationFactor {
+                pose: p,
+                landmark: l,
+                z: Vector2::new(0.5, -0.25),
+                sqrt_info: Matrix2::new(10.0, 1.0, 0.0, 12.0),
+                model: SensorModel::RangeBearing,
+            }));
+        }
+        f
+    }
+
+    /// A prior over pose 11 and landmark 2, linearised away from their values.
+    fn prior(s: &States) -> LinearPrior {
+        let keys = [Key::Pose(11), Key::Landmark(2)];
+        let x_lin = [
+            Value::Pose(s.pose(11).boxplus(&Vector3::new(0.1, 0.0, 0.05))),
+            Value::Landmark(s.landmark(2)),
+        ];
+        let a = DMatrix::from_fn(5, 5, |i, j| {
+            if i == j {
+                3.0
+            } else {
+                0.1 * (i + 2 * j) as f64
+            }
+        });
+        let h = a.transpose() * &a;
+        let g = &h * DVector::from_fn(5, |i, _| 0.1 * i as f64);
+        let mut p = LinearPrior::default();
+        assert!(p.set_from_information(
+            &keys,
+            x_lin.into_iter(),
+            &h,
+            &g,
+            &mut SquareRootWorkspace::default()
+        ));
+        p
+    }
+
+    #[test]
+    fn the_compiled_system_is_the_sum_of_the_factors_own_linearisations() {
+        let (s, f) = (states(), factors());
+        let prior = prior(&s);
+        let mut points = LinearizationPoints::new();
+        points.extend(prior.keys.iter().copied().zip(prior.x_lin.iter().copied()));
+        let fixed = [Key::Pose(12)];
+        let mut layout = Layout::default();
+        let mut problem = Problem::compile(
+            FactorList::new(&f),
+            Some(&prior),
+            &s,
+            (&fixed, &points),
+            true,
+            &mut layout,
+        );
+        let mut values = Values::default();
+        problem.values_into(&s, &mut values);
+        let mut ne = NormalEquations::default();
+        let (chi2, by_kind) = problem.linearize(&values, &mut ne);
+        assert_eq!(problem.chi2(&values), (chi2, by_kind));
+        // The landmark the prior couples is in the reduced part, the fixed pose nowhere.
+        let o = problem.ordering();
+        assert!(o.landmark_offsets[2].unwrap() < o.reduced_dim && o.pose_offsets[2].is_none());
+        assert!(o.landmark_offsets[0].unwrap() >= o.reduced_dim);
+        // The same system from each factor's Jacobians at its points, and the prior's H.
+        let layout_offset = |k: Key| problem.layout.offset(k);
+        let (mut h, mut g, mut total) = (DMatrix::zeros(o.dim, o.dim), DVector::zeros(o.dim), 0.0);
+        let value = |k: Key| s.value(k).unwrap();
+        let point = |k: Key| s.jacobian_point(k, &points).unwrap();
+        for factor in &f {
+            let lin = factor.linearize(value, point);
+            total += lin.residual.norm_squared();
+            let r = lin.residual.rows(0, lin.rows);
+            for (ka, ja) in lin.jacobians.iter().flatten() {
+                let Some(oa) = layout_offset(*ka) else {
+                    continue;
+                };
+                let ja = ja.view((0, 0), (lin.rows, ka.dim()));
+                let mut gv = g.rows_mut(oa, ka.dim());
+                gv += ja.transpose() * r;
+                for (kb, jb) in lin.jacobians.iter().flatten() {
+                    let Some(ob) = layout_offset(*kb) else {
+                        continue;
+                    };
+                    let mut hv = h.view_mut((oa, ob), (ka.dim(), kb.dim()));
+                    hv += ja.transpose() * jb.view((0, 0), (lin.rows, kb.dim()));
+                }
+            }
+        }
+        let mut delta = DVector::zeros(0);
+        prior.delta_into(prior.keys.iter().map(|&k| value(k)), &mut delta);
+        let mut gp = DVector::zeros(0);
+        prior.gradient_into(&delta, &mut gp);
+        let (p11, l2) = (
+            layout_offset(Key::Pose(11)).unwrap(),
+            layout_offset(Key::Landmark(2)).unwrap(),
+        );
+        let idx = [p11, p11 + 1, p11 + 2, l2, l2 + 1];
+        for (i, &a) in idx.iter().enumerate() {
+            g[a] += gp[i];
+            for (j, &b) in idx.iter().enumerate() {
+                h[(a, b)] += prior.hessian[(i, j)];
+            }
+        }
+        let mut residual = DVector::zeros(0);
+        total += prior.chi2(&delta, &mut residual);
+        assert!((ne.to_dense() - &h).amax() < 1e-9 * h.amax());
+        assert!((ne.gradient() - &g).amax() < 1e-9 * g.amax());
+        assert!((chi2 - total).abs() < 1e-9 * total);
+    }
+
+    #[test]
+    fn a_step_moves_only_the_free_states() {
+        let (s, f) = (states(), factors());
+        let fixed = [Key::Pose(10), Key::Landmark(3)];
+        let mut layout = Layout::default();
+        let none = LinearizationPoints::new();
+        let problem = Problem::compile(
+            FactorList::new(&f),
+            None,
+            &s,
+            (&fixed, &none),
+            true,
+            &mut layout,
+        );
+        let mut values = Values::default();
+        problem.values_into(&s, &mut values);
+        let delta = vec![0.1; problem.ordering().dim];
+        let mut moved = Values::default();
+        problem.retract(&values, &delta, &mut moved);
+        let mut out = s.clone();
+        problem.write_back(&moved, &mut out);
+        assert_eq!(out.pose(10), s.pose(10));
+        assert_eq!(out.landmark(3), s.landmark(3));
+        assert!((out.pose(11).x - s.pose(11).x - 0.1).abs() < 1e-12);
+        assert!((out.landmark(0).y - s.landmark(0).y - 0.1).abs() < 1e-12);
+        assert_eq!(moved.headings[1], Heading::of(moved.poses[1].theta));
     }
 }

@@ -19,7 +19,12 @@ use nalgebra::{DMatrix, Matrix2, Vector2};
 
 /// The inverse of each landmark's damped block `A_jj = H_jj + μ diag(D_j)` into `inverses`;
 /// false if one is not positive definite.
-pub fn invert_landmark_blocks(ne: &NormalEquations, mu: f64, damping: &[f64], inverses: &mut Vec<Matrix2<f64>>) -> bool {
+pub fn invert_landmark_blocks(
+    ne: &NormalEquations,
+    mu: f64,
+    damping: &[f64],
+    inverses: &mut Vec<Matrix2<f64>>,
+) -> bool {
     let r = ne.reduced_dim();
     inverses.clear();
     for (j, l) in ne.landmarks().iter().enumerate() {
@@ -39,7 +44,13 @@ pub fn invert_landmark_blocks(ne: &NormalEquations, mu: f64, damping: &[f64], in
 
 /// The reduced system `S = A_rr − W A_ll⁻¹ Wᵀ` into the lower triangle of `s` (already the
 /// reduced dimension's size).
-pub fn reduced_system(ne: &NormalEquations, mu: f64, damping: &[f64], inverses: &[Matrix2<f64>], s: &mut DMatrix<f64>) {
+pub fn reduced_system(
+    ne: &NormalEquations,
+    mu: f64,
+    damping: &[f64],
+    inverses: &[Matrix2<f64>],
+    s: &mut DMatrix<f64>,
+) {
     s.copy_from(ne.reduced());
     for i in 0..ne.reduced_dim() {
         s[(i, i)] += mu * damping[i];

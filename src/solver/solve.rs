@@ -40,9 +40,29 @@ pub struct SolverWorkspace {
 }
 
 /// Minimises the problem's `Σ ‖rᵢ‖²` over its free states, from and into `states`.
-pub fn levenberg_marquardt(p: &FactorProblem<'_>, states: &mut States, cfg: &LmConfig, ws: &mut SolverWorkspace) -> SolveReport {
-    let SolverWorkspace { layout, values, lm, normal_equations, factorization, rhs, .. } = ws;
-    let mut problem = Problem::compile(p.factors, p.prior, states, (p.fixed, p.points), p.eliminate, layout);
+pub fn levenberg_marquardt(
+    p: &FactorProblem<'_>,
+    states: &mut States,
+    cfg: &LmConfig,
+    ws: &mut SolverWorkspace,
+) -> SolveReport {
+    let SolverWorkspace {
+        layout,
+        values,
+        lm,
+        normal_equations,
+        factorization,
+        rhs,
+        ..
+    } = ws;
+    let mut problem = Problem::compile(
+        p.factors,
+        p.prior,
+        states,
+        (p.fixed, p.points),
+        p.eliminate,
+        layout,
+    );
     problem.values_into(states, values);
     let mut objective = FactorObjective {
         problem: &mut problem,
@@ -67,7 +87,14 @@ pub fn levenberg_marquardt(p: &FactorProblem<'_>, states: &mut States, cfg: &LmC
 /// The normal equations of the problem at `states` into `ws.normal_equations`; false when
 /// it has no free state.
 pub fn linearize(p: &FactorProblem<'_>, states: &States, ws: &mut SolverWorkspace) -> bool {
-    let mut problem = Problem::compile(p.factors, p.prior, states, (p.fixed, p.points), p.eliminate, &mut ws.layout);
+    let mut problem = Problem::compile(
+        p.factors,
+        p.prior,
+        states,
+        (p.fixed, p.points),
+        p.eliminate,
+        &mut ws.layout,
+    );
     problem.values_into(states, &mut ws.values);
     problem.linearize(&ws.values, &mut ws.normal_equations);
     problem.ordering().dim > 0
@@ -125,7 +152,12 @@ impl Objective for FactorObjective<'_, '_, '_> {
         }
         // ½ δᵀ(μDδ − g): the decrease the damped model predicts.
         let d = self.factorization.damping();
-        let predicted = delta.iter().zip(d).zip(g.iter()).map(|((x, d), g)| x * (mu * d * x - g)).sum::<f64>();
+        let predicted = delta
+            .iter()
+            .zip(d)
+            .zip(g.iter())
+            .map(|((x, d), g)| x * (mu * d * x - g))
+            .sum::<f64>();
         Some(0.5 * predicted)
     }
 
@@ -141,21 +173,36 @@ impl Objective for FactorObjective<'_, '_, '_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::solver::lm::Stop;
     use crate::geometry::{observe, Pose2, SensorModel};
     use crate::solver::factor::{Factor, ObservationFactor, PosePriorFactor};
+    use crate::solver::lm::Stop;
     use nalgebra::{Matrix2, Matrix3, Vector2};
 
-    fn solve(factors: &[Factor], fixed: &[Key], states: &mut States, cfg: &LmConfig) -> SolveReport {
+    fn solve(
+        factors: &[Factor],
+        fixed: &[Key],
+        states: &mut States,
+        cfg: &LmConfig,
+    ) -> SolveReport {
         let points = LinearizationPoints::new();
-        let p = FactorProblem { factors: FactorList::new(factors), prior: None, fixed, points: &points, eliminate: true };
+        let p = FactorProblem {
+            factors: FactorList::new(factors),
+            prior: None,
+            fixed,
+            points: &points,
+            eliminate: true,
+        };
         levenberg_marquardt(&p, states, cfg, &mut SolverWorkspace::default())
     }
 
     #[test]
     fn recovers_a_pose_from_exact_observations() {
         let truth = Pose2::new(1.0, 2.0, 0.8);
-        let lms = [Vector2::new(3.0, 2.0), Vector2::new(1.0, 5.0), Vector2::new(-1.0, 0.0)];
+        let lms = [
+            Vector2::new(3.0, 2.0),
+            Vector2::new(1.0, 5.0),
+            Vector2::new(-1.0, 0.0),
+        ];
         let mut states = States::default();
         states.poses.insert(0, Pose2::new(0.6, 2.4, 0.4));
         let mut factors = Vec::new();
@@ -172,7 +219,10 @@ mod tests {
         let fixed: Vec<Key> = (0..lms.len()).map(Key::Landmark).collect();
         let report = solve(&factors, &fixed, &mut states, &LmConfig::default());
         assert!(!report.stop.is_failure(), "{report:?}");
-        assert!(report.chi2_after < 1e-16 && report.chi2_after < report.chi2_before, "{report:?}");
+        assert!(
+            report.chi2_after < 1e-16 && report.chi2_after < report.chi2_before,
+            "{report:?}"
+        );
         assert!((states.pose(0).to_vector() - truth.to_vector()).amax() < 1e-9);
     }
 
@@ -180,7 +230,11 @@ mod tests {
     fn reports_no_variables_when_all_are_fixed() {
         let mut states = States::default();
         states.poses.insert(0, Pose2::new(0.0, 0.0, 0.0));
-        let f = Factor::PosePrior(PosePriorFactor { pose: 0, mean: Pose2::new(1.0, 0.0, 0.0), sqrt_info: Matrix3::identity() });
+        let f = Factor::PosePrior(PosePriorFactor {
+            pose: 0,
+            mean: Pose2::new(1.0, 0.0, 0.0),
+            sqrt_info: Matrix3::identity(),
+        });
         let report = solve(&[f], &[Key::Pose(0)], &mut states, &LmConfig::default());
         assert_eq!(report.stop, Stop::NoVariables);
         assert!((report.chi2_after - 1.0).abs() < 1e-12);
@@ -190,9 +244,21 @@ mod tests {
     /// from the truth; the solve and the error left.
     fn track(offset: Pose2, cfg: &LmConfig) -> (SolveReport, f64) {
         let truth = Pose2::new(1.0, 2.0, 0.3);
-        let lms = [Vector2::new(4.0, 2.5), Vector2::new(0.5, 6.0), Vector2::new(-2.0, 1.0), Vector2::new(2.0, -1.5)];
+        let lms = [
+            Vector2::new(4.0, 2.5),
+            Vector2::new(0.5, 6.0),
+            Vector2::new(-2.0, 1.0),
+            Vector2::new(2.0, -1.5),
+        ];
         let mut states = States::default();
-        states.poses.insert(0, Pose2::new(truth.x + offset.x, truth.y + offset.y, truth.theta + offset.theta));
+        states.poses.insert(
+            0,
+            Pose2::new(
+                truth.x + offset.x,
+                truth.y + offset.y,
+                truth.theta + offset.theta,
+            ),
+        );
         let model = SensorModel::RangeBearing;
         let factors: Vec<Factor> = lms
             .iter()
@@ -220,10 +286,21 @@ mod tests {
         // with no damping at all, which cannot grow by a factor, a rejected step must be
         // followed by a damped one all the same.
         for initial_damping in [1e-9, 0.0] {
-            let cfg = LmConfig { max_iterations: 100, relative_cost_tolerance: 1e-14, step_tolerance: 1e-14, initial_damping };
+            let cfg = LmConfig {
+                max_iterations: 100,
+                relative_cost_tolerance: 1e-14,
+                step_tolerance: 1e-14,
+                initial_damping,
+            };
             let (report, error) = track(Pose2::new(4.0, -3.0, 2.0), &cfg);
-            assert!(!report.stop.is_failure() && report.stop != Stop::MaxIterations, "{report:?}");
-            assert!(report.chi2_after < 1e-12 && error < 1e-7, "{initial_damping}: {report:?} {error}");
+            assert!(
+                !report.stop.is_failure() && report.stop != Stop::MaxIterations,
+                "{report:?}"
+            );
+            assert!(
+                report.chi2_after < 1e-12 && error < 1e-7,
+                "{initial_damping}: {report:?} {error}"
+            );
         }
     }
 
@@ -231,9 +308,17 @@ mod tests {
     fn damping_shrinks_after_steps_that_work() {
         // Started with a huge damping, each step is a tiny gradient step until the damping
         // comes down; a solver that kept it would crawl and stop at the iteration limit.
-        let cfg = LmConfig { max_iterations: 40, relative_cost_tolerance: 1e-14, step_tolerance: 1e-14, initial_damping: 1e4 };
+        let cfg = LmConfig {
+            max_iterations: 40,
+            relative_cost_tolerance: 1e-14,
+            step_tolerance: 1e-14,
+            initial_damping: 1e4,
+        };
         let (report, error) = track(Pose2::new(0.2, -0.1, 0.1), &cfg);
         assert!(report.stop != Stop::MaxIterations, "{report:?}");
-        assert!(report.chi2_after < 1e-12 && error < 1e-7, "{report:?} {error}");
+        assert!(
+            report.chi2_after < 1e-12 && error < 1e-7,
+            "{report:?} {error}"
+        );
     }
 }

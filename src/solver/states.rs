@@ -124,7 +124,10 @@ mod tests {
         let b = Value::Pose(Pose2::new(0.5, 2.5, -3.1));
         let mut d = [0.0; 3];
         a.boxminus_into(&b, &mut d);
-        assert!((d[2] - (6.2 - 2.0 * std::f64::consts::PI)).abs() < 1e-12, "{d:?}");
+        assert!(
+            (d[2] - (6.2 - 2.0 * std::f64::consts::PI)).abs() < 1e-12,
+            "{d:?}"
+        );
         let Value::Pose(back) = b.boxplus(&d) else {
             unreachable!()
         };

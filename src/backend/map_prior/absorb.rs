@@ -18,7 +18,10 @@
 //! landmarks stay in the window and join the prior with their next observer).
 
 use super::MapPrior;
-use crate::solver::dense::{apply_qr_transpose, faer_mut, faer_ref, matmul, reshape, reshape_vector, symmetric_eigenvalues, symmetrize, zeroed, Stack};
+use crate::solver::dense::{
+    apply_qr_transpose, faer_mut, faer_ref, matmul, reshape, reshape_vector, symmetric_eigenvalues,
+    symmetrize, zeroed, Stack,
+};
 use crate::solver::DenseCholesky;
 use crate::solver::{Factor, Key, Linearized, States};
 use nalgebra::{DMatrix, DVector};
@@ -65,7 +68,14 @@ impl MapPrior {
     /// `states`: the prior is updated with their information and extended by the states they
     /// connect to, then `remove` is dropped. With `fej`, the factors are linearised at the
     /// first estimates of the prior's keys.
-    pub fn absorb(&mut self, states: &States, factors: &[Factor], remove: Key, fej: bool, ws: &mut AbsorbWorkspace) {
+    pub fn absorb(
+        &mut self,
+        states: &States,
+        factors: &[Factor],
+        remove: Key,
+        fej: bool,
+        ws: &mut AbsorbWorkspace,
+    ) {
         self.version += 1;
         if !fej {
             self.recenter(states);
@@ -74,7 +84,12 @@ impl MapPrior {
         self.new_keys(ws);
         if !self.determined(ws) {
             let prior = &*self;
-            ws.rows.retain(|r| !r.jacobians.iter().flatten().any(|(k, _)| matches!(k, Key::Landmark(_)) && !prior.contains(*k)));
+            ws.rows.retain(|r| {
+                !r.jacobians
+                    .iter()
+                    .flatten()
+                    .any(|(k, _)| matches!(k, Key::Landmark(_)) && !prior.contains(*k))
+            });
             self.new_keys(ws);
         }
         self.update(states, ws);
@@ -87,9 +102,14 @@ impl MapPrior {
     /// its keys (the current values after a re-centring).
     fn linearize_rows(&self, states: &States, factors: &[Factor], ws: &mut AbsorbWorkspace) {
         let value = |k: Key| states.value(k).expect("a factor's state");
-        let point = |k: Key| states.jacobian_point(k, &self.x_lin).expect("a factor's state");
+        let point = |k: Key| {
+            states
+                .jacobian_point(k, &self.x_lin)
+                .expect("a factor's state")
+        };
         ws.rows.clear();
-        ws.rows.extend(factors.iter().map(|f| f.linearize(value, point)));
+        ws.rows
+            .extend(factors.iter().map(|f| f.linearize(value, point)));
     }
 
     /// The keys of the rows not in the prior, in first-seen order, into `ws.b_keys`.
@@ -112,7 +132,12 @@ impl MapPrior {
         if !symmetric_eigenvalues(&ws.hbb, &mut ws.eigenvalues, &mut ws.stack) {
             return false;
         }
-        let (min, max) = ws.eigenvalues.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &v| (lo.min(v), hi.max(v.abs())));
+        let (min, max) = ws
+            .eigenvalues
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(lo, hi), &v| {
+                (lo.min(v), hi.max(v.abs()))
+            });
         max > 0.0 && min > 1e-12 * max
     }
 
@@ -124,7 +149,11 @@ impl MapPrior {
             let i = keys.iter().position(|&k| k == key)?;
             Some(keys[..i].iter().map(|k| k.dim()).sum())
         };
-        let na = if states.is_some() { ws.a_keys.iter().map(|k| k.dim()).sum() } else { 0 };
+        let na = if states.is_some() {
+            ws.a_keys.iter().map(|k| k.dim()).sum()
+        } else {
+            0
+        };
         let nb = ws.b_keys.iter().map(|k| k.dim()).sum();
         let m = ws.rows.iter().map(|r| r.rows).sum();
         reshape_vector(&mut ws.c, m);
@@ -189,11 +218,19 @@ impl MapPrior {
         // J_p with the prior's columns: `jp_full` (r × n), zero outside A.
         zeroed(&mut ws.jp_full, r, n);
         for (j, &c) in ws.cols.iter().enumerate() {
-            ws.jp_full.column_mut(c).copy_from(&ws.projected.view((nb, 1 + j), (r, 1)));
+            ws.jp_full
+                .column_mut(c)
+                .copy_from(&ws.projected.view((nb, 1 + j), (r, 1)));
         }
         // W = Σ J_pᵀ (n × r), S = J_p W + I, innovation −(c_p + J_p m).
         reshape(&mut ws.w, n, r);
-        matmul(&mut ws.w, false, faer_ref(&self.cov), faer_ref(&ws.jp_full).transpose(), 1.0);
+        matmul(
+            &mut ws.w,
+            false,
+            faer_ref(&self.cov),
+            faer_ref(&ws.jp_full).transpose(),
+            1.0,
+        );
         reshape(&mut ws.s, r, r);
         ws.s.fill_with_identity();
         matmul(&mut ws.s, true, faer_ref(&ws.jp_full), faer_ref(&ws.w), 1.0);
@@ -210,7 +247,13 @@ impl MapPrior {
         reshape(&mut ws.gain, r, n);
         ws.w.transpose_to(&mut ws.gain);
         ws.cholesky.solve_in_place(faer_mut(&mut ws.gain));
-        matmul(&mut self.cov, true, faer_ref(&ws.w), faer_ref(&ws.gain), -1.0);
+        matmul(
+            &mut self.cov,
+            true,
+            faer_ref(&ws.w),
+            faer_ref(&ws.gain),
+            -1.0,
+        );
         symmetrize(&mut self.cov);
     }
 
@@ -220,9 +263,21 @@ impl MapPrior {
         let (n, nb, na, m) = (self.dim(), ws.jb.ncols(), ws.cols.len(), ws.c.len());
         // `gain_t = J_B H_BB⁻¹` (m × nb); `Gᵀ = −J_Aᵀ gain_t` (na × nb); g₀ = −gain_tᵀ c.
         reshape(&mut ws.gain, m, nb);
-        matmul(&mut ws.gain, false, faer_ref(&ws.jb), faer_ref(&ws.hbb_inverse), 1.0);
+        matmul(
+            &mut ws.gain,
+            false,
+            faer_ref(&ws.jb),
+            faer_ref(&ws.hbb_inverse),
+            1.0,
+        );
         reshape(&mut ws.gt, na, nb);
-        matmul(&mut ws.gt, false, faer_ref(&ws.ja).transpose(), faer_ref(&ws.gain), -1.0);
+        matmul(
+            &mut ws.gt,
+            false,
+            faer_ref(&ws.ja).transpose(),
+            faer_ref(&ws.gain),
+            -1.0,
+        );
         reshape_vector(&mut ws.mean_b, nb);
         ws.mean_b.gemv_tr(-1.0, &ws.gain, &ws.c, 0.0);
         // m_B = G m_A + g₀; Cov(B, ·) = G Σ_{A,·}; Cov(B, B) = G Σ_AA Gᵀ + H_BB⁻¹.
@@ -234,14 +289,26 @@ impl MapPrior {
         }
         ws.mean_b.gemv_tr(1.0, &ws.gt, &ws.mean_a, 1.0);
         reshape(&mut ws.cov_ba, nb, n);
-        matmul(&mut ws.cov_ba, false, faer_ref(&ws.gt).transpose(), faer_ref(&ws.sigma_a), 1.0);
+        matmul(
+            &mut ws.cov_ba,
+            false,
+            faer_ref(&ws.gt).transpose(),
+            faer_ref(&ws.sigma_a),
+            1.0,
+        );
         reshape(&mut ws.cov_ba_a, nb, na);
         for (j, &c) in ws.cols.iter().enumerate() {
             ws.cov_ba_a.column_mut(j).copy_from(&ws.cov_ba.column(c));
         }
         reshape(&mut ws.cov_bb, nb, nb);
         ws.cov_bb.copy_from(&ws.hbb_inverse);
-        matmul(&mut ws.cov_bb, true, faer_ref(&ws.cov_ba_a), faer_ref(&ws.gt), 1.0);
+        matmul(
+            &mut ws.cov_bb,
+            true,
+            faer_ref(&ws.cov_ba_a),
+            faer_ref(&ws.gt),
+            1.0,
+        );
         symmetrize(&mut ws.cov_bb);
         self.grow(states, ws);
     }
@@ -253,7 +320,9 @@ impl MapPrior {
         reshape(&mut ws.cov_next, n + nb, n + nb);
         ws.cov_next.view_mut((0, 0), (n, n)).copy_from(&self.cov);
         ws.cov_next.view_mut((n, 0), (nb, n)).copy_from(&ws.cov_ba);
-        ws.cov_next.view_mut((0, n), (n, nb)).tr_copy_from(&ws.cov_ba);
+        ws.cov_next
+            .view_mut((0, n), (n, nb))
+            .tr_copy_from(&ws.cov_ba);
         ws.cov_next.view_mut((n, n), (nb, nb)).copy_from(&ws.cov_bb);
         reshape_vector(&mut ws.mean_next, n + nb);
         ws.mean_next.rows_mut(0, n).copy_from(&self.mean);

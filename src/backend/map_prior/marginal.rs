@@ -51,7 +51,11 @@ impl MapPrior {
         let n = s.idx.len();
         reshape(&mut s.jacobian, n, n);
         s.jacobian.fill_with_identity();
-        solve_lower_triangular_in_place(s.cholesky.factor_ref(), faer_mut(&mut s.jacobian), faer::Par::Seq);
+        solve_lower_triangular_in_place(
+            s.cholesky.factor_ref(),
+            faer_mut(&mut s.jacobian),
+            faer::Par::Seq,
+        );
         reshape_vector(&mut s.d, n);
         for (i, &r) in s.idx.iter().enumerate() {
             s.d[i] = self.mean[r];
@@ -72,7 +76,12 @@ impl MapPrior {
             s.known[self.offsets[&k]] = true;
         }
         s.rest.clear();
-        s.rest.extend(self.keys.iter().copied().filter(|k| !s.known[self.offsets[k]]));
+        s.rest.extend(
+            self.keys
+                .iter()
+                .copied()
+                .filter(|k| !s.known[self.offsets[k]]),
+        );
         if s.rest.is_empty() {
             return;
         }
@@ -92,12 +101,22 @@ impl MapPrior {
                 o += k.dim();
             }
             let n = s.d.len();
-            s.cholesky.solve_in_place(faer::MatMut::from_column_major_slice_mut(s.d.as_mut_slice(), n, 1));
+            s.cholesky
+                .solve_in_place(faer::MatMut::from_column_major_slice_mut(
+                    s.d.as_mut_slice(),
+                    n,
+                    1,
+                ));
         }
         for &u in &s.rest {
             let mut delta = [0.0; 3];
             for (a, i) in self.range(u).enumerate() {
-                delta[a] = self.mean[i] + s.idx.iter().zip(s.d.iter()).map(|(&j, x)| self.cov[(i, j)] * x).sum::<f64>();
+                delta[a] = self.mean[i]
+                    + s.idx
+                        .iter()
+                        .zip(s.d.iter())
+                        .map(|(&j, x)| self.cov[(i, j)] * x)
+                        .sum::<f64>();
             }
             states.set(u, self.x_lin[&u].boxplus(&delta[..u.dim()]));
         }
@@ -139,10 +158,22 @@ impl MapPrior {
                 reshape(&mut s.t, k, d);
                 s.t.copy_from(&s.sku);
                 s.cholesky.solve_in_place(faer_mut(&mut s.t));
-                matmul(&mut s.suu, true, faer_ref(&s.sku).transpose(), faer_ref(&s.t), -1.0);
+                matmul(
+                    &mut s.suu,
+                    true,
+                    faer_ref(&s.sku).transpose(),
+                    faer_ref(&s.t),
+                    -1.0,
+                );
                 reshape(&mut s.pt, k, d);
                 matmul(&mut s.pt, false, faer_ref(p_known), faer_ref(&s.t), 1.0);
-                matmul(&mut s.suu, true, faer_ref(&s.t).transpose(), faer_ref(&s.pt), 1.0);
+                matmul(
+                    &mut s.suu,
+                    true,
+                    faer_ref(&s.t).transpose(),
+                    faer_ref(&s.pt),
+                    1.0,
+                );
                 symmetrize(&mut s.suu);
             }
             block(u, &s.suu);

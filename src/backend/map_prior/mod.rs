@@ -27,6 +27,8 @@
 
 mod absorb;
 mod marginal;
+#[cfg(test)]
+mod tests;
 
 pub use absorb::AbsorbWorkspace;
 pub use marginal::MarginalScratch;
@@ -101,7 +103,8 @@ impl MapPrior {
             for (j, v) in d[..k.dim()].iter().enumerate() {
                 self.mean[o + j] -= v;
             }
-            self.x_lin.insert(k, states.value(k).expect("a prior key is a state"));
+            self.x_lin
+                .insert(k, states.value(k).expect("a prior key is a state"));
         }
     }
 
@@ -132,7 +135,9 @@ impl MapPrior {
         // Each kept entry moves to a place at or before its own, after every entry already
         // moved: the move is in place.
         let (n, kept) = (self.mean.len(), idx.len());
-        let mut cov: Vec<f64> = std::mem::replace(&mut self.cov, DMatrix::zeros(0, 0)).data.into();
+        let mut cov: Vec<f64> = std::mem::replace(&mut self.cov, DMatrix::zeros(0, 0))
+            .data
+            .into();
         for (j, &cj) in idx.iter().enumerate() {
             for (i, &ci) in idx.iter().enumerate() {
                 cov[j * kept + i] = cov[cj * n + ci];
@@ -140,7 +145,9 @@ impl MapPrior {
         }
         cov.truncate(kept * kept);
         self.cov = DMatrix::from_vec(kept, kept, cov);
-        let mut mean: Vec<f64> = std::mem::replace(&mut self.mean, DVector::zeros(0)).data.into();
+        let mut mean: Vec<f64> = std::mem::replace(&mut self.mean, DVector::zeros(0))
+            .data
+            .into();
         for (i, &ci) in idx.iter().enumerate() {
             mean[i] = mean[ci];
         }

@@ -202,7 +202,9 @@ mod tests {
     fn low_rank(n: usize, k: usize, scale: f64) -> DMatrix<f64> {
         let mut seed = 12345u64;
         let a = DMatrix::from_fn(k, n, |_, _| {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * scale
         });
         a.transpose() * a
@@ -231,7 +233,10 @@ mod tests {
             let jtj = prior.jacobian.transpose() * &prior.jacobian;
             assert!((jtj - &h).amax() <= 1e-9 * h.amax(), "JᵀJ = H at rank {k}");
             let jtr = prior.jacobian.transpose() * &prior.r0;
-            assert!((jtr - &g0).amax() <= 1e-9 * g0.amax(), "Jᵀr₀ = g₀ at rank {k}");
+            assert!(
+                (jtr - &g0).amax() <= 1e-9 * g0.amax(),
+                "Jᵀr₀ = g₀ at rank {k}"
+            );
         }
     }
 
@@ -241,7 +246,13 @@ mod tests {
         let mut prior = LinearPrior::default();
         let zero = DMatrix::zeros(9, 9);
         let mut ws = SquareRootWorkspace::default();
-        assert!(!prior.set_from_information(&keys, points.into_iter(), &zero, &DVector::zeros(9), &mut ws));
+        assert!(!prior.set_from_information(
+            &keys,
+            points.into_iter(),
+            &zero,
+            &DVector::zeros(9),
+            &mut ws
+        ));
         assert!(prior.keys.is_empty());
     }
 

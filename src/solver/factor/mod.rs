@@ -122,7 +122,11 @@ impl Factor {
 
     /// The residual at the values `value` gives and the Jacobians at the values `point`
     /// gives (first-estimate Jacobians: a state with a linearisation point keeps it).
-    pub fn linearize(&self, value: impl Fn(Key) -> Value, point_of: impl Fn(Key) -> Value) -> Linearized {
+    pub fn linearize(
+        &self,
+        value: impl Fn(Key) -> Value,
+        point_of: impl Fn(Key) -> Value,
+    ) -> Linearized {
         match self {
             Factor::Observation(f) => {
                 let (pk, lk) = (Key::Pose(f.pose), Key::Landmark(f.landmark));
@@ -174,7 +178,10 @@ pub struct FactorList<'a> {
 
 impl<'a> FactorList<'a> {
     pub fn new(factors: &'a [Factor]) -> Self {
-        Self { groups: &[], tail: factors }
+        Self {
+            groups: &[],
+            tail: factors,
+        }
     }
 
     /// The factors of `groups`, group after group, then `tail`.
@@ -222,7 +229,10 @@ pub(crate) mod tests {
                 };
                 let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * h);
                 for r in 0..lin.rows {
-                    assert!((jac[(r, c)] - numeric[r]).abs() < 1e-6, "{f:?} {key:?} ({r}, {c})");
+                    assert!(
+                        (jac[(r, c)] - numeric[r]).abs() < 1e-6,
+                        "{f:?} {key:?} ({r}, {c})"
+                    );
                 }
             }
             for c in key.dim()..3 {

@@ -19,7 +19,12 @@ impl ObservationFactor {
     /// The whitened residual `S (h(p, l) ⊟ z)`, the pose's heading given as its sine and
     /// cosine.
     #[inline]
-    pub fn residual(&self, pose: &Pose2, heading: Heading, landmark: &Vector2<f64>) -> Vector2<f64> {
+    pub fn residual(
+        &self,
+        pose: &Pose2,
+        heading: Heading,
+        landmark: &Vector2<f64>,
+    ) -> Vector2<f64> {
         let predicted = self.model.measure_with(pose, heading, landmark);
         self.sqrt_info * self.model.error(&predicted, &self.z)
     }

@@ -28,7 +28,12 @@ impl OdometryFactor {
 
     /// The whitened Jacobians `(S ∂between/∂a, S ∂between/∂b)` at `(a, b)`.
     #[inline]
-    pub fn jacobians(&self, a: &Pose2, heading: Heading, b: &Pose2) -> (Matrix3<f64>, Matrix3<f64>) {
+    pub fn jacobians(
+        &self,
+        a: &Pose2,
+        heading: Heading,
+        b: &Pose2,
+    ) -> (Matrix3<f64>, Matrix3<f64>) {
         let (s, c) = (heading.sin, heading.cos);
         let d = b.translation() - a.translation();
         #[rustfmt::skip]

@@ -27,5 +27,9 @@ impl PosePriorFactor {
 
 /// `S = diag(1/σ)` for a pose prior or odometry of standard deviations `σ`.
 pub fn diagonal_sqrt_info(sigma: [f64; 3]) -> Matrix3<f64> {
-    Matrix3::from_diagonal(&Vector3::new(1.0 / sigma[0], 1.0 / sigma[1], 1.0 / sigma[2]))
+    Matrix3::from_diagonal(&Vector3::new(
+        1.0 / sigma[0],
+        1.0 / sigma[1],
+        1.0 / sigma[2],
+    ))
 }
