@@ -70,7 +70,7 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
     let mut probed = probe(0, &mut probes);
     for (k, step) in sim.steps.iter().enumerate() {
         let t = Instant::now();
-        estimator.step_into(step, Detail::Latest, &mut snapshot);
+        estimator.step(step, Detail::Latest, &mut snapshot);
         seconds.push(t.elapsed().as_secs_f64());
         if k + 1 == n || probed.elapsed().as_secs_f64() >= PROBE_EVERY_SECONDS {
             probed = probe(k + 1, &mut probes);

@@ -280,21 +280,10 @@ impl Estimator {
         }
     }
 
-    /// One step with every covariance a recording or the landmark NEES needs.
-    pub fn step(&mut self, step: &Step) -> Snapshot {
-        self.step_with(step, Detail::Window)
-    }
-
-    /// One step, with the covariances `detail` asks for.
-    pub fn step_with(&mut self, step: &Step, detail: Detail) -> Snapshot {
-        let mut snapshot = Snapshot::default();
-        self.step_into(step, detail, &mut snapshot);
-        snapshot
-    }
-
-    /// [`Self::step_with`] into `out`, whose lists are refilled in their storage: a caller
-    /// that keeps one snapshot for its run allocates none per step once they have grown.
-    pub fn step_into(&mut self, step: &Step, detail: Detail, out: &mut Snapshot) {
+    /// One step, with the covariances `detail` asks for, into `out`, whose lists are refilled
+    /// in their storage: a caller that keeps one snapshot for its run allocates none per step
+    /// once they have grown.
+    pub fn step(&mut self, step: &Step, detail: Detail, out: &mut Snapshot) {
         let spare_ids = take_removal_ids(out);
         out.events.clear();
         self.track(step, out);
@@ -321,13 +310,10 @@ impl Estimator {
         let t = Instant::now();
         let track = &mut self.track;
         match self.last {
-            None => self
-                .frontend
-                .start_into(self.initial, &step.observations, track),
+            None => self.frontend.start(self.initial, &step.observations, track),
             Some(previous) => {
                 let predicted = step.odometry.map_or(previous, |u| previous.compose(&u));
-                self.frontend
-                    .track_into(predicted, &step.observations, track)
+                self.frontend.track(predicted, &step.observations, track)
             }
         };
         let timing = Timing {

@@ -33,7 +33,7 @@ pub struct FrontendSettings {
     pub lm: LmConfig,
 }
 
-/// Result of tracking one frame. [`Frontend::track_into`] refills one in place, so that a
+/// Result of tracking one frame. [`Frontend::track`] refills one in place, so that a
 /// caller that keeps it allocates nothing per frame once its lists have grown.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Track {
@@ -140,31 +140,15 @@ impl Frontend {
         }
     }
 
-    /// Registers a frame whose pose is known (the initial pose): no tracking.
-    #[cfg(test)]
-    pub fn start(&mut self, pose: Pose2, observations: &[Observation]) -> Track {
-        let mut out = Track::default();
-        self.start_into(pose, observations, &mut out);
-        out
-    }
-
     /// Registers a frame whose pose is known (the initial pose), into `out` (refilled in its
     /// storage): no tracking.
-    pub fn start_into(&mut self, pose: Pose2, observations: &[Observation], out: &mut Track) {
+    pub fn start(&mut self, pose: Pose2, observations: &[Observation], out: &mut Track) {
         out.tracked.clear();
         self.finish(pose, None, false, None, observations, out);
     }
 
-    /// Tracks a frame from the predicted pose.
-    #[cfg(test)]
-    pub fn track(&mut self, predicted: Pose2, observations: &[Observation]) -> Track {
-        let mut out = Track::default();
-        self.track_into(predicted, observations, &mut out);
-        out
-    }
-
     /// Tracks a frame from the predicted pose, into `out` (refilled in its storage).
-    pub fn track_into(&mut self, predicted: Pose2, observations: &[Observation], out: &mut Track) {
+    pub fn track(&mut self, predicted: Pose2, observations: &[Observation], out: &mut Track) {
         // Usable landmarks (seen by the previous frame and in the map) with their map
         // positions and how often they were seen, looked up once; the longest-tracked first,
         // ties by ID (the key is unique, so the order is total).
@@ -403,6 +387,18 @@ mod tests {
     use super::*;
     use crate::geometry::observe;
 
+    fn started(f: &mut Frontend, pose: Pose2, observations: &[Observation]) -> Track {
+        let mut out = Track::default();
+        f.start(pose, observations, &mut out);
+        out
+    }
+
+    fn tracked(f: &mut Frontend, predicted: Pose2, observations: &[Observation]) -> Track {
+        let mut out = Track::default();
+        f.track(predicted, observations, &mut out);
+        out
+    }
+
     fn frontend() -> Frontend {
         Frontend::new(FrontendSettings {
             tracked: 5,
@@ -432,9 +428,9 @@ mod tests {
     fn tracks_a_pose_exactly_from_noise_free_observations() {
         let mut f = frontend();
         let start = Pose2::new(1.0, 1.0, 0.0);
-        f.start(start, &observe_all(&start, &grid()));
+        started(&mut f, start, &observe_all(&start, &grid()));
         let truth = Pose2::new(1.2, 1.05, 0.1);
-        let t = f.track(start, &observe_all(&truth, &grid()));
+        let t = tracked(&mut f, start, &observe_all(&truth, &grid()));
         assert!(!t.lost);
         assert_eq!(t.tracked.len(), 5);
         assert!(
@@ -452,8 +448,8 @@ mod tests {
         let truth = Pose2::new(1.1, 1.0, 0.05);
         for visible in [0usize, 1, 3] {
             let mut f = frontend();
-            f.start(start, &observe_all(&start, &grid()[..visible]));
-            let t = f.track(start, &observe_all(&truth, &grid()[..visible]));
+            started(&mut f, start, &observe_all(&start, &grid()[..visible]));
+            let t = tracked(&mut f, start, &observe_all(&truth, &grid()[..visible]));
             assert!(t.pose.is_finite(), "{visible}: {:?}", t.pose);
             assert_eq!(t.lost, visible < 2, "{visible}");
             assert_eq!(t.tracked.len(), visible);
@@ -466,8 +462,8 @@ mod tests {
         }
         // An empty first frame followed by an empty frame.
         let mut f = frontend();
-        f.start(start, &[]);
-        let t = f.track(start, &[]);
+        started(&mut f, start, &[]);
+        let t = tracked(&mut f, start, &[]);
         assert!(t.lost && t.pose == start);
     }
 
@@ -479,11 +475,11 @@ mod tests {
             id: 7,
             z: Vector2::new(1.0, 0.5),
         }];
-        let t = f.start(pose, &obs);
+        let t = started(&mut f, pose, &obs);
         let l = t.initialised[&7];
         assert!((l - pose.transform_point(&obs[0].z)).norm() < 1e-12);
         // A landmark already in the map is not initialised again.
-        let t = f.track(pose, &obs);
+        let t = tracked(&mut f, pose, &obs);
         assert!(t.initialised.is_empty());
     }
 
@@ -492,14 +488,14 @@ mod tests {
         let mut f = frontend();
         let start = Pose2::new(1.0, 1.0, 0.0);
         let lms = grid();
-        f.start(start, &observe_all(&start, &lms));
+        started(&mut f, start, &observe_all(&start, &lms));
         // The back-end keeps landmarks 0..5, moved by 0.01 in x.
         let moved = |id: u32| lms[id as usize].1 + Vector2::new(0.01, 0.0);
         f.set_map((0..5u32).map(|id| (id, moved(id))));
         let map = f.map();
         assert_eq!(map.keys().copied().collect::<Vec<_>>(), vec![0, 1, 2, 3, 4]);
         assert!((0..5u32).all(|id| map[&id] == moved(id)));
-        let t = f.track(start, &observe_all(&start, &lms));
+        let t = tracked(&mut f, start, &observe_all(&start, &lms));
         // Only mapped landmarks track, at their replaced positions.
         assert!(t.tracked.iter().all(|&(id, l)| id < 5 && l == moved(id)));
         // The left-out ones are initialised again, from this frame.
@@ -521,10 +517,10 @@ mod tests {
         let mut f = frontend();
         let start = Pose2::new(1.0, 1.0, 0.0);
         let lms = grid();
-        f.start(start, &observe_all(&start, &lms));
+        started(&mut f, start, &observe_all(&start, &lms));
         // Frame 1 sees 0..6 only; frame 2 sees them all; only 0..6 can track.
-        f.track(start, &observe_all(&start, &lms[..6]));
-        let t = f.track(start, &observe_all(&start, &lms));
+        tracked(&mut f, start, &observe_all(&start, &lms[..6]));
+        let t = tracked(&mut f, start, &observe_all(&start, &lms));
         assert_eq!(t.tracked.len(), 5);
         assert!(t.tracked.iter().all(|(id, _)| *id < 6), "{:?}", t.tracked);
         assert!(t.initialised.is_empty());
@@ -535,9 +531,9 @@ mod tests {
         let mut f = frontend();
         let start = Pose2::new(1.0, 1.0, 0.0);
         let lms = grid();
-        f.start(start, &observe_all(&start, &lms[..4]));
+        started(&mut f, start, &observe_all(&start, &lms[..4]));
         // Landmarks 4.. are new at this frame: not usable yet.
-        let t = f.track(start, &observe_all(&start, &lms));
+        let t = tracked(&mut f, start, &observe_all(&start, &lms));
         assert!(t.tracked.iter().all(|(id, _)| *id < 4));
     }
 }

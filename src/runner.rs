@@ -52,10 +52,14 @@ pub fn load_source(experiment: &mut Experiment, reference: bool) -> Result<(Sour
 pub fn frontend_estimates(experiment: &Experiment, source: &Source) -> Vec<Pose2> {
     let frontend = Variant::builtin(Mode::FrontendOnly, experiment.config.backend.window);
     let mut estimator = Estimator::new(&experiment.config, &frontend);
+    let mut snapshot = Snapshot::default();
     source
         .steps
         .iter()
-        .map(|step| estimator.step(step).estimate)
+        .map(|step| {
+            estimator.step(step, Detail::Window, &mut snapshot);
+            snapshot.estimate
+        })
         .collect()
 }
 
@@ -187,7 +191,7 @@ fn drive<E>(
     // One snapshot for the run, refilled every step.
     let mut snapshot = Snapshot::default();
     for step in &sim.steps {
-        estimator.step_into(step, Detail::Window, &mut snapshot);
+        estimator.step(step, Detail::Window, &mut snapshot);
         let m = StepMetrics::of(&snapshot, &truth_map);
         estimated_nees |= snapshot.step > 0 && m.pose_nees.is_some();
         acc.push(&snapshot, &m);

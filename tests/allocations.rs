@@ -66,7 +66,7 @@ fn a_front_end_step_allocates_only_when_the_map_or_the_trajectory_grows() {
         let new_id = step.observations.iter().any(|o| !seen.contains(&o.id));
         seen.extend(step.observations.iter().map(|o| o.id));
         let ((), a) =
-            allocations_of(|| estimator.step_into(step, swslam::Detail::Latest, &mut snapshot));
+            allocations_of(|| estimator.step(step, swslam::Detail::Latest, &mut snapshot));
         // The first steps fill the kept lists; the trajectory holds k + 1 poses after step k.
         if k < 10 || new_id || (k + 1).is_power_of_two() || k.is_power_of_two() {
             growing += 1;
@@ -104,7 +104,7 @@ fn a_full_window_step_allocates_nothing_but_to_grow_its_storage() {
         let mut snapshot = swslam::Snapshot::default();
         let (mut total, mut quiet) = (0, 0);
         for (k, step) in source.steps.iter().enumerate() {
-            let ((), a) = allocations_of(|| estimator.step_into(step, detail, &mut snapshot));
+            let ((), a) = allocations_of(|| estimator.step(step, detail, &mut snapshot));
             if k >= 100 {
                 total += a;
                 quiet += usize::from(a == 0);
@@ -133,7 +133,7 @@ fn a_map_keeping_window_allocates_only_while_its_map_grows() {
     let (mut growing, mut grown) = (0, 0);
     for (k, step) in source.steps.iter().enumerate() {
         let ((), a) =
-            allocations_of(|| estimator.step_into(step, swslam::Detail::Window, &mut snapshot));
+            allocations_of(|| estimator.step(step, swslam::Detail::Window, &mut snapshot));
         match k {
             50..100 => growing += a,
             100.. => grown += a,

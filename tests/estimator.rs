@@ -290,8 +290,10 @@ fn a_kept_snapshot_refilled_every_step_equals_a_new_one_every_step() {
             let mut snapshot = Snapshot::default();
             let mut events = 0;
             for step in &sim.steps {
-                let new = untimed(fresh.step_with(step, detail));
-                kept.step_into(step, detail, &mut snapshot);
+                let mut own = Snapshot::default();
+                fresh.step(step, detail, &mut own);
+                let new = untimed(own);
+                kept.step(step, detail, &mut snapshot);
                 events += new.events.len();
                 assert_eq!(
                     untimed(snapshot.clone()),
