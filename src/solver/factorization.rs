@@ -3,7 +3,7 @@
 //! Cholesky factor of the reduced system ([`super::schur`]), or a sparse Cholesky of the
 //! whole system when it is too large to be dense.
 
-use super::cholesky::{DenseCholesky, SparseCholesky};
+use super::cholesky::{ReducedCholesky, SparseCholesky};
 use super::normal_equations::NormalEquations;
 use super::schur;
 use nalgebra::Matrix2;
@@ -15,7 +15,7 @@ pub struct Factorization {
     mu: Option<f64>,
     damping: Vec<f64>,
     inverses: Vec<Matrix2<f64>>,
-    reduced: DenseCholesky,
+    reduced: ReducedCholesky,
     sparse: SparseCholesky,
     sparse_diagonal: Vec<f64>,
     rhs: Vec<f64>,
@@ -98,7 +98,7 @@ impl Factorization {
     }
 
     /// The Cholesky factor of the reduced system (a dense system's).
-    pub fn reduced_factor(&self) -> &DenseCholesky {
+    pub fn reduced_factor(&self) -> &ReducedCholesky {
         &self.reduced
     }
 

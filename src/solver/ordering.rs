@@ -5,12 +5,12 @@
 //! poses that observe it and to nothing else, so its 2 × 2 block inverts on its own):
 //!
 //! ```text
-//! δ = [ landmarks a prior couples | poses | eliminated landmarks ]
-//!       └──────── reduced ───────┘
+//! δ = [ poses | landmarks a prior couples | eliminated landmarks ]
+//!       └───────── reduced ──────────┘
 //! ```
 //!
-//! The poses come last in the reduced part, in step order, so that the latest pose is its
-//! last block: its covariance is then a solve with the factor's trailing block alone. A
+//! The poses come first, in step order, so that the reduced system is nearly banded where
+//! odometry chains them (its factor then stays in the envelope, [`super::cholesky`]). A
 //! reduced part too large to be dense ([`DENSE_MAX_DIM`]) makes the whole system sparse.
 
 /// Reduced systems up to this dimension are factorised densely.
@@ -65,8 +65,8 @@ impl Ordering {
             }
             at
         };
-        place(lo, landmarks, 2, &reduced);
-        self.reduced_dim = place(po, poses, 3, &|r| r == Role::Pose);
+        place(po, poses, 3, &|r| r == Role::Pose);
+        self.reduced_dim = place(lo, landmarks, 2, &reduced);
         let at = place(lo, landmarks, 2, &|r| eliminate && r == Role::Observed);
         self.dim = at;
         self.sparse = self.reduced_dim > DENSE_MAX_DIM;
@@ -87,13 +87,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn coupled_landmarks_then_poses_then_the_observed_landmarks() {
+    fn poses_then_coupled_landmarks_then_the_observed_landmarks() {
         let mut o = Ordering::default();
         let poses = [Role::Fixed, Role::Pose, Role::Pose];
         let landmarks = [Role::Observed, Role::Coupled, Role::Fixed, Role::Observed];
         o.assign(&poses, &landmarks, true);
-        assert_eq!(o.landmark_offsets, [Some(8), Some(0), None, Some(10)]);
-        assert_eq!(o.pose_offsets, [None, Some(2), Some(5)]);
+        assert_eq!(o.landmark_offsets, [Some(8), Some(6), None, Some(10)]);
+        assert_eq!(o.pose_offsets, [None, Some(0), Some(3)]);
         assert_eq!((o.reduced_dim, o.dim, o.sparse), (8, 12, false));
         assert_eq!(o.eliminated_landmarks(), 2);
         // More poses than a dense reduced system holds: the whole system is sparse.
@@ -102,6 +102,6 @@ mod tests {
         // Without elimination every landmark is in the reduced part.
         o.assign(&poses, &landmarks, false);
         assert_eq!((o.reduced_dim, o.dim), (12, 12));
-        assert_eq!(o.landmark_offsets, [Some(0), Some(2), None, Some(4)]);
+        assert_eq!(o.landmark_offsets, [Some(6), Some(8), None, Some(10)]);
     }
 }
