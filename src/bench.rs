@@ -8,19 +8,19 @@
 //! recording's ellipses and the landmark NEES) are not in it.
 //! Three measurements:
 //!
-//! - **per-step time** of a variant: median, p99 and maximum, and the median of the first
-//!   and last tenth of the run with their ratio (flat cost means a ratio near 1), plus the
-//!   resident memory the run added by the end (read from `/proc/self/status`);
+//! - **per-step time** of a variant: median, p10, p90, p99 and maximum, and the median of
+//!   the first and last tenth of the run with their ratio (flat cost means a ratio near 1),
+//!   plus the resident memory the run added by the end (read from `/proc/self/status`);
 //! - **scaling with the window size**: the same run for each `W` in `--windows`;
 //! - **recording overhead**: the same run with and without a `.rrd` written, alternated
 //!   `--repeat` times, as the ratio of the medians.
 //!
-//! Between steps, every [`PROBE_EVERY_SECONDS`] of the run and outside the timed calls, a
-//! probe ([`crate::core_share`]) reads how much of its core the run had, so each step can be
-//! told apart as timed on a core of its own or on one another hardware thread shared.
+//! A timing says as much about the machine as about the code: measure on a quiet core
+//! (nothing else running, pinned with `taskset -c N`), and compare two builds by
+//! alternating their runs (`scripts/bench_compare.sh`). The p10–p90 range shows how much
+//! the steps of one run spread.
 
 use crate::config::{Experiment, Mode, Variant};
-use crate::core_share::{self, issue_rate, Probes, PROBE_EVERY_SECONDS};
 use crate::error::{Error, Result};
 use crate::estimator::{Detail, Estimator, Snapshot};
 use crate::record::{self, Cadence, OpenOptions, Recorder, Recording, Target};
@@ -38,8 +38,6 @@ pub struct StepTimes {
     pub iterations: Vec<usize>,
     /// Resident memory added during the run (bytes), sampled at each tenth of the run.
     pub rss_growth: Vec<i64>,
-    /// The core-share probes taken between the steps.
-    pub probes: Probes,
 }
 
 /// Resident set size of this process in bytes, where `/proc` has it.
@@ -60,21 +58,10 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
     let mut rss_growth = Vec::new();
     // One snapshot for the run, refilled every step, as a real-time consumer would keep.
     let mut snapshot = Snapshot::default();
-    let mut probes = Probes::default();
-    let probe = |at: usize, probes: &mut Probes| {
-        if let Some(rate) = issue_rate() {
-            probes.taken.push((at, rate));
-        }
-        Instant::now()
-    };
-    let mut probed = probe(0, &mut probes);
     for (k, step) in sim.steps.iter().enumerate() {
         let t = Instant::now();
         estimator.step_into(step, Detail::Latest, &mut snapshot);
         seconds.push(t.elapsed().as_secs_f64());
-        if k + 1 == n || probed.elapsed().as_secs_f64() >= PROBE_EVERY_SECONDS {
-            probed = probe(k + 1, &mut probes);
-        }
         let report = snapshot.backend.as_ref().or(snapshot.frontend.as_ref());
         iterations.push(report.map_or(0, |r| r.iterations));
         std::hint::black_box(&snapshot);
@@ -86,7 +73,6 @@ pub fn time_steps(e: &Experiment, variant: &Variant, sim: &Source) -> StepTimes 
         seconds,
         iterations,
         rss_growth,
-        probes,
     }
 }
 
@@ -104,49 +90,6 @@ impl StepTimes {
     }
 }
 
-/// A run's steps split by the core they were timed on: on one the run had alone, or on one
-/// another hardware thread shared ([`core_share::alone`] against `best`).
-#[derive(Debug, Clone, PartialEq)]
-pub struct CoreSplit {
-    /// The rate a core alone must reach (a share of [`core_share::reference`]), in additions
-    /// per cycle.
-    pub threshold: f64,
-    pub best: f64,
-    /// Step times (seconds) on a core alone and on a shared one.
-    pub alone: Vec<f64>,
-    pub shared: Vec<f64>,
-}
-
-impl StepTimes {
-    /// Every step's probed rate (additions per cycle) and whether its core was its own,
-    /// against `best`; `None` where nothing was probed.
-    pub fn core_per_step(&self, best: Option<f64>) -> Vec<(Option<f64>, Option<bool>)> {
-        self.probes
-            .per_step(self.seconds.len())
-            .into_iter()
-            .map(|r| (r, core_share::alone(r, best)))
-            .collect()
-    }
-
-    /// The steps split by their core against `best`; `None` where nothing was probed.
-    pub fn core_split(&self, best: Option<f64>) -> Option<CoreSplit> {
-        let best = best?;
-        let (mut alone, mut shared) = (Vec::new(), Vec::new());
-        for (s, (_, a)) in self.seconds.iter().zip(self.core_per_step(Some(best))) {
-            match a? {
-                true => alone.push(*s),
-                false => shared.push(*s),
-            }
-        }
-        Some(CoreSplit {
-            threshold: core_share::ALONE_SHARE * core_share::reference(best),
-            best,
-            alone,
-            shared,
-        })
-    }
-}
-
 /// Steps in a tenth of a run of `n`: at least one, at most the run.
 fn tenth_len(n: usize) -> usize {
     (n / 10).max(1).min(n)
@@ -157,6 +100,8 @@ fn tenth_len(n: usize) -> usize {
 pub struct TimeStats {
     pub steps: usize,
     pub median: f64,
+    pub p10: f64,
+    pub p90: f64,
     pub p99: f64,
     pub max: f64,
     pub first_tenth_median: f64,
@@ -170,6 +115,8 @@ impl TimeStats {
         Self {
             steps: n,
             median: quantile(seconds, 0.5),
+            p10: quantile(seconds, 0.1),
+            p90: quantile(seconds, 0.9),
             p99: quantile(seconds, 0.99),
             max: seconds.iter().copied().fold(f64::NAN, f64::max),
             first_tenth_median: quantile(&seconds[..tenth], 0.5),
@@ -279,9 +226,11 @@ fn us(s: f64) -> String {
 /// tenth.
 pub fn print_row(label: &str, s: &TimeStats, iterations: (f64, f64), rss: Option<i64>) {
     println!(
-        "{label:<28} {:>8} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7.2} {:>13} {:>10}",
+        "{label:<28} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7.2} {:>13} {:>10}",
         s.steps,
         us(s.median),
+        us(s.p10),
+        us(s.p90),
         us(s.p99),
         us(s.max),
         us(s.first_tenth_median),
@@ -295,47 +244,15 @@ pub fn print_row(label: &str, s: &TimeStats, iterations: (f64, f64), rss: Option
     );
 }
 
-/// Prints the line under a run's row that splits its steps by their core.
-pub fn print_core(split: Option<&CoreSplit>) {
-    let Some(c) = split else {
-        println!("  core: not probed on this architecture");
-        return;
-    };
-    let part = |v: &[f64]| {
-        if v.is_empty() {
-            "-".to_string()
-        } else {
-            format!(
-                "median {} us, p99 {} us",
-                us(quantile(v, 0.5)),
-                us(quantile(v, 0.99))
-            )
-        }
-    };
-    println!(
-        "  core alone in {} of {} steps (probe >= {:.2} additions/cycle, best {:.2}): {}; shared: {}",
-        c.alone.len(),
-        c.alone.len() + c.shared.len(),
-        c.threshold,
-        c.best,
-        part(&c.alone),
-        part(&c.shared)
-    );
-    if c.best < c.threshold {
-        println!(
-            "  (no probe read {:.2} additions/cycle, {} of what a core with four integer units reads alone: the core was shared throughout, or it has fewer units)",
-            c.threshold,
-            core_share::ALONE_SHARE
-        );
-    }
-}
-
+/// Prints the header over [`print_row`]'s columns.
 pub fn print_header() {
     println!(
-        "{:<28} {:>8} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7} {:>13} {:>10}",
+        "{:<28} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10} {:>12} {:>12} {:>7} {:>13} {:>10}",
         "run",
         "steps",
         "median us",
+        "p10 us",
+        "p90 us",
         "p99 us",
         "max us",
         "first10% us",
@@ -357,14 +274,12 @@ mod tests {
             seconds: vec![0.0; 20],
             iterations: (1..=20).collect(),
             rss_growth: Vec::new(),
-            probes: Probes::default(),
         };
         assert_eq!(t.iterations_first_last(), (1.5, 19.5));
         let short = StepTimes {
             seconds: vec![0.0; 3],
             iterations: vec![4, 5, 6],
             rss_growth: Vec::new(),
-            probes: Probes::default(),
         };
         assert_eq!(short.iterations_first_last(), (4.0, 6.0));
     }
@@ -377,6 +292,14 @@ mod tests {
         assert_eq!(quantile(&v, 1.0), 100.0);
         assert_eq!(quantile(&[3.0], 0.99), 3.0);
         assert!(quantile(&[], 0.5).is_nan());
+    }
+
+    #[test]
+    fn stats_give_the_spread_from_p10_to_p90() {
+        let v: Vec<f64> = (1..=200).rev().map(f64::from).collect();
+        let s = TimeStats::of(&v);
+        assert_eq!((s.p10, s.median, s.p90), (20.0, 100.0, 180.0));
+        assert_eq!((s.p99, s.max, s.steps), (198.0, 200.0, 200));
     }
 
     #[test]
@@ -401,22 +324,6 @@ mod tests {
         assert_eq!(t.seconds.len(), 20);
         assert!(t.seconds.iter().all(|s| *s > 0.0));
         assert_eq!(t.rss_growth.len(), 10);
-        // Probed before the first step and after the last (where there is a probe), so
-        // every step has a rate and a side of the split.
-        if cfg!(target_arch = "x86_64") {
-            let taken = &t.probes.taken;
-            assert_eq!(taken.first().map(|p| p.0), Some(0));
-            assert_eq!(taken.last().map(|p| p.0), Some(20));
-            assert!(taken.windows(2).all(|w| w[0].0 < w[1].0), "{taken:?}");
-            let split = t.core_split(t.probes.best()).unwrap();
-            let per_step = t.core_per_step(t.probes.best());
-            assert!(per_step.iter().all(|(r, a)| r.is_some() && a.is_some()));
-            let alone = per_step.iter().filter(|(_, a)| *a == Some(true)).count();
-            assert_eq!((split.alone.len(), split.shared.len()), (alone, 20 - alone));
-        } else {
-            assert!(t.probes.taken.is_empty());
-            assert_eq!(t.core_split(t.probes.best()), None);
-        }
         assert_eq!(with_window(&v, 5).window, 5);
         let f = e.variant("frontend_only").unwrap();
         assert_eq!(with_window(&f, 5).window, f.window);

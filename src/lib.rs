@@ -86,8 +86,6 @@ mod calibrate;
 #[cfg(feature = "record")]
 mod cli;
 mod config;
-#[cfg(feature = "record")]
-mod core_share;
 mod dataset;
 mod error;
 mod estimator;

@@ -1,5 +1,6 @@
 //! Interchange: g2o export → solve equals `full_batch`; a g2o file is minimised under g2o's
-//! own error; TUM export round-trips; `bench --csv` has every step's time and core.
+//! own error; TUM export round-trips; `bench --csv` has every step's time, and bench's rows
+//! summarise those times.
 
 mod common;
 
@@ -359,8 +360,16 @@ fn a_g2o_file_is_minimised_under_g2os_own_error() {
     );
 }
 
+/// The nearest-rank `q`-quantile of `v`, in microseconds, as `swslam bench` reports it.
+fn quantile_us(v: &[f64], q: f64) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    v[rank - 1] * 1e6
+}
+
 #[test]
-fn cli_bench_writes_each_steps_time_and_core_to_its_csv() {
+fn cli_bench_writes_each_steps_time_to_its_csv_and_their_quantiles_to_its_rows() {
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("times.csv");
     let o = common::swslam(
@@ -382,41 +391,50 @@ fn cli_bench_writes_each_steps_time_and_core_to_its_csv() {
     let stdout = String::from_utf8_lossy(&o.stdout);
     let text = std::fs::read_to_string(&csv).unwrap();
     let mut lines = text.lines();
-    assert_eq!(
-        lines.next(),
-        Some("variant,window,step,seconds,iterations,core_rate,core_alone")
-    );
+    assert_eq!(lines.next(), Some("variant,window,step,seconds,iterations"));
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     assert_eq!(rows.len(), 80);
-    let probed = cfg!(target_arch = "x86_64");
     for (i, r) in rows.iter().enumerate() {
-        assert_eq!(r.len(), 7, "{r:?}");
+        assert_eq!(r.len(), 5, "{r:?}");
         assert_eq!(r[0], "window_prior_rt");
         assert_eq!(r[1], if i < 40 { "5" } else { "10" });
         assert_eq!(r[2].parse::<usize>().unwrap(), i % 40);
         assert!(r[3].parse::<f64>().unwrap() > 0.0, "{r:?}");
-        if probed {
-            assert!(r[5].parse::<f64>().unwrap() > 0.0, "{r:?}");
-            assert!(r[6] == "0" || r[6] == "1", "{r:?}");
-        } else {
-            assert_eq!((r[5], r[6]), ("", ""));
-        }
+        assert!(r[4].parse::<usize>().is_ok(), "{r:?}");
     }
-    // A line under each row splits its steps by their core; the last row's is judged
-    // against the same best probe as the CSV.
-    let core: Vec<&str> = stdout
+    // The header names median, p10 and p90 in that order, and each window's row reports
+    // those quantiles of the steps the CSV holds (to the 0.1 us printed).
+    let header: Vec<&str> = stdout
         .lines()
-        .filter(|l| l.trim_start().starts_with("core"))
+        .find(|l| l.starts_with("run"))
+        .unwrap_or_else(|| panic!("{stdout}"))
+        .split("  ")
+        .map(str::trim)
+        .filter(|c| !c.is_empty())
         .collect();
-    assert_eq!(core.len(), 2, "{stdout}");
-    if probed {
-        let alone = rows[40..].iter().filter(|r| r[6] == "1").count();
-        assert!(
-            core[1].contains(&format!("core alone in {alone} of 40 steps")),
-            "{}",
-            core[1]
-        );
-    } else {
-        assert!(core.iter().all(|l| l.contains("not probed")), "{stdout}");
+    assert_eq!(&header[1..5], ["steps", "median us", "p10 us", "p90 us"]);
+    for (w, steps) in [("5", &rows[..40]), ("10", &rows[40..])] {
+        let label = format!("window_prior_rt W={w} ");
+        let row = stdout
+            .lines()
+            .find(|l| l.starts_with(&label))
+            .unwrap_or_else(|| panic!("no row {label}: {stdout}"));
+        let cells: Vec<f64> = row
+            .split_whitespace()
+            .skip(2)
+            .take(4)
+            .map(|c| c.parse().unwrap())
+            .collect();
+        assert_eq!(cells[0], 40.0, "{row}");
+        let seconds: Vec<f64> = steps.iter().map(|r| r[3].parse().unwrap()).collect();
+        for (cell, q) in cells[1..].iter().zip([0.5, 0.1, 0.9]) {
+            let expected = quantile_us(&seconds, q);
+            assert!(
+                (cell - expected).abs() <= 0.1,
+                "{row}: q {q} is {expected} us"
+            );
+        }
+        assert!(cells[2] <= cells[1] && cells[1] <= cells[3], "{row}");
     }
+    assert!(!stdout.contains("core"), "{stdout}");
 }

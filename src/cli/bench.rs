@@ -60,9 +60,6 @@ pub fn bench(args: BenchArgs) -> Result<()> {
         args.windows.clone()
     };
     let mut rows = Vec::new();
-    // The best core-share probe of the invocation so far: a step's core counts as its own
-    // when its probe reads close to it.
-    let mut best: Option<f64> = None;
     b::print_header();
     for &w in &sizes {
         let vw = b::with_window(&v, w);
@@ -74,30 +71,13 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             times.iterations_first_last(),
             times.rss_growth.last().copied(),
         );
-        best = [best, times.probes.best()]
-            .into_iter()
-            .flatten()
-            .reduce(f64::max);
-        b::print_core(times.core_split(best).as_ref());
         rows.push((vw, times));
     }
     if let Some(path) = &args.csv {
-        let mut out = String::from("variant,window,step,seconds,iterations,core_rate,core_alone\n");
+        let mut out = String::from("variant,window,step,seconds,iterations\n");
         for (vw, times) in &rows {
-            let core = times.core_per_step(best);
-            for (k, ((s, i), (rate, alone))) in times
-                .seconds
-                .iter()
-                .zip(&times.iterations)
-                .zip(core)
-                .enumerate()
-            {
-                let rate = rate.map_or(String::new(), |r| format!("{r:.3}"));
-                let alone = alone.map_or("", |a| if a { "1" } else { "0" });
-                out.push_str(&format!(
-                    "{},{},{k},{s:.9},{i},{rate},{alone}\n",
-                    vw.name, vw.window
-                ));
+            for (k, (s, i)) in times.seconds.iter().zip(&times.iterations).enumerate() {
+                out.push_str(&format!("{},{},{k},{s:.9},{i}\n", vw.name, vw.window));
             }
         }
         write_atomic(path, out.as_bytes())?;
