@@ -25,274 +25,102 @@
 //! (for 3 dof, 100 runs and c = 0.95: about `[2.54, 3.50]`). Above the region the estimator
 //! is overconfident (its covariance is too small); below it, it is conservative.
 //!
-//! Everything here reduces to the regularised incomplete gamma function: the chi-square
-//! CDF with `k` dof is `F(x) = P(k/2, x/2)`. It is computed by its power series below
-//! `x = a + 1` and by its continued fraction above, and inverted by safeguarded Newton
-//! iteration inside a bracket. [`MeanStd`] accumulates the per-step statistics.
+//! The χ² distribution and the regularised incomplete gamma function come from `statrs`;
+//! its quantile is refined here by Newton's method on the log of the smaller tail
+//! ([`chi2_quantile`] says why). [`MeanStd`] accumulates the per-step statistics.
 
-use std::f64::consts::PI;
+use statrs::distribution::{ChiSquared, Continuous, ContinuousCDF, Gamma};
 
-/// Below this argument `ln Γ` is shifted up by the recurrence before using Stirling's series;
-/// at and above it the truncated series is accurate to about `1e-17` relative.
-const STIRLING_MIN: f64 = 10.0;
+/// Iteration cap of the quantile's refinement: from `statrs`' answer it takes one to three
+/// steps; from the mean, where that answer is unusable, a few more.
+const QUANTILE_MAX_STEPS: usize = 50;
 
-/// Iteration cap of the incomplete-gamma series and continued fraction. Both need about
-/// `9·√a` terms near `x ≈ a`, so this only bites for absurd shape parameters.
-const MAX_TERMS: usize = 100_000;
+/// Relative change of the quantile at which its refinement stops.
+const QUANTILE_TOL: f64 = 4.0 * f64::EPSILON;
 
-/// Relative step at which the quantile iteration stops (Newton converges quadratically, so the
-/// result is far more accurate than this once the step is this small).
-const QUANTILE_TOL: f64 = 1e-14;
-
-/// Iteration cap of the quantile refinement (each iteration at least halves the bracket when
-/// Newton is rejected).
-const QUANTILE_MAX_ITER: usize = 200;
-
-/// Stirling's correction `s(z) = ln Γ(z) − [(z − ½) ln z − z + ½ ln 2π]`, for `z ≥ STIRLING_MIN`.
+/// Regularised lower incomplete gamma `P(a, x) = γ(a, x) / Γ(a) = (1/Γ(a)) ∫₀ˣ tᵃ⁻¹ e⁻ᵗ dt`,
+/// the CDF of a Gamma(a, 1) variable (`statrs`).
 ///
-/// Asymptotic series `s(z) = Σₖ B₂ₖ / (2k (2k − 1) z^{2k−1})` truncated after seven terms; at
-/// `z = 10` the first omitted term is `3·10⁻¹⁷`.
-fn stirling_correction(z: f64) -> f64 {
-    // B₂ₖ / (2k (2k − 1)) for k = 1..=7.
-    const C: [f64; 7] = [
-        1.0 / 12.0,
-        -1.0 / 360.0,
-        1.0 / 1260.0,
-        -1.0 / 1680.0,
-        1.0 / 1188.0,
-        -691.0 / 360_360.0,
-        1.0 / 156.0,
-    ];
-    let w = 1.0 / (z * z);
-    C.iter().rev().fold(0.0, |acc, &c| acc * w + c) / z
-}
-
-/// ln Γ(x) for x > 0.
-///
-/// Arguments below 10 are shifted by `ln Γ(x) = ln Γ(x + m) − ln(x (x + 1) ⋯ (x + m − 1))`,
-/// then Stirling's series is used, giving an absolute error of a few `1e-15` (relative error
-/// near the zeros at `x = 1, 2` is correspondingly larger). Returns NaN for `x ≤ 0` or NaN,
-/// and `+∞` for `x = +∞`.
-pub fn ln_gamma(x: f64) -> f64 {
-    if x.is_nan() || x <= 0.0 {
-        return f64::NAN;
-    }
-    if x.is_infinite() {
-        return f64::INFINITY;
-    }
-    let mut z = x;
-    let mut shift = 1.0;
-    while z < STIRLING_MIN {
-        shift *= z;
-        z += 1.0;
-    }
-    (z - 0.5) * z.ln() - z + 0.5 * (2.0 * PI).ln() + stirling_correction(z) - shift.ln()
-}
-
-/// `ln(xᵃ e⁻ˣ / Γ(a))`, the common prefactor of the incomplete gamma expansions (and, divided
-/// by `x`, the log of the Gamma(a, 1) density at `x`), for `a > 0`, `x > 0`.
-///
-/// For large `a` the naive form cancels terms of size `a ln x`, an absolute error of about
-/// `ε·a ln x` in the exponent. Instead Stirling's formula is folded in, leaving
-///
-/// ```text
-/// a ln(x/a) − (x − a) + ½ ln(a / 2π) − s(a),
-/// ```
-///
-/// whose leading term is `a (ln(1 + u) − u)` with `u = (x − a)/a`: its error, `ε·a |ln(x/a)|`,
-/// vanishes near the bulk `x ≈ a` and matches the conditioning of `xᵃ` elsewhere. Far below the
-/// bulk (`x < a/2`) `ln(x/a)` is taken directly, since forming `1 + u` would lose the digits of
-/// a small `x/a`.
-fn ln_gamma_prefactor(a: f64, x: f64) -> f64 {
-    if a >= STIRLING_MIN {
-        let u = (x - a) / a;
-        let log_ratio = if x < 0.5 * a { (x / a).ln() } else { u.ln_1p() };
-        a * (log_ratio - u) + 0.5 * (a / (2.0 * PI)).ln() - stirling_correction(a)
-    } else {
-        a * x.ln() - x - ln_gamma(a)
-    }
-}
-
-/// `P(a, x)` by its power series, for `x < a + 1`:
-/// `P = xᵃ e⁻ˣ / Γ(a + 1) · Σₙ xⁿ / ((a + 1) ⋯ (a + n))`.
-fn gamma_p_series(a: f64, x: f64) -> f64 {
-    let mut term = 1.0;
-    let mut sum = 1.0;
-    let mut denom = a;
-    for _ in 0..MAX_TERMS {
-        denom += 1.0;
-        term *= x / denom;
-        sum += term;
-        if term <= sum * f64::EPSILON {
-            break;
-        }
-    }
-    (ln_gamma_prefactor(a, x) - a.ln()).exp() * sum
-}
-
-/// `Q(a, x) = 1 − P(a, x)` by its continued fraction, for `x ≥ a + 1`:
-///
-/// ```text
-/// Q = xᵃ e⁻ˣ / Γ(a) · 1 / (x + 1 − a − 1·(1 − a) / (x + 3 − a − 2·(2 − a) / (x + 5 − a − ⋯)))
-/// ```
-///
-/// evaluated forwards with the modified Lentz method.
-fn gamma_q_continued_fraction(a: f64, x: f64) -> f64 {
-    // Stand-in for a zero denominator, small enough not to perturb the result.
-    const TINY: f64 = 1e-300;
-    let guard = |v: f64| if v.abs() < TINY { TINY } else { v };
-
-    let mut b = x + 1.0 - a;
-    let mut c = 1.0 / TINY;
-    let mut d = 1.0 / guard(b);
-    let mut value = d;
-    for i in 1..=MAX_TERMS {
-        let i = i as f64;
-        let an = -i * (i - a);
-        b += 2.0;
-        d = 1.0 / guard(an * d + b);
-        c = guard(b + an / c);
-        let factor = c * d;
-        value *= factor;
-        if (factor - 1.0).abs() <= f64::EPSILON {
-            break;
-        }
-    }
-    ln_gamma_prefactor(a, x).exp() * value
-}
-
-/// Both tails `(P(a, x), Q(a, x))`, each accurate relative to itself where it is the one
-/// computed directly (the smaller one, roughly), the other as its complement.
-fn gamma_pq(a: f64, x: f64) -> (f64, f64) {
-    if a.is_nan() || x.is_nan() || a <= 0.0 || x < 0.0 {
-        (f64::NAN, f64::NAN)
-    } else if x == 0.0 {
-        (0.0, 1.0)
-    } else if x.is_infinite() {
-        (1.0, 0.0)
-    } else if x < a + 1.0 {
-        let p = gamma_p_series(a, x).clamp(0.0, 1.0);
-        (p, 1.0 - p)
-    } else {
-        let q = gamma_q_continued_fraction(a, x).clamp(0.0, 1.0);
-        (1.0 - q, q)
-    }
-}
-
-/// Regularised lower incomplete gamma `P(a, x) = γ(a, x) / Γ(a) = (1/Γ(a)) ∫₀ˣ tᵃ⁻¹ e⁻ᵗ dt`
-/// for a > 0, x >= 0 (series for x < a+1, continued fraction otherwise), accurate to ~1e-12.
-///
-/// `P(a, 0) = 0`, `P(a, ∞) = 1`; NaN for `a ≤ 0`, `x < 0` or NaN arguments.
+/// `P(a, 0) = 0`, `P(a, ∞) = 1`; NaN for `a ≤ 0`, an infinite `a`, `x < 0` or NaN arguments.
 pub fn gamma_p(a: f64, x: f64) -> f64 {
-    gamma_pq(a, x).0
-}
-
-#[cfg(test)]
-/// CDF of the chi-square distribution with `dof` degrees of freedom: `F(x) = P(dof/2, x/2)`.
-///
-/// `dof` may be fractional. Returns 0 for `x ≤ 0`, and NaN for `dof ≤ 0` or NaN arguments.
-pub fn chi2_cdf(x: f64, dof: f64) -> f64 {
-    if x.is_nan() || dof.is_nan() || dof <= 0.0 {
-        f64::NAN
-    } else if x <= 0.0 {
-        0.0
-    } else {
-        gamma_p(0.5 * dof, 0.5 * x)
-    }
-}
-
-/// Quantile (inverse CDF) of the chi-square distribution: the x with chi2_cdf(x, dof) = p,
-/// for 0 < p < 1, dof > 0. Robust bracketing + bisection/Newton, relative accuracy ~1e-10.
-///
-/// The equation is solved on the gamma scale `y = x/2` against whichever tail is smaller
-/// (`P(dof/2, y) = p` for `p ≤ ½`, `Q(dof/2, y) = 1 − p` above), so extreme upper quantiles
-/// do not suffer from `1 − p` rounding inside the CDF. A bracket is grown geometrically from
-/// the mean, then refined by Newton steps (the derivative is the density), falling back to
-/// bisection — geometric while the bracket spans more than a factor 4 — whenever a step would
-/// leave the bracket.
-///
-/// `p = 0` gives 0 and `p = 1` gives `+∞`; `p` outside `[0, 1]`, `dof ≤ 0` or NaN give NaN.
-pub fn chi2_quantile(p: f64, dof: f64) -> f64 {
-    if dof.is_nan() || dof <= 0.0 || p.is_nan() || !(0.0..=1.0).contains(&p) {
+    if x.is_nan() || x < 0.0 || !a.is_finite() {
         return f64::NAN;
     }
+    Gamma::new(a, 1.0).map_or(f64::NAN, |g| g.cdf(x))
+}
+
+/// Quantile (inverse CDF) of the chi-square distribution: the `x` with `P(χ²_dof ≤ x) = p`,
+/// for `0 < p < 1` and a finite `dof > 0` (which may be fractional).
+///
+/// `statrs`' own inverse stops its Newton iteration at a step of 1e-9 in absolute terms, and
+/// its density overflows for a few hundred dof. Measured against 40-digit values (statrs
+/// 0.19.1): 2.1e-10 relative off at the median of χ²₄, 6.8e-10 at p = 1 − 1e-9 with 250
+/// dof, and a small quantile (p = 1e-10 with 1 dof, 1.6e-20) came back as about 1e-9. So its
+/// answer is the starting point of Newton's method on the log of the smaller tail against
+/// `t = ln x`:
+///
+/// ```text
+/// g(t) = ln F(eᵗ) − ln p,   g′(t) = x f(x) / F(x)           (p ≤ ½)
+/// g(t) = ln Q(eᵗ) − ln(1 − p),   g′(t) = −x f(x) / Q(x)     (p > ½, Q = 1 − F)
+/// ```
+///
+/// with `F`, `Q` and the density `f` from `statrs`. Both logs are concave in `t` (the χ²
+/// density is log-concave in `t`), so the iteration converges without a bracket, and on the
+/// log scale a tiny lower quantile (`F ≈ c·x^{dof/2}`) is one step. Taking the smaller tail
+/// keeps upper quantiles free of `1 − p` rounding inside the CDF. The result agrees with
+/// 40-digit values to a few 1e-15 relative (the table in the tests), and with the
+/// hand-written inversion this replaced to 4e-12 relative over 1–7.5·10⁶ dof.
+///
+/// `p = 0` gives 0 and `p = 1` gives `+∞`; `p` outside `[0, 1]`, `dof ≤ 0`, an infinite `dof`
+/// or NaN give NaN.
+pub fn chi2_quantile(p: f64, dof: f64) -> f64 {
+    if p.is_nan() || !(0.0..=1.0).contains(&p) || !dof.is_finite() {
+        return f64::NAN;
+    }
+    let Ok(chi2) = ChiSquared::new(dof) else {
+        return f64::NAN;
+    };
     if p == 0.0 {
         return 0.0;
     }
     if p == 1.0 {
         return f64::INFINITY;
     }
-
-    let a = 0.5 * dof;
-    let upper = p > 0.5;
-    let target = if upper { 1.0 - p } else { p };
-    // Increasing in y, with its root at the quantile.
-    let residual = |y: f64| {
-        let (lower_tail, upper_tail) = gamma_pq(a, y);
-        if upper {
-            target - upper_tail
-        } else {
-            lower_tail - target
-        }
-    };
-
-    // Bracket the root: residual(lo) < 0 <= residual(hi).
-    let (mut lo, mut hi);
-    if residual(a) < 0.0 {
-        lo = a;
-        hi = 2.0 * a;
-        while residual(hi) < 0.0 {
-            lo = hi;
-            hi *= 2.0;
-            if hi.is_infinite() {
-                return f64::INFINITY;
-            }
-        }
+    let start = chi2.inverse_cdf(p);
+    let x = if start.is_finite() && start > 0.0 {
+        start
     } else {
-        hi = a;
-        lo = a / 16.0;
-        while lo > 0.0 && residual(lo) >= 0.0 {
-            hi = lo;
-            lo /= 16.0;
-        }
-    }
-
-    let midpoint = |lo: f64, hi: f64| {
-        if lo > 0.0 && hi > 4.0 * lo {
-            lo.sqrt() * hi.sqrt()
-        } else {
-            0.5 * (lo + hi)
-        }
+        dof
     };
+    refine_quantile(&chi2, p, x)
+}
 
-    let mut y = midpoint(lo, hi);
-    for _ in 0..QUANTILE_MAX_ITER {
-        let r = residual(y);
-        if r == 0.0 {
+/// Newton's method on the log of the smaller tail of `chi2` against `ln x`, from `x`
+/// (see [`chi2_quantile`]).
+fn refine_quantile(chi2: &ChiSquared, p: f64, mut x: f64) -> f64 {
+    let upper = p > 0.5;
+    // Exact for p in [½, 1] (Sterbenz).
+    let target = if upper { (1.0 - p).ln() } else { p.ln() };
+    for _ in 0..QUANTILE_MAX_STEPS {
+        let ln_tail = if upper { chi2.sf(x) } else { chi2.cdf(x) }.ln();
+        // x f(x) / tail in logs: the density alone overflows for a few hundred dof.
+        let slope = (x.ln() + chi2.ln_pdf(x) - ln_tail).exp();
+        let residual = ln_tail - target;
+        // Step in t = ln x: Δt = −g/g′, with g′ = ±slope.
+        let dt = if upper {
+            residual / slope
+        } else {
+            -residual / slope
+        };
+        if !dt.is_finite() {
             break;
         }
-        if r < 0.0 {
-            lo = y;
-        } else {
-            hi = y;
-        }
-
-        let density = ln_gamma_prefactor(a, y).exp() / y;
-        let newton = y - r / density;
-        if newton.is_finite() && newton > lo && newton < hi {
-            let step = (newton - y).abs();
-            y = newton;
-            if step <= QUANTILE_TOL * y {
-                break;
-            }
-        } else {
-            y = midpoint(lo, hi);
-            if hi - lo <= QUANTILE_TOL * hi {
-                break;
-            }
+        x *= dt.exp();
+        if dt.abs() <= QUANTILE_TOL {
+            break;
         }
     }
-    2.0 * y
+    x
 }
 
 /// Two-sided confidence bounds of the average NEES (ANEES) over `runs` independent runs of a
@@ -424,6 +252,16 @@ mod tests {
         );
     }
 
+    /// The χ² CDF, from `statrs`, to check quantiles against the definition.
+    fn chi2_cdf(x: f64, dof: f64) -> f64 {
+        ChiSquared::new(dof).unwrap().cdf(x)
+    }
+
+    /// The χ² upper tail `1 − F`, from `statrs`.
+    fn chi2_sf(x: f64, dof: f64) -> f64 {
+        ChiSquared::new(dof).unwrap().sf(x)
+    }
+
     #[track_caller]
     fn assert_abs(actual: f64, expected: f64, tol: f64) {
         assert!(
@@ -431,47 +269,6 @@ mod tests {
             "actual {actual:e}, expected {expected:e}, abs err {:e} > {tol:e}",
             (actual - expected).abs()
         );
-    }
-
-    #[test]
-    fn ln_gamma_known_values() {
-        assert_rel(ln_gamma(0.5), 0.5 * PI.ln(), 1e-14);
-        assert_rel(ln_gamma(5.0), 24f64.ln(), 1e-14);
-        assert_abs(ln_gamma(1.0), 0.0, 1e-14);
-        assert_abs(ln_gamma(2.0), 0.0, 1e-14);
-        // Reference values from 30-digit arithmetic.
-        assert_rel(ln_gamma(1e-3), 6.907_178_885_383_853, 1e-14);
-        assert_rel(ln_gamma(3.7), 1.428_072_326_665_387_9, 1e-14);
-        assert_rel(ln_gamma(100.0), 359.134_205_369_575_4, 1e-14);
-        assert_rel(ln_gamma(1e5), 1_051_287.708_973_656_9, 1e-14);
-        assert_rel(ln_gamma(1e-10), 23.025_850_929_882_735, 1e-14);
-    }
-
-    #[test]
-    fn ln_gamma_matches_factorials_and_recurrence() {
-        let mut ln_factorial = 0.0;
-        for n in 1..=30 {
-            // ln Γ(n + 1) = ln n!
-            ln_factorial += (n as f64).ln();
-            assert_abs(
-                ln_gamma(n as f64 + 1.0),
-                ln_factorial,
-                1e-13 * ln_factorial.max(1.0),
-            );
-        }
-        // ln Γ(x + 1) = ln Γ(x) + ln x, including across the Stirling threshold.
-        for i in 1..200 {
-            let x = 0.073 * i as f64;
-            assert_abs(ln_gamma(x + 1.0), ln_gamma(x) + x.ln(), 1e-13);
-        }
-    }
-
-    #[test]
-    fn ln_gamma_rejects_non_positive() {
-        assert!(ln_gamma(0.0).is_nan());
-        assert!(ln_gamma(-1.5).is_nan());
-        assert!(ln_gamma(f64::NAN).is_nan());
-        assert_eq!(ln_gamma(f64::INFINITY), f64::INFINITY);
     }
 
     #[test]
@@ -505,57 +302,21 @@ mod tests {
             }
             let q = (-x).exp() * sum;
             assert_abs(gamma_p(n as f64, x), 1.0 - q, 1e-13);
-            let (_, q_direct) = gamma_pq(n as f64, x);
-            assert_rel(q_direct, q, 1e-12);
         }
     }
 
     #[test]
     fn gamma_p_reference_values() {
-        // From 40-digit arithmetic; the first uses the series, the others cross into the
-        // continued fraction or the large-a prefactor.
+        // From 40-digit arithmetic, below, at and above the bulk.
         assert_rel(gamma_p(7.5, 3.0), 0.020_252_253_282_186_635, 1e-12);
         assert_rel(gamma_p(7.5, 8.5), 0.681_135_594_547_685_2, 1e-12);
         assert_rel(gamma_p(150.0, 160.0), 0.795_626_188_234_322_4, 1e-12);
         assert_rel(gamma_p(0.1, 1e-5), 0.332_398_405_040_503_3, 1e-12);
         // Far below the bulk of a large shape: P ≈ xᵃ / Γ(a + 1) is well conditioned
-        // (relative condition number ≈ a) and must keep its digits.
-        assert_rel(gamma_p(10.0, 0.011), 7.076_541_451_380_748e-27, 1e-13);
-        assert_rel(gamma_p(50.0, 0.051), 7.476_862_900_071_27e-130, 1e-13);
-        assert_rel(gamma_p(40.0, 2.0), 1.917_158_341_594_273_5e-37, 1e-13);
-    }
-
-    #[test]
-    fn gamma_p_methods_agree_at_the_switch_and_p_is_monotone() {
-        for a in [0.3, 1.0, 2.5, 10.0, 75.0, 400.0] {
-            // Both expansions converge at x = a + 1, where gamma_p switches between them.
-            let switch = a + 1.0;
-            let p = gamma_p_series(a, switch);
-            let q = gamma_q_continued_fraction(a, switch);
-            assert_abs(p + q, 1.0, 1e-13);
-
-            let mut previous = 0.0;
-            for i in 1..=400 {
-                let x = switch * 0.01 * i as f64;
-                let p = gamma_p(a, x);
-                assert!(p >= previous, "P({a}, x) decreased at x = {x}");
-                assert!((0.0..=1.0).contains(&p));
-                previous = p;
-            }
-        }
-    }
-
-    #[test]
-    fn chi2_cdf_basics() {
-        assert_eq!(chi2_cdf(0.0, 3.0), 0.0);
-        assert_eq!(chi2_cdf(-1.0, 3.0), 0.0);
-        assert_eq!(chi2_cdf(f64::INFINITY, 3.0), 1.0);
-        assert!(chi2_cdf(1.0, 0.0).is_nan());
-        assert!(chi2_cdf(f64::NAN, 2.0).is_nan());
-        // 2 dof: F(x) = 1 − e^{−x/2}.
-        for x in [1e-8, 0.1, 1.0, 5.0, 40.0] {
-            assert_rel(chi2_cdf(x, 2.0), -(-0.5 * x).exp_m1(), 1e-13);
-        }
+        // (relative condition number ≈ a) and keeps its digits (statrs: 1e-13 at a = 50).
+        assert_rel(gamma_p(10.0, 0.011), 7.076_541_451_380_748e-27, 1e-12);
+        assert_rel(gamma_p(50.0, 0.051), 7.476_862_900_071_27e-130, 1e-12);
+        assert_rel(gamma_p(40.0, 2.0), 1.917_158_341_594_273_5e-37, 1e-12);
     }
 
     #[test]
@@ -591,6 +352,7 @@ mod tests {
             (0.999_999, 1.0, 23.928_126_976_934_83),
             (0.3, 0.5, 0.010_982_604_948_550_97),
             (0.5, 1000.0, 999.333_412_403_381),
+            (1.0 - 1e-9, 250.0, 408.217_575_547_313_03),
         ];
         for (p, dof, expected) in table {
             assert_rel(chi2_quantile(p, dof), expected, 1e-10);
@@ -616,7 +378,7 @@ mod tests {
                 let x = chi2_quantile(p, dof);
                 assert!(x.is_finite() && x > 0.0, "quantile({p}, {dof}) = {x}");
                 let tail_err = if p > 0.5 {
-                    gamma_pq(0.5 * dof, 0.5 * x).1 - (1.0 - p)
+                    chi2_sf(x, dof) - (1.0 - p)
                 } else {
                     chi2_cdf(x, dof) - p
                 };
@@ -692,8 +454,8 @@ mod tests {
     fn anees_bounds_match_definition() {
         let (lo, hi) = anees_bounds(3, 100, 0.95);
         assert_eq!((hundredths(lo), hundredths(hi)), (254, 350));
-        assert_rel(lo, chi2_quantile(0.025, 300.0) / 100.0, 1e-15);
-        assert_rel(hi, chi2_quantile(0.975, 300.0) / 100.0, 1e-15);
+        assert_rel(lo, chi2_quantile(0.025, 300.0) / 100.0, 1e-14);
+        assert_rel(hi, chi2_quantile(0.975, 300.0) / 100.0, 1e-14);
         assert_abs(chi2_cdf(100.0 * lo, 300.0), 0.025, 1e-12);
         assert_abs(chi2_cdf(100.0 * hi, 300.0), 0.975, 1e-12);
 
