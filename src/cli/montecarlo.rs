@@ -2,6 +2,7 @@
 //! CSVs, the ANEES curves against their bounds in `montecarlo.rrd`, and `run.json`.
 
 use super::{at_least_one, ExperimentArgs, OutputArgs, RunFlags, SetArgs};
+use crate::config::Experiment;
 use crate::error::{Error, Result};
 use crate::montecarlo as mc;
 use crate::output::{
@@ -55,77 +56,14 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
     );
     let all = mc::run(&e, &variants, e.config.seed, runs, jobs, &|| bar.inc(1))?;
     bar.finish_and_clear();
-    // The library's Monte Carlo runs do not stop at a non-finite state as a single run
-    // does; an overflow shows in the summaries.
-    for r in all.iter().flatten() {
-        let run = format!("{} (seed {})", r.summary.variant, r.seed);
-        crate::runner::check_summary(&r.summary, &run)?;
-    }
-    for records in &all {
-        let lost = records
-            .iter()
-            .filter(|r| crate::runner::tracking_warning(&r.summary).is_some())
-            .count();
-        if let (Some(first), true) = (records.first(), lost > 0) {
-            eprintln!(
-                "warning: {} lost tracking on most steps in {lost} of {runs} runs (e.g. {})",
-                first.summary.variant,
-                records
-                    .iter()
-                    .find_map(|r| crate::runner::tracking_warning(&r.summary)
-                        .map(|w| format!("seed {}: {w}", r.seed)))
-                    .unwrap_or_default()
-            );
-        }
-    }
+    check_runs(&all)?;
+    warn_lost_tracking(&all, runs);
 
     out.write(CSV, mc::runs_csv(&all).as_bytes())?;
     let summaries: Vec<mc::VariantSummary> = all.iter().map(|r| mc::summarize(r)).collect();
     out.write(SUMMARY_CSV, mc::summary_csv(&summaries).as_bytes())?;
-
     let labels: Vec<String> = variants.iter().map(|v| v.name.clone()).collect();
-    let rec = Recording::create_at(
-        &out.staged(RRD),
-        &out.destination(RRD),
-        OpenOptions {
-            recording_id: format!(
-                "swslam-{}-montecarlo-seed{}-runs{runs}",
-                e.name, e.config.seed
-            ),
-            connect: None,
-            blueprint: record::montecarlo_blueprint_with(
-                &labels,
-                &summaries
-                    .iter()
-                    .map(|s| !s.landmarks.anees.is_nan())
-                    .collect::<Vec<_>>(),
-            ),
-        },
-    )?;
-    let err = |m: rerun::RecordingStreamError| Error::Record {
-        path: out.destination(RRD),
-        message: m.to_string(),
-    };
-    record::log_properties(
-        &rec.stream,
-        &e.name,
-        &e.resolved_toml(),
-        &labels,
-        e.config.seed,
-        NonZeroUsize::MIN,
-    )
-    .map_err(err)?;
-    for (i, records) in all.iter().enumerate() {
-        record::log_montecarlo(
-            &rec.stream,
-            &labels[i],
-            record::variant_color(&labels[i]),
-            &mc::step_stats(records),
-            runs,
-        )
-        .map_err(err)?;
-    }
-    rec.finish()?;
+    write_recording(&out, &e, &labels, &all, &summaries, runs)?;
     let mut info = RunInfo::new("montecarlo", &e, &labels);
     info.runs = Some(runs);
     info.no_timing = args.flags.no_timing;
@@ -144,6 +82,88 @@ pub fn montecarlo(args: MontecarloArgs) -> Result<()> {
         e.config.seed + runs as u64 - 1
     );
     print_summary_table(&summaries);
+    Ok(())
+}
+
+/// Refuses runs whose summaries are not finite: the library's Monte Carlo runs do not stop
+/// at a non-finite state as a single run does, so an overflow shows here.
+fn check_runs(all: &[Vec<mc::RunRecord>]) -> Result<()> {
+    for r in all.iter().flatten() {
+        let run = format!("{} (seed {})", r.summary.variant, r.seed);
+        crate::runner::check_summary(&r.summary, &run)?;
+    }
+    Ok(())
+}
+
+/// Warns on stderr, once per variant, when some of its `runs` lost tracking on most steps,
+/// with the first such run as an example.
+fn warn_lost_tracking(all: &[Vec<mc::RunRecord>], runs: usize) {
+    for records in all {
+        let warnings: Vec<(u64, String)> = records
+            .iter()
+            .filter_map(|r| crate::runner::tracking_warning(&r.summary).map(|w| (r.seed, w)))
+            .collect();
+        if let (Some(first), Some((seed, w))) = (records.first(), warnings.first()) {
+            eprintln!(
+                "warning: {} lost tracking on most steps in {} of {runs} runs (e.g. seed {seed}: {w})",
+                first.summary.variant,
+                warnings.len(),
+            );
+        }
+    }
+}
+
+/// Writes `montecarlo.rrd`: each variant's per-step statistics over its `runs` against their
+/// bounds, in a blueprint told which variants have a landmark ANEES.
+fn write_recording(
+    out: &OutputSet,
+    e: &Experiment,
+    labels: &[String],
+    all: &[Vec<mc::RunRecord>],
+    summaries: &[mc::VariantSummary],
+    runs: usize,
+) -> Result<()> {
+    let has_landmarks: Vec<bool> = summaries
+        .iter()
+        .map(|s| !s.landmarks.anees.is_nan())
+        .collect();
+    let rec = Recording::create_at(
+        &out.staged(RRD),
+        &out.destination(RRD),
+        OpenOptions {
+            recording_id: format!(
+                "swslam-{}-montecarlo-seed{}-runs{runs}",
+                e.name, e.config.seed
+            ),
+            connect: None,
+            blueprint: record::montecarlo_blueprint_with(labels, &has_landmarks),
+        },
+    )?;
+    let err = |m: rerun::RecordingStreamError| Error::Record {
+        path: out.destination(RRD),
+        message: m.to_string(),
+    };
+    record::log_properties(
+        &rec.stream,
+        &e.name,
+        &e.resolved_toml(),
+        labels,
+        e.config.seed,
+        NonZeroUsize::MIN,
+    )
+    .map_err(err)?;
+    for (label, records) in labels.iter().zip(all) {
+        let stats = mc::step_stats(records);
+        record::log_montecarlo(
+            &rec.stream,
+            label,
+            record::variant_color(label),
+            &stats,
+            runs,
+        )
+        .map_err(err)?;
+    }
+    rec.finish()?;
     Ok(())
 }
 
