@@ -70,6 +70,7 @@ pub struct SweepArgs {
 }
 
 impl SweepArgs {
+    /// The Slurm settings, validated; refused when given without `--emit slurm`.
     fn slurm(&self) -> Result<Slurm> {
         let given = self.partition.is_some()
             || self.time.is_some()
@@ -92,8 +93,34 @@ impl SweepArgs {
         slurm.validate()?;
         Ok(slurm)
     }
+
+    /// The keys every point shares that the command line fixes: `--steps`.
+    fn fixed(&self) -> Vec<Fixed> {
+        self.experiment
+            .steps
+            .map(|n| Fixed {
+                key: "motion.steps".into(),
+                value: toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX)),
+            })
+            .into_iter()
+            .collect()
+    }
+
+    /// The swslam the emitted jobs run: `--swslam`, or this executable.
+    fn executable(&self) -> Result<PathBuf> {
+        match &self.swslam {
+            Some(p) => Ok(p.clone()),
+            None => std::env::current_exe().map_err(|e| {
+                Error::Usage(format!(
+                    "cannot tell where this swslam is ({e}); pass --swslam PATH"
+                ))
+            }),
+        }
+    }
 }
 
+/// Plans the sweep into `--out`, then runs its shards here, emits them for a scheduler, or
+/// says how to run them.
 pub fn sweep(args: SweepArgs) -> Result<()> {
     let axes = args
         .set
@@ -104,21 +131,12 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
     if args.swslam.is_some() && args.emit.is_none() {
         return Err(Error::Usage("--swslam goes with --emit".into()));
     }
-    let fixed = args
-        .experiment
-        .steps
-        .map(|n| Fixed {
-            key: "motion.steps".into(),
-            value: toml::Value::Integer(i64::try_from(n).unwrap_or(i64::MAX)),
-        })
-        .into_iter()
-        .collect();
     let plan = Plan::build(PlanRequest {
         experiment: &args.experiment.experiment,
         base_seed: args.experiment.seed,
         runs: args.runs.get(),
         runs_per_shard: args.shard_runs.get(),
-        fixed,
+        fixed: args.fixed(),
         axes,
     })?;
     crate::output::create_dir(&args.out)?;
@@ -127,7 +145,6 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         source,
     })?;
     sweep::write_plan(&dir, &plan, args.force)?;
-    let show = shown(&dir);
     eprintln!(
         "sweep {}: {} points × {} runs in {} shards of up to {} seeds; plan {}",
         plan.name,
@@ -137,56 +154,13 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
         plan.runs_per_shard,
         dir.join(sweep::PLAN_FILE).display()
     );
-    let exe = match &args.swslam {
-        Some(p) => p.clone(),
-        None => std::env::current_exe().map_err(|e| {
-            Error::Usage(format!(
-                "cannot tell where this swslam is ({e}); pass --swslam PATH"
-            ))
-        })?,
-    };
+    let exe = args.executable()?;
     match (args.local, args.emit) {
-        (true, _) => {
-            let jobs = args.jobs.map_or_else(
-                || std::thread::available_parallelism().map_or(1, |n| n.get()),
-                |j| j.get(),
-            );
-            let bar = super::progress(
-                args.quiet,
-                plan.shards.len() as u64,
-                "sweep [{bar:30}] {pos}/{len} shards {elapsed}",
-            );
-            let done = sweep::run_local(&dir, &plan, jobs, &|| bar.inc(1))?;
-            bar.finish_and_clear();
-            eprintln!(
-                "{} shards ran, {} were complete already; merge with: swslam merge {show}",
-                done.ran, done.skipped
-            );
-        }
-        (false, Some(Backend::Parallel)) => {
-            let path = dir.join(sweep::JOBS_FILE);
-            crate::output::write_atomic(&path, sweep::jobs_txt(&exe, &dir, &plan).as_bytes())?;
-            eprintln!("wrote {}", path.display());
-            eprintln!("run:   parallel --joblog {show}/joblog --resume -a {show}/jobs.txt");
-            eprintln!("merge: swslam merge {show}");
-        }
-        (false, Some(Backend::Slurm)) => {
-            let path = dir.join(sweep::SBATCH_FILE);
-            crate::output::create_dir(&dir.join("slurm"))?;
-            let script = sweep::sbatch(&exe, &dir, &plan, &slurm)?;
-            crate::output::write_atomic(&path, script.as_bytes())?;
-            eprintln!("wrote {}", path.display());
-            if plan.shards.len() > sweep::SLURM_DEFAULT_MAX_ARRAY_SIZE {
-                eprintln!(
-                    "warning: {} array tasks; Slurm's default MaxArraySize allows {} (raise --shard-runs, or ask for a larger MaxArraySize)",
-                    plan.shards.len(),
-                    sweep::SLURM_DEFAULT_MAX_ARRAY_SIZE
-                );
-            }
-            eprintln!("run:   sbatch {show}/{}", sweep::SBATCH_FILE);
-            eprintln!("merge: swslam merge {show}");
-        }
+        (true, _) => run_local(&args, &dir, &plan),
+        (false, Some(Backend::Parallel)) => emit_parallel(&exe, &dir, &plan),
+        (false, Some(Backend::Slurm)) => emit_slurm(&exe, &dir, &plan, &slurm),
         (false, None) => {
+            let show = shown(&dir);
             eprintln!(
                 "run each shard with: swslam shard {show} ID   (ID 0 to {})",
                 plan.shards.len() - 1
@@ -194,8 +168,61 @@ pub fn sweep(args: SweepArgs) -> Result<()> {
             eprintln!(
                 "or plan again with --local or --emit parallel|slurm; then: swslam merge {show}"
             );
+            Ok(())
         }
     }
+}
+
+/// `--local`: every shard of `plan` run here, `--jobs` at once; complete ones are skipped.
+fn run_local(args: &SweepArgs, dir: &Path, plan: &Plan) -> Result<()> {
+    let jobs = args.jobs.map_or_else(
+        || std::thread::available_parallelism().map_or(1, |n| n.get()),
+        |j| j.get(),
+    );
+    let bar = super::progress(
+        args.quiet,
+        plan.shards.len() as u64,
+        "sweep [{bar:30}] {pos}/{len} shards {elapsed}",
+    );
+    let done = sweep::run_local(dir, plan, jobs, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    eprintln!(
+        "{} shards ran, {} were complete already; merge with: swslam merge {}",
+        done.ran,
+        done.skipped,
+        shown(dir)
+    );
+    Ok(())
+}
+
+/// `--emit parallel`: `DIR/jobs.txt`, and how to run and merge it.
+fn emit_parallel(exe: &Path, dir: &Path, plan: &Plan) -> Result<()> {
+    let path = dir.join(sweep::JOBS_FILE);
+    crate::output::write_atomic(&path, sweep::jobs_txt(exe, dir, plan).as_bytes())?;
+    let show = shown(dir);
+    eprintln!("wrote {}", path.display());
+    eprintln!("run:   parallel --joblog {show}/joblog --resume -a {show}/jobs.txt");
+    eprintln!("merge: swslam merge {show}");
+    Ok(())
+}
+
+/// `--emit slurm`: `DIR/sweep.sbatch` (its logs under `DIR/slurm`), and how to submit it.
+fn emit_slurm(exe: &Path, dir: &Path, plan: &Plan, slurm: &Slurm) -> Result<()> {
+    let path = dir.join(sweep::SBATCH_FILE);
+    crate::output::create_dir(&dir.join("slurm"))?;
+    let script = sweep::sbatch(exe, dir, plan, slurm)?;
+    crate::output::write_atomic(&path, script.as_bytes())?;
+    eprintln!("wrote {}", path.display());
+    if plan.shards.len() > sweep::SLURM_DEFAULT_MAX_ARRAY_SIZE {
+        eprintln!(
+            "warning: {} array tasks; Slurm's default MaxArraySize allows {} (raise --shard-runs, or ask for a larger MaxArraySize)",
+            plan.shards.len(),
+            sweep::SLURM_DEFAULT_MAX_ARRAY_SIZE
+        );
+    }
+    let show = shown(dir);
+    eprintln!("run:   sbatch {show}/{}", sweep::SBATCH_FILE);
+    eprintln!("merge: swslam merge {show}");
     Ok(())
 }
 
