@@ -270,14 +270,46 @@ fn covariances(source: &Source) -> HashMap<usize, Matrix3<f64>> {
 /// One odometry step: its residual `e` and its covariance's parts `(A, B, F)`.
 type OdometryPart = (Vector3<f64>, Matrix3<f64>, Matrix3<f64>, Matrix3<f64>);
 
-/// `(σ_v, σ_ω)` of MRCLAM's odometry by maximum likelihood over `Σₖ = σ_v² Aₖ + σ_ω² Bₖ + F`.
+/// `(σ_v, σ_ω)` of MRCLAM's odometry by maximum likelihood over `Σₖ = σ_v² Aₖ + σ_ω² Bₖ + F`,
+/// in `x = (ln σ_v, ln σ_ω)`, with a 95 % interval from the likelihood's curvature.
 fn fit_mrclam_odometry(
     odo: &[(usize, Vector3<f64>)],
     d: &crate::config::DatasetConfig,
     robust: bool,
     reload: &mut dyn FnMut(f64, f64) -> crate::Result<Source>,
 ) -> crate::Result<Vec<Fit>> {
-    // Σ(1, 1) = A + B + F, Σ(2, 1) = 4A + B + F, Σ(1, 2) = A + 4B + F.
+    let parts = odometry_parts(odo, reload)?;
+    let start = [d.sigma_v.ln(), d.sigma_omega.ln()];
+    let (x, kept) = fit_log_sigmas(&parts, start, robust);
+    let cov = log_sigma_covariance(&kept, x);
+    let z = chi2_quantile(CONFIDENCE, 1.0).sqrt();
+    let fit = |i: usize, key: &'static str, unit: &'static str, configured: f64| {
+        let sigma = x[i].exp();
+        let half = z * cov[(i, i)].max(0.0).sqrt();
+        Fit {
+            key,
+            unit,
+            configured,
+            sigma,
+            lower: sigma * (-half).exp(),
+            upper: sigma * half.exp(),
+            used: kept.len(),
+            rejected: parts.len() - kept.len(),
+        }
+    };
+    Ok(vec![
+        fit(0, "dataset.sigma_v", "m/s", d.sigma_v),
+        fit(1, "dataset.sigma_omega", "rad/s", d.sigma_omega),
+    ])
+}
+
+/// Each odometry step's residual with its covariance split as `Σ = σ_v² A + σ_ω² B + F`,
+/// read off three reloads of the source: `Σ(1, 1) = A + B + F`, `Σ(2, 1) = 4A + B + F`,
+/// `Σ(1, 2) = A + 4B + F`. Too few steps is an error.
+fn odometry_parts(
+    odo: &[(usize, Vector3<f64>)],
+    reload: &mut dyn FnMut(f64, f64) -> crate::Result<Source>,
+) -> crate::Result<Vec<OdometryPart>> {
     let s11 = covariances(&reload(1.0, 1.0)?);
     let s21 = covariances(&reload(2.0, 1.0)?);
     let s12 = covariances(&reload(1.0, 2.0)?);
@@ -299,27 +331,40 @@ fn fit_mrclam_odometry(
         }
         .into());
     }
-    let all = parts.len();
+    Ok(parts)
+}
+
+/// The log-likelihood (up to a constant) of the residuals of `parts` at `x = (ln σ_v,
+/// ln σ_ω)`: `−½ Σₖ (ln det Σₖ + eₖᵀ Σₖ⁻¹ eₖ)`; −∞ where a `Σₖ` is not positive definite.
+fn odometry_loglik(parts: &[OdometryPart], x: [f64; 2]) -> f64 {
+    let (v2, w2) = ((2.0 * x[0]).exp(), (2.0 * x[1]).exp());
+    let mut sum = 0.0;
+    for (e, a, b, f) in parts {
+        let cov = a * v2 + b * w2 + f;
+        let Some(ch) = cov.cholesky() else {
+            return f64::NEG_INFINITY;
+        };
+        let logdet = 2.0 * ch.l().diagonal().iter().map(|x| x.ln()).sum::<f64>();
+        sum -= 0.5 * (logdet + e.dot(&ch.solve(e)));
+    }
+    sum
+}
+
+/// The maximum-likelihood `x = (ln σ_v, ln σ_ω)` from `start`, and the parts it was fitted
+/// to. When `robust`, steps whose χ² (3 dof) at the fit exceeds the gate are dropped and the
+/// fit repeated until the kept set settles; the result is then inflated by the truncation
+/// factor κ that the gate takes off the variance.
+fn fit_log_sigmas(
+    parts: &[OdometryPart],
+    start: [f64; 2],
+    robust: bool,
+) -> ([f64; 2], Vec<OdometryPart>) {
     let gate = chi2_quantile(GATE, 3.0);
     let kappa = truncation(3.0, gate);
-    // The log-likelihood (up to a constant) over the parts kept, as a function of ln σ.
-    let loglik = |p: &[OdometryPart], x: [f64; 2]| {
-        let (v2, w2) = ((2.0 * x[0]).exp(), (2.0 * x[1]).exp());
-        let mut sum = 0.0;
-        for (e, a, b, f) in p {
-            let cov = a * v2 + b * w2 + f;
-            let Some(ch) = cov.cholesky() else {
-                return f64::NEG_INFINITY;
-            };
-            let logdet = 2.0 * ch.l().diagonal().iter().map(|x| x.ln()).sum::<f64>();
-            sum -= 0.5 * (logdet + e.dot(&ch.solve(e)));
-        }
-        sum
-    };
-    let mut x = [d.sigma_v.ln(), d.sigma_omega.ln()];
-    let mut kept = parts.clone();
+    let mut x = start;
+    let mut kept = parts.to_vec();
     for _ in 0..if robust { 20 } else { 1 } {
-        x = maximise(|x| loglik(&kept, x), x);
+        x = maximise(|x| odometry_loglik(&kept, x), x);
         if !robust {
             break;
         }
@@ -344,15 +389,20 @@ fn fit_mrclam_odometry(
         // The truncated residuals underestimate the variance by κ.
         x = [x[0] - 0.5 * kappa.ln(), x[1] - 0.5 * kappa.ln()];
     }
-    // Fisher information in ln σ from the curvature of the log-likelihood.
+    (x, kept)
+}
+
+/// The covariance of `x = (ln σ_v, ln σ_ω)`: the inverse Fisher information, from the
+/// log-likelihood's curvature at `x` by central differences (NaN where it is singular).
+fn log_sigma_covariance(kept: &[OdometryPart], x: [f64; 2]) -> nalgebra::Matrix2<f64> {
     let h = 1e-3;
-    let f0 = loglik(&kept, x);
+    let f0 = odometry_loglik(kept, x);
     let second = |i: usize, j: usize| {
         let at = |di: f64, dj: f64| {
             let mut y = x;
             y[i] += di;
             y[j] += dj;
-            loglik(&kept, y)
+            odometry_loglik(kept, y)
         };
         if i == j {
             (at(h, 0.0) - 2.0 * f0 + at(-h, 0.0)) / (h * h)
@@ -362,28 +412,8 @@ fn fit_mrclam_odometry(
     };
     let info =
         nalgebra::Matrix2::new(second(0, 0), second(0, 1), second(1, 0), second(1, 1)) * -1.0;
-    let cov = info
-        .try_inverse()
-        .unwrap_or(nalgebra::Matrix2::repeat(f64::NAN));
-    let z = chi2_quantile(CONFIDENCE, 1.0).sqrt();
-    let fit = |i: usize, key: &'static str, unit: &'static str, configured: f64| {
-        let sigma = x[i].exp();
-        let half = z * cov[(i, i)].max(0.0).sqrt();
-        Fit {
-            key,
-            unit,
-            configured,
-            sigma,
-            lower: sigma * (-half).exp(),
-            upper: sigma * half.exp(),
-            used: kept.len(),
-            rejected: all - kept.len(),
-        }
-    };
-    Ok(vec![
-        fit(0, "dataset.sigma_v", "m/s", d.sigma_v),
-        fit(1, "dataset.sigma_omega", "rad/s", d.sigma_omega),
-    ])
+    info.try_inverse()
+        .unwrap_or(nalgebra::Matrix2::repeat(f64::NAN))
 }
 
 /// Maximises a smooth function of two variables from `x` by a compass search: steps along
