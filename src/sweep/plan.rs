@@ -162,53 +162,67 @@ pub fn fingerprint(e: &Experiment) -> String {
     digest(&e.resolved_toml())
 }
 
+/// Refuses a grid that cannot be planned (no axis, the seed or a key set twice, no runs,
+/// too many points or shards); its number of points and of shards per point.
+fn check_grid(req: &PlanRequest<'_>) -> Result<(usize, usize)> {
+    let usage = |m: String| Error::Usage(m);
+    if req.axes.is_empty() {
+        return Err(usage("a sweep needs at least one --set KEY=V1,V2,…".into()));
+    }
+    for (i, a) in req.axes.iter().enumerate() {
+        if a.key == "seed" {
+            return Err(usage(
+                "--set seed: the seeds are the Monte Carlo runs of every point (--seed BASE --runs N)"
+                    .into(),
+            ));
+        }
+        if req.axes[..i].iter().any(|b| b.key == a.key) || req.fixed.iter().any(|f| f.key == a.key)
+        {
+            return Err(usage(format!("--set {}: the key is set twice", a.key)));
+        }
+    }
+    if req.runs == 0 || req.runs_per_shard == 0 {
+        return Err(usage("--runs and --shard-runs must be at least 1".into()));
+    }
+    let points = req
+        .axes
+        .iter()
+        .try_fold(1usize, |n, a| n.checked_mul(a.values.len()))
+        .filter(|&n| n <= MAX_POINTS)
+        .ok_or_else(|| usage(format!("the grid has more than {MAX_POINTS} points")))?;
+    let per_point = req.runs.div_ceil(req.runs_per_shard);
+    if points.saturating_mul(per_point) > MAX_SHARDS {
+        return Err(usage(format!(
+            "{points} points × {per_point} shards is more than {MAX_SHARDS} shards; raise --shard-runs"
+        )));
+    }
+    Ok((points, per_point))
+}
+
+/// The experiment file at `path`: its canonical path and its text, kept in the plan.
+fn read_experiment(path: &Path) -> Result<Source> {
+    let read_error = |source| Error::Read {
+        path: path.to_path_buf(),
+        source,
+    };
+    let canonical = std::fs::canonicalize(path).map_err(read_error)?;
+    let text = std::fs::read_to_string(&canonical).map_err(read_error)?;
+    Ok(Source {
+        path: canonical,
+        text,
+    })
+}
+
 impl Plan {
     /// Expands the grid, validates every point's experiment and cuts the seeds into shards.
     pub fn build(req: PlanRequest<'_>) -> Result<Self> {
-        let usage = |m: String| Error::Usage(m);
-        if req.axes.is_empty() {
-            return Err(usage("a sweep needs at least one --set KEY=V1,V2,…".into()));
-        }
-        for (i, a) in req.axes.iter().enumerate() {
-            if a.key == "seed" {
-                return Err(usage(
-                    "--set seed: the seeds are the Monte Carlo runs of every point (--seed BASE --runs N)"
-                        .into(),
-                ));
-            }
-            if req.axes[..i].iter().any(|b| b.key == a.key)
-                || req.fixed.iter().any(|f| f.key == a.key)
-            {
-                return Err(usage(format!("--set {}: the key is set twice", a.key)));
-            }
-        }
-        if req.runs == 0 || req.runs_per_shard == 0 {
-            return Err(usage("--runs and --shard-runs must be at least 1".into()));
-        }
-        let points = req
-            .axes
-            .iter()
-            .try_fold(1usize, |n, a| n.checked_mul(a.values.len()))
-            .filter(|&n| n <= MAX_POINTS)
-            .ok_or_else(|| usage(format!("the grid has more than {MAX_POINTS} points")))?;
-        let per_point = req.runs.div_ceil(req.runs_per_shard);
-        if points.saturating_mul(per_point) > MAX_SHARDS {
-            return Err(usage(format!(
-                "{points} points × {per_point} shards is more than {MAX_SHARDS} shards; raise --shard-runs"
-            )));
-        }
-        let path = std::fs::canonicalize(req.experiment).map_err(|source| Error::Read {
-            path: req.experiment.to_path_buf(),
-            source,
-        })?;
-        let text = std::fs::read_to_string(&path).map_err(|source| Error::Read {
-            path: req.experiment.to_path_buf(),
-            source,
-        })?;
+        let (points, per_point) = check_grid(&req)?;
+        let experiment = read_experiment(req.experiment)?;
         // The file alone first: its own mistakes are reported with their line and column.
-        let base = Experiment::with_overrides(req.experiment, &text, &fixed_sets(&req.fixed))?;
+        let base =
+            Experiment::with_overrides(req.experiment, &experiment.text, &fixed_sets(&req.fixed))?;
         if base.config.dataset.is_some() {
-            return Err(usage(
+            return Err(Error::Usage(
                 "a sweep draws new noise per seed; a dataset experiment has one draw (use run or ablate)"
                     .into(),
             ));
@@ -216,7 +230,7 @@ impl Plan {
         let base_seed = req.base_seed.unwrap_or(base.config.seed);
         let last = base_seed.checked_add(req.runs as u64 - 1);
         if last.is_none_or(|l| l > i64::MAX as u64) {
-            return Err(usage(format!(
+            return Err(Error::Usage(format!(
                 "--seed {base_seed} --runs {}: seeds must stay below 2^63",
                 req.runs
             )));
@@ -227,52 +241,65 @@ impl Plan {
             base_seed,
             runs: req.runs,
             runs_per_shard: req.runs_per_shard,
-            experiment: Source { path, text },
+            experiment,
             fixed: req.fixed,
             axes: req.axes,
             points: Vec::with_capacity(points),
             shards: Vec::new(),
         };
         for index in 0..points {
-            // Mixed radix, the last axis fastest.
-            let mut rest = index;
-            let mut values = vec![Value::Boolean(false); plan.axes.len()];
-            for (slot, axis) in values.iter_mut().zip(&plan.axes).rev() {
-                *slot = axis.values[rest % axis.values.len()].clone();
-                rest /= axis.values.len();
-            }
-            let mut point = Point {
-                index,
-                label: String::new(),
-                values,
-                variants: Vec::new(),
-                fingerprint: String::new(),
-            };
-            point.label = describe_sets(&plan.point_sets(&point)[plan.fixed.len()..]);
-            let e = plan.experiment_of(&point, req.experiment)?;
-            if e.config.dataset.is_some() {
-                return Err(usage(format!(
-                    "point {}: a sweep cannot run a dataset experiment",
-                    point.label
-                )));
-            }
-            point.variants = e.config.variants.run.clone();
-            point.fingerprint = fingerprint(&e);
+            let point = plan.point(index, req.experiment)?;
             plan.points.push(point);
         }
-        for point in 0..points {
+        plan.cut_shards(per_point);
+        Ok(plan)
+    }
+
+    /// Grid point `index` (mixed radix over the axes, the last fastest), with its label,
+    /// its variants and the fingerprint of its experiment; `experiment` is the path as the
+    /// user gave it, for messages.
+    fn point(&self, index: usize, experiment: &Path) -> Result<Point> {
+        let mut rest = index;
+        let mut values = vec![Value::Boolean(false); self.axes.len()];
+        for (slot, axis) in values.iter_mut().zip(&self.axes).rev() {
+            *slot = axis.values[rest % axis.values.len()].clone();
+            rest /= axis.values.len();
+        }
+        let mut point = Point {
+            index,
+            label: String::new(),
+            values,
+            variants: Vec::new(),
+            fingerprint: String::new(),
+        };
+        point.label = describe_sets(&self.point_sets(&point)[self.fixed.len()..]);
+        let e = self.experiment_of(&point, experiment)?;
+        if e.config.dataset.is_some() {
+            return Err(Error::Usage(format!(
+                "point {}: a sweep cannot run a dataset experiment",
+                point.label
+            )));
+        }
+        point.variants = e.config.variants.run.clone();
+        point.fingerprint = fingerprint(&e);
+        Ok(point)
+    }
+
+    /// Cuts each point's seeds into `per_point` shards of up to `runs_per_shard` seeds,
+    /// numbered point by point.
+    fn cut_shards(&mut self, per_point: usize) {
+        for point in 0..self.points.len() {
             for c in 0..per_point {
-                let first = c * req.runs_per_shard;
-                let last = (first + req.runs_per_shard).min(req.runs) - 1;
-                plan.shards.push(Shard {
-                    id: plan.shards.len(),
+                let first = c * self.runs_per_shard;
+                let last = (first + self.runs_per_shard).min(self.runs) - 1;
+                self.shards.push(Shard {
+                    id: self.shards.len(),
                     point,
-                    first_seed: base_seed + first as u64,
-                    last_seed: base_seed + last as u64,
+                    first_seed: self.base_seed + first as u64,
+                    last_seed: self.base_seed + last as u64,
                 });
             }
         }
-        Ok(plan)
     }
 
     /// Every override of a point: the fixed ones, then one per axis.
