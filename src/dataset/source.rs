@@ -10,7 +10,7 @@
 //!   integrated, are the odometry with their propagated covariance. Vicon ground truth,
 //!   interpolated at the step time, is the truth; the surveyed landmarks are the true map.
 
-use super::mrclam::{integrate_odometry, Mrclam, TimedPose};
+use super::mrclam::{integrate_odometry, Mrclam, RobotData, TimedPose};
 use super::victoria::VictoriaPark;
 use super::DatasetError;
 use crate::backend::batch::solve_graph_incremental;
@@ -236,22 +236,10 @@ pub fn mrclam(
 ) -> Result<Loaded, DatasetError> {
     let robot = d.robot;
     let data = m.load_robot(dir, robot)?;
-    // Measurement times, grouped; the first step is the first time with ground truth.
-    let mut groups: Vec<(f64, Vec<Observation>)> = Vec::new();
-    for meas in &data.measurements {
-        let o = Observation {
-            id: meas.subject,
-            z: Vector2::new(meas.range, wrap_angle(meas.bearing)),
-        };
-        match groups.last_mut() {
-            Some((t, obs)) if *t == meas.t => obs.push(o),
-            _ => groups.push((meas.t, vec![o])),
-        }
-    }
-    let measurements = dir.join(format!("Robot{robot}_Measurement.dat"));
+    let groups = measurement_groups(&data);
     if groups.is_empty() {
         return Err(TextError::invalid(
-            &measurements,
+            &dir.join(format!("Robot{robot}_Measurement.dat")),
             format!(
                 "holds no detections of the landmarks of {} ({} of other robots and {} with unknown barcodes dropped): there are no steps",
                 dir.join("Landmark_Groundtruth.dat").display(),
@@ -261,45 +249,12 @@ pub fn mrclam(
         )
         .into());
     }
+    // The first step is the first time with ground truth.
     let start = groups
         .iter()
         .position(|(t, _)| interpolate(&data.groundtruth, *t).is_some())
         .unwrap_or(0);
-    let groups = &groups[start..];
-    let t0 = groups.first().map_or(0.0, |g| g.0);
-    let floor = config.odometry.sigma.map(|s| s * s);
-    let mut steps = Vec::with_capacity(groups.len());
-    for (k, (t, obs)) in groups.iter().enumerate() {
-        let (odometry, odometry_sqrt_info) = if k == 0 {
-            (None, None)
-        } else {
-            let (delta, cov) = integrate_odometry(
-                &data.odometry,
-                groups[k - 1].0,
-                *t,
-                d.sigma_v,
-                d.sigma_omega,
-            );
-            let cov =
-                Matrix3::from_fn(|i, j| cov[i][j]) + Matrix3::from_diagonal(&Vector3::from(floor));
-            let sqrt = cov
-                .try_inverse()
-                .and_then(nalgebra::Cholesky::new)
-                .map(|c| c.l().transpose());
-            (
-                Some(Vector3::new(delta[0], delta[1], wrap_angle(delta[2]))),
-                sqrt,
-            )
-        };
-        steps.push(Step {
-            index: k,
-            time: t - t0,
-            odometry,
-            odometry_sqrt_info,
-            observations: obs.clone(),
-            truth: interpolate(&data.groundtruth, *t),
-        });
-    }
+    let steps = mrclam_steps(config, d, &data, &groups[start..]);
     let initial = steps
         .first()
         .and_then(|s| s.truth)
@@ -331,6 +286,73 @@ pub fn mrclam(
             format!("{without_truth} steps fall outside the Vicon ground truth and have no error"),
         ],
     })
+}
+
+/// The robot's detections grouped by measurement time, as range-bearing observations.
+fn measurement_groups(data: &RobotData) -> Vec<(f64, Vec<Observation>)> {
+    let mut groups: Vec<(f64, Vec<Observation>)> = Vec::new();
+    for meas in &data.measurements {
+        let o = Observation {
+            id: meas.subject,
+            z: Vector2::new(meas.range, wrap_angle(meas.bearing)),
+        };
+        match groups.last_mut() {
+            Some((t, obs)) if *t == meas.t => obs.push(o),
+            _ => groups.push((meas.t, vec![o])),
+        }
+    }
+    groups
+}
+
+/// One step per group, timed from the first: its observations, the interpolated ground
+/// truth, and (from the second on) the odometry since the previous group.
+fn mrclam_steps(
+    config: &Config,
+    d: &DatasetConfig,
+    data: &RobotData,
+    groups: &[(f64, Vec<Observation>)],
+) -> Vec<Step> {
+    let t0 = groups.first().map_or(0.0, |g| g.0);
+    let floor = config.odometry.sigma.map(|s| s * s);
+    let mut steps = Vec::with_capacity(groups.len());
+    for (k, (t, obs)) in groups.iter().enumerate() {
+        let (odometry, odometry_sqrt_info) = match k.checked_sub(1) {
+            None => (None, None),
+            Some(previous) => odometry_between(data, d, floor, groups[previous].0, *t),
+        };
+        steps.push(Step {
+            index: k,
+            time: t - t0,
+            odometry,
+            odometry_sqrt_info,
+            observations: obs.clone(),
+            truth: interpolate(&data.groundtruth, *t),
+        });
+    }
+    steps
+}
+
+/// The odometry from `t0` to `t1` (the velocity commands integrated, the heading change
+/// wrapped) and the square root of its information: the propagated covariance plus the
+/// configured `floor` of variances on its diagonal, inverted and factorised (`None` if it is
+/// not positive definite).
+fn odometry_between(
+    data: &RobotData,
+    d: &DatasetConfig,
+    floor: [f64; 3],
+    t0: f64,
+    t1: f64,
+) -> (Option<Vector3<f64>>, Option<Matrix3<f64>>) {
+    let (delta, cov) = integrate_odometry(&data.odometry, t0, t1, d.sigma_v, d.sigma_omega);
+    let cov = Matrix3::from_fn(|i, j| cov[i][j]) + Matrix3::from_diagonal(&Vector3::from(floor));
+    let sqrt = cov
+        .try_inverse()
+        .and_then(nalgebra::Cholesky::new)
+        .map(|c| c.l().transpose());
+    (
+        Some(Vector3::new(delta[0], delta[1], wrap_angle(delta[2]))),
+        sqrt,
+    )
 }
 
 /// Rigid 2-D alignment (rotation and translation, least squares) of `estimate` onto `truth`
