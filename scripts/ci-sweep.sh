@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One small sweep (a 2 × 2 grid × 8 runs, 8 shards) run three ways: here (`--local`),
 # through GNU parallel, and as a Slurm array job on a one-node cluster this script starts;
-# the three merged sweep.csv must be equal bit for bit, and rerunning a backend must run
+# the three merged sweep.csv of one build must be identical, and rerunning a backend must run
 # nothing again.
 #   scripts/ci-sweep.sh [OUT]          (default: target/ci-sweep)
 # GNU parallel, Slurm (slurmctld, slurmd) and munge are installed with apt-get when missing
@@ -150,7 +150,7 @@ unavailable() {
 same() {
   cmp "$out/local/sweep.csv" "$1/sweep.csv"
   scripts/compare.sh "$out/local/sweep.rrd" "$1/sweep.rrd" >/dev/null
-  echo "$(basename "$1"): sweep.csv equal to --local's bit for bit, sweep.rrd equal (rrd compare)"
+  echo "$(basename "$1"): sweep.csv identical to --local's, sweep.rrd equal (rrd compare)"
 }
 
 echo "== --local"

@@ -300,7 +300,7 @@ pub fn is_timing(metric: &str) -> bool {
 
 /// The aggregate of one variant's runs over every reproducible metric of [`run_metrics`]
 /// (timings left out): the mean ± std of each, and the pose and landmark ANEES with their
-/// bounds. For the same runs in the same order it equals [`summarize`] bit for bit.
+/// bounds. For the same runs in the same order it gives values identical to [`summarize`]'s.
 #[derive(Debug, Clone)]
 pub struct Aggregate {
     pub runs: usize,

@@ -89,7 +89,7 @@ pub fn rounded(value: f64, digits: usize) -> String {
     }
 }
 
-/// A number in shortest round-trip form (it reads back bit for bit), or an empty field
+/// A number in shortest round-trip form (it reads back as the same `f64`), or an empty field
 /// when it is undefined (NaN). `-0.0` is written as `0.0`.
 pub fn exact(value: f64) -> String {
     if value.is_nan() {

@@ -1121,7 +1121,7 @@ fn set_overrides_a_key_for_one_run_and_is_validated_like_the_file() {
         summary_cell(&read(&plain), "window_prior", "online_position_rmse_m"),
         summary_cell(&read(&w5), "window_prior", "online_position_rmse_m")
     );
-    // The same value as the file's gives the file's result, bit for bit.
+    // The same value as the file's gives the file's result, identical with one build.
     let (o, w20) = run("w20", &["--set", "backend.window=20"]);
     assert!(o.status.success(), "{}", common::stderr(&o));
     assert_eq!(read(&plain), read(&w20));

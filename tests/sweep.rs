@@ -1,5 +1,5 @@
 //! Sweeps end to end: `--set` validated like the file, every backend and shard split giving
-//! the same `sweep.csv` bit for bit, a point equal to `montecarlo`, resuming, refusing
+//! identical `sweep.csv` files with one build, a point equal to `montecarlo`, resuming, refusing
 //! missing shards, the Slurm script, and `sweep.rrd` plotting against each swept key.
 
 #[path = "common/rrd.rs"]
@@ -131,7 +131,7 @@ fn run_jobs_backwards(jobs: &Path) {
 }
 
 #[test]
-fn backends_shard_orders_and_splits_merge_to_the_same_bits() {
+fn backends_shard_orders_and_splits_merge_to_identical_files() {
     let dir = tempfile::tempdir().unwrap();
     let exp = experiment(dir.path());
     // Here, two shards at once, seeds cut 2 + 2 + 1.

@@ -226,10 +226,10 @@ mod tests {
         assert_eq!(csv_field("a\"b"), "\"a\"\"b\"");
     }
 
-    /// A point merged from shards equals `montecarlo` on the same configuration and seeds,
-    /// bit for bit, whatever the shard size.
+    /// A point merged from shards is identical to `montecarlo` on the same configuration and
+    /// seeds with the same build, whatever the shard size.
     #[test]
-    fn a_merged_point_equals_montecarlo_bit_for_bit() {
+    fn a_merged_point_is_identical_to_montecarlo() {
         let dir = tempfile::tempdir().unwrap();
         let exp = dir.path().join("seed.toml");
         // One RPE pair per run (steps 0 and 19): `metrics::relative_pose_rmse` sums its

@@ -8,7 +8,7 @@
 //! is written into a hidden directory beside the final one and renamed into place, so a
 //! process killed on the way leaves only a `.ID.partial-…` directory that nothing reads,
 //! and `DIR/shards/ID/` with a receipt that matches the plan means the shard is complete.
-//! Numbers are written in Rust's shortest round-trip form, so they read back bit for bit.
+//! Numbers are written in Rust's shortest round-trip form, so they read back as the same `f64`.
 
 use super::plan::{Plan, Shard};
 use crate::error::{Error, Result};
