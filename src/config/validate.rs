@@ -428,7 +428,7 @@ impl Checks<'_> {
     /// `field` (or of `key` itself when the field is empty).
     fn rules(&self, key: &str, rules: &[(&str, bool, String)]) -> Result<()> {
         match rules.iter().find(|(_, broken, _)| *broken) {
-            Some((field, _, why)) if field.is_empty() => self.refuse(key, why.clone()),
+            Some(("", _, why)) => self.refuse(key, why.clone()),
             Some((field, _, why)) => self.refuse(&format!("{key}.{field}"), why.clone()),
             None => Ok(()),
         }
