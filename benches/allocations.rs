@@ -62,11 +62,11 @@ fn main() {
             let mut estimator = swslam::Estimator::new(&e.config, &v);
             let mut snapshot = swslam::Snapshot::default();
             for s in &source.steps[..warm] {
-                estimator.step_into(s, detail, &mut snapshot);
+                estimator.step(s, detail, &mut snapshot);
             }
             let before = ALLOCATIONS.load(Ordering::Relaxed);
             for s in &source.steps[warm..] {
-                estimator.step_into(s, detail, &mut snapshot);
+                estimator.step(s, detail, &mut snapshot);
                 std::hint::black_box(&snapshot);
             }
             (ALLOCATIONS.load(Ordering::Relaxed) - before) as f64 / (n - warm) as f64

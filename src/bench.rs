@@ -1,7 +1,7 @@
 //! `swslam bench`: what a step costs, measured the way a user pays for it.
 //!
 //! Every number is wall-clock time of one estimator step as an online user runs it
-//! ([`Estimator::step_into`] with [`Detail::Latest`]: front-end, back-end solve,
+//! ([`Estimator::step`] with [`Detail::Latest`]: front-end, back-end solve,
 //! marginalisation, the latest pose's covariance and the snapshot, refilled in one kept for
 //! the run), on this machine, in
 //! this process, with the source prepared beforehand. The window's other covariances (for a

@@ -195,7 +195,7 @@ impl ReducedCholesky {
 
     /// Solves with the factor's trailing block from row `start`: for a right-hand side zero
     /// above `start`, the rows from `start` on of the whole system's solution.
-    pub fn solve_trailing_in_place(&self, start: usize, mut x: MatMut<'_, f64>) {
+    pub fn solve_trailing_in_place(&self, start: usize, x: MatMut<'_, f64>) {
         if !self.banded {
             return self.dense.solve_trailing_in_place(start, x);
         }
