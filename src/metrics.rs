@@ -211,8 +211,8 @@ pub fn relative_pose_rmse(
 ) -> (f64, f64) {
     let by_step: HashMap<usize, Pose2> = trajectory.iter().copied().collect();
     let (mut t2, mut h2, mut n) = (0.0, 0.0, 0usize);
-    // Summed in step order, so that the result is the same bit for bit in every process
-    // (a hash map's order is not).
+    // Summed in step order, so that every process of one build gives the same sum (a hash
+    // map's order is not).
     let mut steps: Vec<(&usize, &Pose2)> = by_step.iter().collect();
     steps.sort_unstable_by_key(|(k, _)| **k);
     for (&k, a) in steps {
